@@ -1,0 +1,56 @@
+"""The frame data contract: every key a frame TensorDict carries (see docs/data.md).
+
+Every stage of every method reads and writes these named keys; nothing else
+passes between stages. Keys are nested tuples; the group ``"agents"`` has batch
+``[B, A]`` with the ego at agent index 0 and padded slots masked by ``VALID``.
+"""
+from __future__ import annotations
+
+MODALITIES: tuple[str, ...] = ("rgb", "lidar")
+
+AGENTS = "agents"
+
+# inputs, per agent (batch [B, A])
+RGB_PIXELS = (AGENTS, "rgb", "pixels")  # uint8 [B, A, 3, H, W]
+RGB_AVAILABLE = (AGENTS, "rgb", "available")  # bool [B, A]
+LIDAR_POINTS = (AGENTS, "lidar", "points")  # float32 [B, A, P, 3], sensor frame, metres
+LIDAR_MASK = (AGENTS, "lidar", "mask")  # bool [B, A, P], True = real return
+LIDAR_AVAILABLE = (AGENTS, "lidar", "available")  # bool [B, A]
+VALID = (AGENTS, "valid")  # bool [B, A], slot holds a vehicle
+IN_RANGE = (AGENTS, "in_range")  # bool [B, A], within communication range of the ego
+POSE = (AGENTS, "pose")  # float32 [B, A, 3]: x, y (m), yaw (rad) in the ego frame
+SPEED = (AGENTS, "speed")  # float32 [B, A], m/s
+
+# labels and ids (batch [B])
+LABEL = "label"  # float32 [B], 1.0 = the expert brakes (accident-prone frame)
+SCENARIO_ID = "scenario_id"  # int64 [B]
+TRAIL_ID = "trail_id"  # int64 [B]
+FRAME_ID = "frame_id"  # int64 [B], index of the frame inside its trail
+INDEX = "index"  # int64 [B], global index of the frame in its split (corruption key)
+
+# diagnostics: ground truth that no model may read
+HAZARD_PRESENT = "hazard_present"  # bool [B], a hazard actor causes the expert's brake
+
+
+def available_key(modality: str) -> tuple[str, str, str]:
+    return (AGENTS, modality, "available")
+
+
+def hazard_visible_key(modality: str) -> tuple[str, str, str]:
+    """bool [B, A]: the hazard actor is hit by that agent's sensor (diagnostic)."""
+    return (AGENTS, modality, "hazard_visible")
+
+
+def corrupted_key(modality: str) -> tuple[str, str, str]:
+    """bool [B, A]: ground-truth corruption flag written by the corruption stage (diagnostic)."""
+    return (AGENTS, modality, "corrupted")
+
+
+def corruption_type_key(modality: str) -> tuple[str, str, str]:
+    """int8 [B, A]: which corruption was applied (-1 = none), see a2maml.data.corruption."""
+    return (AGENTS, modality, "corruption_type")
+
+
+# Keys a model must never read (tests check the method graphs against this).
+DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type")
+DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT)

@@ -1,0 +1,191 @@
+"""Expert rollouts of the built-in simulator, through TorchRL, into memmap datasets.
+
+``ensure_dataset`` is what the trainer calls: it returns the directory of the
+dataset for (scenario, simulator config, data config), generating it when it
+is missing. The directory name carries a hash of everything that shaped the
+data, so a changed config can never silently reuse stale frames; an existing
+directory is validated (complete, hash, file sizes) before it is used.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from tqdm.auto import tqdm
+
+from .. import contract as C
+from ..sim import SimConfig
+from .storage import DatasetDir, SplitWriter, config_hash, open_dataset
+
+SCENARIO_IDS = {"overtaking": 0, "left_turn": 1, "red_light": 2}
+SPLIT_IDS = {"train": 0, "test": 1}
+INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible")
+
+
+def trail_seed(data_seed: int, split: str, trail: int) -> int:
+    """Seed of one trail: train and test trails never share a seed."""
+    return int(np.random.SeedSequence([data_seed, SPLIT_IDS[split], trail]).generate_state(1)[0])
+
+
+def generation_config(scenario: str, sim: SimConfig, trails: dict[str, int], seed: int) -> dict[str, Any]:
+    """Everything that determines the frames; its hash names the dataset directory."""
+    from .. import __version__
+
+    return {
+        "scenario": scenario,
+        "sim": dataclasses.asdict(sim),
+        "trails": dict(trails),
+        "seed": int(seed),
+        "generator": f"a2maml-sim {__version__}",
+    }
+
+
+def make_torchrl_env(scenario: str, sim: SimConfig):
+    """The scenario's gymnasium env behind TorchRL's GymWrapper, reading the expert's info."""
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs import GymWrapper
+    from torchrl.envs.gym_like import default_info_dict_reader
+
+    from ..sim.env import DrivingEnv
+
+    env = GymWrapper(DrivingEnv(scenario, sim), categorical_action_encoding=True)
+    num_agents = 1 + sim.max_collaborators
+    info_spec = Composite(
+        expert_brake=Unbounded(shape=(), dtype=torch.int64),
+        hazard_present=Unbounded(shape=(), dtype=torch.bool),
+        hazard_visible=Unbounded(shape=(num_agents, 2), dtype=torch.int8),
+    )
+    env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS), spec=info_spec))
+    return env
+
+
+def expert_policy() -> TensorDictModule:
+    """Acts as the privileged expert: copies its brake decision, read from the env's info."""
+    return TensorDictModule(lambda brake: brake.clone(), in_keys=["expert_brake"], out_keys=["action"])
+
+
+def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_index: int) -> TensorDict:
+    """Rollout [T] (GymWrapper layout) -> contract frames [T] with the agent dimension set."""
+    steps = ro.batch_size[0]
+    agents_in = ro[C.AGENTS]
+    num_agents = agents_in["valid"].shape[-1]
+    as_bool = lambda x: x.to(torch.bool)
+    visible = ro["hazard_visible"].to(torch.bool)
+    agents = TensorDict(
+        {
+            "rgb": {
+                "pixels": agents_in["rgb", "pixels"].to(torch.uint8),
+                "available": as_bool(agents_in["rgb", "available"]),
+                "hazard_visible": visible[..., 0],
+            },
+            "lidar": {
+                "points": agents_in["lidar", "points"].to(torch.float32),
+                "mask": as_bool(agents_in["lidar", "mask"]),
+                "available": as_bool(agents_in["lidar", "available"]),
+                "hazard_visible": visible[..., 1],
+            },
+            "valid": as_bool(agents_in["valid"]),
+            "in_range": as_bool(agents_in["in_range"]),
+            "pose": agents_in["pose"].to(torch.float32),
+            "speed": agents_in["speed"].to(torch.float32),
+        },
+        batch_size=[steps, num_agents],
+    )
+    return TensorDict(
+        {
+            C.AGENTS: agents,
+            C.LABEL: ro["expert_brake"].to(torch.float32).reshape(steps),
+            C.HAZARD_PRESENT: ro["hazard_present"].to(torch.bool).reshape(steps),
+            C.SCENARIO_ID: torch.full((steps,), scenario_id, dtype=torch.int64),
+            C.TRAIL_ID: torch.full((steps,), trail_id, dtype=torch.int64),
+            C.FRAME_ID: torch.arange(steps, dtype=torch.int64),
+            C.INDEX: torch.arange(first_index, first_index + steps, dtype=torch.int64),
+        },
+        batch_size=[steps],
+    )
+
+
+def rollout_trail(env, seed: int, steps: int) -> TensorDict:
+    env.set_seed(seed)
+    with torch.no_grad():
+        return env.rollout(steps, policy=expert_policy(), break_when_any_done=True)
+
+
+def generate_dataset(
+    path: Path,
+    scenario: str,
+    sim: SimConfig,
+    trails: dict[str, int],
+    seed: int,
+    progress: bool = True,
+) -> Path:
+    """Roll out the expert for every trail of every split and write the dataset at ``path``."""
+    sim.validate(scenario)
+    gen_cfg = generation_config(scenario, sim, trails, seed)
+    target = DatasetDir(path)
+    staging = target.begin()
+    env = make_torchrl_env(scenario, sim)
+    steps = sim.episode_length
+    meta: dict[str, Any] = {
+        "format": 1,
+        "config": gen_cfg,
+        "config_hash": config_hash(gen_cfg),
+        "splits": {},
+    }
+    started = time.perf_counter()
+    total = sum(trails.values())
+    bar = tqdm(total=total * steps, desc=f"generate {scenario}", unit="frame", disable=not progress)
+    for split, n_trails in trails.items():
+        writer = None
+        cursor = 0
+        for trail in range(n_trails):
+            ro = rollout_trail(env, trail_seed(seed, split, trail), steps)
+            if ro.batch_size[0] != steps:
+                raise RuntimeError(
+                    f"{scenario} trail {trail} ({split}) ended after {ro.batch_size[0]} of {steps} "
+                    "frames: the expert collided; this is a simulator bug"
+                )
+            frames = frames_from_rollout(ro, SCENARIO_IDS[scenario], trail, cursor)
+            if writer is None:
+                writer = SplitWriter(staging / split, frames[0], n_trails * steps)
+            writer.write(frames)
+            cursor += steps
+            bar.update(steps)
+        meta["splits"][split] = {"trails": n_trails, **writer.close()}
+    bar.close()
+    env.close()
+    meta["generation_seconds"] = round(time.perf_counter() - started, 3)
+    target.commit(meta)
+    return path
+
+
+def dataset_dir(cache_dir: str | Path, scenario: str, sim: SimConfig, trails: dict[str, int], seed: int) -> Path:
+    gen_cfg = generation_config(scenario, sim, trails, seed)
+    return Path(cache_dir).expanduser() / f"{scenario}-{config_hash(gen_cfg)}"
+
+
+def ensure_dataset(
+    cache_dir: str | Path,
+    scenario: str,
+    sim: SimConfig,
+    trails: dict[str, int],
+    seed: int,
+    progress: bool = True,
+) -> tuple[Path, dict[str, TensorDict]]:
+    """Return (directory, {split: memmap frames}), generating the dataset when it is missing."""
+    if scenario not in SCENARIO_IDS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(SCENARIO_IDS)}")
+    if any(n <= 0 for n in trails.values()):
+        raise ValueError(f"every split needs at least one trail, got {trails}")
+    sim.validate(scenario)
+    path = dataset_dir(cache_dir, scenario, sim, trails, seed)
+    expected = config_hash(generation_config(scenario, sim, trails, seed))
+    if not path.exists():
+        generate_dataset(path, scenario, sim, trails, seed, progress=progress)
+    return path, open_dataset(path, expected_hash=expected)

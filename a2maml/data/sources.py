@@ -1,0 +1,64 @@
+"""Data sources selected by ``data.source``: each returns the train and test frames.
+
+* ``sim``: the built-in simulator; generated on first use into
+  ``data.cache_dir/<scenario>-<hash>`` (or read from ``data.path``), validated.
+* ``autocast``: a directory converted from AutoCastSim recordings by
+  ``python -m trainers.convert_autocast`` (same memmap format), at ``data.path``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+
+from .storage import DatasetError, config_hash, open_dataset
+
+
+@dataclass
+class Data:
+    path: Path
+    train: TensorDict
+    test: TensorDict
+
+
+def _splits(path: Path, splits: dict) -> Data:
+    missing = [s for s in ("train", "test") if s not in splits]
+    if missing:
+        raise DatasetError(f"{path} lacks the split(s) {missing}")
+    return Data(path, splits["train"], splits["test"])
+
+
+def load_sim(cfg: DictConfig) -> Data:
+    from ..sim import SimConfig
+    from .generate import ensure_dataset, generation_config
+
+    sim = OmegaConf.to_object(cfg.scenario.sim)
+    if not isinstance(sim, SimConfig):
+        sim = SimConfig.from_dict(sim)
+    trails = {"train": int(cfg.data.train_trails), "test": int(cfg.data.test_trails)}
+    if cfg.data.path:
+        expected = config_hash(generation_config(cfg.scenario.name, sim, trails, int(cfg.data.seed)))
+        path = Path(cfg.data.path)
+        return _splits(path, open_dataset(path, expected_hash=expected))
+    path, splits = ensure_dataset(cfg.data.cache_dir, cfg.scenario.name, sim, trails, int(cfg.data.seed),
+                                  progress=bool(cfg.data.progress))
+    return _splits(path, splits)
+
+
+def load_autocast(cfg: DictConfig) -> Data:
+    if not cfg.data.path:
+        raise ValueError("data.source=autocast needs data.path=<directory written by trainers.convert_autocast>")
+    path = Path(cfg.data.path)
+    return _splits(path, open_dataset(path))
+
+
+SOURCES: dict[str, Callable[[DictConfig], Data]] = {"sim": load_sim, "autocast": load_autocast}
+
+
+def load_data(cfg: DictConfig) -> Data:
+    if cfg.data.source not in SOURCES:
+        raise ValueError(f"unknown data.source {cfg.data.source!r}; choose from {sorted(SOURCES)}")
+    return SOURCES[cfg.data.source](cfg)

@@ -1,0 +1,193 @@
+"""Memory-mapped frame datasets on disk, keyed by the config that generated them.
+
+Layout of one dataset directory::
+
+    <root>/<name>-<config hash>/
+        meta.json          # config, version, counts, label balance, file sizes, "complete"
+        train/             # TensorDict.memmap of the train split, batch [N]
+        test/              # same for the test split
+
+A directory is written under a temporary name and renamed when complete, so a
+crash never leaves a directory that looks finished. ``open_dataset`` checks
+``meta.json`` (complete flag, config hash, file sizes) before anything is used,
+so a damaged, partial or foreign directory is refused with a message naming it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from .. import contract as C
+
+FORMAT_VERSION = 1
+
+
+class DatasetError(RuntimeError):
+    """A dataset directory is missing, damaged, partial or made with another config."""
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """Stable short hash of a JSON-able config (key order does not matter)."""
+    blob = json.dumps({"format": FORMAT_VERSION, "config": config}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def _file_sizes(split_dir: Path) -> dict[str, int]:
+    return {
+        str(p.relative_to(split_dir)): p.stat().st_size
+        for p in sorted(split_dir.rglob("*"))
+        if p.is_file()
+    }
+
+
+def label_balance(td: TensorDictBase) -> dict[str, float]:
+    labels = td[C.LABEL].float()
+    n = int(labels.numel())
+    pos = int(labels.sum().item())
+    return {"frames": n, "brake_frames": pos, "brake_fraction": pos / n if n else 0.0}
+
+
+class SplitWriter:
+    """Preallocates a memmap TensorDict of ``num_frames`` frames and fills it in chunks."""
+
+    def __init__(self, directory: Path, template: TensorDictBase, num_frames: int):
+        # template: one frame with batch [] (its "agents" group with batch [A])
+        self.directory = directory
+        self.store = template.unsqueeze(0).expand(num_frames).memmap_like(str(directory))
+        self.cursor = 0
+
+    def write(self, chunk: TensorDictBase) -> None:
+        n = chunk.batch_size[0]
+        if self.cursor + n > self.store.batch_size[0]:
+            raise DatasetError(f"writer for {self.directory} overflowed: {self.cursor}+{n} frames")
+        self.store[self.cursor : self.cursor + n] = chunk
+        self.cursor += n
+
+    def close(self) -> dict[str, Any]:
+        if self.cursor != self.store.batch_size[0]:
+            raise DatasetError(
+                f"{self.directory}: wrote {self.cursor} of {self.store.batch_size[0]} frames"
+            )
+        info = label_balance(self.store)
+        del self.store
+        return info
+
+
+@dataclass
+class DatasetDir:
+    """A finished dataset directory, and the staging area it is written through."""
+
+    path: Path
+
+    @property
+    def staging(self) -> Path:
+        return self.path.with_name(self.path.name + f".partial-{os.getpid()}")
+
+    def begin(self) -> Path:
+        if self.staging.exists():
+            shutil.rmtree(self.staging)
+        self.staging.mkdir(parents=True)
+        return self.staging
+
+    def commit(self, meta: dict[str, Any]) -> None:
+        staging = self.staging
+        for split in meta["splits"]:
+            meta["splits"][split]["files"] = _file_sizes(staging / split)
+        meta["complete"] = True
+        (staging / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+        if self.path.exists():  # a concurrent writer finished first: keep theirs
+            shutil.rmtree(staging)
+            return
+        os.replace(staging, self.path)
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    meta_file = path / "meta.json"
+    if not path.is_dir():
+        raise DatasetError(f"dataset directory {path} does not exist")
+    if not meta_file.is_file():
+        raise DatasetError(
+            f"{path} has no meta.json: it is a partial or damaged dataset "
+            "(delete it and generate again)"
+        )
+    try:
+        meta = json.loads(meta_file.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{meta_file} is not valid JSON ({err}); the dataset is damaged") from err
+    if not meta.get("complete", False):
+        raise DatasetError(f"{path} is marked incomplete: generation did not finish")
+    if meta.get("format") != FORMAT_VERSION:
+        raise DatasetError(
+            f"{path} has format {meta.get('format')}, this version reads {FORMAT_VERSION}"
+        )
+    return meta
+
+
+def open_dataset(path: str | os.PathLike, expected_hash: str | None = None) -> dict[str, TensorDict]:
+    """Open a finished dataset directory; returns {split: memmap TensorDict [N]}.
+
+    Raises ``DatasetError`` when the directory is missing, partial, damaged
+    (files missing or of the wrong size) or, given ``expected_hash``, made with
+    another config.
+    """
+    path = Path(path)
+    meta = read_meta(path)
+    if expected_hash is not None and meta.get("config_hash") != expected_hash:
+        raise DatasetError(
+            f"{path} was generated with another config (hash {meta.get('config_hash')}, "
+            f"expected {expected_hash}); refusing to reuse it. Differences: "
+            f"see {path / 'meta.json'}"
+        )
+    out = {}
+    for split, info in meta["splits"].items():
+        split_dir = path / split
+        sizes = _file_sizes(split_dir) if split_dir.is_dir() else {}
+        expected = info.get("files", {})
+        missing = sorted(set(expected) - set(sizes))
+        wrong = sorted(k for k in expected if k in sizes and sizes[k] != expected[k])
+        if missing or wrong:
+            raise DatasetError(
+                f"{split_dir} is damaged: missing files {missing[:5]}, wrong sizes {wrong[:5]}"
+            )
+        try:
+            td = TensorDict.load_memmap(str(split_dir))
+        except Exception as err:  # tensordict raises assorted errors on bad metadata
+            raise DatasetError(f"cannot load {split_dir}: {err}") from err
+        if td.batch_size[0] != info["frames"]:
+            raise DatasetError(
+                f"{split_dir} holds {td.batch_size[0]} frames, meta.json says {info['frames']}"
+            )
+        out[split] = td
+    return out
+
+
+def iterate_batches(
+    td: TensorDictBase,
+    batch_size: int,
+    shuffle: bool,
+    generator: torch.Generator | None = None,
+    drop_last: bool = False,
+    shard: tuple[int, int] = (0, 1),
+) -> Iterator[TensorDictBase]:
+    """Yield ``td[idx]`` batches (no collate over frames; indices sorted per batch for memmap locality).
+
+    ``shard=(rank, world)`` gives each DDP rank a disjoint, equal-sized slice of the order.
+    """
+    n = td.batch_size[0]
+    order = torch.randperm(n, generator=generator) if shuffle else torch.arange(n)
+    rank, world = shard
+    if world > 1:
+        per_rank = n // world
+        order = order[rank * per_rank : (rank + 1) * per_rank]
+    stop = len(order) - (len(order) % batch_size if drop_last else 0)
+    for start in range(0, stop, batch_size):
+        idx = order[start : start + batch_size].sort().values
+        yield td[idx]

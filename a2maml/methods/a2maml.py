@@ -1,0 +1,80 @@
+"""A2MAML (paper Sec. 3) and its ablations, and the single-agent reference.
+
+``selection`` (bool): the learned pairwise policy (Eq. 3-5); False = accept all.
+``bayesian_fusion`` (bool): inverse-variance aggregation (Eq. 6-7); False =
+projection and concatenation over agent slots. ``communicate`` False masks every
+collaborator out (the single-agent reference: same encoders, head, training).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from .. import contract as C
+from ..models import stages as S
+from .base import EncoderConfig, Method, MethodConfig, build_encoders, register_method
+
+
+@dataclass
+class A2MAMLConfig(MethodConfig):
+    selection: bool
+    bayesian_fusion: bool
+    communicate: bool
+    policy_hidden: int
+    policy_per_modality: bool
+    gumbel_tau: float
+    sample_features: bool
+    uncertainty_weight: float  # lambda of Eq. 8
+
+
+class A2MAML(Method):
+    def __init__(self, cfg: A2MAMLConfig, enc: EncoderConfig, num_agents: int):
+        mods = list(enc.modalities)
+        if not cfg.communicate:
+            selector = S.EgoOnly(mods)
+        elif cfg.selection:
+            selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality)
+        else:
+            selector = S.AcceptAll(mods)
+        aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
+                     else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
+        fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim)
+        stages = [*build_encoders(enc, sample=cfg.sample_features), S.UncertaintyToken(mods), selector,
+                  aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout)]
+        super().__init__(cfg, enc, num_agents, stages)
+        self.uses_tokens = cfg.communicate and cfg.selection
+        self.log_var_bound = enc.log_var_bound
+
+    def losses(self, td: TensorDictBase):
+        """Eq. 8 made well-posed: BCE + lambda * mean(u + exp(-u) - 1) over available (agent, modality).
+
+        The paper's sum of u alone is unbounded below; adding the precision
+        exp(-u) gives a regulariser with its minimum at u = 0 that still grows
+        like u for large u (docs/method.md).
+        """
+        out = super().losses(td)
+        reg, count = 0.0, 0.0
+        for m in self.modalities:
+            u = td.get(S.log_var_key(m))
+            avail = (td.get(C.available_key(m)) & td.get(C.VALID)).float()
+            reg = reg + ((u + torch.exp(-u) - 1).mean(-1) * avail).sum()
+            count = count + avail.sum()
+        out["loss_uncertainty"] = self.cfg.uncertainty_weight * reg / max(float(count), 1.0)
+        return out
+
+    def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
+        """Tokens (one scalar per modality, when the policy needs them) + f and u of each accepted modality."""
+        bpv = self.cfg.bytes_per_value
+        link = self.links(td).float()
+        if not self.cfg.communicate:
+            return torch.zeros_like(link)
+        accepted = torch.stack([td.get(S.select_key(m)).detach() for m in self.modalities], dim=-1).sum(-1)
+        per_modality = (2 if self.cfg.bayesian_fusion else 1) * self.feature_dim * bpv  # f (+ u for the weights)
+        tokens = len(self.modalities) * bpv if self.uses_tokens else 0
+        return link * (tokens + accepted * per_modality)
+
+
+for _name in ("a2maml", "single_agent"):
+    register_method(_name, A2MAMLConfig)(A2MAML)

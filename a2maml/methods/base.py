@@ -1,0 +1,143 @@
+"""Method base class and registry: a method is a TensorDictSequential of stages.
+
+A method registers ``(config dataclass, builder)`` under its name; the Hydra
+group ``method/`` holds one yaml per method whose defaults list opts into that
+dataclass (``<name>_schema``). Adding a baseline = one module file calling
+``register_method`` + one yaml. No if/elif over method names anywhere.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torch import nn
+
+from .. import contract as C
+from ..models import encoders as E
+from ..models import stages as S
+
+
+@dataclass
+class EncoderConfig:
+    """Schema of the ``encoder/`` group (defaults in conf/encoder/*.yaml)."""
+
+    modalities: list[str]
+    rgb_backbone: str
+    rgb_widths: list[int]
+    rgb_weights_path: str | None
+    lidar_backbone: str
+    lidar_widths: list[int]
+    lidar_points: list[int]
+    lidar_k: int
+    feature_dim: int
+    log_var_bound: float
+    point_scale: float
+
+
+@dataclass
+class MethodConfig:
+    """Fields every method has (defaults in conf/method/*.yaml)."""
+
+    name: str
+    fusion_dim: int
+    head_hidden: int
+    head_dropout: float
+    bytes_per_value: int
+
+
+@dataclass
+class MethodEntry:
+    config_cls: type
+    build: Callable[..., "Method"]
+
+
+METHODS: dict[str, MethodEntry] = {}
+
+
+def register_method(name: str, config_cls: type):
+    def deco(build):
+        if name in METHODS:
+            raise ValueError(f"method {name!r} registered twice")
+        METHODS[name] = MethodEntry(config_cls, build)
+        return build
+
+    return deco
+
+
+def build_method(cfg, enc: EncoderConfig, num_agents: int) -> "Method":
+    if cfg.name not in METHODS:
+        raise ValueError(f"unknown method {cfg.name!r}; registered: {sorted(METHODS)}")
+    return METHODS[cfg.name].build(cfg, enc, num_agents)
+
+
+def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
+    """One GaussianEncoder stage per configured modality (Eq. 2)."""
+    unknown = [m for m in enc.modalities if m not in C.MODALITIES]
+    if unknown or not enc.modalities:
+        raise ValueError(f"encoder.modalities must be a non-empty subset of {list(C.MODALITIES)}, got {enc.modalities}")
+    tables = {"rgb": (E.RGB_BACKBONES, enc.rgb_backbone, dict(widths=enc.rgb_widths, weights_path=enc.rgb_weights_path)),
+              "lidar": (E.LIDAR_BACKBONES, enc.lidar_backbone,
+                        dict(widths=enc.lidar_widths, points=enc.lidar_points, k=enc.lidar_k))}
+    stages = []
+    for m in enc.modalities:
+        table, name, kwargs = tables[m]
+        if name not in table:
+            raise ValueError(f"unknown {m} backbone {name!r}; choose from {sorted(table)}")
+        stages.append(S.GaussianEncoder(m, table[name](**kwargs), enc.feature_dim, enc.log_var_bound,
+                                        sample=sample, point_scale=enc.point_scale))
+    return stages
+
+
+def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
+    """Clear errors for batches that do not follow the data contract (docs/data.md)."""
+    if C.AGENTS not in td.keys():
+        raise ValueError(f"batch has no {C.AGENTS!r} group; see docs/data.md for the frame layout")
+    agents = td.get(C.AGENTS)
+    if agents.batch_dims != 2:
+        raise ValueError(f"td['agents'] must have batch [B, A], got {tuple(agents.batch_size)}")
+    if agents.batch_size[1] < 1:
+        raise ValueError("the agents group is empty: the ego (agent 0) must be present")
+    have = [m for m in C.MODALITIES if m in agents.keys()]
+    missing = [m for m in modalities if m not in have]
+    if missing:
+        raise ValueError(f"this model uses modalities {list(modalities)} but the batch has only {have}; "
+                         f"set encoder.modalities={have} or provide {missing}")
+    for key in (C.VALID, C.IN_RANGE, *[C.available_key(m) for m in modalities]):
+        if key not in td.keys(include_nested=True):
+            raise ValueError(f"batch lacks {key}; see docs/data.md")
+    if not bool(td.get(C.VALID)[:, 0].all()):
+        raise ValueError("agent slot 0 must be the ego and valid in every frame")
+
+
+class Method(nn.Module):
+    """A collaboration method: stages in a TensorDictSequential, its loss and its package size."""
+
+    def __init__(self, cfg, enc: EncoderConfig, num_agents: int, stages: list):
+        super().__init__()
+        self.cfg = cfg
+        self.modalities = list(enc.modalities)
+        self.num_agents = num_agents
+        self.feature_dim = enc.feature_dim
+        self.pipeline = TensorDictSequential(*stages)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        validate_batch(td, self.modalities)
+        return self.pipeline(td)
+
+    def losses(self, td: TensorDictBase) -> TensorDict:
+        """``loss_*`` entries (TorchRL convention); the trainer sums them."""
+        task = F.binary_cross_entropy_with_logits(td.get("logit").float(), td.get(C.LABEL).float())
+        return TensorDict({"loss_task": task}, batch_size=[])
+
+    def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
+        """Bytes the ego receives from each agent slot in each frame, [B, A] (slot 0 = 0)."""
+        raise NotImplementedError
+
+    def links(self, td: TensorDictBase) -> torch.Tensor:
+        """[B, A] collaborators the ego can talk to (valid, in range, not the ego)."""
+        link = td.get(C.VALID) & td.get(C.IN_RANGE)
+        return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)

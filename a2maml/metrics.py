@@ -1,0 +1,73 @@
+"""Evaluation metrics (paper Sec. 4.2) plus calibration, communication and selection diagnostics.
+
+* ADR  - accident detection rate: recall on frames where the expert brakes.
+* EIR  - expert imitation rate: accuracy of the predicted brake over all frames.
+* precision, F1, AUROC, ECE (15 bins): torchmetrics.
+* package_size_kib - KiB the ego receives per in-range collaborator per frame
+  (everything the receiver needs: tokens, handshakes, features, variances).
+* accept_rate_clean / accept_rate_corrupted - how often an eligible collaborator
+  modality was selected when clean / corrupted (ground-truth flags, diagnostics only).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchmetrics.classification import (
+    BinaryAccuracy,
+    BinaryAUROC,
+    BinaryCalibrationError,
+    BinaryF1Score,
+    BinaryPrecision,
+    BinaryRecall,
+)
+
+from . import contract as C
+
+
+class EvalMetrics:
+    """Accumulates over batches; ``compute()`` returns plain floats."""
+
+    def __init__(self, modalities, threshold: float = 0.5):
+        self.modalities = list(modalities)
+        kw = dict(threshold=threshold)
+        self.scores = {
+            "adr": BinaryRecall(**kw),
+            "eir": BinaryAccuracy(**kw),
+            "precision": BinaryPrecision(**kw),
+            "f1": BinaryF1Score(**kw),
+            "auroc": BinaryAUROC(),
+            "ece": BinaryCalibrationError(n_bins=15),
+        }
+        self.bytes_sum = 0.0
+        self.links = 0.0
+        self.accept = {"clean": [0.0, 0.0], "corrupted": [0.0, 0.0]}  # [accepted, eligible]
+        self.frames = 0
+
+    @torch.no_grad()
+    def update(self, td: TensorDictBase, package_bytes: torch.Tensor, links: torch.Tensor) -> None:
+        prob = torch.sigmoid(td.get("logit").float()).cpu()
+        target = td.get(C.LABEL).long().cpu()
+        for metric in self.scores.values():
+            metric.update(prob, target)
+        self.bytes_sum += float(package_bytes.sum())
+        self.links += float(links.sum())
+        self.frames += prob.shape[0]
+        for m in self.modalities:
+            sel_key = (C.AGENTS, m, "select")
+            if sel_key not in td.keys(include_nested=True):
+                continue
+            eligible = links & td.get(C.available_key(m))
+            corrupted = td.get(C.corrupted_key(m)) if C.corrupted_key(m) in td.keys(include_nested=True) \
+                else torch.zeros_like(eligible)
+            selected = td.get(sel_key).detach() > 0.5
+            for name, group in (("clean", eligible & ~corrupted), ("corrupted", eligible & corrupted)):
+                self.accept[name][0] += float((selected & group).sum())
+                self.accept[name][1] += float(group.sum())
+
+    def compute(self) -> dict[str, float]:
+        out = {name: float(metric.compute()) for name, metric in self.scores.items()}
+        out["package_size_kib"] = self.bytes_sum / max(self.links, 1.0) / 1024.0
+        out["frames"] = self.frames
+        for name, (acc, total) in self.accept.items():
+            out[f"accept_rate_{name}"] = acc / total if total else float("nan")
+        return out

@@ -1,0 +1,209 @@
+"""Backbones of the stochastic local encoders (paper Sec. 3.2, "Stochastic Local Encoding").
+
+Each backbone maps a batch of single-agent observations to a hidden vector;
+``GaussianHead`` turns it into the feature f and the log-variance u of Eq. 2.
+Two sizes per modality:
+
+* CPU default (``encoder=small``): a small strided CNN for RGB, a PointNet
+  (shared MLP + masked max-pool) for LiDAR.
+* Paper preset (``encoder=paper``): torchvision's ResNet-18 for RGB (512-d),
+  and a point-transformer point encoder after Coopernaut for LiDAR (farthest
+  point sampling, kNN grouping, vector attention; 2048 -> 512 -> 128 points,
+  widths 32, 64, 128).
+
+Backbones register themselves in ``RGB_BACKBONES`` / ``LIDAR_BACKBONES``.
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from torch import nn
+
+RGB_BACKBONES: dict[str, Callable[..., nn.Module]] = {}
+LIDAR_BACKBONES: dict[str, Callable[..., nn.Module]] = {}
+
+
+def _register(table):
+    def deco(cls):
+        table[cls.name] = cls
+        return cls
+
+    return deco
+
+
+# ----------------------------------------------------------------------------- RGB
+@_register(RGB_BACKBONES)
+class SmallCNN(nn.Module):
+    """Strided 3x3 conv blocks then global average pooling; input uint8 or float [N, 3, H, W]."""
+
+    name = "small_cnn"
+
+    def __init__(self, widths: Sequence[int] = (16, 32, 64), **_):
+        super().__init__()
+        layers, c_in = [], 3
+        for c_out in widths:
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+            c_in = c_out
+        self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+        self.out_dim = c_in
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.net(pixels)
+
+
+@_register(RGB_BACKBONES)
+class ResNet18(nn.Module):
+    """torchvision ResNet-18 without its classifier (512-d). Weights: random, or a local file."""
+
+    name = "resnet18"
+
+    def __init__(self, weights_path: str | None = None, **_):
+        super().__init__()
+        from torchvision.models import resnet18
+
+        net = resnet18(weights=None)  # never download at run time
+        if weights_path:
+            state = torch.load(weights_path, map_location="cpu", weights_only=True)
+            net.load_state_dict(state)
+        net.fc = nn.Identity()
+        self.net = net
+        self.out_dim = 512
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.net(pixels)
+
+
+# --------------------------------------------------------------------------- LiDAR
+@_register(LIDAR_BACKBONES)
+class PointNet(nn.Module):
+    """Shared per-point MLP and a masked max-pool; points [N, P, 3], mask [N, P]."""
+
+    name = "pointnet"
+
+    def __init__(self, widths: Sequence[int] = (32, 64, 128), **_):
+        super().__init__()
+        layers, c_in = [], 3
+        for c_out in widths:
+            layers += [nn.Linear(c_in, c_out), nn.LayerNorm(c_out), nn.ReLU(inplace=True)]
+            c_in = c_out
+        self.mlp = nn.Sequential(*layers)
+        self.out_dim = c_in
+
+    def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = self.mlp(points)
+        h = h.masked_fill(~mask[..., None], float("-inf")).amax(dim=-2)
+        return torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # no returns -> zeros
+
+
+def farthest_point_sample(xyz: torch.Tensor, valid: torch.Tensor, m: int) -> torch.Tensor:
+    """Indices [N, m] of m farthest points; invalid points are picked only when nothing else is left.
+
+    Loops over the m samples (inherent to FPS), batched over the N clouds.
+    """
+    n, p, _ = xyz.shape
+    dist = torch.where(valid, torch.full((n, p), 1e10, device=xyz.device), torch.zeros(n, p, device=xyz.device))
+    idx = torch.zeros(n, m, dtype=torch.long, device=xyz.device)
+    farthest = valid.float().argmax(dim=1)  # first valid point
+    rows = torch.arange(n, device=xyz.device)
+    for k in range(m):
+        idx[:, k] = farthest
+        d = ((xyz - xyz[rows, farthest][:, None]) ** 2).sum(-1)
+        dist = torch.minimum(dist, d)
+        farthest = dist.argmax(dim=1)
+    return idx
+
+
+def knn(query: torch.Tensor, ref: torch.Tensor, ref_valid: torch.Tensor, k: int) -> torch.Tensor:
+    d = torch.cdist(query, ref).masked_fill(~ref_valid[:, None, :], float("inf"))
+    return d.topk(k, dim=-1, largest=False).indices  # [N, Q, k]
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x [N, P, C], idx [N, ...] -> [N, ..., C]."""
+    n = x.shape[0]
+    flat = idx.reshape(n, -1)
+    out = x.gather(1, flat[..., None].expand(-1, -1, x.shape[-1]))
+    return out.view(*idx.shape, x.shape[-1])
+
+
+class VectorAttention(nn.Module):
+    """Point-transformer layer: y_i = sum_j softmax(gamma(q_i - k_j + d_ij)) * (v_j + d_ij)."""
+
+    def __init__(self, dim: int, k: int):
+        super().__init__()
+        self.k = k
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.pos = nn.Sequential(nn.Linear(3, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
+        self.gamma = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, xyz, feat, valid):
+        nbr = knn(xyz, xyz, valid, min(self.k, xyz.shape[1]))
+        q, k, v = self.qkv(feat).chunk(3, dim=-1)
+        delta = self.pos(xyz[:, :, None] - _gather(xyz, nbr))
+        attn = self.gamma(q[:, :, None] - _gather(k, nbr) + delta).softmax(dim=2)
+        out = (attn * (_gather(v, nbr) + delta)).sum(dim=2)
+        return self.norm(feat + out)
+
+
+class TransitionDown(nn.Module):
+    """FPS to m points, kNN grouping, shared MLP and max-pool over each group."""
+
+    def __init__(self, c_in: int, c_out: int, m: int, k: int):
+        super().__init__()
+        self.m, self.k = m, k
+        self.mlp = nn.Sequential(nn.Linear(c_in + 3, c_out), nn.LayerNorm(c_out), nn.ReLU(inplace=True))
+
+    def forward(self, xyz, feat, valid):
+        m = min(self.m, xyz.shape[1])
+        centre_idx = farthest_point_sample(xyz, valid, m)
+        centres = _gather(xyz, centre_idx)
+        centre_valid = valid.gather(1, centre_idx)
+        nbr = knn(centres, xyz, valid, min(self.k, xyz.shape[1]))
+        grouped = torch.cat([_gather(xyz, nbr) - centres[:, :, None], _gather(feat, nbr)], dim=-1)
+        return centres, self.mlp(grouped).amax(dim=2), centre_valid
+
+
+@_register(LIDAR_BACKBONES)
+class PointTransformer(nn.Module):
+    """Coopernaut-style point encoder: 2048 -> 512 -> 128 points, widths 32, 64, 128."""
+
+    name = "point_transformer"
+
+    def __init__(self, widths: Sequence[int] = (32, 64, 128), points: Sequence[int] = (512, 128), k: int = 16, **_):
+        super().__init__()
+        self.embed = nn.Sequential(nn.Linear(3, widths[0]), nn.ReLU(inplace=True))
+        self.attn0 = VectorAttention(widths[0], k)
+        self.downs = nn.ModuleList()
+        self.attns = nn.ModuleList()
+        for c_in, c_out, m in zip(widths[:-1], widths[1:], points):
+            self.downs.append(TransitionDown(c_in, c_out, m, k))
+            self.attns.append(VectorAttention(c_out, k))
+        self.out_dim = widths[-1]
+
+    def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        xyz, valid = points, mask
+        feat = self.attn0(xyz, self.embed(xyz), valid)
+        for down, attn in zip(self.downs, self.attns):
+            xyz, feat, valid = down(xyz, feat, valid)
+            feat = attn(xyz, feat, valid)
+        pooled = feat.masked_fill(~valid[..., None], float("-inf")).amax(dim=1)
+        return torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
+
+
+class GaussianHead(nn.Module):
+    """Hidden vector -> (f, u): feature and bounded log-variance (Eq. 2).
+
+    u is kept in [-bound, bound] by ``bound * tanh(raw / bound)`` (identity near 0),
+    so exp(-u) never overflows; see docs/method.md for why u needs a bound.
+    """
+
+    def __init__(self, in_dim: int, feature_dim: int, bound: float):
+        super().__init__()
+        self.mean = nn.Linear(in_dim, feature_dim)
+        self.log_var = nn.Linear(in_dim, feature_dim)
+        self.bound = bound
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.mean(h), self.bound * torch.tanh(self.log_var(h) / self.bound)

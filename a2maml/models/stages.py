@@ -1,0 +1,374 @@
+"""The stages of A2MAML as TensorDictModules over the data contract (docs/data.md).
+
+Every stage reads and writes named nested keys and is batched over agents
+(dimension 1 of the ``"agents"`` group) and, after encoding, over modalities
+(a stacked dimension M): one forward pass serves any number of collaborators
+and any subset of modalities. Equation numbers refer to the paper
+(../docs/method.md has the derivations and the choices made where it is silent).
+
+Pipeline of the full method::
+
+    GaussianEncoder(rgb), GaussianEncoder(lidar)      Eq. 2   -> ("agents", m, "feature"|"log_var")
+    UncertaintyToken                                   Sec 3.2 -> ("agents", m, "rho")
+    SelectionPolicy  (or AcceptAll / EgoOnly)          Eq. 3-5 -> ("agents", m, "select")
+    BayesianAggregation (or ConcatAggregation)         Eq. 6-7 -> ("fused", m, "feature"|"log_var"|"present")
+    ModalityFusion                                     Sec 3.2 -> ("fused", "embedding")
+    PredictionHead                                              -> "logit"
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from .. import contract as C
+from .encoders import GaussianHead
+
+FUSED = "fused"
+
+
+def feature_key(m: str):
+    return (C.AGENTS, m, "feature")
+
+
+def log_var_key(m: str):
+    return (C.AGENTS, m, "log_var")
+
+
+def rho_key(m: str):
+    return (C.AGENTS, m, "rho")
+
+
+def select_key(m: str):
+    return (C.AGENTS, m, "select")
+
+
+def accept_prob_key(m: str):
+    return (C.AGENTS, m, "accept_prob")
+
+
+def fused_key(m: str, leaf: str):
+    return (FUSED, m, leaf)
+
+
+def _stack(td: TensorDictBase, keys) -> torch.Tensor:
+    return torch.stack([td.get(k) for k in keys], dim=2)  # [B, A, M, ...]
+
+
+class Stage(TensorDictModuleBase):
+    """A TensorDictModule with explicit in_keys/out_keys and a typed forward on tensors."""
+
+    in_keys: list
+    out_keys: list
+
+
+# ------------------------------------------------------------------ Eq. 2: encoding
+class GaussianEncoder(Stage):
+    """Stochastic local encoding, Eq. 2: (f_{i,m}, u_{i,m}) = E_m(x_{i,m}) for every agent at once.
+
+    The backbone runs only on the (frame, agent) instances that hold this
+    modality; padded or missing instances get f = 0 and u = +bound (maximally
+    uncertain). An instance whose input holds NaN or Inf is treated the same
+    way: its input is zeroed and its u set to +bound, so a broken sensor can
+    never turn the output into NaN and is weighted ~exp(-bound) in fusion.
+    While training, ``sample=True`` draws the "stochastic estimate"
+    f + exp(u / 2) * eps; evaluation always uses the mean.
+    """
+
+    def __init__(self, modality: str, backbone: nn.Module, feature_dim: int, bound: float,
+                 sample: bool = False, point_scale: float = 50.0):
+        super().__init__()
+        if modality not in C.MODALITIES:
+            raise ValueError(f"unknown modality {modality!r}; the contract has {C.MODALITIES}")
+        self.modality = modality
+        self.backbone = backbone
+        self.head = GaussianHead(backbone.out_dim, feature_dim, bound)
+        self.bound = bound
+        self.sample = sample
+        self.point_scale = point_scale
+        self.feature_dim = feature_dim
+        raw = [(C.AGENTS, "rgb", "pixels")] if modality == "rgb" else [C.LIDAR_POINTS, C.LIDAR_MASK]
+        self.in_keys = raw + [C.available_key(modality), C.VALID]
+        self.out_keys = [feature_key(modality), log_var_key(modality)]
+
+    def _prepare(self, td: TensorDictBase):
+        """Flattened inputs [B*A, ...] and a per-instance 'finite' flag."""
+        if self.modality == "rgb":
+            x = td.get((C.AGENTS, "rgb", "pixels")).flatten(0, 1)
+            finite = torch.isfinite(x.float()).flatten(1).all(1) if x.is_floating_point() else torch.ones(
+                x.shape[0], dtype=torch.bool, device=x.device)
+            x = torch.nan_to_num(x.float(), 0.0, 0.0, 0.0)
+            return (x / 255.0 - 0.5) / 0.25, None, finite
+        pts = td.get(C.LIDAR_POINTS).flatten(0, 1)
+        mask = td.get(C.LIDAR_MASK).flatten(0, 1)
+        finite = torch.isfinite(pts).flatten(1).all(1)
+        pts = torch.nan_to_num(pts, 0.0, 0.0, 0.0) / self.point_scale
+        return pts, mask, finite
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        b, a = td.get(C.VALID).shape
+        x, mask, finite = self._prepare(td)
+        use = (td.get(C.available_key(self.modality)) & td.get(C.VALID)).flatten() & finite
+        feature = x.new_zeros(b * a, self.feature_dim)
+        log_var = x.new_full((b * a, self.feature_dim), self.bound)
+        if use.any():
+            h = self.backbone(x[use]) if mask is None else self.backbone(x[use], mask[use])
+            f, u = self.head(h)
+            if self.training and self.sample:
+                f = f + torch.exp(0.5 * u) * torch.randn_like(f)
+            feature = feature.index_put((use.nonzero().squeeze(1),), f.to(feature.dtype))
+            log_var = log_var.index_put((use.nonzero().squeeze(1),), u.to(log_var.dtype))
+        td.set(self.out_keys[0], feature.view(b, a, -1))
+        td.set(self.out_keys[1], log_var.view(b, a, -1))
+        return td
+
+
+# ------------------------------------------------------- uncertainty token (Sec 3.2)
+class UncertaintyToken(Stage):
+    """rho_{i,m} = global average of u_{i,m}: the scalar meta-packet of each agent and modality."""
+
+    def __init__(self, modalities: Sequence[str]):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.in_keys = [log_var_key(m) for m in self.modalities]
+        self.out_keys = [rho_key(m) for m in self.modalities]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        for k_in, k_out in zip(self.in_keys, self.out_keys):  # M <= 2 key renames, no compute loop
+            td.set(k_out, td.get(k_in).mean(-1))
+        return td
+
+
+# ---------------------------------------------------------------- Eq. 3-5: selection
+def _eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
+    """[B, A, M]: a collaborator can be selected only if present, in range and holding m."""
+    avail = _stack(td, [C.available_key(m) for m in modalities])
+    link = (td.get(C.VALID) & td.get(C.IN_RANGE))[..., None]
+    return avail & link
+
+
+def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
+    """The ego always keeps its own available modalities (agent index 0)."""
+    ego_avail = _stack(td, [C.available_key(m) for m in modalities])[:, :1].to(select.dtype)
+    return torch.cat([ego_avail, select[:, 1:]], dim=1)
+
+
+class _SelectionBase(Stage):
+    def __init__(self, modalities: Sequence[str]):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.in_keys = [rho_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities] + [
+            C.VALID, C.IN_RANGE]
+        self.out_keys = [select_key(m) for m in self.modalities] + [accept_prob_key(m) for m in self.modalities]
+
+    def _write(self, td, select, prob):
+        for i, m in enumerate(self.modalities):
+            td.set(select_key(m), select[..., i])
+            td.set(accept_prob_key(m), prob[..., i])
+        return td
+
+
+class SelectionPolicy(_SelectionBase):
+    """pi_theta on [rho_{0,m}, rho_{i,m}] (Eq. 3), Gumbel straight-through while training (Eq. 4-5).
+
+    Pairwise, so invariant to the order and number of collaborators. With
+    ``per_modality=True`` each modality has its own MLP weights (batched with
+    einsum, no loop), because u's scale differs between an image and a point
+    encoder; ``False`` shares one MLP as Eq. 3 literally reads.
+    Training: Z = stopgrad(Z_hard - p) + p with Z_hard = argmax(l + g);
+    evaluation: Z = argmax(l), no noise (deterministic).
+    """
+
+    def __init__(self, modalities: Sequence[str], hidden: int = 16, tau: float = 1.0, per_modality: bool = True):
+        super().__init__(modalities)
+        groups = len(self.modalities) if per_modality else 1
+        self.per_modality = per_modality
+        self.tau = tau
+        self.w1 = nn.Parameter(torch.randn(groups, 2, hidden) * (1 / 2 ** 0.5))
+        self.b1 = nn.Parameter(torch.zeros(groups, hidden))
+        self.w2 = nn.Parameter(torch.randn(groups, hidden, 2) * (1 / hidden ** 0.5))
+        # start by accepting: the accept logit gets a +1 bias so collaboration is explored
+        self.b2 = nn.Parameter(torch.tensor([[0.0, 1.0]]).repeat(groups, 1))
+
+    def logits(self, rho: torch.Tensor) -> torch.Tensor:
+        """rho [B, A, M] -> logits [B, A, M, 2] (k=0 reject, k=1 accept)."""
+        pair = torch.stack([rho[:, :1].expand_as(rho), rho], dim=-1)
+        g = slice(None) if self.per_modality else [0] * rho.shape[-1]
+        w1, b1, w2, b2 = self.w1[g], self.b1[g], self.w2[g], self.b2[g]
+        h = torch.relu(torch.einsum("bamk,mkh->bamh", pair, w1) + b1)
+        return torch.einsum("bamh,mhk->bamk", h, w2) + b2
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        rho = _stack(td, [rho_key(m) for m in self.modalities])
+        logits = self.logits(rho)
+        prob = logits.softmax(-1)[..., 1]
+        if self.training:
+            z = F.gumbel_softmax(logits, tau=self.tau, hard=True)[..., 1]  # Eq. 4-5
+        else:
+            z = (logits[..., 1] > logits[..., 0]).to(logits.dtype)
+        z = z * _eligible(td, self.modalities)
+        return self._write(td, _with_ego(z, td, self.modalities), prob)
+
+
+class AcceptAll(_SelectionBase):
+    """No selection (ablation 'w/o active selection'): every eligible modality is transmitted."""
+
+    def forward(self, td):
+        z = _eligible(td, self.modalities).float()
+        return self._write(td, _with_ego(z, td, self.modalities), z)
+
+
+class EgoOnly(_SelectionBase):
+    """Every collaborator masked out: the single-agent reference of the same model."""
+
+    def forward(self, td):
+        z = torch.zeros_like(_eligible(td, self.modalities), dtype=torch.float32)
+        return self._write(td, _with_ego(z, td, self.modalities), z)
+
+
+SELECTORS = {"policy": SelectionPolicy, "all": AcceptAll, "ego_only": EgoOnly}
+
+
+# ------------------------------------------------------------ Eq. 6-7: aggregation
+class BayesianAggregation(Stage):
+    """Inverse-variance fusion per modality, Eq. 6-7, elementwise over the feature dimension.
+
+        f_m = sum_i Z_{i,m} w_{i,m} f_{i,m} / sum_i Z_{i,m} w_{i,m},   w = exp(-u)
+
+    computed as a masked softmax over agents of -u (the max is subtracted
+    first, so exp never overflows). Also writes the posterior log-variance
+    -log sum_i Z w (the precision of independent Gaussians adds up).
+    When nobody provides modality m (Z = 0 for all agents, e.g. a frame whose
+    only LiDAR is missing) the fused feature is 0, its log-variance +bound and
+    ``present`` False; no NaN can arise. When only the ego provides it, the
+    result is exactly the ego's feature.
+    """
+
+    def __init__(self, modalities: Sequence[str], bound: float):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.bound = bound
+        self.in_keys = [k for m in self.modalities for k in (feature_key(m), log_var_key(m), select_key(m))]
+        self.out_keys = [fused_key(m, leaf) for m in self.modalities for leaf in ("feature", "log_var", "present")]
+
+    def forward(self, td):
+        f = _stack(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
+        u = _stack(td, [log_var_key(m) for m in self.modalities])
+        z = _stack(td, [select_key(m) for m in self.modalities])[..., None]  # [B, A, M, 1]
+        chosen = z.detach() > 0
+        neg_u = (-u).masked_fill(~chosen, float("-inf"))
+        ref = neg_u.amax(dim=1, keepdim=True).detach()
+        ref = torch.where(torch.isfinite(ref), ref, torch.zeros_like(ref))
+        w = z * torch.exp(torch.where(chosen, -u - ref, torch.zeros_like(u)))  # 0 where not chosen
+        denom = w.sum(dim=1)  # [B, M, D]
+        present = chosen.any(dim=1).squeeze(-1)  # [B, M]
+        safe = denom.clamp_min(1e-30)
+        fused = torch.where(present[..., None], (w * f).sum(dim=1) / safe, torch.zeros_like(denom))
+        fused_u = torch.where(present[..., None], -(torch.log(safe) + ref.squeeze(1)), torch.full_like(denom, self.bound))
+        for i, m in enumerate(self.modalities):
+            td.set(fused_key(m, "feature"), fused[:, i])
+            td.set(fused_key(m, "log_var"), fused_u[:, i])
+            td.set(fused_key(m, "present"), present[:, i])
+        return td
+
+
+class ConcatAggregation(Stage):
+    """Ablation 'w/o Bayesian fusion': per modality, Z-masked features of the A agent slots are
+    concatenated in slot order (ego first) and projected back to D. Needs a fixed A."""
+
+    def __init__(self, modalities: Sequence[str], num_agents: int, feature_dim: int):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.num_agents = num_agents
+        m = len(self.modalities)
+        self.weight = nn.Parameter(torch.randn(m, num_agents * feature_dim, feature_dim) / (num_agents * feature_dim) ** 0.5)
+        self.bias = nn.Parameter(torch.zeros(m, feature_dim))
+        self.in_keys = [k for m_ in self.modalities for k in (feature_key(m_), select_key(m_))]
+        self.out_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
+
+    def forward(self, td):
+        f = _stack(td, [feature_key(m) for m in self.modalities])
+        z = _stack(td, [select_key(m) for m in self.modalities])
+        b, a = z.shape[:2]
+        if a != self.num_agents:
+            raise ValueError(
+                f"ConcatAggregation was built for {self.num_agents} agent slots and got {a}: "
+                "concatenation fixes the number of collaborators (use Bayesian fusion for any number)")
+        x = (z[..., None] * f).permute(0, 2, 1, 3).reshape(b, len(self.modalities), -1)  # [B, M, A*D]
+        fused = torch.einsum("bmk,mkd->bmd", x, self.weight) + self.bias
+        present = (z > 0).any(dim=1)
+        for i, m in enumerate(self.modalities):
+            td.set(fused_key(m, "feature"), fused[:, i])
+            td.set(fused_key(m, "present"), present[:, i])
+        return td
+
+
+# --------------------------------------------------------- modality fusion and head
+class ModalityFusion(Stage):
+    """F = concat_m [proj_m(f_m), present_m]: projection and concatenation of the fused modalities."""
+
+    def __init__(self, modalities: Sequence[str], feature_dim: int, proj_dim: int):
+        super().__init__()
+        self.modalities = list(modalities)
+        m = len(self.modalities)
+        self.weight = nn.Parameter(torch.randn(m, feature_dim, proj_dim) / feature_dim ** 0.5)
+        self.bias = nn.Parameter(torch.zeros(m, proj_dim))
+        self.out_dim = m * (proj_dim + 1)
+        self.in_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
+        self.out_keys = [(FUSED, "embedding")]
+
+    def forward(self, td):
+        f = torch.stack([td.get(fused_key(m, "feature")) for m in self.modalities], dim=1)  # [B, M, D]
+        present = torch.stack([td.get(fused_key(m, "present")) for m in self.modalities], dim=1)
+        proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
+        proj = proj * present[..., None]
+        td.set((FUSED, "embedding"), torch.cat([proj.flatten(1), present.float()], dim=1))
+        return td
+
+
+class PredictionHead(Stage):
+    """Three-layer MLP on the ego's fused embedding -> brake logit [B]."""
+
+    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=(FUSED, "embedding")):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(hidden, 1),
+        )
+        self.in_keys = [in_key]
+        self.out_keys = ["logit"]
+
+    def forward(self, td):
+        td.set("logit", self.net(td.get(self.in_keys[0])).squeeze(-1))
+        return td
+
+
+# ------------------------------------------- agent-level features for the baselines
+class AgentEmbedding(Stage):
+    """Intermediate fusion per agent for agent-level baselines: e_i = MLP(concat_m [f_{i,m}, avail_{i,m}]).
+
+    A missing modality contributes zeros plus its availability flag = 0 (the
+    encoders already zero f there), as the paper adapts the baselines.
+    """
+
+    def __init__(self, modalities: Sequence[str], feature_dim: int, embed_dim: int):
+        super().__init__()
+        self.modalities = list(modalities)
+        m = len(self.modalities)
+        self.proj = nn.Sequential(nn.Linear(m * (feature_dim + 1), embed_dim), nn.ReLU(inplace=True),
+                                  nn.Linear(embed_dim, embed_dim))
+        self.embed_dim = embed_dim
+        self.in_keys = [feature_key(m_) for m_ in self.modalities] + [C.available_key(m_) for m_ in self.modalities]
+        self.out_keys = [(C.AGENTS, "embedding")]
+
+    def forward(self, td):
+        f = _stack(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
+        avail = _stack(td, [C.available_key(m) for m in self.modalities]).float()
+        x = torch.cat([f * avail[..., None], avail[..., None]], dim=-1).flatten(2)
+        td.set((C.AGENTS, "embedding"), self.proj(x))
+        return td

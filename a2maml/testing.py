@@ -1,0 +1,42 @@
+"""Synthetic frame batches that follow the data contract, for tests and benchmarks."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from . import contract as C
+
+
+def random_batch(batch: int = 4, agents: int = 4, height: int = 32, width: int = 32, points: int = 256,
+                 modalities=C.MODALITIES, seed: int = 0, p_missing: float = 0.25) -> TensorDict:
+    """Random frames [batch] with ``agents`` slots; ego (slot 0) always valid with all modalities."""
+    g = torch.Generator().manual_seed(seed)
+    valid = torch.rand(batch, agents, generator=g) < 0.85
+    valid[:, 0] = True
+    group = {
+        "valid": valid,
+        "in_range": valid.clone(),
+        "pose": torch.randn(batch, agents, 3, generator=g) * 20,
+        "speed": torch.rand(batch, agents, generator=g) * 10,
+    }
+    for m in modalities:
+        avail = valid & (torch.rand(batch, agents, generator=g) > p_missing)
+        avail[:, 0] = True
+        if m == "rgb":
+            pix = torch.randint(0, 256, (batch, agents, 3, height, width), generator=g, dtype=torch.uint8)
+            group["rgb"] = {"pixels": pix * avail[..., None, None, None], "available": avail}
+        else:
+            pts = torch.randn(batch, agents, points, 3, generator=g) * 20
+            mask = (torch.rand(batch, agents, points, generator=g) > 0.3) & avail[..., None]
+            group["lidar"] = {"points": pts * mask[..., None], "mask": mask, "available": avail}
+    return TensorDict(
+        {
+            C.AGENTS: TensorDict(group, batch_size=[batch, agents]),
+            C.LABEL: (torch.rand(batch, generator=g) > 0.5).float(),
+            C.INDEX: torch.arange(batch),
+            C.SCENARIO_ID: torch.zeros(batch, dtype=torch.int64),
+            C.TRAIL_ID: torch.zeros(batch, dtype=torch.int64),
+            C.FRAME_ID: torch.arange(batch),
+        },
+        batch_size=[batch],
+    )

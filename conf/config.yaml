@@ -1,0 +1,26 @@
+# Root config of `python -m trainers.train` (a2maml-train). Every group has a schema
+# (a2maml/config.py); compose any choice with overrides, e.g.
+#   python -m trainers.train method=v2x_vit scenario=left_turn corruption.p=0.5 seed=1
+defaults:
+  - method: a2maml
+  - scenario: overtaking
+  - encoder: small
+  - corruption: default
+  - trainer: default
+  - logger: csv
+  - data: sim
+  - preset: quick
+  - _self_
+
+seed: 0          # model init, data order, gumbel noise; corruption has its own seed (corruption.seed)
+resume: false    # continue from <run dir>/checkpoints/last.pt
+run_dir: null    # default: Hydra's output directory
+
+hydra:
+  run:
+    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,12 @@
+# Frames from the built-in simulator, generated on first use and cached by config hash.
+defaults:
+  - data_schema
+  - _self_
+
+source: sim
+cache_dir: ${oc.env:A2MAML_CACHE,.a2maml_cache}
+train_trails: 32    # paper preset: 72 (about 13K frames per split over the three scenarios)
+test_trails: 16
+seed: 0
+path: null
+progress: true

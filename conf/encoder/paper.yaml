@@ -1,0 +1,16 @@
+# Paper encoders: ResNet-18 (512-d f and u) and the Coopernaut point transformer.
+defaults:
+  - encoder_schema
+  - _self_
+
+modalities: [rgb, lidar]
+rgb_backbone: resnet18
+rgb_widths: [64, 128, 256, 512]   # fixed by ResNet-18; kept for the schema
+rgb_weights_path: null            # a local torchvision state_dict file for ImageNet weights
+lidar_backbone: point_transformer
+lidar_widths: [32, 64, 128]
+lidar_points: [512, 128]          # 2048 -> 512 -> 128 points
+lidar_k: 16
+feature_dim: 512
+log_var_bound: 6.0
+point_scale: 50.0

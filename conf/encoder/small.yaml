@@ -1,0 +1,16 @@
+# CPU default encoders: small CNN (RGB) and PointNet (LiDAR).
+defaults:
+  - encoder_schema
+  - _self_
+
+modalities: [rgb, lidar]
+rgb_backbone: small_cnn
+rgb_widths: [16, 32, 64]
+rgb_weights_path: null
+lidar_backbone: pointnet
+lidar_widths: [32, 64, 128]
+lidar_points: [512, 128]   # only used by point_transformer
+lidar_k: 16
+feature_dim: 64            # f and u per modality
+log_var_bound: 6.0         # u in [-6, 6] (docs/method.md)
+point_scale: 50.0          # metres -> network units

@@ -1,0 +1,8 @@
+# TorchRL logger (torchrl.record.loggers.get_logger); writes into the run directory.
+defaults:
+  - logger_schema
+  - _self_
+
+backend: tensorboard
+project: a2maml
+kwargs: {}

@@ -1,0 +1,19 @@
+# Single-Agent: the ego's own sensors only. The same model as A2MAML (encoders, head,
+# training) with every collaborator masked out; package size 0.
+defaults:
+  - single_agent_schema
+  - _self_
+
+name: single_agent
+selection: false
+bayesian_fusion: true
+communicate: false
+policy_hidden: 16
+policy_per_modality: true
+gumbel_tau: 1.0
+sample_features: true
+uncertainty_weight: 0.01
+fusion_dim: 64
+head_hidden: 128
+head_dropout: 0.0
+bytes_per_value: 4

@@ -1,0 +1,19 @@
+# Built-in simulator scenario 'left_turn' (docs/simulator.md). sim.* are a2maml.sim.SimConfig fields.
+defaults:
+  - scenario_schema
+  - _self_
+
+name: left_turn
+sim:
+  num_background: 4       # paper: 30
+  min_collaborators: 1
+  max_collaborators: 3    # agent slots A = 1 + max_collaborators
+  comm_range: 150.0       # metres
+  episode_length: 40      # frames per trail
+  dt: 0.1
+  hazard_prob: 0.75
+  p_missing_rgb: 0.25     # asymmetric fleets: a collaborator lacks RGB ...
+  p_missing_lidar: 0.25   # ... or LiDAR (never both)
+  expert_horizon: 3.0
+  camera: {height: 48, width: 48, fov_deg: 90.0}
+  lidar: {channels: 16, azimuth_steps: 64, max_range: 60.0, fov_up_deg: 5.0, fov_down_deg: -25.0}

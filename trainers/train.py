@@ -1,0 +1,129 @@
+"""Train and evaluate one method on one scenario: ``python -m trainers.train`` / ``a2maml-train``.
+
+    python -m trainers.train                                   # A2MAML, overtaking, p=0.3, quick preset
+    python -m trainers.train method=v2x_vit scenario=left_turn corruption.p=0.5 seed=2
+    python -m trainers.train -m method=a2maml,single_agent seed=0,1,2,3
+    torchrun --nproc_per_node=2 -m trainers.train trainer.epochs=2
+
+Generates the scenario's dataset when it is missing, trains with the common
+trainer, evaluates on the corrupted test split, writes ``metrics.json`` and the
+resolved ``config.yaml`` into the run directory and prints a metrics table.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from a2maml.config import register_configs
+from a2maml.data.corruption import SensorCorruption
+from a2maml.data.sources import load_data
+from a2maml.methods import build_method
+from trainers.trainer import Trainer
+
+log = logging.getLogger("a2maml")
+register_configs()
+
+# config entries that do not change results (excluded from the checkpoint fingerprint)
+_NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "logger", "resume", "run_dir",
+                "data.progress", "data.cache_dir")
+
+
+def fingerprint(cfg: DictConfig) -> str:
+    c = OmegaConf.to_container(cfg, resolve=True)
+    for dotted in _NOT_RESULTS:
+        node, *rest = dotted.split(".")
+        if rest:
+            c.get(node, {}).pop(rest[0], None)
+        else:
+            c.pop(node, None)
+    return hashlib.sha256(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def make_logger(cfg: DictConfig, run_dir: Path):
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(cfg.logger.backend, logger_name=str(run_dir), experiment_name="logs",
+                      **OmegaConf.to_container(cfg.logger.kwargs, resolve=True))
+
+
+def format_table(metrics: dict, title: str) -> str:
+    keys = ["adr", "eir", "precision", "f1", "auroc", "ece", "package_size_kib",
+            "accept_rate_clean", "accept_rate_corrupted"]
+    head = "| " + " | ".join(keys) + " |"
+    sep = "|" + "|".join("---" for _ in keys) + "|"
+    row = "| " + " | ".join(f"{metrics.get(k, float('nan')):.3f}" for k in keys) + " |"
+    return f"\n{title}\n{head}\n{sep}\n{row}\n"
+
+
+def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None = None) -> dict:
+    """Everything the Hydra app does, callable from tests with a composed config."""
+    started = time.perf_counter()
+    if run_dir is None:
+        run_dir = Path(cfg.run_dir) if cfg.get("run_dir") else Path(HydraConfig.get().runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.trainer.num_threads > 0:
+        torch.set_num_threads(cfg.trainer.num_threads)
+    torch.manual_seed(cfg.seed)
+
+    data = load_data(cfg)
+    num_agents = data.train.get("agents").batch_size[1]
+    method_cfg = OmegaConf.to_object(cfg.method)
+    enc_cfg = OmegaConf.to_object(cfg.encoder)
+    model = build_method(method_cfg, enc_cfg, num_agents)
+    corruption = SensorCorruption(OmegaConf.to_object(cfg.corruption))
+    logger = make_logger(cfg, run_dir)
+    trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,
+                      fingerprint(cfg), logger=logger)
+    for hook, fns in (trainer_hooks or {}).items():
+        for fn in fns:
+            trainer.register_op(hook, fn)
+    metrics = trainer.fit(resume=bool(cfg.resume))
+    result = {
+        **metrics,
+        "method": cfg.method.name,
+        "scenario": cfg.scenario.name,
+        "p": float(cfg.corruption.p),
+        "corruption_mode": cfg.corruption.mode,
+        "seed": int(cfg.seed),
+        "epochs": int(cfg.trainer.epochs),
+        "train_frames_per_s": trainer.throughput(),
+        "wall_seconds": time.perf_counter() - started,
+        "dataset": str(data.path),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "commit": git_commit(),
+        "note": "metrics of the last epoch's model on the corrupted test split (no test-set model selection)",
+    }
+    if trainer.dist.main:
+        (run_dir / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))
+        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        print(format_table(result, f"{cfg.method.name} on {cfg.scenario.name}, p={cfg.corruption.p}, "
+                                   f"seed={cfg.seed} -> {run_dir}"))
+    return result
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    result = run(cfg)
+    return result["adr"]
+
+
+if __name__ == "__main__":
+    main()

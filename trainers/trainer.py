@@ -1,0 +1,267 @@
+"""The common supervised trainer shared by every method.
+
+Adam + cosine annealing over epochs, losses as a TensorDict of ``loss_*``
+entries (summed), hooks named as TorchRL's trainer names them
+(``pre_epoch``, ``process_optim_batch``, ``post_loss``, ``post_optim``,
+``post_steps``, ``post_epoch``), evaluation every N epochs, atomic ``best.pt``
+and ``last.pt`` checkpoints that load with ``torch.load(weights_only=True)``,
+exact resume, TorchRL loggers, tqdm progress, optional bf16 autocast on GPU,
+and DDP when launched by ``torchrun`` (gloo on CPU, NCCL on GPU).
+
+Determinism: the data order of epoch e is a permutation seeded by
+(seed, e); training corruption uses stream 1 + e (test: stream 0); the torch
+RNG state (Gumbel and feature noise) is saved with each checkpoint. A run
+resumed from epoch e's checkpoint therefore ends bit-identical to an
+uninterrupted run (tests/test_trainer.py).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import torch
+import torch.distributed as dist
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from a2maml.data.corruption import SensorCorruption
+from a2maml.data.storage import iterate_batches
+from a2maml.metrics import EvalMetrics
+
+HOOKS = ("pre_epoch", "process_optim_batch", "post_loss", "post_optim", "post_steps", "post_epoch")
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> DistInfo:
+    """Join the process group torchrun describes in the environment (no-op for one process)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"trainer.device={name} but CUDA is not available on this machine")
+    return device
+
+
+def atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, fingerprint: str) -> dict:
+    """Load a checkpoint with weights_only=True and refuse one made with another config."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise CheckpointError(f"cannot load checkpoint {path}: {err}") from err
+    if ckpt.get("fingerprint") != fingerprint:
+        raise CheckpointError(
+            f"checkpoint {path} was made with another config (fingerprint {ckpt.get('fingerprint')}, "
+            f"this run {fingerprint}); refusing to load it. Start a fresh run directory or restore the config.")
+    return ckpt
+
+
+class Trainer:
+    def __init__(self, model: torch.nn.Module, train: TensorDictBase, test: TensorDictBase,
+                 corruption: SensorCorruption, cfg, run_dir: Path, seed: int, fingerprint: str,
+                 logger=None):
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.seed = seed
+        self.fingerprint = fingerprint
+        self.logger = logger
+        self.train_td, self.test_td = train, test
+        self.corruption = corruption
+        self.device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
+        self.dist = init_distributed(self.device)
+        self.model = model.to(self.device)
+        self.method = model  # unwrapped: losses, package_bytes, state_dict
+        if self.dist.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(cfg.epochs, 1))
+        self.hooks: dict[str, list[Callable]] = defaultdict(list)
+        self.epoch = 0  # next epoch to run
+        self.best = -math.inf
+        self.history: list[dict] = []
+        self.train_seconds = 0.0
+        self.train_frames = 0
+
+    # ---------------------------------------------------------------- hooks
+    def register_op(self, hook: str, fn: Callable) -> None:
+        if hook not in HOOKS:
+            raise ValueError(f"unknown hook {hook!r}; choose from {HOOKS}")
+        self.hooks[hook].append(fn)
+
+    def _run_hooks(self, hook: str, *args):
+        for fn in self.hooks[hook]:
+            out = fn(*args)
+            if out is not None:
+                args = (out, *args[1:])
+        return args[0] if args else None
+
+    # ----------------------------------------------------------- checkpoints
+    def state(self) -> dict:
+        return {
+            "model": self.method.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "epoch": self.epoch,
+            "best": self.best,
+            "history": json.dumps(self.history),
+            "rng": torch.get_rng_state(),
+            "fingerprint": self.fingerprint,
+            "train_seconds": self.train_seconds,
+            "train_frames": self.train_frames,
+        }
+
+    def save(self, name: str) -> None:
+        if self.dist.main:
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            atomic_save(self.state(), self.ckpt_dir / name)
+
+    def restore(self, path: Path) -> None:
+        ckpt = load_checkpoint(path, self.fingerprint)
+        self.method.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.epoch = int(ckpt["epoch"])
+        self.best = float(ckpt["best"])
+        self.history = json.loads(ckpt["history"])
+        self.train_seconds = float(ckpt["train_seconds"])
+        self.train_frames = int(ckpt["train_frames"])
+        torch.set_rng_state(ckpt["rng"])
+
+    # -------------------------------------------------------------- training
+    def _autocast(self):
+        enabled = bool(self.cfg.amp) and self.device.type == "cuda"
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+    def train_epoch(self, bar) -> dict:
+        self.model.train()
+        gen = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        sums, steps = defaultdict(float), 0
+        start = time.perf_counter()
+        frames = 0
+        for batch in iterate_batches(self.train_td, self.cfg.batch_size, shuffle=True, generator=gen,
+                                     shard=(self.dist.rank, self.dist.world)):
+            batch = self.corruption(batch, stream=1 + self.epoch).to(self.device)
+            batch = self._run_hooks("process_optim_batch", batch)
+            with self._autocast():
+                out = self.model(batch)
+                losses = self.method.losses(out)
+            losses = self._run_hooks("post_loss", losses)
+            total = sum(losses.values())
+            if not torch.isfinite(total):
+                raise FloatingPointError(f"non-finite loss at epoch {self.epoch}: {losses.to_dict()}")
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            if self.cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(self.method.parameters(), self.cfg.grad_clip)
+            self.optimizer.step()
+            self._run_hooks("post_optim", self)
+            for k, v in losses.items():
+                sums[k] += float(v)
+            steps += 1
+            frames += batch.batch_size[0]
+            bar.update(1)
+            bar.set_postfix(epoch=self.epoch, loss=f"{float(total):.3f}", refresh=False)
+        self.scheduler.step()
+        self.train_seconds += time.perf_counter() - start
+        self.train_frames += frames * self.dist.world
+        return {k: v / max(steps, 1) for k, v in sums.items()}
+
+    @torch.no_grad()
+    def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256) -> dict:
+        """Metrics on the (corrupted, stream 0) test split; deterministic."""
+        td = self.test_td if td is None else td
+        self.model.eval()
+        metrics = EvalMetrics(self.method.modalities)
+        for batch in iterate_batches(td, batch_size, shuffle=False):
+            batch = self.corruption(batch, stream=0).to(self.device)
+            with self._autocast():
+                out = self.method(batch)
+            metrics.update(out.to("cpu"), self.method.package_bytes(out).cpu(), self.method.links(out).cpu())
+        return metrics.compute()
+
+    def steps_per_epoch(self) -> int:
+        n = self.train_td.batch_size[0] // self.dist.world
+        return math.ceil(n / self.cfg.batch_size)
+
+    def fit(self, resume: bool = False) -> dict:
+        last = self.ckpt_dir / "last.pt"
+        if resume and last.exists():
+            self.restore(last)
+        total_steps = self.cfg.epochs * self.steps_per_epoch()
+        bar = tqdm(total=total_steps, initial=self.epoch * self.steps_per_epoch(), desc="train",
+                   disable=not (self.cfg.progress and self.dist.main), dynamic_ncols=True)
+        metrics = self.history[-1]["eval"] if self.history and "eval" in self.history[-1] else {}
+        while self.epoch < self.cfg.epochs:
+            self._run_hooks("pre_epoch", self)
+            losses = self.train_epoch(bar)
+            record = {"epoch": self.epoch, **losses, "lr": self.scheduler.get_last_lr()[0]}
+            is_last = self.epoch + 1 == self.cfg.epochs
+            if is_last or (self.epoch + 1) % max(self.cfg.eval_every, 1) == 0:
+                metrics = self.evaluate()
+                record["eval"] = metrics
+                bar.set_postfix(epoch=self.epoch, loss=f"{losses.get('loss_task', 0):.3f}",
+                                adr=f"{metrics['adr']:.3f}", eir=f"{metrics['eir']:.3f}")
+                score = metrics["f1"] if math.isfinite(metrics["f1"]) else -math.inf
+                if score > self.best:
+                    self.best = score
+                    self.epoch += 1
+                    self.save("best.pt")
+                    self.epoch -= 1
+            self.history.append(record)
+            self._log(record)
+            self._run_hooks("post_steps", self)
+            self.epoch += 1
+            self.save("last.pt")
+            self._run_hooks("post_epoch", self)
+        bar.close()
+        return metrics
+
+    def _log(self, record: dict) -> None:
+        if self.logger is None or not self.dist.main:
+            return
+        step = record["epoch"]
+        for k, v in record.items():
+            if k.startswith("loss") or k == "lr":
+                self.logger.log_scalar(f"train/{k}", float(v), step=step)
+        for k, v in record.get("eval", {}).items():
+            if isinstance(v, float) and math.isfinite(v):
+                self.logger.log_scalar(f"eval/{k}", v, step=step)
+
+    def throughput(self) -> float:
+        return self.train_frames / self.train_seconds if self.train_seconds else float("nan")
