@@ -52,7 +52,8 @@ def hashed_uniform(*keys: torch.Tensor | int) -> torch.Tensor:
         k = torch.as_tensor(k, dtype=torch.int64)
         if h is not None:
             k = k.to(h.device)
-        h = hash32(k if h is None else (h * 31 + k) & _M32)  # 31*(2**32) < 2**63
+        k = hash32(k ^ 0x5BD1E995)  # hash each key before mixing so neighbouring keys decorrelate
+        h = k if h is None else hash32(h ^ ((k + 0x7F4A7C15 + (h << 6) + (h >> 2)) & _M32))
     return h.double().div(2.0**32).float()
 
 

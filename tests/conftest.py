@@ -1,0 +1,36 @@
+"""Shared fixtures: Hydra-composed configs and models at test sizes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def compose_config(overrides=()):
+    from a2maml.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def build(method: str = "a2maml", num_agents: int = 4, overrides=()):
+    from a2maml.methods import build_method
+
+    cfg = compose_config([f"method={method}", *overrides])
+    return build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), num_agents)
+
+
+@pytest.fixture
+def tiny_cfg(tmp_path):
+    """A run config small enough for seconds-long end-to-end tests."""
+    return compose_config([
+        f"data.cache_dir={tmp_path / 'cache'}", "data.train_trails=3", "data.test_trails=2",
+        "scenario.sim.episode_length=12", "scenario.sim.camera.height=24", "scenario.sim.camera.width=24",
+        "scenario.sim.lidar.channels=8", "scenario.sim.lidar.azimuth_steps=32",
+        "trainer.epochs=2", "trainer.progress=false", "data.progress=false", f"run_dir={tmp_path / 'run'}",
+    ])

@@ -1,0 +1,61 @@
+"""Every yaml of every group composes into its schema; bad keys fail with a clear message."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+from omegaconf.errors import ConfigKeyError
+
+from tests.conftest import CONF_DIR, compose_config
+
+GROUPS = sorted(p.name for p in Path(CONF_DIR).iterdir() if p.is_dir() and p.name not in ("experiment",))
+
+
+def _options(group):
+    return sorted(p.stem for p in (Path(CONF_DIR) / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
+def test_every_config_composes_into_its_schema(group, option):
+    from a2maml.config import SCHEMAS
+    from a2maml.methods import METHODS
+
+    cfg = compose_config([f"{group}={option}"])
+    if group == "preset":
+        return  # presets are global overrides; composing them is the test
+    obj = OmegaConf.to_object(cfg[group])
+    expected = METHODS[cfg.method.name].config_cls if group == "method" else SCHEMAS[group]
+    assert isinstance(obj, expected), (group, option, type(obj))
+    if group == "method":
+        assert option == cfg.method.name, "a method yaml's name must be its registry key and file name"
+
+
+@pytest.mark.parametrize("option", _options("experiment"))
+def test_experiments_compose(option):
+    compose_config([f"+experiment={option}"])
+
+
+def test_registered_methods_all_have_a_yaml():
+    from a2maml.methods import METHODS
+
+    assert sorted(METHODS) == _options("method")
+
+
+def test_unknown_key_is_refused_with_its_name():
+    with pytest.raises(ConfigCompositionException, match="no_such_key"):
+        compose_config(["trainer.no_such_key=1"])
+    with pytest.raises(ConfigCompositionException, match="lr"):
+        compose_config(["trainer.lr=fast"])
+
+
+def test_unknown_method_is_refused():
+    with pytest.raises(ConfigCompositionException, match="not_a_method"):
+        compose_config(["method=not_a_method"])
+
+
+def test_paper_preset_sets_paper_sizes():
+    cfg = compose_config(["preset=paper"])
+    assert cfg.encoder.rgb_backbone == "resnet18" and cfg.encoder.feature_dim == 512
+    assert cfg.scenario.sim.camera.height == 224 and cfg.trainer.epochs == 200 and cfg.trainer.batch_size == 32

@@ -1,0 +1,97 @@
+"""Sensor corruption: rates, types, reproducibility, batch independence, flags."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.data.corruption import CorruptionConfig, SensorCorruption
+from a2maml.testing import random_batch
+
+
+def _batch(n=256, seed=0):
+    td = random_batch(n, 4, 16, 16, 64, seed=seed, p_missing=0.0)
+    td[C.AGENTS, "valid"][:] = True
+    for m in C.MODALITIES:
+        td[C.available_key(m)][:] = True
+    td[C.LIDAR_MASK][:] = True
+    return td
+
+
+def test_rate_matches_p_and_all_types_occur():
+    td = SensorCorruption(CorruptionConfig(p=0.5))(_batch(400))
+    for m, n_types in (("rgb", 3), ("lidar", 2)):
+        flags = td[C.corrupted_key(m)]
+        assert abs(flags.float().mean().item() - 0.5) < 0.05
+        kinds = td[C.corruption_type_key(m)]
+        assert set(kinds[flags].unique().tolist()) == set(range(n_types))
+        assert (kinds[~flags] == -1).all()
+
+
+def test_p_zero_changes_nothing_and_p_one_everything():
+    clean = _batch(32)
+    out = SensorCorruption(CorruptionConfig(p=0.0))(clean.clone())
+    assert torch.equal(out[C.RGB_PIXELS], clean[C.RGB_PIXELS])
+    assert torch.equal(out[C.LIDAR_MASK], clean[C.LIDAR_MASK])
+    out = SensorCorruption(CorruptionConfig(p=1.0))(clean.clone())
+    assert out[C.corrupted_key("rgb")].all() and out[C.corrupted_key("lidar")].all()
+
+
+def test_each_type_does_what_it_says():
+    clean = _batch(200)
+    out = SensorCorruption(CorruptionConfig(p=1.0))(clean.clone())
+    kinds = out[C.corruption_type_key("rgb")]
+    black = kinds == 2
+    assert (out[C.RGB_PIXELS][black] == 0).all()
+    noisy = kinds == 0
+    assert (out[C.RGB_PIXELS][noisy].float() - clean[C.RGB_PIXELS][noisy].float()).abs().mean() > 20
+    blur = kinds == 1  # a box blur lowers horizontal differences
+    diff = lambda x: (x[..., 1:].float() - x[..., :-1].float()).abs().mean()
+    assert diff(out[C.RGB_PIXELS][blur]) < 0.5 * diff(clean[C.RGB_PIXELS][blur])
+    lk = out[C.corruption_type_key("lidar")]
+    assert not out[C.LIDAR_MASK][lk == 1].any()  # blackout
+    kept = out[C.LIDAR_MASK][lk == 0].float().sum() / clean[C.LIDAR_MASK][lk == 0].float().sum()
+    assert 0.03 < kept < 0.45  # drop fraction in [0.6, 0.95]
+    assert (out[C.LIDAR_POINTS][~out[C.LIDAR_MASK]] == 0).all()
+
+
+def test_same_frames_same_corruption_whatever_the_batching():
+    full = _batch(64)
+    corr = SensorCorruption(CorruptionConfig(p=0.5, seed=3))
+    whole = corr(full.clone())
+    perm = torch.randperm(64)
+    parts = torch.cat([corr(full[perm[:20]].clone()), corr(full[perm[20:]].clone())])
+    inv = torch.argsort(perm)
+    assert torch.equal(parts[inv][C.RGB_PIXELS], whole[C.RGB_PIXELS])
+    assert torch.equal(parts[inv][C.LIDAR_MASK], whole[C.LIDAR_MASK])
+
+
+def test_seed_and_stream_change_the_draws():
+    td = _batch(64)
+    a = SensorCorruption(CorruptionConfig(p=0.5, seed=0))(td.clone())
+    b = SensorCorruption(CorruptionConfig(p=0.5, seed=1))(td.clone())
+    c = SensorCorruption(CorruptionConfig(p=0.5, seed=0))(td.clone(), stream=1)
+    f = lambda x: x[C.corrupted_key("rgb")]
+    assert not torch.equal(f(a), f(b)) and not torch.equal(f(a), f(c))
+
+
+def test_frame_mode_corrupts_every_vehicle_of_a_frame():
+    out = SensorCorruption(CorruptionConfig(p=0.5, mode="frame"))(_batch(200))
+    rgb, lidar = out[C.corrupted_key("rgb")], out[C.corrupted_key("lidar")]
+    per_frame = rgb.any(1)
+    assert (rgb.all(1) == per_frame).all() and (lidar.all(1) == per_frame).all()
+    assert 0.35 < per_frame.float().mean() < 0.65
+
+
+def test_unavailable_sensors_are_never_flagged():
+    td = random_batch(64, 4, 16, 16, 64, seed=2, p_missing=0.5)
+    out = SensorCorruption(CorruptionConfig(p=1.0))(td)
+    for m in C.MODALITIES:
+        ok = out[C.available_key(m)] & out[C.VALID]
+        assert torch.equal(out[C.corrupted_key(m)], ok)
+
+
+@pytest.mark.parametrize("bad", [dict(p=1.5), dict(mode="agent"), dict(rgb_types=["fog"]), dict(drop_fraction=[0.9, 0.1])])
+def test_bad_config_is_refused(bad):
+    with pytest.raises(ValueError, match=next(iter(bad)) if "drop" not in next(iter(bad)) else "drop_fraction"):
+        SensorCorruption(CorruptionConfig(**bad))

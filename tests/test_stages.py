@@ -1,0 +1,195 @@
+"""A2MAML's stages against the paper's equations and the issue's invariants."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.models import stages as S
+from a2maml.testing import random_batch
+from tests.conftest import build
+
+MODS = ["rgb", "lidar"]
+
+
+def _fusion_input(b=3, a=4, d=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    from tensordict import TensorDict
+
+    group = {"valid": torch.ones(b, a, dtype=torch.bool), "in_range": torch.ones(b, a, dtype=torch.bool)}
+    for m in MODS:
+        group[m] = {"feature": torch.randn(b, a, d, generator=g), "log_var": torch.randn(b, a, d, generator=g) * 2,
+                    "select": (torch.rand(b, a, generator=g) > 0.4).float(),
+                    "available": torch.ones(b, a, dtype=torch.bool)}
+    return TensorDict({C.AGENTS: TensorDict(group, batch_size=[b, a])}, batch_size=[b])
+
+
+def test_bayesian_aggregation_equals_closed_form():
+    td = _fusion_input()
+    for m in MODS:  # the ego is always selected, so every frame has a source
+        td[C.AGENTS, m, "select"][:, 0] = 1.0
+    out = S.BayesianAggregation(MODS, bound=6.0)(td.clone())
+    for m in MODS:
+        f, u, z = (td[C.AGENTS, m, k] for k in ("feature", "log_var", "select"))
+        w = z[..., None] * torch.exp(-u)
+        expected = (w * f).sum(1) / w.sum(1)  # Eq. 6 with Eq. 7
+        torch.testing.assert_close(out["fused", m, "feature"], expected)
+        torch.testing.assert_close(out["fused", m, "log_var"], -torch.log(w.sum(1)))
+
+
+def test_weight_vanishes_as_uncertainty_grows():
+    td = _fusion_input(b=1, a=2, d=3)
+    for m in MODS:
+        td[C.AGENTS, m, "select"][:] = 1.0
+    agg = S.BayesianAggregation(MODS, bound=1e6)
+    gaps = []
+    for big in (1.0, 10.0, 100.0, 1000.0):
+        x = td.clone()
+        x[C.AGENTS, "rgb", "log_var"][:, 1] = big
+        fused = agg(x)["fused", "rgb", "feature"]
+        gaps.append((fused - _only_ego(x)).abs().max().item())
+    assert gaps[-1] < 1e-6 and gaps == sorted(gaps, reverse=True)
+
+
+def _only_ego(x):
+    return x[C.AGENTS, "rgb", "feature"][:, 0]
+
+
+def test_no_source_and_ego_only_are_defined():
+    td = _fusion_input(b=2, a=3, d=4)
+    td[C.AGENTS, "rgb", "select"][:] = 0.0  # nobody provides rgb
+    td[C.AGENTS, "lidar", "select"][:] = 0.0
+    td[C.AGENTS, "lidar", "select"][:, 0] = 1.0  # only the ego provides lidar
+    out = S.BayesianAggregation(MODS, bound=6.0)(td.clone())
+    assert torch.isfinite(out["fused", "rgb", "feature"]).all()
+    assert (out["fused", "rgb", "feature"] == 0).all() and not out["fused", "rgb", "present"].any()
+    assert (out["fused", "rgb", "log_var"] == 6.0).all()
+    torch.testing.assert_close(out["fused", "lidar", "feature"], td[C.AGENTS, "lidar", "feature"][:, 0])
+
+
+@pytest.mark.parametrize("overrides", [[], ["method.selection=false"], ["method.communicate=false"]])
+def test_collaborator_permutation_invariance(overrides):
+    torch.manual_seed(0)
+    model = build("a2maml", overrides=overrides).eval()
+    td = random_batch(4, 4, 48, 48, 256, seed=1)
+    perm = torch.tensor([0, 3, 1, 2])
+    permuted = td.clone()
+    permuted[C.AGENTS] = td[C.AGENTS][:, perm]
+    with torch.no_grad():
+        a, b = model(td.clone())["logit"], model(permuted)["logit"]
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("agents", [1, 2, 3, 4, 7])
+def test_any_number_of_collaborators(agents):
+    model = build("a2maml", num_agents=4)
+    model.train()
+    out = model(random_batch(3, agents, 48, 48, 256, seed=agents))
+    assert out["logit"].shape == (3,) and torch.isfinite(out["logit"]).all()
+    model.eval()
+    with torch.no_grad():
+        assert torch.isfinite(model(random_batch(1, agents, 48, 48, 256))["logit"]).all()
+
+
+def test_modality_missing_on_some_agents_and_everywhere():
+    model = build("a2maml").eval()
+    td = random_batch(4, 4, 48, 48, 256, p_missing=0.6, seed=3)
+    td[C.AGENTS, "rgb", "available"][:, 1:] = False
+    td[C.AGENTS, "lidar", "available"][2] = False  # frame 2: no lidar at all, ego included
+    with torch.no_grad():
+        out = model(td)
+    assert torch.isfinite(out["logit"]).all()
+    assert not out["fused", "lidar", "present"][2]
+
+
+def test_straight_through_is_binary_and_trains_the_policy():
+    torch.manual_seed(0)
+    model = build("a2maml").train()
+    td = random_batch(16, 4, 48, 48, 256, seed=5)
+    out = model(td)
+    for m in MODS:
+        z = out[C.AGENTS, m, "select"]
+        assert set(z.unique().tolist()) <= {0.0, 1.0}
+    loss = sum(model.losses(out).values())
+    loss.backward()
+    policy = next(s for s in model.pipeline if isinstance(s, S.SelectionPolicy))
+    assert policy.w1.grad is not None and policy.w1.grad.abs().sum() > 0
+
+
+def test_policy_never_selects_ineligible_and_always_keeps_ego():
+    model = build("a2maml").train()
+    td = random_batch(32, 4, 48, 48, 256, seed=6, p_missing=0.5)
+    td[C.AGENTS, "in_range"][:, 3] = False
+    out = model(td)
+    for m in MODS:
+        z = out[C.AGENTS, m, "select"]
+        avail = td[C.AGENTS, m, "available"]
+        assert (z[:, 1:][~avail[:, 1:]] == 0).all()
+        assert (z[:, 3] == 0).all()
+        assert (z[:, 0] == avail[:, 0].float()).all()
+
+
+def test_evaluation_is_deterministic():
+    model = build("a2maml").eval()
+    td = random_batch(4, 4, 48, 48, 256, seed=7)
+    with torch.no_grad():
+        a = model(td.clone())["logit"]
+        torch.rand(10)  # global RNG use in between must not matter
+        b = model(td.clone())["logit"]
+    assert torch.equal(a, b)
+
+
+def test_non_finite_sensor_is_maximally_uncertain_not_nan():
+    model = build("a2maml").eval()
+    td = random_batch(3, 4, 48, 48, 256, seed=8)
+    td[C.AGENTS, "lidar", "points"][0, 1, :5] = float("nan")
+    td[C.AGENTS, "lidar", "points"][1, 0, 0, 0] = float("inf")
+    with torch.no_grad():
+        out = model(td)
+    assert torch.isfinite(out["logit"]).all()
+    bound = 6.0
+    assert (out[C.AGENTS, "lidar", "log_var"][0, 1] == bound).all()
+    assert (out[C.AGENTS, "lidar", "log_var"][1, 0] == bound).all()
+
+
+def test_models_never_read_diagnostic_keys():
+    from a2maml.methods import METHODS
+
+    for name in METHODS:
+        try:
+            model = build(name)
+        except Exception as err:  # a method whose yaml is missing fails its own tests
+            pytest.fail(f"{name}: {err}")
+        for stage in model.pipeline:
+            for key in stage.in_keys:
+                leaf = key[-1] if isinstance(key, tuple) else key
+                assert leaf not in C.DIAGNOSTIC_PREFIXES, (name, key)
+                assert key not in C.DIAGNOSTIC_ROOT_KEYS, (name, key)
+
+
+def test_bad_batches_get_clear_errors():
+    model = build("a2maml")
+    td = random_batch(2, 4, 48, 48, 256, modalities=("lidar",))
+    with pytest.raises(ValueError, match="modalities"):
+        model(td)
+    td = random_batch(2, 4, 48, 48, 256)
+    td[C.AGENTS, "valid"][:, 0] = False
+    with pytest.raises(ValueError, match="ego"):
+        model(td)
+
+
+def test_package_bytes_counts_tokens_features_and_variances():
+    model = build("a2maml").eval()
+    td = random_batch(8, 4, 48, 48, 256, seed=9)
+    with torch.no_grad():
+        out = model(td)
+    got = model.package_bytes(out)
+    d = model.feature_dim
+    accepted = sum(out[C.AGENTS, m, "select"] for m in MODS)
+    link = (td[C.AGENTS, "valid"] & td[C.AGENTS, "in_range"]).float()
+    link[:, 0] = 0
+    expected = link * (2 * 4 + accepted * 2 * d * 4)
+    torch.testing.assert_close(got, expected)
+    assert (build("single_agent").package_bytes(out) == 0).all()

@@ -1,0 +1,39 @@
+"""Generate (or find) a scenario's dataset: ``python -m trainers.generate scenario=<name> [overrides]``.
+
+Prints the dataset directory, then its label balance and occlusion statistics.
+Uses the same config tree as training (scenario.sim.*, data.*).
+"""
+from __future__ import annotations
+
+import json
+
+import hydra
+from omegaconf import DictConfig
+
+from a2maml.config import register_configs
+from a2maml.data.sources import load_data
+from a2maml.data.stats import occlusion_stats
+from a2maml.data.storage import read_meta
+
+register_configs()
+
+
+def run(cfg: DictConfig) -> str:
+    data = load_data(cfg)
+    meta = read_meta(data.path)
+    summary = {split: {**meta["splits"][split], **occlusion_stats(td)}
+               for split, td in (("train", data.train), ("test", data.test))}
+    for info in summary.values():
+        info.pop("files", None)
+    print(str(data.path))
+    print(json.dumps(summary, indent=2))
+    return str(data.path)
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> str:
+    return run(cfg)
+
+
+if __name__ == "__main__":
+    main()
