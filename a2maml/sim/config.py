@@ -1,0 +1,138 @@
+"""Configuration dataclasses for the built-in driving simulator.
+
+All fields have CPU-friendly defaults; ``SimConfig.paper()`` gives the
+paper-scale preset (224x224 camera, 30 background vehicles).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+
+@dataclass
+class CameraConfig:
+    """Front pinhole RGB camera (square pixels, level with the ground)."""
+
+    height: int = 48
+    width: int = 48
+    fov_deg: float = 90.0  # horizontal field of view
+
+
+@dataclass
+class LidarConfig:
+    """Roof-mounted spinning LiDAR: ``channels`` x ``azimuth_steps`` rays."""
+
+    channels: int = 16
+    azimuth_steps: int = 64
+    max_range: float = 60.0
+    fov_up_deg: float = 5.0
+    fov_down_deg: float = -25.0
+
+    @property
+    def num_points(self) -> int:
+        return self.channels * self.azimuth_steps
+
+
+@dataclass
+class SimConfig:
+    """Scenario-independent simulator settings (see docs/simulator.md)."""
+
+    num_background: int = 4  # extra vehicles on the scenario's lanes (paper: 30)
+    min_collaborators: int = 1
+    max_collaborators: int = 3  # also fixes the agent slot count A = 1 + max_collaborators
+    comm_range: float = 150.0  # metres
+    episode_length: int = 40  # observations per trail (frames 0 .. episode_length-1)
+    dt: float = 0.1  # seconds per frame
+    hazard_prob: float = 0.75  # fraction of trails whose hazard is on a conflicting course
+    p_missing_rgb: float = 0.25  # per collaborator; never together with a missing LiDAR
+    p_missing_lidar: float = 0.25
+    expert_horizon: float = 3.0  # seconds the expert looks ahead
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+
+    @property
+    def num_agents(self) -> int:
+        return 1 + self.max_collaborators
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "SimConfig":
+        """Build from a (possibly nested, possibly partial) dict, e.g. a Hydra node."""
+        d = dict(d or {})
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"SimConfig: unknown field(s) {sorted(unknown)}; valid: {sorted(names)}")
+        cam = d.pop("camera", None)
+        lid = d.pop("lidar", None)
+        cfg = cls(**d)
+        if cam is not None:
+            cfg.camera = cam if isinstance(cam, CameraConfig) else CameraConfig(**dict(cam))
+        if lid is not None:
+            cfg.lidar = lid if isinstance(lid, LidarConfig) else LidarConfig(**dict(lid))
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> "SimConfig":
+        """Paper-scale preset: 224x224 camera and 30 background vehicles."""
+        cfg = cls(num_background=30, camera=CameraConfig(224, 224, 90.0))
+        for k, v in overrides.items():
+            setattr(cfg, k, v)
+        return cfg
+
+    def validate(self, scenario: str | None = None) -> "SimConfig":
+        """Raise ``ValueError`` naming the offending field for impossible settings.
+
+        ``scenario`` (a name from ``SCENARIOS``) additionally checks that the
+        requested collaborators fit the scenario's placement capacity.
+        """
+
+        def bad(name: str, msg: str) -> None:
+            raise ValueError(f"SimConfig.{name}: {msg}")
+
+        for name in ("num_background", "min_collaborators", "max_collaborators"):
+            v = getattr(self, name)
+            if not isinstance(v, (int,)) or isinstance(v, bool) or v < 0:
+                bad(name, f"must be a non-negative integer, got {v!r}")
+        if self.min_collaborators > self.max_collaborators:
+            bad("min_collaborators", f"({self.min_collaborators}) must be <= max_collaborators ({self.max_collaborators})")
+        for name in ("comm_range", "dt", "expert_horizon"):
+            v = getattr(self, name)
+            if not v > 0:
+                bad(name, f"must be > 0, got {v!r}")
+        if not isinstance(self.episode_length, int) or self.episode_length < 1:
+            bad("episode_length", f"must be an integer >= 1, got {self.episode_length!r}")
+        for name in ("hazard_prob", "p_missing_rgb", "p_missing_lidar"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                bad(name, f"must lie in [0, 1], got {v!r}")
+        if self.p_missing_rgb + self.p_missing_lidar > 1.0:
+            bad(
+                "p_missing_rgb",
+                f"p_missing_rgb + p_missing_lidar = {self.p_missing_rgb + self.p_missing_lidar} > 1: "
+                "a collaborator never lacks both sensors, so the two events must fit in one draw",
+            )
+        c, l = self.camera, self.lidar
+        for name, v in (("camera.height", c.height), ("camera.width", c.width),
+                        ("lidar.channels", l.channels), ("lidar.azimuth_steps", l.azimuth_steps)):
+            if not isinstance(v, int) or v < 1:
+                bad(name, f"must be a positive integer, got {v!r}")
+        if not 0.0 < c.fov_deg < 180.0:
+            bad("camera.fov_deg", f"must lie in (0, 180), got {c.fov_deg!r}")
+        if not l.max_range > 0:
+            bad("lidar.max_range", f"must be > 0, got {l.max_range!r}")
+        if not -90.0 < l.fov_down_deg <= l.fov_up_deg < 90.0:
+            bad("lidar.fov_down_deg", f"need -90 < fov_down_deg <= fov_up_deg < 90, got "
+                f"({l.fov_down_deg}, {l.fov_up_deg})")
+        if scenario is not None:
+            from .scenarios import SCENARIOS  # local import: scenarios import this module
+
+            if scenario not in SCENARIOS:
+                raise ValueError(f"unknown scenario {scenario!r}; valid: {sorted(SCENARIOS)}")
+            cap = SCENARIOS[scenario].capacity
+            if self.max_collaborators > cap:
+                bad("max_collaborators", f"({self.max_collaborators}) exceeds the capacity of scenario "
+                    f"{scenario!r}, which can place at most {cap} collaborators")
+        return self
