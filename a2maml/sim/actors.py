@@ -32,6 +32,9 @@ ACCEL = 2.5  # m/s^2 toward the target speed when not braking
 BRAKE_DECEL = 6.0  # m/s^2 when braking
 MARGIN_LON = 1.0  # expert: extra half-length of every box (m)
 MARGIN_LAT = 0.3  # expert: extra half-width of every box (m)
+# expert: required time gap to a moving vehicle; its box is stretched by speed * TIME_GAP
+# along its heading, so the ego also waits for a vehicle that would just miss it
+TIME_GAP = 1.0
 CAMERA_HEIGHT = 1.6
 LIDAR_ABOVE_ROOF = 0.2
 
@@ -80,9 +83,14 @@ def nominal_s(s0: float, v0: float, v_target: float, n: int, dt: float) -> np.nd
     return np.r_[s0, s0 + dt * np.cumsum(v)]
 
 
-def overlap_any(pa, dims_a, pb, dims_b, lon=MARGIN_LON, lat=MARGIN_LAT) -> np.ndarray:
-    """Whether boxes a and b (pose tuples broadcastable over time) overlap, with margins."""
+def overlap_any(pa, dims_a, pb, dims_b, lon=MARGIN_LON, lat=MARGIN_LAT, speed_b=0.0) -> np.ndarray:
+    """Whether boxes a and b (pose tuples broadcastable over time) overlap, with margins.
+
+    ``speed_b`` > 0 stretches box b by ``speed_b * TIME_GAP`` both ways along its
+    heading (the region it sweeps within +-TIME_GAP seconds on a straight path).
+    """
     xa, ya, ta = pa
     xb, yb, tb = pb
     return boxes_overlap(xa, ya, np.cos(ta), np.sin(ta), dims_a[0] / 2 + lon, dims_a[1] / 2 + lat,
-                         xb, yb, np.cos(tb), np.sin(tb), dims_b[0] / 2 + lon, dims_b[1] / 2 + lat)
+                         xb, yb, np.cos(tb), np.sin(tb),
+                         dims_b[0] / 2 + lon + np.asarray(speed_b) * TIME_GAP, dims_b[1] / 2 + lat)

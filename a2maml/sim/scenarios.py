@@ -125,7 +125,7 @@ class Builder:
     def conflict_with_ego(self, a: Actor) -> bool:
         p = a.traj(self.t)
         dims_e, dims_a = (self.ego.length, self.ego.width), (a.length, a.width)
-        return bool(overlap_any(self.ego_nominal, dims_e, p, dims_a).any()
+        return bool(overlap_any(self.ego_nominal, dims_e, p, dims_a, speed_b=a.speed).any()
                     or overlap_any(self.ego_stopped, dims_e, p, dims_a).any())
 
     def clear_of_others(self, a: Actor) -> bool:

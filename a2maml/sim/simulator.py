@@ -51,6 +51,7 @@ class Simulator:
         self.has_rgb = np.array([acts[i].has_rgb for i in self.agents])
         self.has_lidar = np.array([acts[i].has_lidar for i in self.agents])
         self.movers = np.flatnonzero(self.roles[1:] != BUILDING) + 1  # what the expert predicts
+        self._armed = [False] * len(tr.zones)
         self.frame = 0
         self.done = False
         return self._observe()
@@ -100,8 +101,10 @@ class Simulator:
         n_max = n_h + int(round(EXTRA_COMMIT / dt))
         s_nom = nominal_s(self.s[0], self.v[0], tr.ego_target_speed, n_max, dt)[1:]
         n = n_h
-        for z0, z1 in tr.zones:
+        for k, (z0, z1) in enumerate(tr.zones):
             if self.s[0] < z1 and s_nom[n_h - 1] >= z0:
+                self._armed[k] = True  # stays armed: no creeping in and out of the horizon
+            if self._armed[k] and self.s[0] < z1:
                 n = max(n, min(int(np.searchsorted(s_nom, z1)) + 1, n_max))
         t = dt * np.arange(1, n + 1)
         m = self.movers
@@ -112,7 +115,7 @@ class Simulator:
         po = self.table.pose(np.broadcast_to(m[:, None], so.shape), so)
         de = (self.dims[0, 0], self.dims[0, 1])
         do = (self.dims[m, 0, None], self.dims[m, 1, None])
-        return int(overlap_any(pe, de, po, do).any())
+        return int(overlap_any(pe, de, po, do, speed_b=self.v[m, None]).any())
 
     # ------------------------------------------------------------------------------
     def _observe(self):
