@@ -76,5 +76,5 @@ class A2MAML(Method):
         return link * (tokens + accepted * per_modality)
 
 
-for _name in ("a2maml", "single_agent"):
+for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"):
     register_method(_name, A2MAMLConfig)(A2MAML)
