@@ -198,11 +198,11 @@ class SensorRig:
         """
         h0 = np.asarray(h0, np.float32)[:, None, None, None]
         Tq = T[None, :, None, :]  # [1, D, 1, R]
-        z_in = h0 + tin[..., None] * Tq  # ray height where it enters the footprint
+        with np.errstate(divide="ignore", invalid="ignore"):  # inf * 0 where no box: nan, never a hit
+            z_in = h0 + tin[..., None] * Tq  # ray height where it enters the footprint
+            d_top = (hgt[..., None] - h0) / Tq
         hb = hgt[..., None]
         side = (z_in >= 0) & (z_in <= hb)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            d_top = (hb - h0) / Tq
         top = (z_in > hb) & (Tq < 0) & (d_top <= tout[..., None])
         d = np.where(side, tin[..., None], np.where(top, d_top, np.inf))  # [A, D, K, R]
         k = np.argmin(d, axis=2)[:, :, None, :]

@@ -1,0 +1,259 @@
+"""Tests of the built-in driving simulator (a2maml.sim)."""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run without install
+
+from a2maml.sim import SCENARIOS, CameraConfig, LidarConfig, SimConfig, make_sim  # noqa: E402
+from a2maml.sim.config import CameraConfig as _Cam  # noqa: E402,F401
+from a2maml.sim.raycast import GROUND_ID, Boxes, SensorRig  # noqa: E402
+
+NAMES = ["overtaking", "left_turn", "red_light"]
+SMALL = dict(episode_length=8, camera=CameraConfig(16, 16), lidar=LidarConfig(8, 32))
+
+
+def leaves(d, prefix=()):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from leaves(v, prefix + (k,))
+        else:
+            yield prefix + (k,), v
+
+
+def rollout(sim, seed, policy="expert"):
+    obs, info = sim.reset(seed)
+    frames = [(obs, info)]
+    while True:
+        a = info["expert_brake"] if policy == "expert" else policy
+        obs, r, term, trunc, info = sim.step(a)
+        frames.append((obs, info))
+        if term or trunc:
+            return frames, term
+
+
+# ---------------------------------------------------------------------------------------
+def test_determinism():
+    for name in NAMES:
+        a, b = make_sim(name, SimConfig(**SMALL)), make_sim(name, SimConfig(**SMALL))
+        fa, _ = rollout(a, 7)
+        fb, _ = rollout(b, 7)
+        assert len(fa) == len(fb) == SMALL["episode_length"]
+        for (oa, ia), (ob, ib) in zip(fa, fb):
+            for (ka, va), (kb, vb) in zip(leaves(oa), leaves(ob)):
+                assert ka == kb and np.array_equal(va, vb), (name, ka)
+            assert ia["expert_brake"] == ib["expert_brake"]
+            assert np.array_equal(ia["hazard_visible"], ib["hazard_visible"])
+        oc, _ = a.reset(8)
+        assert not np.array_equal(oc["agents"]["lidar"]["points"], fa[0][0]["agents"]["lidar"]["points"])
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shapes_dtypes_and_padding(name):
+    cap = SCENARIOS[name].capacity
+    for k in range(1, cap + 1):
+        for n_c in sorted({1, k}):
+            cfg = SimConfig(min_collaborators=n_c, max_collaborators=k, **SMALL)
+            sim = make_sim(name, cfg)
+            obs, info = sim.reset(3)
+            A, P = 1 + k, 8 * 32
+            ag = obs["agents"]
+            assert ag["rgb"]["pixels"].shape == (A, 3, 16, 16) and ag["rgb"]["pixels"].dtype == np.uint8
+            assert ag["rgb"]["available"].shape == (A,) and ag["rgb"]["available"].dtype == np.int8
+            assert ag["lidar"]["points"].shape == (A, P, 3) and ag["lidar"]["points"].dtype == np.float32
+            assert ag["lidar"]["mask"].shape == (A, P) and ag["lidar"]["mask"].dtype == np.int8
+            assert ag["lidar"]["available"].dtype == np.int8
+            for key in ("valid", "in_range"):
+                assert ag[key].shape == (A,) and ag[key].dtype == np.int8
+            assert ag["pose"].shape == (A, 3) and ag["pose"].dtype == np.float32
+            assert ag["speed"].shape == (A,) and ag["speed"].dtype == np.float32
+            assert info["hazard_visible"].shape == (A, 2) and info["hazard_visible"].dtype == np.int8
+            assert info["expert_brake"] in (0, 1) and isinstance(info["hazard_present"], bool)
+            assert info["trail_seed"] == 3 and info["frame"] == 0
+            nv = int(ag["valid"].sum())
+            assert n_c + 1 <= nv <= A and ag["valid"][:nv].all()
+            assert ag["in_range"][:nv].all()
+            assert np.all(ag["pose"][0] == 0)
+            # padded slots are all zeros
+            for key, v in leaves(obs):
+                assert not np.any(v[nv:]), (key, nv)
+            assert not np.any(info["hazard_visible"][nv:])
+            # a missing modality is zeros
+            for a in range(A):
+                if not ag["rgb"]["available"][a]:
+                    assert not ag["rgb"]["pixels"][a].any()
+                if not ag["lidar"]["available"][a]:
+                    assert not ag["lidar"]["mask"][a].any() and not ag["lidar"]["points"][a].any()
+                else:
+                    m = ag["lidar"]["mask"][a].astype(bool)
+                    assert m.sum() > 0 and not ag["lidar"]["points"][a][~m].any()
+
+
+def test_asymmetric_availability():
+    cfg = SimConfig(min_collaborators=3, max_collaborators=3, **SMALL)
+    for name in NAMES:
+        sim = make_sim(name, cfg)
+        rgb, lid = [], []
+        for seed in range(25):
+            obs, _ = sim.reset(seed)
+            rgb.append(obs["agents"]["rgb"]["available"])
+            lid.append(obs["agents"]["lidar"]["available"])
+        rgb, lid = np.array(rgb), np.array(lid)
+        assert rgb[:, 0].all() and lid[:, 0].all(), "the ego always has both sensors"
+        c_rgb, c_lid = rgb[:, 1:], lid[:, 1:]
+        assert (c_rgb | c_lid).all(), "no collaborator lacks both sensors"
+        assert (c_rgb == 0).any() and (c_lid == 0).any()
+        assert ((c_rgb == 1) & (c_lid == 1)).any()
+
+
+def test_value_errors():
+    with pytest.raises(ValueError, match="valid names.*left_turn"):
+        make_sim("highway", SimConfig())
+    bad = [
+        (dict(min_collaborators=3, max_collaborators=2), "min_collaborators"),
+        (dict(min_collaborators=-1), "min_collaborators"),
+        (dict(max_collaborators=9), "capacity"),
+        (dict(num_background=-2), "num_background"),
+        (dict(hazard_prob=1.5), "hazard_prob"),
+        (dict(p_missing_rgb=-0.1), "p_missing_rgb"),
+        (dict(p_missing_rgb=0.7, p_missing_lidar=0.6), "p_missing_rgb"),
+        (dict(camera=CameraConfig(0, 48)), "camera.height"),
+        (dict(lidar=LidarConfig(max_range=0.0)), "lidar.max_range"),
+        (dict(dt=0.0), "dt"),
+        (dict(episode_length=0), "episode_length"),
+    ]
+    for kw, field in bad:
+        for name in NAMES:
+            with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+                make_sim(name, SimConfig(**kw))
+    with pytest.raises(ValueError, match="at most 4"):
+        SimConfig(max_collaborators=5).validate("overtaking")
+    with pytest.raises(ValueError, match="unknown field"):
+        SimConfig.from_dict({"num_collaborators": 3})
+
+
+# ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def expert_stats():
+    """12 fixed trails per scenario driven by the expert at default sizes."""
+    out = {}
+    for name in NAMES:
+        sim = make_sim(name, SimConfig())
+        labels, occ, coll, present = [], [], 0, []
+        for seed in range(12):
+            frames, term = rollout(sim, seed)
+            coll += int(term)
+            present.append(frames[0][1]["hazard_present"])
+            for _, info in frames:
+                labels.append(info["expert_brake"])
+                v = info["hazard_visible"]
+                occ.append(bool(v[0].sum() == 0 and v[1:].sum() > 0))
+        labels = np.array(labels)
+        out[name] = dict(labels=labels, occ=np.array(occ), collisions=coll, present=np.array(present))
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_expert_never_collides(expert_stats, name):
+    assert expert_stats[name]["collisions"] == 0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_both_labels_occur(expert_stats, name):
+    lab = expert_stats[name]["labels"]
+    assert 0.05 < lab.mean() < 0.95
+    p = expert_stats[name]["present"]
+    assert p.any() and not p.all()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_occlusion_collaboration_pays(expert_stats, name):
+    """Among expert-brake frames, the hazard is often seen by no ego sensor but by a collaborator."""
+    s = expert_stats[name]
+    frac = s["occ"][s["labels"] == 1].mean()
+    assert frac >= 0.30, f"{name}: occluded-but-collaborator-visible fraction {frac:.2f}"
+
+
+def test_braking_without_expert_collides_sometimes():
+    """Driving blindly (never braking) hits the hazard in some trails: the labels matter."""
+    hits = 0
+    for name in NAMES:
+        sim = make_sim(name, SimConfig(episode_length=60, camera=CameraConfig(8, 8), lidar=LidarConfig(2, 8)))
+        for seed in range(4):
+            _, term = rollout(sim, seed, policy=0)
+            hits += int(term)
+    assert hits > 0
+
+
+# ---------------------------------------------------------------------------------------
+def _box(x, y, L, W, H, yaw=0.0):
+    f = np.float32
+    return [f(x), f(y), f(yaw), f(L), f(W), f(H)]
+
+
+def _boxes(*bs):
+    a = np.array(bs, np.float32).T if bs else np.zeros((6, 0), np.float32)
+    col = np.tile(np.array([[200, 50, 50]], np.float32), (a.shape[1], 1))
+    return Boxes(a[0], a[1], a[2], a[3], a[4], a[5], col)
+
+
+def _cast(rig, boxes, own=-1):
+    from a2maml.sim.scenarios import SCENARIOS as S
+    g = S["overtaking"]().ground()
+    z = np.zeros(1, np.float32)
+    return rig.cast(boxes, z, z, z, np.array([1.6], np.float32), np.array([1.7], np.float32),
+                    np.array([own]), np.array([True]), np.array([True]), g)
+
+
+def test_raycast_geometry():
+    cam, lid = CameraConfig(65, 65, 90.0), LidarConfig(16, 64, 60.0, 5.0, -25.0)
+    rig = SensorRig(cam, lid)
+    # a 3 m tall box whose near face is 20 m straight ahead
+    r = _cast(rig, _boxes(_box(22.5, 0.0, 5.0, 3.0, 3.0)))
+    el = np.linspace(-25, 5, 16)
+    ch = int(np.argmin(np.abs(el + 1)))  # the -1 deg channel
+    p = r["points"][0].reshape(16, 64, 3)[ch, 0]  # azimuth 0 = straight ahead
+    assert r["mask"][0].reshape(16, 64)[ch, 0] == 1
+    np.testing.assert_allclose(p[0], 20.0, atol=1e-3)
+    np.testing.assert_allclose(p[1], 0.0, atol=1e-3)
+    np.testing.assert_allclose(p[2], -20.0 * np.tan(np.deg2rad(1.0)), atol=1e-3)
+    assert r["lidar_id"][0].reshape(16, 64)[ch, 0] == 0
+    assert r["cam_id"][0, 32, 32] == 0  # centre pixel sees the box
+    # ground returns: lowest channel hits z = -1.7 in the sensor frame at 1.7/tan(25deg) ahead-behind
+    g = r["points"][0].reshape(16, 64, 3)[0, 32]  # azimuth 180 deg: behind, nothing there
+    assert r["lidar_id"][0].reshape(16, 64)[0, 32] == GROUND_ID
+    np.testing.assert_allclose(g[2], -1.7, atol=1e-4)
+    np.testing.assert_allclose(np.hypot(g[0], g[1]), 1.7 / np.tan(np.deg2rad(25)), rtol=1e-4)
+    # occlusion: a low car 27 m ahead is hidden by a truck-sized box, visible without it
+    car = _box(27.0, 0.0, 4.5, 2.0, 1.5)
+    hidden = _cast(rig, _boxes(_box(12.5, 0.0, 5.0, 3.0, 3.0), car))
+    assert (hidden["lidar_id"][0] == 1).sum() == 0 and (hidden["cam_id"][0] == 1).sum() == 0
+    seen = _cast(rig, _boxes(car))
+    assert (seen["lidar_id"][0] == 0).sum() >= 1 and (seen["cam_id"][0] == 0).sum() >= 2
+    # a sensor never sees its own body
+    own = _cast(rig, _boxes(_box(0.0, 0.0, 4.5, 1.8, 1.5)), own=0)
+    assert (own["lidar_id"][0] == 0).sum() == 0 and (own["cam_id"][0] == 0).sum() == 0
+    # a box 10 m to the left is hit by the azimuth-90 ray at 10 m - half width
+    side = _cast(rig, _boxes(_box(0.0, 10.0, 6.0, 2.0, 3.0)))
+    q = side["points"][0].reshape(16, 64, 3)[ch, 16]
+    np.testing.assert_allclose(q[:2], [0.0, 9.0], atol=1e-3)
+
+
+def test_sim_lidar_in_sensor_frame_and_render():
+    import matplotlib
+    matplotlib.use("Agg")
+    from a2maml.sim.viz import plot_frame
+
+    sim = make_sim("red_light", SimConfig(**SMALL))
+    obs, info = sim.reset(0)
+    pts, m = obs["agents"]["lidar"]["points"][0], obs["agents"]["lidar"]["mask"][0].astype(bool)
+    lowest = pts[m][:, 2].min()
+    assert -2.2 < lowest < -1.5  # ground returns sit one roof height below the sensor
+    img = sim.render_topdown(size_px=128)
+    assert img.shape == (128, 128, 3) and img.dtype == np.uint8 and img.std() > 5
+    fig = plot_frame(obs, info, img, title="t")
+    assert fig.axes
