@@ -10,7 +10,6 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run without install
 
 from a2maml.sim import SCENARIOS, CameraConfig, LidarConfig, SimConfig, make_sim  # noqa: E402
-from a2maml.sim.config import CameraConfig as _Cam  # noqa: E402,F401
 from a2maml.sim.raycast import GROUND_ID, Boxes, SensorRig  # noqa: E402
 
 NAMES = ["overtaking", "left_turn", "red_light"]
