@@ -42,7 +42,7 @@ def tf(x, y, yaw, z=0.3):
 WORLD = {EGO: tf(10, 20, 90), NEAR: tf(0, 20, 90), MID: tf(10, 50, 180), FAR: tf(10, 220, 0), DARK: tf(10, 25, 90)}
 EXPECTED_POSE = {NEAR: (0.0, -10.0, 0.0), MID: (30.0, 0.0, -math.pi / 2)}
 SENSORS = {EGO: ("RGB", "Left", "Right", "LIDAR", "LIDARFused", "LIDARIndex"), NEAR: ("LIDAR",),
-           MID: ("LIDAR",), FAR: ("LIDAR",)}
+           MID: ("LIDAR",), FAR: ("LIDAR",), 999: ("LIDAR",)}  # 999: a walker (not a vehicle) 2 m ahead
 
 
 def cloud(actor: int, frame: int, n: int = 24) -> np.ndarray:
@@ -166,7 +166,10 @@ def _rot(yaw):
 
 def test_conversion_end_to_end_values(recordings, tmp_path):
     out = tmp_path / "converted"
+    stale = tmp_path / "converted.partial-999999999"  # staging of a crashed assembly (no such pid)
+    stale.mkdir()
     meta = AC.convert(cfg_for(recordings, out))
+    assert not stale.exists()
     data = open_dataset(out)
     assert sorted(data) == ["test", "train"]
     tr, te = data["train"], data["test"]
@@ -208,6 +211,12 @@ def test_conversion_end_to_end_values(recordings, tmp_path):
     d = mid_world - np.array([10, 20])  # ego faces +y, its right is -x
     np.testing.assert_allclose(ego_xy, (d[1], -(-d[0])), atol=1e-5)
     np.testing.assert_allclose(ego_xy, (27.75, -5.25), atol=1e-5)
+    # the in-memory reader gives the same frames
+    ep = AC.open_episode("train", recordings / "Train" / "3")
+    mem = AC.read_episode(ep, cfg_for(recordings, out))
+    assert ep.frame_ids == [11129, 11130, 11131] and sorted(ep.sensors) == sorted([EGO, NEAR, MID, FAR, 999])
+    mem[C.INDEX] = tr[C.INDEX][:3]
+    assert (mem == tr[:3]).all()
     # diagnostics are all False for real data
     for m in C.MODALITIES:
         assert not tr[C.hazard_visible_key(m)].any()
@@ -229,6 +238,9 @@ def test_options_nearest_first_rgb_sensor_threshold(recordings, tmp_path):
     assert td[C.RGB_PIXELS][:, 0].reshape(3, 3, -1).float().mean(-1).round().tolist() == [[0, 255, 0]] * 3
     assert td[C.LABEL].tolist() == [1.0, 0.0, 0.0] and not td[C.HAZARD_PRESENT].any()
     assert (td[C.SCENARIO_ID] == 1).all()
+    AC.convert(cfg_for(recordings, tmp_path / "w", "max_collaborators=1", "vehicles_only=false"))
+    td = open_dataset(tmp_path / "w")["test"]
+    torch.testing.assert_close(td[C.POSE][:, 1], torch.tensor([[2.0, 0.0, math.pi / 2]] * 3))  # the walker
 
 
 def test_converted_data_runs_a2maml_forward_and_the_trainer(recordings, tmp_path):

@@ -723,12 +723,26 @@ class Converter:
                     bar.update(sum(1 for _ in m.glob("*.json")) if m.is_dir() else 0)
                 reports[split][trace_id] = rep
         bar.close()
+        self._remove_stale_staging()
         meta = self._assemble(reports)
         meta["conversion_seconds"] = round(time.perf_counter() - started, 3)
         DatasetDir(self.out).commit(meta)
         shutil.rmtree(self.work, ignore_errors=True)
         print(skip_summary(meta))
         return meta
+
+    def _remove_stale_staging(self) -> None:
+        """Staging folders ``<out>.partial-<pid>`` left by an assembly whose process is gone."""
+        for p in self.out.parent.glob(self.out.name + ".partial-*"):
+            pid = p.name.rsplit("-", 1)[-1]
+            if not pid.isdigit() or int(pid) == os.getpid():
+                continue
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                shutil.rmtree(p, ignore_errors=True)
+            except PermissionError:
+                pass  # another user's live process
 
     def _assemble(self, reports: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]:
         cfg = self.cfg
