@@ -1,0 +1,310 @@
+"""Every registered method trains, runs for any number of agents, and accounts its bandwidth.
+
+Parametrised over the METHODS registry, so a new method is tested as soon as
+it registers. Models are built from their Hydra yaml (method=<name>) with the
+small encoder; inputs come from ``a2maml.testing.random_batch``. Plus crafted
+checks that Who2com uses exactly one supporter at evaluation while When2com
+can use none or several (docs/methods.md).
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from torch import nn
+
+import a2maml.config
+from a2maml import contract as C
+from a2maml.methods import METHODS, build_method
+from a2maml.models import stages as S
+from a2maml.testing import random_batch
+
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+TRAINED_AGENTS = 4
+FUSED = (S.FUSED, "embedding")
+SIZES = dict(height=16, width=16, points=64)  # random_batch image/point sizes (small_cnn pools globally)
+SIZES_RGB = (3, 3, SIZES["height"], SIZES["width"])  # [frames, C, H, W] of one agent slot
+
+# Projection + concatenation over agent slots fixes the number of slots: these
+# methods run only with the A they were built for, and are not permutation invariant.
+FIXED_SLOTS = {"a2maml_wo_bayesian", "a2maml_wo_both"}
+# Parameters that get no gradient by design, per method (name substring -> why).
+NO_GRADIENT_BY_DESIGN = {
+    name: {".head.log_var.": "agent-level baselines use the encoders' mean feature only; u is never read"}
+    for name in ("v2vnet", "who2com", "when2com", "v2x_vit")
+}
+
+
+@functools.lru_cache(maxsize=None)
+def method_config(name: str, *overrides: str):
+    a2maml.config.register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=[f"method={name}", "encoder=small", *overrides])
+    return OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder)
+
+
+def build(name: str, num_agents: int = TRAINED_AGENTS, *overrides: str):
+    torch.manual_seed(0)
+    method_cfg, enc_cfg = method_config(name, *overrides)
+    return build_method(method_cfg, enc_cfg, num_agents)
+
+
+def batch(frames: int = 4, agents: int = TRAINED_AGENTS, seed: int = 0, **kw):
+    return random_batch(frames, agents, seed=seed, **{**SIZES, **kw})
+
+
+def run(model, td, train: bool):
+    model.train(train)
+    with torch.set_grad_enabled(train):
+        return model(td.clone())
+
+
+# ------------------------------------------------------------------ training
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_a_few_steps_give_finite_losses_and_gradients(name):
+    model = build(name)
+    exempt = NO_GRADIENT_BY_DESIGN.get(name, {})
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    td = batch(frames=6, seed=1)
+    for step in range(3):
+        out = run(model, td, train=True)
+        loss = sum(model.losses(out).values())
+        assert torch.isfinite(loss), (name, step)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        for pname, p in model.named_parameters():
+            reason = [why for part, why in exempt.items() if part in pname]
+            if reason:
+                assert p.grad is None, f"{name}: {pname} is listed as unused ({reason[0]}) but got a gradient"
+                continue
+            assert p.grad is not None, f"{name}: no gradient reaches {pname}"
+            assert torch.isfinite(p.grad).all(), f"{name}: non-finite gradient in {pname}"
+            if step == 0:
+                assert p.grad.abs().sum() > 0, f"{name}: zero gradient on {pname}"
+        optimizer.step()
+
+
+# -------------------------------------------------------------------- shapes
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_runs_for_batch_1_and_3_and_1_to_6_agents(name):
+    for agents in (1, 2, 4, 6):  # 6 > the 4 slots seen in training
+        model = build(name, agents if name in FIXED_SLOTS else TRAINED_AGENTS)
+        for frames in (1, 3):
+            td = batch(frames, agents, seed=agents + frames)
+            for train in (True, False):
+                out = run(model, td, train)
+                assert out.get("logit").shape == (frames,), (name, agents, frames)
+                assert torch.isfinite(out.get("logit")).all(), (name, agents, frames, train)
+                sizes = model.package_bytes(out)
+                assert sizes.shape == (frames, agents)
+                assert (sizes >= 0).all() and (sizes[:, 0] == 0).all()
+
+
+def test_fixed_slot_ablations_refuse_other_agent_counts():
+    model = build("a2maml_wo_both", TRAINED_AGENTS)
+    with pytest.raises(ValueError, match="agent slots"):
+        run(model, batch(2, TRAINED_AGENTS + 2), train=False)
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_missing_modalities_run(name):
+    td = batch(frames=4, seed=3, p_missing=0.5)
+    lidar, rgb = td.get((C.AGENTS, "lidar")), td.get((C.AGENTS, "rgb"))
+    lidar.set("available", torch.zeros_like(lidar.get("available")))  # no LiDAR at all in frame 0
+    lidar.get("available")[1:] = td.get(C.VALID)[1:]
+    lidar.get("available")[1, 0] = False  # the ego lacks LiDAR in frame 1
+    rgb.get("available")[2, 1:] = False  # no collaborator has a camera in frame 2
+    lidar.set("mask", lidar.get("mask") & lidar.get("available")[..., None])
+    model = build(name)
+    for train in (True, False):
+        out = run(model, td, train)
+        assert torch.isfinite(out.get("logit")).all(), (name, train)
+        assert torch.isfinite(model.package_bytes(out)).all()
+
+
+# -------------------------------------------------------- invariance, determinism
+@pytest.mark.parametrize("name", sorted(set(METHODS) - FIXED_SLOTS))
+def test_permuting_collaborators_leaves_the_output_unchanged(name):
+    model = build(name)
+    td = batch(frames=5, agents=TRAINED_AGENTS, seed=4)
+    order = torch.tensor([0, 3, 1, 2])
+    permuted = td.clone()
+    permuted.set(C.AGENTS, td.get(C.AGENTS)[:, order])
+    out, out_p = run(model, td, False), run(model, permuted, False)
+    torch.testing.assert_close(out_p.get("logit"), out.get("logit"), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(model.package_bytes(out_p), model.package_bytes(out)[:, order])
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_out_of_range_and_absent_agents_are_ignored(name):
+    model = build(name)
+    td = batch(frames=3, seed=9, p_missing=0.0)
+    group = td.get(C.AGENTS)
+    group.get("in_range")[:, 2] = False  # slot 2: a vehicle out of communication range
+    group.get("valid")[:, 3] = False  # slot 3: padding
+    group.get("in_range")[:, 3] = False
+    poked = td.clone()
+    g = torch.Generator().manual_seed(1)
+    for slot in (2, 3):
+        poked.get((C.AGENTS, "rgb", "pixels"))[:, slot] = torch.randint(0, 256, SIZES_RGB, generator=g,
+                                                                         dtype=torch.uint8)
+        poked.get(C.LIDAR_POINTS)[:, slot] *= -3.0
+        poked.get(C.POSE)[:, slot] += 7.0
+        poked.get(C.SPEED)[:, slot] += 3.0
+    torch.testing.assert_close(run(model, poked, False).get("logit"), run(model, td, False).get("logit"))
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_evaluation_is_deterministic(name):
+    model = build(name)
+    td = batch(frames=3, seed=5)
+    first, second = run(model, td, False), run(model, td, False)
+    assert torch.equal(first.get("logit"), second.get("logit"))
+
+
+# ------------------------------------------------------------ package sizes
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_package_bytes_zero_without_links(name):
+    td = batch(frames=3, seed=6)
+    td.get(C.AGENTS).get("in_range")[0, 1:] = False  # frame 0: nobody in range
+    td.get(C.AGENTS).get("valid")[1, 1:] = False  # frame 1: nobody there
+    td.get(C.AGENTS).get("in_range")[1, 1:] = False
+    model = build(name)
+    for train in (True, False):
+        sizes = model.package_bytes(run(model, td, train))
+        assert (sizes >= 0).all()
+        assert (sizes[:2] == 0).all(), (name, sizes)
+        if name == "single_agent":
+            assert (sizes == 0).all()
+        else:
+            assert (sizes[2] > 0).any(), "frame 2 has linked collaborators: something must be received"
+
+
+def test_package_bytes_follow_the_documented_convention():
+    td = batch(frames=4, seed=7)
+    links = (td.get(C.VALID) & td.get(C.IN_RANGE)).float()
+    links[:, 0] = 0
+    message = 2 * (64 + 1)  # M x D features + M availability flags, float32
+    expected = {"v2vnet": message + 3, "v2x_vit": message + 5}
+    for name, values in expected.items():
+        model = build(name)
+        torch.testing.assert_close(model.package_bytes(run(model, td, False)), links * values * 4)
+    for name in ("who2com", "when2com"):
+        model = build(name)
+        for train in (True, False):
+            out = run(model, td, train)
+            used = out.get((C.AGENTS, "link_used")).float()
+            if train:
+                assert torch.equal(used, links), "training is soft: every linked collaborator sends"
+            torch.testing.assert_close(model.package_bytes(out), (links * 64 + used * message) * 4)
+
+
+def test_who2com_evaluation_uses_exactly_one_linked_supporter():
+    model = build("who2com")
+    td = batch(frames=8, seed=8)
+    td.get(C.AGENTS).get("in_range")[0, 1:] = False
+    out = run(model, td, False)
+    used = out.get((C.AGENTS, "link_used"))
+    has_link = (td.get(C.VALID) & td.get(C.IN_RANGE))[:, 1:].any(1)
+    assert torch.equal(used.sum(1), has_link.long())
+    assert not used[:, 0].any()
+
+
+# ---------------------------------------------- crafted Who2com vs When2com
+class _Constant(nn.Module):
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+
+    def forward(self, x):
+        return self.value.expand(*x.shape[:-1], -1)
+
+
+class _FirstDims(nn.Module):
+    def __init__(self, dims):
+        super().__init__()
+        self.dims = dims
+
+    def forward(self, x):
+        return x[..., : self.dims]
+
+
+def _crafted(name: str, scores: list[float]):
+    """The method's fusion stage rigged so score_j = embedding_j[0], and a frame with those scores."""
+    model = build(name)
+    stage = model.fusion.eval()
+    handshake, key_dim = stage.handshake, stage.handshake.w_general.shape[0]
+    query = torch.zeros(handshake.w_general.shape[1])
+    query[0] = 1.0
+    handshake.query_net, handshake.key_net = _Constant(query), _FirstDims(key_dim)
+    with torch.no_grad():
+        handshake.w_general.zero_()
+        handshake.w_general[0, 0] = 1.0
+    agents = len(scores)
+    embedding = torch.randn(1, agents, model.cfg.fusion_dim, generator=torch.Generator().manual_seed(0))
+    embedding[0, :, 0] = torch.tensor(scores)
+    group = {"embedding": embedding, "valid": torch.ones(1, agents, dtype=torch.bool),
+             "in_range": torch.ones(1, agents, dtype=torch.bool)}
+    for m in model.modalities:
+        group[m] = {"available": torch.ones(1, agents, dtype=torch.bool)}
+    td = TensorDict({C.AGENTS: TensorDict(group, batch_size=[1, agents])}, batch_size=[1])
+    return model, stage, td, key_dim
+
+
+def _influence(stage, td, agent: int, key_dim: int) -> bool:
+    """Does perturbing agent's message (outside its key dims, so scores stay) change the ego's fusion?"""
+    base = stage(td.clone()).get(FUSED)
+    poked = td.clone()
+    poked.get((C.AGENTS, "embedding"))[0, agent, key_dim:] += 5.0
+    return not torch.allclose(stage(poked).get(FUSED), base)
+
+
+def test_who2com_crafted_uses_the_argmax_supporter_only():
+    model, stage, td, key_dim = _crafted("who2com", [9.0, 1.0, 3.0, 2.0])  # the ego's own score is ignored
+    out = stage(td.clone())
+    assert torch.equal(out.get((C.AGENTS, "link_weight")), torch.tensor([[0.0, 0.0, 1.0, 0.0]]))
+    assert [_influence(stage, td, j, key_dim) for j in (1, 2, 3)] == [False, True, False]
+    assert model.package_bytes(out).tolist() == [[0.0, 64 * 4, (64 + 130) * 4, 64 * 4]]
+    stage.train()
+    soft = stage(td.clone()).get((C.AGENTS, "link_weight"))
+    torch.testing.assert_close(soft[0, 1:], torch.tensor([1.0, 3.0, 2.0]).softmax(0))
+    assert soft[0, 0] == 0
+
+
+def test_when2com_crafted_can_use_no_collaborator():
+    model, stage, td, key_dim = _crafted("when2com", [5.0, 0.0, 0.0, 0.0])  # the ego is confident
+    out = stage(td.clone())
+    weight = out.get((C.AGENTS, "link_weight"))
+    assert weight[0, 0] > 0.2 and (weight[0, 1:] == 0).all()
+    assert not any(_influence(stage, td, j, key_dim) for j in (1, 2, 3))
+    assert (model.package_bytes(out)[0, 1:] == 64 * 4).all(), "keys only: no message is requested"
+
+
+def test_when2com_crafted_can_use_several_collaborators_without_renormalising():
+    model, stage, td, key_dim = _crafted("when2com", [0.0, 2.0, 2.0, -5.0])
+    out = stage(td.clone())
+    weight = out.get((C.AGENTS, "link_weight"))
+    full = torch.tensor([0.0, 2.0, 2.0, -5.0]).softmax(0)
+    torch.testing.assert_close(weight[0], full * (full > 0.2))  # ego (0.06) and agent 3 dropped, no renormalisation
+    assert [_influence(stage, td, j, key_dim) for j in (0, 1, 2, 3)] == [False, True, True, False]
+    assert out.get((C.AGENTS, "link_used"))[0].tolist() == [False, True, True, False]
+
+
+# ------------------------------------------------------------ configuration
+@pytest.mark.parametrize("name,selection,bayesian", [
+    ("a2maml_wo_selection", False, True), ("a2maml_wo_bayesian", True, False), ("a2maml_wo_both", False, False)])
+def test_ablation_presets_match_the_overrides(name, selection, bayesian):
+    preset, _ = method_config(name)
+    assert (preset.name, preset.selection, preset.bayesian_fusion) == (name, selection, bayesian)
+    override, _ = method_config("a2maml", f"method.selection={str(selection).lower()}",
+                                f"method.bayesian_fusion={str(bayesian).lower()}")
+    assert {k: v for k, v in vars(override).items() if k != "name"} == \
+        {k: v for k, v in vars(preset).items() if k != "name"}
+    stages = [type(s) for s in build("a2maml", TRAINED_AGENTS, f"method.selection={str(selection).lower()}",
+                                     f"method.bayesian_fusion={str(bayesian).lower()}").pipeline]
+    assert (S.SelectionPolicy in stages) == selection and (S.BayesianAggregation in stages) == bayesian
