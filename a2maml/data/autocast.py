@@ -221,6 +221,11 @@ def contract_pose(rel: np.ndarray) -> tuple[float, float, float]:
 MIRROR_Y = np.diag([1.0, -1.0, 1.0])  # CARLA (left-handed) <-> contract (right-handed)
 
 
+def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """pts @ m.T for (N, 3) points, column by column (BLAS matmul with K = 3 is slow on many threads)."""
+    return np.stack([pts[:, 0] * m[i, 0] + pts[:, 1] * m[i, 1] + pts[:, 2] * m[i, 2] for i in range(3)], 1)
+
+
 def preprocess_lidar(raw: np.ndarray, extent_z: float, lp: LidarPrepConfig,
                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
     """A logged cloud (N, 3) -> (points [P, 3] float32 in the contract frame, mask [P] bool, dropped).
@@ -243,12 +248,17 @@ def preprocess_lidar(raw: np.ndarray, extent_z: float, lp: LidarPrepConfig,
     if lp.roof_offset:
         pts[:, 2] += 2.0 * extent_z + lp.roof_margin
     align = np.asarray(lp.alignment, dtype=np.float64)
-    pts = pts @ align.T
+    pts = _apply(align, pts)
     lo, hi = np.asarray(lp.range_min, np.float64), np.asarray(lp.range_max, np.float64)
-    pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
+    keep = np.ones(len(pts), dtype=bool)
+    for i in range(3):
+        keep &= (pts[:, i] >= lo[i]) & (pts[:, i] <= hi[i])
+    pts = pts[keep]
     if lp.voxel_size > 0:
         idx = np.floor((pts - lo) / lp.voxel_size).astype(np.int64)
-        idx = np.unique(idx, axis=0)
+        dims = np.floor((hi - lo) / lp.voxel_size).astype(np.int64) + 1
+        flat = np.unique((idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2])  # sorted, as unique rows
+        idx = np.stack([flat // (dims[1] * dims[2]), (flat // dims[2]) % dims[1], flat % dims[2]], 1)
         pts = lo + (idx + 0.5) * lp.voxel_size
     else:
         pts = np.unique(pts, axis=0)
@@ -265,7 +275,7 @@ def preprocess_lidar(raw: np.ndarray, extent_z: float, lp: LidarPrepConfig,
         pts = np.concatenate([pts, np.zeros((p - n, 3))])
         mask[:n] = True
     to_contract = MIRROR_Y @ np.linalg.inv(align)
-    pts = pts @ to_contract.T
+    pts = _apply(to_contract, pts)
     pts[~mask] = 0.0
     return pts.astype(np.float32), mask, dropped
 
