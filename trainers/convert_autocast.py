@@ -20,6 +20,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from a2maml.data.autocast import AutocastConfig, AutocastError, convert
+from a2maml.data.storage import DatasetError
 
 
 def register_configs() -> None:
@@ -45,7 +46,7 @@ def compose(overrides=()) -> DictConfig:
 def main(cfg: DictConfig) -> None:
     try:
         convert(cfg)
-    except (AutocastError, ValueError) as err:
+    except (AutocastError, DatasetError, ValueError) as err:
         print(f"convert_autocast: error: {err}", file=sys.stderr)
         sys.exit(2)
 
