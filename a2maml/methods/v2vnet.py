@@ -3,7 +3,8 @@
 The shared stages (Gaussian encoders used at their mean, ``AgentEmbedding``)
 give each agent i an embedding e_i; the ego receives every collaborator's
 message and runs K rounds of message passing over the fully connected graph
-of agents in range (paper Sec. 3.3, Eq. 2-4 there), all on the receiver:
+of agents in range (V2VNet's spatially aware GNN: message, aggregation and
+ConvGRU update equations, here on vectors), all on the receiver:
 
     h_i^0     = e_i                                      (optionally compressed to E/r and back)
     m_ij^k    = ReLU(W_e [h_i^k, h_j^k, T(pose_j -> i)])  combine neighbour j's message with i's state

@@ -3,12 +3,12 @@
 Each agent i is a token: its embedding e_i (shared stages) plus an embedding of
 its prior (pose in the ego frame and speed, the vector analogue of V2X-ViT's
 spatial warping and velocity prior) plus the delay-aware positional encoding
-of V2X-ViT Eq. 1, a sinusoid of the time delay passed through a linear layer:
+of V2X-ViT (its delay-aware positional encoding), a sinusoid of the time delay passed through a linear layer:
 
     x_i = e_i + MLP(x_i/s, y_i/s, sin yaw_i, cos yaw_i, v_i/s_v) + W_t DTE(dt_i)
 
 Then L layers of pre-norm residual blocks (HMSA, then a feed-forward block).
-Heterogeneous multi-agent self-attention (V2X-ViT Eq. 2-4) has type-dependent
+Heterogeneous multi-agent self-attention (V2X-ViT's HMSA) has type-dependent
 projections and one W_att, W_msg per relation (t_i, t_j):
 
     att_ij = softmax_j( (Q_{t_i} x_i) W_att(t_i, t_j) (K_{t_j} x_j)^T / sqrt(d) ),  j present and in range
@@ -57,7 +57,7 @@ class V2XViTConfig(MethodConfig):
 
 
 def sinusoidal_encoding(t: torch.Tensor, dim: int) -> torch.Tensor:
-    """[...] -> [..., dim]: sin/cos of t / 10000^(2c/dim) on even/odd channels (V2X-ViT Eq. 1)."""
+    """[...] -> [..., dim]: sin/cos of t / 10000^(2c/dim) on even/odd channels (V2X-ViT's delay encoding)."""
     half = torch.arange(0, dim, 2, device=t.device, dtype=t.dtype)
     angle = t[..., None] / torch.pow(10000.0, half / dim)
     return torch.stack([torch.sin(angle), torch.cos(angle)], dim=-1).flatten(-2)[..., :dim]

@@ -1,7 +1,8 @@
 """When2com (Liu et al., CVPR 2020) as an agent-level baseline: learn when and whom to talk to.
 
 The handshake of Who2com (query/key generators, general attention) but the
-ego's own key is scored too (When2com Eq. 3-5), over the ego and its links L:
+ego's own key is scored too (When2com's attention with self-attention
+included), over the ego and its links L:
 
     s_j = k_j^T W_g q_0,   alpha = softmax_{j in {0} u L}(s)   (+ optional diagonal bias on alpha_0)
 

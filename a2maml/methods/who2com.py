@@ -3,7 +3,7 @@
 Every agent compresses its embedding e_i into a small query q_i and a key k_i.
 The ego (requester) broadcasts q_0; each linked collaborator j (supporter)
 answers with k_j; the ego scores them with general (bilinear) attention,
-Who2com Eq. 2-3:
+Who2com's handshake communication (general attention):
 
     s_j = k_j^T W_g q_0,      alpha = softmax_{j in links}(s)       (the ego's own key is NOT scored)
 
@@ -70,7 +70,7 @@ def write_selection(td: TensorDictBase, modalities: Sequence[str], used: torch.T
 
 
 class Handshake(nn.Module):
-    """Query and key generators and the general-attention score s_j = k_j^T W_g q_0 (Who2com Eq. 2-3)."""
+    """Query and key generators and the general-attention score s_j = k_j^T W_g q_0 (Who2com)."""
 
     def __init__(self, embed_dim: int, query_dim: int, key_dim: int, hidden: int):
         super().__init__()
