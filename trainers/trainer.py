@@ -192,7 +192,7 @@ class Trainer:
             self.optimizer.step()
             self._run_hooks("post_optim", self)
             for k, v in losses.items():
-                sums[k] += float(v)
+                sums[k] += float(v.detach())
             steps += 1
             frames += batch.batch_size[0]
             bar.update(1)

@@ -149,7 +149,7 @@ class SensorCorruption(torch.nn.Module):
             return
         img = pixels.float()
         cfg = self.config
-        # Gaussian noise: a bank image picked and rolled per instance, scaled per instance.
+        # Gaussian noise: a bank image picked per instance, scaled per instance.
         noise_sel = kind == RGB_TYPES.index("gaussian_noise")
         if noise_sel.any():
             bank = self._noise_bank(img.shape[-3:], img.device)

@@ -46,13 +46,25 @@ def generation_config(scenario: str, sim: SimConfig, trails: dict[str, int], see
     }
 
 
+def _numpy_info_reader_cls():
+    from torchrl.envs.gym_like import default_info_dict_reader
+
+    class NumpyInfoReader(default_info_dict_reader):
+        """TorchRL's info reader expects numpy values; the simulator's info holds Python scalars too."""
+
+        def __call__(self, info_dict, tensordict):
+            return super().__call__({k: np.asarray(v) for k, v in info_dict.items()}, tensordict)
+
+    return NumpyInfoReader
+
+
 def make_torchrl_env(scenario: str, sim: SimConfig):
     """The scenario's gymnasium env behind TorchRL's GymWrapper, reading the expert's info."""
     from torchrl.data import Composite, Unbounded
     from torchrl.envs import GymWrapper
-    from torchrl.envs.gym_like import default_info_dict_reader
-
     from ..sim.env import DrivingEnv
+
+    _NumpyInfoReader = _numpy_info_reader_cls()
 
     env = GymWrapper(DrivingEnv(scenario, sim), categorical_action_encoding=True)
     num_agents = 1 + sim.max_collaborators
@@ -61,7 +73,7 @@ def make_torchrl_env(scenario: str, sim: SimConfig):
         hazard_present=Unbounded(shape=(), dtype=torch.bool),
         hazard_visible=Unbounded(shape=(num_agents, 2), dtype=torch.int8),
     )
-    env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS), spec=info_spec))
+    env.set_info_dict_reader(_NumpyInfoReader(list(INFO_KEYS), spec=info_spec))
     return env
 
 
@@ -112,9 +124,16 @@ def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_i
 
 
 def rollout_trail(env, seed: int, steps: int) -> TensorDict:
+    """All observations of one trail [T] with the expert's info, the final one included.
+
+    TorchRL's rollout keeps the observation reached by the last step only under
+    ``"next"``; a trail of T observations is T - 1 steps, so it is appended.
+    """
     env.set_seed(seed)
     with torch.no_grad():
-        return env.rollout(steps, policy=expert_policy(), break_when_any_done=True)
+        ro = env.rollout(steps, policy=expert_policy(), break_when_any_done=True)
+    keys = [C.AGENTS, *INFO_KEYS]
+    return torch.cat([ro.select(*keys), ro["next"][-1:].select(*keys)], dim=0)
 
 
 def generate_dataset(

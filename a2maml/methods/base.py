@@ -33,6 +33,8 @@ class EncoderConfig:
     lidar_widths: list[int]
     lidar_points: list[int]
     lidar_k: int
+    lidar_max_points: int
+    lidar_ground_z: float | None
     feature_dim: int
     log_var_bound: float
     point_scale: float
@@ -81,7 +83,9 @@ def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
         raise ValueError(f"encoder.modalities must be a non-empty subset of {list(C.MODALITIES)}, got {enc.modalities}")
     tables = {"rgb": (E.RGB_BACKBONES, enc.rgb_backbone, dict(widths=enc.rgb_widths, weights_path=enc.rgb_weights_path)),
               "lidar": (E.LIDAR_BACKBONES, enc.lidar_backbone,
-                        dict(widths=enc.lidar_widths, points=enc.lidar_points, k=enc.lidar_k))}
+                        dict(widths=enc.lidar_widths, points=enc.lidar_points, k=enc.lidar_k,
+                             max_points=enc.lidar_max_points,
+                             ground_z=None if enc.lidar_ground_z is None else enc.lidar_ground_z / enc.point_scale))}
     stages = []
     for m in enc.modalities:
         table, name, kwargs = tables[m]

@@ -75,13 +75,37 @@ class ResNet18(nn.Module):
 
 
 # --------------------------------------------------------------------------- LiDAR
+def prioritised_subsample(points: torch.Tensor, mask: torch.Tensor, max_points: int, ground_z: float | None):
+    """Keep at most ``max_points`` returns per cloud, deterministically.
+
+    Valid returns above ``ground_z`` (obstacles) come first, then other valid
+    returns, then padding; ties are broken by a fixed pseudo-random order so the
+    kept ground returns spread over the scan. Most LiDAR returns are ground, so a
+    plain subsample would drop the few points on vehicles.
+    """
+    if points.shape[1] <= max_points:
+        return points, mask
+    g = torch.Generator().manual_seed(1234)
+    jitter = torch.rand(points.shape[1], generator=g).to(points.device)
+    priority = mask.float() + jitter * 0.5
+    if ground_z is not None:
+        priority = priority + (mask & (points[..., 2] > ground_z)).float()
+    keep = priority.topk(max_points, dim=1).indices
+    return points.gather(1, keep[..., None].expand(-1, -1, 3)), mask.gather(1, keep)
+
+
 @_register(LIDAR_BACKBONES)
 class PointNet(nn.Module):
-    """Shared per-point MLP and a masked max-pool; points [N, P, 3], mask [N, P]."""
+    """Shared per-point MLP and a masked max-pool; points [N, P, 3], mask [N, P].
+
+    ``max_points`` bounds the cost on CPU (see ``prioritised_subsample``);
+    ``ground_z`` is in the network's units (metres / encoder.point_scale).
+    """
 
     name = "pointnet"
 
-    def __init__(self, widths: Sequence[int] = (32, 64, 128), **_):
+    def __init__(self, widths: Sequence[int] = (32, 64, 128), max_points: int = 256,
+                 ground_z: float | None = -0.028, **_):
         super().__init__()
         layers, c_in = [], 3
         for c_out in widths:
@@ -89,8 +113,11 @@ class PointNet(nn.Module):
             c_in = c_out
         self.mlp = nn.Sequential(*layers)
         self.out_dim = c_in
+        self.max_points = max_points
+        self.ground_z = ground_z
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        points, mask = prioritised_subsample(points, mask, self.max_points, self.ground_z)
         h = self.mlp(points)
         h = h.masked_fill(~mask[..., None], float("-inf")).amax(dim=-2)
         return torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # no returns -> zeros
@@ -171,8 +198,10 @@ class PointTransformer(nn.Module):
 
     name = "point_transformer"
 
-    def __init__(self, widths: Sequence[int] = (32, 64, 128), points: Sequence[int] = (512, 128), k: int = 16, **_):
+    def __init__(self, widths: Sequence[int] = (32, 64, 128), points: Sequence[int] = (512, 128), k: int = 16,
+                 max_points: int = 2048, ground_z: float | None = None, **_):
         super().__init__()
+        self.max_points, self.ground_z = max_points, ground_z
         self.embed = nn.Sequential(nn.Linear(3, widths[0]), nn.ReLU(inplace=True))
         self.attn0 = VectorAttention(widths[0], k)
         self.downs = nn.ModuleList()
@@ -183,7 +212,7 @@ class PointTransformer(nn.Module):
         self.out_dim = widths[-1]
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        xyz, valid = points, mask
+        xyz, valid = prioritised_subsample(points, mask, self.max_points, self.ground_z)
         feat = self.attn0(xyz, self.embed(xyz), valid)
         for down, attn in zip(self.downs, self.attns):
             xyz, feat, valid = down(xyz, feat, valid)

@@ -331,20 +331,29 @@ class ModalityFusion(Stage):
 
 
 class PredictionHead(Stage):
-    """Three-layer MLP on the ego's fused embedding -> brake logit [B]."""
+    """Three-layer MLP on the ego's fused embedding and the ego's speed -> brake logit [B].
+
+    The ego's own speed is an input of every method's head, as in Coopernaut's
+    control head: the expert's decision depends on the ego's motion, which no
+    single camera frame or LiDAR sweep shows (docs/method.md).
+    """
+
+    SPEED_SCALE = 10.0  # m/s -> network units
 
     def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=(FUSED, "embedding")):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(in_dim + 1, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
             nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
             nn.Linear(hidden, 1),
         )
-        self.in_keys = [in_key]
+        self.in_keys = [in_key, C.SPEED]
         self.out_keys = ["logit"]
 
     def forward(self, td):
-        td.set("logit", self.net(td.get(self.in_keys[0])).squeeze(-1))
+        speed = td.get(C.SPEED)[:, :1].float() / self.SPEED_SCALE
+        x = torch.cat([td.get(self.in_keys[0]), torch.nan_to_num(speed)], dim=-1)
+        td.set("logit", self.net(x).squeeze(-1))
         return td
 
 

@@ -11,6 +11,8 @@ lidar_backbone: point_transformer
 lidar_widths: [32, 64, 128]
 lidar_points: [512, 128]          # 2048 -> 512 -> 128 points
 lidar_k: 16
+lidar_max_points: 2048        # returns kept per cloud (obstacles first, see encoders.prioritised_subsample)
+lidar_ground_z: null        # metres in the sensor frame: returns below count as ground (null = no priority)
 feature_dim: 512
 log_var_bound: 6.0
 point_scale: 50.0

@@ -11,6 +11,8 @@ lidar_backbone: pointnet
 lidar_widths: [32, 64, 128]
 lidar_points: [512, 128]   # only used by point_transformer
 lidar_k: 16
+lidar_max_points: 256        # returns kept per cloud (obstacles first, see encoders.prioritised_subsample)
+lidar_ground_z: -1.3        # metres in the sensor frame: returns below count as ground (null = no priority)
 feature_dim: 64            # f and u per modality
 log_var_bound: 6.0         # u in [-6, 6] (docs/method.md)
 point_scale: 50.0          # metres -> network units
