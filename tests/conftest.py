@@ -25,12 +25,19 @@ def build(method: str = "a2maml", num_agents: int = 4, overrides=()):
     return build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), num_agents)
 
 
-@pytest.fixture
-def tiny_cfg(tmp_path):
-    """A run config small enough for seconds-long end-to-end tests."""
-    return compose_config([
-        f"data.cache_dir={tmp_path / 'cache'}", "data.train_trails=3", "data.test_trails=2",
+TINY = ["data.train_trails=3", "data.test_trails=2",
         "scenario.sim.episode_length=12", "scenario.sim.camera.height=24", "scenario.sim.camera.width=24",
         "scenario.sim.lidar.channels=8", "scenario.sim.lidar.azimuth_steps=32",
-        "trainer.epochs=2", "trainer.progress=false", "data.progress=false", f"run_dir={tmp_path / 'run'}",
-    ])
+        "trainer.epochs=2", "trainer.progress=false", "data.progress=false"]
+
+
+@pytest.fixture(scope="session")
+def data_cache(tmp_path_factory):
+    """One dataset cache for the whole session (tiny datasets are generated once)."""
+    return tmp_path_factory.mktemp("a2maml_cache")
+
+
+@pytest.fixture
+def tiny_cfg(tmp_path, data_cache):
+    """A run config small enough for seconds-long end-to-end tests."""
+    return compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / 'run'}"])

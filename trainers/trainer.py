@@ -90,6 +90,19 @@ def load_checkpoint(path: Path, fingerprint: str) -> dict:
     return ckpt
 
 
+class TrainStep(torch.nn.Module):
+    """forward(batch) -> (total loss, {loss_*}): plain tensors out, so DDP can track which
+    parameters took part (it cannot look inside a TensorDict)."""
+
+    def __init__(self, method: torch.nn.Module):
+        super().__init__()
+        self.method = method
+
+    def forward(self, batch):
+        losses = self.method.losses(self.method(batch))
+        return sum(losses.values()), losses.to_dict()
+
+
 class Trainer:
     def __init__(self, model: torch.nn.Module, train: TensorDictBase, test: TensorDictBase,
                  corruption: SensorCorruption, cfg, run_dir: Path, seed: int, fingerprint: str,
@@ -104,11 +117,11 @@ class Trainer:
         self.corruption = corruption
         self.device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
         self.dist = init_distributed(self.device)
-        self.model = model.to(self.device)
-        self.method = model  # unwrapped: losses, package_bytes, state_dict
+        self.method = model.to(self.device)  # unwrapped: evaluation, package_bytes, state_dict
+        self.step = TrainStep(self.method)
         if self.dist.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
-            self.model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
+            self.step = torch.nn.parallel.DistributedDataParallel(self.step, device_ids=ids, find_unused_parameters=True)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(cfg.epochs, 1))
         self.hooks: dict[str, list[Callable]] = defaultdict(list)
@@ -169,7 +182,7 @@ class Trainer:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
     def train_epoch(self, bar) -> dict:
-        self.model.train()
+        self.method.train()
         gen = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
         sums, steps = defaultdict(float), 0
         start = time.perf_counter()
@@ -179,12 +192,11 @@ class Trainer:
             batch = self.corruption(batch, stream=1 + self.epoch).to(self.device)
             batch = self._run_hooks("process_optim_batch", batch)
             with self._autocast():
-                out = self.model(batch)
-                losses = self.method.losses(out)
+                _, losses = self.step(batch)
             losses = self._run_hooks("post_loss", losses)
             total = sum(losses.values())
             if not torch.isfinite(total):
-                raise FloatingPointError(f"non-finite loss at epoch {self.epoch}: {losses.to_dict()}")
+                raise FloatingPointError(f"non-finite loss at epoch {self.epoch}: {losses}")
             self.optimizer.zero_grad(set_to_none=True)
             total.backward()
             if self.cfg.grad_clip > 0:
@@ -206,7 +218,7 @@ class Trainer:
     def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256) -> dict:
         """Metrics on the (corrupted, stream 0) test split; deterministic."""
         td = self.test_td if td is None else td
-        self.model.eval()
+        self.method.eval()
         metrics = EvalMetrics(self.method.modalities)
         for batch in iterate_batches(td, batch_size, shuffle=False):
             batch = self.corruption(batch, stream=0).to(self.device)

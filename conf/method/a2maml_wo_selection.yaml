@@ -11,7 +11,7 @@ communicate: true          # false masks every collaborator out (single-agent re
 policy_hidden: 16          # width of pi_theta's hidden layer
 policy_per_modality: true  # separate pi_theta weights per modality (u scales differ)
 gumbel_tau: 1.0            # Gumbel-softmax temperature of Eq. 4
-sample_features: true      # train on f + exp(u/2) * eps, the "stochastic estimate"
+sample_features: false     # train on f + exp(u/2) * eps, the "stochastic estimate" (off: see docs/method.md)
 uncertainty_weight: 0.01   # lambda of Eq. 8 (regulariser u + exp(-u) - 1, see docs/method.md)
 fusion_dim: 64             # per-modality projection before concatenation into F
 head_hidden: 128           # three-layer MLP head

@@ -11,7 +11,7 @@ communicate: false
 policy_hidden: 16
 policy_per_modality: true
 gumbel_tau: 1.0
-sample_features: true
+sample_features: false
 uncertainty_weight: 0.01
 fusion_dim: 64
 head_hidden: 128

@@ -1,0 +1,121 @@
+"""The common trainer end to end on tiny simulator data: outputs, resume, checkpoints, u bounds."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from a2maml import contract as C
+from tests.conftest import TINY, compose_config
+from trainers.train import fingerprint, run
+from trainers.trainer import CheckpointError, load_checkpoint
+
+
+def _cfg(tmp_path, data_cache, *extra, name="run"):
+    return compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / name}", *extra])
+
+
+def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
+    cfg = _cfg(tmp_path, data_cache)
+    result = run(cfg)
+    run_dir = tmp_path / "run"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    for key in ("adr", "eir", "package_size_kib", "ece", "precision", "f1", "auroc",
+                "accept_rate_clean", "accept_rate_corrupted"):
+        assert key in metrics
+    assert 0.0 <= metrics["adr"] <= 1.0 and metrics["package_size_kib"] > 0
+    assert metrics == pytest.approx(json.loads(json.dumps(result)), nan_ok=True)
+    assert OmegaConf.load(run_dir / "config.yaml").method.name == "a2maml"
+    for name in ("last.pt", "best.pt"):  # plain tensors and containers only
+        ckpt = torch.load(run_dir / "checkpoints" / name, weights_only=True)
+        assert ckpt["fingerprint"] == fingerprint(cfg)
+    assert list((run_dir / "logs").rglob("*.csv")), "the csv logger wrote nothing"
+
+
+class _Crash(RuntimeError):
+    pass
+
+
+def _crash_after_first_epoch(trainer):
+    if trainer.epoch == 1:
+        raise _Crash("simulated kill")
+
+
+def test_resume_after_a_crash_gives_the_uninterrupted_result(tmp_path, data_cache):
+    extra = ["trainer.epochs=3"]
+    straight = run(_cfg(tmp_path, data_cache, *extra, name="straight"))
+    crashed_cfg = _cfg(tmp_path, data_cache, *extra, name="crashed")
+    with pytest.raises(_Crash):
+        run(crashed_cfg, trainer_hooks={"post_epoch": [_crash_after_first_epoch]})
+    assert (tmp_path / "crashed" / "checkpoints" / "last.pt").exists()
+    resumed = run(_cfg(tmp_path, data_cache, *extra, "resume=true", name="crashed"))
+    for key in ("adr", "eir", "auroc", "ece", "package_size_kib"):
+        assert resumed[key] == pytest.approx(straight[key], abs=0, nan_ok=True), key
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "crashed" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_checkpoint_from_another_config_is_refused(tmp_path, data_cache):
+    cfg = _cfg(tmp_path, data_cache, "trainer.epochs=1")
+    run(cfg)
+    other = _cfg(tmp_path, data_cache, "trainer.epochs=1", "method.fusion_dim=32")
+    with pytest.raises(CheckpointError, match="another config"):
+        load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", fingerprint(other))
+    with pytest.raises(CheckpointError, match="another config"):
+        run(_cfg(tmp_path, data_cache, "trainer.epochs=2", "method.fusion_dim=32", "resume=true"))
+
+
+def test_u_stays_off_its_bound(tmp_path, data_cache):
+    from a2maml.data.sources import load_data
+    from a2maml.methods import build_method
+
+    cfg = _cfg(tmp_path, data_cache, "trainer.epochs=3")
+    run(cfg)
+    model = build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), 4)
+    model.load_state_dict(torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)["model"])
+    model.eval()
+    batch = load_data(cfg).test[:64]
+    with torch.no_grad():
+        out = model(batch)
+    bound = cfg.encoder.log_var_bound
+    for m in C.MODALITIES:
+        avail = out[C.available_key(m)] & out[C.VALID]
+        u = out[C.AGENTS, m, "log_var"][avail]
+        assert (u.abs() > 0.9 * bound).float().mean() < 0.01, (m, u.min(), u.max())
+
+
+def test_unknown_method_and_bad_scenario_config_fail_clearly(tmp_path, data_cache):
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="method"):
+        _cfg(tmp_path, data_cache, "method=nope")
+    with pytest.raises(ValueError, match="collaborators"):
+        run(_cfg(tmp_path, data_cache, "scenario.sim.max_collaborators=-1"))
+
+
+def test_cli_main_job_prints_a_metrics_table(tmp_path, data_cache):
+    out = subprocess.run(
+        [sys.executable, "-m", "trainers.train", *TINY, "trainer.epochs=1", f"data.cache_dir={data_cache}",
+         f"hydra.run.dir={tmp_path / 'cli'}", "method=single_agent"],
+        capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "| adr | eir |" in out.stdout
+    assert (tmp_path / "cli" / "metrics.json").exists()
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_processes(tmp_path, data_cache):
+    out = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+         "-m", "trainers.train", *TINY, "trainer.epochs=2", f"data.cache_dir={data_cache}",
+         f"hydra.run.dir={tmp_path / 'ddp'}", "trainer.num_threads=1"],
+        capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr[-3000:]
+    metrics = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
+    assert 0.0 <= metrics["adr"] <= 1.0
