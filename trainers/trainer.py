@@ -208,7 +208,7 @@ class Trainer:
             steps += 1
             frames += batch.batch_size[0]
             bar.update(1)
-            bar.set_postfix(epoch=self.epoch, loss=f"{float(total):.3f}", refresh=False)
+            bar.set_postfix(epoch=self.epoch, loss=f"{float(total.detach()):.3f}", refresh=False)
         self.scheduler.step()
         self.train_seconds += time.perf_counter() - start
         self.train_frames += frames * self.dist.world

@@ -1,0 +1,125 @@
+"""Dataset pipeline: determinism, config-keyed cache, damage detection, occlusion, loading."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.data.generate import dataset_dir, ensure_dataset
+from a2maml.data.stats import occlusion_stats
+from a2maml.data.storage import DatasetError, iterate_batches, open_dataset
+from a2maml.sim import SimConfig
+
+SMALL = dict(episode_length=12)
+TRAILS = {"train": 2, "test": 2}
+
+
+def _sim(**kw):
+    cfg = SimConfig(**{**SMALL, **kw})
+    cfg.camera.height = cfg.camera.width = 24
+    return cfg
+
+
+def test_same_seed_and_config_give_identical_datasets(tmp_path):
+    _, a = ensure_dataset(tmp_path / "a", "left_turn", _sim(), TRAILS, seed=1, progress=False)
+    _, b = ensure_dataset(tmp_path / "b", "left_turn", _sim(), TRAILS, seed=1, progress=False)
+    for split in TRAILS:
+        assert (a[split] == b[split]).all()
+    _, c = ensure_dataset(tmp_path / "c", "left_turn", _sim(), TRAILS, seed=2, progress=False)
+    assert not torch.equal(a["train"][C.RGB_PIXELS], c["train"][C.RGB_PIXELS])
+
+
+def test_frames_follow_the_contract(tmp_path):
+    _, splits = ensure_dataset(tmp_path, "overtaking", _sim(), TRAILS, seed=0, progress=False)
+    td = splits["train"]
+    n = 2 * SMALL["episode_length"]
+    assert td.batch_size == (n,) and td[C.AGENTS].batch_size == (n, 4)
+    expected = {C.RGB_PIXELS: torch.uint8, C.LIDAR_POINTS: torch.float32, C.LIDAR_MASK: torch.bool,
+                C.VALID: torch.bool, C.IN_RANGE: torch.bool, C.POSE: torch.float32, C.LABEL: torch.float32,
+                C.INDEX: torch.int64, C.TRAIL_ID: torch.int64, C.FRAME_ID: torch.int64,
+                C.hazard_visible_key("rgb"): torch.bool, C.available_key("lidar"): torch.bool}
+    for key, dtype in expected.items():
+        assert td[key].dtype == dtype, key
+    assert torch.equal(td[C.INDEX], torch.arange(n))
+    assert td[C.VALID][:, 0].all() and (td[C.POSE][:, 0] == 0).all()
+    assert torch.equal(td[C.FRAME_ID][: SMALL["episode_length"]], torch.arange(SMALL["episode_length"]))
+    # train and test never share a trail: their first frames differ
+    assert not torch.equal(td[C.RGB_PIXELS][0], splits["test"][C.RGB_PIXELS][0])
+
+
+def test_cache_is_reused_and_keyed_by_config(tmp_path):
+    path, _ = ensure_dataset(tmp_path, "red_light", _sim(), TRAILS, seed=0, progress=False)
+    stamp = (path / "meta.json").stat().st_mtime_ns
+    again, _ = ensure_dataset(tmp_path, "red_light", _sim(), TRAILS, seed=0, progress=False)
+    assert again == path and (path / "meta.json").stat().st_mtime_ns == stamp
+    other = dataset_dir(tmp_path, "red_light", _sim(num_background=2), TRAILS, 0)
+    assert other != path
+    meta = json.loads((path / "meta.json").read_text())
+    assert meta["complete"] and meta["splits"]["train"]["frames"] == 24 and "brake_fraction" in meta["splits"]["test"]
+
+
+def test_damaged_partial_and_foreign_datasets_are_refused(tmp_path):
+    path, _ = ensure_dataset(tmp_path, "overtaking", _sim(), TRAILS, seed=0, progress=False)
+    victim = next((path / "train").rglob("*.memmap"))
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="damaged"):
+        open_dataset(path)
+    victim.write_bytes(data)
+    open_dataset(path)
+    with pytest.raises(DatasetError, match="another config"):
+        open_dataset(path, expected_hash="0" * 12)
+    meta = json.loads((path / "meta.json").read_text())
+    (path / "meta.json").write_text(json.dumps({**meta, "complete": False}))
+    with pytest.raises(DatasetError, match="incomplete"):
+        open_dataset(path)
+    (path / "meta.json").unlink()
+    with pytest.raises(DatasetError, match="partial or damaged"):
+        open_dataset(path)
+    with pytest.raises(DatasetError, match="does not exist"):
+        open_dataset(tmp_path / "nowhere")
+
+
+def test_explicit_data_path_made_with_another_config_is_refused(tmp_path):
+    from a2maml.data.sources import load_data
+    from tests.conftest import TINY, compose_config
+
+    cfg = compose_config([*TINY, f"data.cache_dir={tmp_path}"])
+    data = load_data(cfg)
+    other = compose_config([*TINY, f"data.path={data.path}", "scenario.sim.num_background=1"])
+    with pytest.raises(DatasetError, match="another config"):
+        load_data(other)
+
+
+@pytest.mark.parametrize("bad,match", [
+    (dict(scenario="highway"), "scenario"),
+    (dict(max_collaborators=-1), "collaborators"),
+    (dict(max_collaborators=40), "collaborators"),
+])
+def test_impossible_requests_fail_clearly(tmp_path, bad, match):
+    scenario = bad.pop("scenario", "overtaking")
+    with pytest.raises(ValueError, match=match):
+        ensure_dataset(tmp_path, scenario, _sim(**bad), TRAILS, seed=0, progress=False)
+
+
+@pytest.mark.parametrize("scenario", ["overtaking", "left_turn", "red_light"])
+def test_occlusion_only_collaborators_see_the_hazard(tmp_path, scenario):
+    """On the test split, >= 30% of brake frames have the hazard seen by collaborators only."""
+    _, splits = ensure_dataset(tmp_path, scenario, SimConfig(), {"train": 1, "test": 8}, seed=0, progress=False)
+    stats = occlusion_stats(splits["test"])
+    assert stats["brake_frames"] > 20
+    assert stats["only_collaborators_see"] >= 0.30, stats
+
+
+def test_batches_cover_the_split_and_shard_disjointly(tmp_path):
+    _, splits = ensure_dataset(tmp_path, "overtaking", _sim(), TRAILS, seed=0, progress=False)
+    td = splits["train"]
+    g = torch.Generator().manual_seed(0)
+    seen = torch.cat([b[C.INDEX] for b in iterate_batches(td, 5, shuffle=True, generator=g)])
+    assert sorted(seen.tolist()) == list(range(td.batch_size[0]))
+    g0, g1 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    r0 = torch.cat([b[C.INDEX] for b in iterate_batches(td, 4, True, g0, shard=(0, 2))])
+    r1 = torch.cat([b[C.INDEX] for b in iterate_batches(td, 4, True, g1, shard=(1, 2))])
+    assert not set(r0.tolist()) & set(r1.tolist()) and len(r0) == len(r1)
