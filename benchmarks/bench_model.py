@@ -1,0 +1,93 @@
+"""Model speed for the quick and paper presets: training throughput, decision latency, FLOP/s ratio.
+
+    python benchmarks/bench_model.py [--presets quick paper] [--threads 2]
+
+* training throughput: frames/s of forward + backward + Adam on random contract
+  batches of 32 (4 agents) at the preset's sensor sizes;
+* latency: one ego decision (batch 1, 4 agents), eval mode, median over runs;
+* FLOP/s ratio: the model's achieved FLOP/s (FLOPs counted by
+  torch.utils.flop_counter over one training step) divided by a plain
+  float32 matmul's FLOP/s measured in the same process.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from omegaconf import OmegaConf
+from torch.utils.flop_counter import FlopCounterMode
+
+from a2maml.methods import build_method
+from a2maml.testing import random_batch
+from tests.conftest import compose_config
+
+SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
+
+
+def matmul_flops(n=1024, reps=10):
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    start = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n ** 3 * reps / (time.perf_counter() - start)
+
+
+def bench(preset, steps, method="a2maml"):
+    cfg = compose_config([f"preset={preset}", f"method={method}"])
+    model = build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), 4)
+    size = SIZES[preset]
+    batch = random_batch(32, 4, size["height"], size["width"], size["points"], seed=0)
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+
+    def step():
+        out = model(batch.clone())
+        loss = sum(model.losses(out).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    model.train()
+    step()
+    with FlopCounterMode(display=False) as counter:
+        step()
+    flops = counter.get_total_flops()
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    t_step = statistics.median(times)
+    model.eval()
+    one = random_batch(1, 4, size["height"], size["width"], size["points"], seed=1)
+    lat = []
+    with torch.no_grad():
+        for _ in range(3):
+            model(one.clone())
+        for _ in range(30):
+            start = time.perf_counter()
+            model(one.clone())
+            lat.append(time.perf_counter() - start)
+    return 32 / t_step, statistics.median(lat) * 1000, flops / t_step
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--presets", nargs="+", default=["quick", "paper"])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=10)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    peak = matmul_flops()
+    print(f"torch {torch.__version__}, {args.threads} threads, matmul reference {peak / 1e9:.1f} GFLOP/s\n")
+    print("| preset | train frames/s | latency per decision (ms, batch 1, 4 agents) | model GFLOP/s | ratio to matmul |")
+    print("|---|---|---|---|---|")
+    for preset in args.presets:
+        fps, lat, flops = bench(preset, args.steps if preset == "quick" else max(2, args.steps // 5))
+        print(f"| {preset} | {fps:.0f} | {lat:.2f} | {flops / 1e9:.2f} | {flops / peak:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
