@@ -1,0 +1,34 @@
+"""A tiny multirun (2 methods x 2 seeds) and the report on it, end to end."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_tiny_multirun_and_report(tmp_path, data_cache):
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "trainers.train", "-m", "method=a2maml,single_agent", "seed=0,1", *TINY,
+           "trainer.epochs=1", f"data.cache_dir={data_cache}", f"hydra.sweep.dir={sweep}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    runs = sorted(sweep.rglob("metrics.json"))
+    assert len(runs) == 4
+    # the sweep names method, scenario, p and seed in its output directories
+    assert {p.parent.relative_to(sweep).as_posix() for p in runs} == {
+        f"{m}/overtaking/p0.3/seed{s}" for m in ("a2maml", "single_agent") for s in (0, 1)}
+    # one run lost: the report must say which
+    (sweep / "single_agent/overtaking/p0.3/seed1/metrics.json").unlink()
+    rep = subprocess.run([sys.executable, "-m", "trainers.report", str(sweep)], capture_output=True, text=True,
+                         timeout=300, cwd=ROOT)
+    assert rep.returncode == 0, rep.stderr[-3000:]
+    text = (sweep / "results.md").read_text()
+    assert "A2MAML" in text and "Single-Agent" in text and "*paper*" in text
+    assert "single_agent / overtaking / p=0.3 / seed=1" in text
+    assert "a2maml / overtaking / p=0.3 / seed=0" not in text.split("Missing")[-1]
+    assert (sweep / "table1.tex").read_text().count(r"\\") >= 2
+    assert (sweep / "fig_selection.png").exists(), text

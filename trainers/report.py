@@ -1,0 +1,241 @@
+"""Gather a multirun's metrics into the paper's tables and figures: ``a2maml-report <dir> [--out DIR]``.
+
+Reads every ``metrics.json`` under the directory, averages over seeds (mean and
+std), and writes into ``--out`` (default: the directory itself):
+
+* ``results.md``: Table 1 / Table 2 layouts with the paper's numbers beside
+  ours, plus EIR, package size, ECE and selection diagnostics, and the list of
+  runs that are missing or failed (expected grid from Hydra's ``multirun.yaml``);
+* ``table1.tex``, ``table2.tex``;
+* ``fig_noise.png``: ADR against p per scenario, with error bars (Figure 4);
+* ``fig_selection.png``: a qualitative example like Figure 3 from an A2MAML run.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+SCENARIOS = ["overtaking", "left_turn", "red_light"]
+SCENARIO_TITLES = {"overtaking": "Overtaking", "left_turn": "Left Turn", "red_light": "Red Light Violation"}
+TABLE1 = ["single_agent", "v2vnet", "who2com", "when2com", "v2x_vit", "a2maml"]
+TABLE2 = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"]
+TITLES = {"single_agent": "Single-Agent", "v2vnet": "V2VNet", "who2com": "Who2com", "when2com": "When2com",
+          "v2x_vit": "V2X-ViT", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
+          "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both"}
+
+# The paper's numbers (%, mean over 4 seeds), Tables 1 and 2: (ADR, EIR) per scenario, and PS (KB).
+PAPER = {
+    "single_agent": {"overtaking": (64.4, 67.2), "left_turn": (40.1, 57.4), "red_light": (39.5, 58.8), "ps": None},
+    "v2vnet": {"overtaking": (66.8, 69.1), "left_turn": (42.5, 58.2), "red_light": (41.2, 61.5), "ps": 4.0},
+    "who2com": {"overtaking": (67.2, 70.5), "left_turn": (44.3, 62.1), "red_light": (42.8, 63.2), "ps": 2.5},
+    "when2com": {"overtaking": (68.1, 71.2), "left_turn": (45.0, 63.5), "red_light": (43.5, 64.8), "ps": 2.2},
+    "v2x_vit": {"overtaking": (69.5, 72.8), "left_turn": (47.1, 64.8), "red_light": (44.1, 66.1), "ps": 4.2},
+    "a2maml": {"overtaking": (81.4, 78.2), "left_turn": (58.8, 72.4), "red_light": (57.2, 74.1), "ps": 2.0},
+    "a2maml_wo_selection": {"overtaking": (78.8, 75.1), "left_turn": (56.1, 70.2), "red_light": (54.8, 71.9)},
+    "a2maml_wo_bayesian": {"overtaking": (72.5, 71.0), "left_turn": (49.4, 65.5), "red_light": (48.1, 67.2)},
+    "a2maml_wo_both": {"overtaking": (65.8, 67.5), "left_turn": (41.5, 59.4), "red_light": (40.2, 60.8)},
+}
+
+
+def gather(root: Path) -> list[dict]:
+    runs = []
+    for path in sorted(root.rglob("metrics.json")):
+        try:
+            m = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            continue
+        m["_dir"] = str(path.parent)
+        runs.append(m)
+    return runs
+
+
+def expected_grid(root: Path) -> list[dict] | None:
+    """The sweep's combinations from Hydra's multirun.yaml (None when there is none)."""
+    from omegaconf import OmegaConf
+
+    files = sorted(root.rglob("multirun.yaml"))
+    if not files:
+        return None
+    grid = []
+    for f in files:
+        cfg = OmegaConf.load(f)
+        params = OmegaConf.to_container(cfg.hydra.sweeper.params) if cfg.hydra.sweeper.get("params") else {}
+        for override in cfg.hydra.overrides.task:
+            key, _, value = override.partition("=")
+            if "," in value and not key.startswith("hydra"):
+                params[key.lstrip("+")] = value
+        base = {"method": cfg.method.name, "scenario": cfg.scenario.name, "corruption.p": cfg.corruption.p,
+                "seed": cfg.seed}
+        axes = {k: [v.strip() for v in str(vals).split(",")] for k, vals in params.items()}
+        keys = list(axes)
+        for combo in itertools.product(*(axes[k] for k in keys)):
+            point = {**base, **dict(zip(keys, combo))}
+            grid.append({"method": str(point["method"]), "scenario": str(point["scenario"]),
+                         "p": float(point["corruption.p"]), "seed": int(point["seed"])})
+    unique = {tuple(sorted(g.items())): g for g in grid}
+    return list(unique.values())
+
+
+def aggregate(runs: list[dict]) -> dict:
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["method"], r["scenario"], round(float(r["p"]), 3))].append(r)
+    out = {}
+    for key, rs in groups.items():
+        stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
+        for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
+                       "accept_rate_corrupted", "wall_seconds"):
+            vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
+            stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
+        out[key] = stats
+    return out
+
+
+def _pm(stat, scale=100.0, digits=1):
+    if stat is None:
+        return "n/a"
+    return f"{stat[0] * scale:.{digits}f}±{stat[1] * scale:.{digits}f}"
+
+
+def method_table(agg, methods, p, with_paper=True) -> str:
+    present = [m for m in methods if any((m, s, p) in agg for s in SCENARIOS)]
+    if not present:
+        return ""
+    head = "| method | PS (KiB) | " + " | ".join(f"{SCENARIO_TITLES[s]} ADR | EIR | ECE" for s in SCENARIOS) + " |"
+    lines = [head, "|" + "---|" * (2 + 3 * len(SCENARIOS))]
+    for m in present:
+        ps = [agg[(m, s, p)]["package_size_kib"] for s in SCENARIOS if (m, s, p) in agg]
+        ps_txt = f"{statistics.mean(x[0] for x in ps if x):.2f}" if any(ps) else "n/a"
+        cells = []
+        for s in SCENARIOS:
+            st = agg.get((m, s, p))
+            cells += [_pm(st["adr"]), _pm(st["eir"]), _pm(st["ece"], 1.0, 3)] if st else ["missing"] * 3
+        lines.append(f"| {TITLES.get(m, m)} | {ps_txt} | " + " | ".join(cells) + " |")
+        if with_paper and m in PAPER:
+            paper = PAPER[m]
+            pcells = []
+            for s in SCENARIOS:
+                pcells += [f"{paper[s][0]:.1f}", f"{paper[s][1]:.1f}", "-"]
+            ps = paper.get("ps")
+            lines.append(f"| *paper* | *{ps if ps is not None else '--'}* | " + " | ".join(f"*{c}*" for c in pcells) + " |")
+    return "\n".join(lines)
+
+
+def latex_table(agg, methods, p, caption) -> str:
+    rows = []
+    for m in methods:
+        if not any((m, s, p) in agg for s in SCENARIOS):
+            continue
+        cells = []
+        for s in SCENARIOS:
+            st = agg.get((m, s, p))
+            cells += [_pm(st["adr"]).replace("±", "$\\pm$"), _pm(st["eir"]).replace("±", "$\\pm$")] if st else ["--", "--"]
+        ps = [agg[(m, s, p)]["package_size_kib"][0] for s in SCENARIOS if (m, s, p) in agg and agg[(m, s, p)]["package_size_kib"]]
+        rows.append(f"{TITLES.get(m, m)} & {statistics.mean(ps):.2f} & " + " & ".join(cells) + r" \\" if ps else
+                    f"{TITLES.get(m, m)} & -- & " + " & ".join(cells) + r" \\")
+    return "\n".join([
+        r"\begin{table*}[t]\centering", f"\\caption{{{caption}}}", r"\begin{tabular}{lccccccc}\toprule",
+        r"Approach & PS (KiB) & \multicolumn{2}{c}{Overtaking} & \multicolumn{2}{c}{Left Turn} & \multicolumn{2}{c}{Red Light Violation} \\",
+        r"& & ADR$\uparrow$ & EIR$\uparrow$ & ADR$\uparrow$ & EIR$\uparrow$ & ADR$\uparrow$ & EIR$\uparrow$ \\ \midrule",
+        *rows, r"\bottomrule\end{tabular}\end{table*}", ""])
+
+
+def noise_figure(agg, path: Path, methods=("a2maml", "v2x_vit")) -> bool:
+    ps = sorted({k[2] for k in agg if k[0] in methods})
+    if len(ps) < 2:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, s in zip(axes, SCENARIOS):
+        for m in methods:
+            pts = [(p, agg[(m, s, p)]["adr"]) for p in ps if (m, s, p) in agg and agg[(m, s, p)]["adr"]]
+            if pts:
+                ax.errorbar([p for p, _ in pts], [a[0] * 100 for _, a in pts], yerr=[a[1] * 100 for _, a in pts],
+                            marker="o", capsize=3, label=TITLES.get(m, m))
+        ax.set_title(SCENARIO_TITLES[s])
+        ax.set_xlabel("corruption probability p")
+        ax.set_ylabel("ADR (%)")
+        ax.set_xticks(ps)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Path:
+    out = out or root
+    out.mkdir(parents=True, exist_ok=True)
+    runs = gather(root)
+    agg = aggregate(runs)
+    grid = expected_grid(root)
+    done = {(r["method"], r["scenario"], round(float(r["p"]), 3), int(r["seed"])) for r in runs}
+    missing = [g for g in (grid or []) if (g["method"], g["scenario"], round(g["p"], 3), g["seed"]) not in done]
+    lines = [f"# Results from `{root}`", "",
+             f"{len(runs)} finished runs; mean ± std over seeds; ADR, EIR in %; ECE in [0, 1]; "
+             "PS = KiB received by the ego per in-range collaborator per frame (mean over scenarios). "
+             "Rows in *italics* are the paper's numbers (AutoCastSim, 200 epochs, their hardware).", ""]
+    ps_all = sorted({k[2] for k in agg})
+    for p in ps_all:
+        t1 = method_table(agg, TABLE1, p)
+        if t1:
+            lines += [f"## Table 1 layout, p = {p}", "", t1, ""]
+        t2 = method_table(agg, TABLE2, p)
+        if t2 and any(m != "a2maml" and (m, s, p) in agg for m in TABLE2 for s in SCENARIOS):
+            lines += [f"## Table 2 layout (ablations), p = {p}", "", t2, ""]
+    diag = ["| method | scenario | p | seeds | accept rate clean | accept rate corrupted | wall s/run |",
+            "|---|---|---|---|---|---|---|"]
+    for (m, s, p), st in sorted(agg.items()):
+        diag.append(f"| {m} | {s} | {p} | {st['n']} | {_pm(st['accept_rate_clean'], 1, 3)} | "
+                    f"{_pm(st['accept_rate_corrupted'], 1, 3)} | {_pm(st['wall_seconds'], 1, 0)} |")
+    lines += ["## Selection diagnostics (ground-truth corruption flags; no model reads them)", "", *diag, ""]
+    if noise_figure(agg, out / "fig_noise.png"):
+        lines += ["## ADR against corruption probability", "", "![noise](fig_noise.png)", ""]
+    if qualitative:
+        a2 = [r for r in runs if r["method"] == "a2maml"]
+        if a2:
+            try:
+                from trainers.qualitative import selection_figure
+
+                selection_figure(Path(a2[0]["_dir"]), out / "fig_selection.png")
+                lines += ["## Qualitative example of active selection", "", "![selection](fig_selection.png)", ""]
+            except Exception as err:  # the tables matter more than the picture
+                lines += [f"(qualitative figure failed: {err})", ""]
+    if grid is None:
+        lines += ["No multirun.yaml found: the expected grid is unknown, so missing runs cannot be listed.", ""]
+    elif missing:
+        lines += [f"## Missing or failed runs ({len(missing)})", ""]
+        lines += [f"- {g['method']} / {g['scenario']} / p={g['p']} / seed={g['seed']}" for g in missing] + [""]
+    else:
+        lines += ["All runs of the sweep finished.", ""]
+    (out / "results.md").write_text("\n".join(lines))
+    for p in ps_all:
+        suffix = "" if p == 0.3 else f"_p{p}"
+        (out / f"table1{suffix}.tex").write_text(latex_table(agg, TABLE1, p, f"Performance (\\%) at p={p}"))
+        (out / f"table2{suffix}.tex").write_text(latex_table(agg, TABLE2, p, f"Ablations (\\%) at p={p}"))
+    return out / "results.md"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("root", type=Path)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--no-qualitative", action="store_true")
+    args = parser.parse_args()
+    if not args.root.is_dir():
+        raise SystemExit(f"a2maml-report: {args.root} is not a directory")
+    print(report(args.root, args.out, qualitative=not args.no_qualitative))
+
+
+if __name__ == "__main__":
+    main()
