@@ -59,3 +59,14 @@ def test_paper_preset_sets_paper_sizes():
     cfg = compose_config(["preset=paper"])
     assert cfg.encoder.rgb_backbone == "resnet18" and cfg.encoder.feature_dim == 512
     assert cfg.scenario.sim.camera.height == 224 and cfg.trainer.epochs == 200 and cfg.trainer.batch_size == 32
+
+
+@pytest.mark.parametrize("launcher,target", [("local2", "joblib"), ("slurm", "submitit")])
+def test_launchers_compose(launcher, target):
+    from a2maml.config import register_configs
+    from hydra import compose, initialize_config_dir
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True)
+    assert target in cfg.hydra.launcher._target_.lower()
