@@ -119,3 +119,15 @@ def test_ddp_two_cpu_processes(tmp_path, data_cache):
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
     assert 0.0 <= metrics["adr"] <= 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["overtaking", "left_turn", "red_light"])
+def test_every_method_trains_and_evaluates_on_every_scenario(tmp_path, data_cache, scenario):
+    from a2maml.methods import METHODS
+
+    for method in sorted(METHODS):
+        result = run(_cfg(tmp_path, data_cache, f"method={method}", f"scenario={scenario}", "trainer.epochs=1",
+                          name=f"{method}-{scenario}"))
+        assert result["method"] == method and 0.0 <= result["eir"] <= 1.0
+        assert result["package_size_kib"] >= 0.0
