@@ -7,6 +7,8 @@
   (everything the receiver needs: tokens, handshakes, features, variances).
 * accept_rate_clean / accept_rate_corrupted - how often an eligible collaborator
   modality was selected when clean / corrupted (ground-truth flags, diagnostics only).
+* rho_<m>_clean / rho_<m>_corrupted - mean uncertainty token of clean and corrupted
+  sensors (methods that compute rho): whether u tells broken sensors apart.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ class EvalMetrics:
         self.links = 0.0
         self.accept = {"clean": [0.0, 0.0], "corrupted": [0.0, 0.0]}  # [accepted, eligible]
         self.frames = 0
+        self.rho = {}  # (modality, clean|corrupted) -> [sum, count]
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor, links: torch.Tensor) -> None:
@@ -60,9 +63,16 @@ class EvalMetrics:
             corrupted = td.get(C.corrupted_key(m)) if C.corrupted_key(m) in td.keys(include_nested=True) \
                 else torch.zeros_like(eligible)
             selected = td.get(sel_key).detach() > 0.5
+            rho = td.get((C.AGENTS, m, "rho")) if (C.AGENTS, m, "rho") in td.keys(include_nested=True) else None
             for name, group in (("clean", eligible & ~corrupted), ("corrupted", eligible & corrupted)):
                 self.accept[name][0] += float((selected & group).sum())
                 self.accept[name][1] += float(group.sum())
+            if rho is not None:  # does the uncertainty token tell corrupted sensors apart? (all agents)
+                have = td.get(C.available_key(m)) & td.get(C.VALID)
+                for name, group in (("clean", have & ~corrupted), ("corrupted", have & corrupted)):
+                    acc = self.rho.setdefault((m, name), [0.0, 0.0])
+                    acc[0] += float(rho[group].sum())
+                    acc[1] += float(group.sum())
 
     def compute(self) -> dict[str, float]:
         out = {name: float(metric.compute()) for name, metric in self.scores.items()}
@@ -70,4 +80,6 @@ class EvalMetrics:
         out["frames"] = self.frames
         for name, (acc, total) in self.accept.items():
             out[f"accept_rate_{name}"] = acc / total if total else float("nan")
+        for (m, name), (total, count) in self.rho.items():
+            out[f"rho_{m}_{name}"] = total / count if count else float("nan")
         return out
