@@ -33,6 +33,18 @@ def trail_seed(data_seed: int, split: str, trail: int) -> int:
     return int(np.random.SeedSequence([data_seed, SPLIT_IDS[split], trail]).generate_state(1)[0])
 
 
+def simulator_code_hash() -> str:
+    """Hash of the simulator's and this module's source: a code change also invalidates cached data."""
+    import hashlib
+
+    from .. import sim as sim_pkg
+
+    digest = hashlib.sha256()
+    for path in sorted(Path(sim_pkg.__file__).parent.glob("*.py")) + [Path(__file__)]:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def generation_config(scenario: str, sim: SimConfig, trails: dict[str, int], seed: int) -> dict[str, Any]:
     """Everything that determines the frames; its hash names the dataset directory."""
     from .. import __version__
@@ -43,6 +55,7 @@ def generation_config(scenario: str, sim: SimConfig, trails: dict[str, int], see
         "trails": dict(trails),
         "seed": int(seed),
         "generator": f"a2maml-sim {__version__}",
+        "generator_code": simulator_code_hash(),
     }
 
 
