@@ -42,7 +42,7 @@ class A2MAML(Method):
                      else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
         fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim)
         stages = [*build_encoders(enc, sample=cfg.sample_features), S.UncertaintyToken(mods), selector,
-                  aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout)]
+                  aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
         self.uses_tokens = cfg.communicate and cfg.selection
         self.log_var_bound = enc.log_var_bound

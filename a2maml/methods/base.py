@@ -48,6 +48,7 @@ class MethodConfig:
     fusion_dim: int
     head_hidden: int
     head_dropout: float
+    head_ego_speed: bool  # the ego's speed as an extra head input (Coopernaut's control head has it)
     bytes_per_value: int
 
 

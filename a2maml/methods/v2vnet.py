@@ -118,7 +118,8 @@ class V2VNet(Method):
         embedding = S.AgentEmbedding(mods, enc.feature_dim, cfg.fusion_dim)
         graph = V2VGraphFusion(cfg.fusion_dim, cfg.rounds, cfg.aggregation, cfg.compression_ratio, cfg.pose_scale)
         stages = [*build_encoders(enc, sample=False), embedding, graph,
-                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING)]
+                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
+                                  ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
         self.graph = graph
 

@@ -160,7 +160,8 @@ class V2XViT(Method):
         fusion = V2XViTFusion(cfg.fusion_dim, cfg.layers, cfg.heads, cfg.ffn_dim, cfg.dropout, cfg.pose_scale,
                               cfg.speed_scale, cfg.delay_scale)
         stages = [*build_encoders(enc, sample=False), embedding, fusion,
-                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING)]
+                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
+                                  ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
 
     def message_values(self) -> int:

@@ -84,7 +84,8 @@ class When2com(Method):
         fusion = When2comFusion(mods, cfg.fusion_dim, cfg.query_dim, cfg.key_dim, cfg.handshake_hidden,
                                 cfg.threshold, cfg.ego_bias)
         stages = [*build_encoders(enc, sample=False), embedding, fusion,
-                  S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING)]
+                  S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
+                                  ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
         self.fusion = fusion
 

@@ -135,7 +135,8 @@ class Who2com(Method):
         embedding = S.AgentEmbedding(mods, enc.feature_dim, cfg.fusion_dim)
         fusion = Who2comFusion(mods, cfg.fusion_dim, cfg.query_dim, cfg.key_dim, cfg.handshake_hidden)
         stages = [*build_encoders(enc, sample=False), embedding, fusion,
-                  S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING)]
+                  S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
+                                  ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
         self.fusion = fusion
 

@@ -340,19 +340,23 @@ class PredictionHead(Stage):
 
     SPEED_SCALE = 10.0  # m/s -> network units
 
-    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=(FUSED, "embedding")):
+    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=(FUSED, "embedding"),
+                 ego_speed: bool = True):
         super().__init__()
+        self.ego_speed = ego_speed
         self.net = nn.Sequential(
-            nn.Linear(in_dim + 1, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(in_dim + int(ego_speed), hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
             nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
             nn.Linear(hidden, 1),
         )
-        self.in_keys = [in_key, C.SPEED]
+        self.in_keys = [in_key, C.SPEED] if ego_speed else [in_key]
         self.out_keys = ["logit"]
 
     def forward(self, td):
-        speed = td.get(C.SPEED)[:, :1].float() / self.SPEED_SCALE
-        x = torch.cat([td.get(self.in_keys[0]), torch.nan_to_num(speed)], dim=-1)
+        x = td.get(self.in_keys[0])
+        if self.ego_speed:
+            speed = td.get(C.SPEED)[:, :1].float() / self.SPEED_SCALE
+            x = torch.cat([x, torch.nan_to_num(speed)], dim=-1)
         td.set("logit", self.net(x).squeeze(-1))
         return td
 

@@ -16,4 +16,5 @@ uncertainty_weight: 0.01   # lambda of Eq. 8 (regulariser u + exp(-u) - 1, see d
 fusion_dim: 64             # per-modality projection before concatenation into F
 head_hidden: 128           # three-layer MLP head
 head_dropout: 0.0
+head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
 bytes_per_value: 4         # float32 on the wire

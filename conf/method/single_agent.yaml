@@ -16,4 +16,5 @@ uncertainty_weight: 0.01
 fusion_dim: 64
 head_hidden: 128
 head_dropout: 0.0
+head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
 bytes_per_value: 4

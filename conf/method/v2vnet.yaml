@@ -12,4 +12,5 @@ pose_scale: 50.0         # metres -> network units for the relative pose
 fusion_dim: 128          # width E of the per-agent embedding and GNN state (A2MAML's head sees 2 x 64 + 2)
 head_hidden: 128         # the shared three-layer MLP head
 head_dropout: 0.0
+head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
 bytes_per_value: 4       # float32 on the wire

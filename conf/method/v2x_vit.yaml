@@ -16,4 +16,5 @@ delay_scale: 10.0        # seconds -> 100 ms steps for the sinusoidal delay enco
 fusion_dim: 128          # width E of the agent tokens (A2MAML's head sees 2 x 64 + 2)
 head_hidden: 128         # the shared three-layer MLP head
 head_dropout: 0.0
+head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
 bytes_per_value: 4       # float32 on the wire

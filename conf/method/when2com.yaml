@@ -13,4 +13,5 @@ ego_bias: 0.0            # coperception adds 0.001 to the ego's (diagonal) weigh
 fusion_dim: 128          # width E of the per-agent embedding (= the head's input)
 head_hidden: 128         # the shared three-layer MLP head
 head_dropout: 0.0
+head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
 bytes_per_value: 4       # float32 on the wire

@@ -11,4 +11,5 @@ handshake_hidden: 64     # hidden width of the query and key generators
 fusion_dim: 128          # width E of the per-agent embedding; the head sees [e_0, support] = 2E
 head_hidden: 128         # the shared three-layer MLP head
 head_dropout: 0.0
+head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
 bytes_per_value: 4       # float32 on the wire
