@@ -27,6 +27,7 @@ class A2MAMLConfig(MethodConfig):
     gumbel_tau: float
     sample_features: bool
     uncertainty_weight: float  # lambda of Eq. 8
+    ego_skip: bool  # also give the head the ego's own features (not in the paper)
 
 
 class A2MAML(Method):
@@ -40,7 +41,7 @@ class A2MAML(Method):
             selector = S.AcceptAll(mods)
         aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
                      else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
-        fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim)
+        fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim, ego_skip=cfg.ego_skip)
         stages = [*build_encoders(enc, sample=cfg.sample_features), S.UncertaintyToken(mods), selector,
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)

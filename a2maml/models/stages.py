@@ -309,20 +309,32 @@ class ConcatAggregation(Stage):
 
 # --------------------------------------------------------- modality fusion and head
 class ModalityFusion(Stage):
-    """F = concat_m [proj_m(f_m), present_m]: projection and concatenation of the fused modalities."""
+    """F = concat_m [proj_m(f_m), present_m]: projection and concatenation of the fused modalities.
 
-    def __init__(self, modalities: Sequence[str], feature_dim: int, proj_dim: int):
+    ``ego_skip=True`` (not in the paper) also projects the ego's own feature
+    f_{0,m} next to the fused one, so the head can tell its own view from the
+    average over agents; the fused-only form is the paper's.
+    """
+
+    def __init__(self, modalities: Sequence[str], feature_dim: int, proj_dim: int, ego_skip: bool = False):
         super().__init__()
         self.modalities = list(modalities)
+        self.ego_skip = ego_skip
         m = len(self.modalities)
-        self.weight = nn.Parameter(torch.randn(m, feature_dim, proj_dim) / feature_dim ** 0.5)
+        width = feature_dim * (2 if ego_skip else 1)
+        self.weight = nn.Parameter(torch.randn(m, width, proj_dim) / width ** 0.5)
         self.bias = nn.Parameter(torch.zeros(m, proj_dim))
         self.out_dim = m * (proj_dim + 1)
         self.in_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
+        if ego_skip:
+            self.in_keys += [feature_key(m_) for m_ in self.modalities]
         self.out_keys = [(FUSED, "embedding")]
 
     def forward(self, td):
         f = torch.stack([td.get(fused_key(m, "feature")) for m in self.modalities], dim=1)  # [B, M, D]
+        if self.ego_skip:
+            ego = torch.stack([td.get(feature_key(m))[:, 0] for m in self.modalities], dim=1)
+            f = torch.cat([f, ego], dim=-1)
         present = torch.stack([td.get(fused_key(m, "present")) for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
         proj = proj * present[..., None]

@@ -13,6 +13,7 @@ policy_per_modality: true
 gumbel_tau: 1.0
 sample_features: false
 uncertainty_weight: 0.01
+ego_skip: false            # true: the head also sees the ego's own features (not in the paper)
 fusion_dim: 64
 head_hidden: 128
 head_dropout: 0.0
