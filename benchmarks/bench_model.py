@@ -12,6 +12,8 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 import statistics
 import time
 
@@ -21,7 +23,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from a2maml.methods import build_method
 from a2maml.testing import random_batch
-from tests.conftest import compose_config
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.conftest import compose_config  # noqa: E402  (Hydra compose helper)
 
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
 

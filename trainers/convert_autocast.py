@@ -14,6 +14,7 @@ is printed and stored in ``<out>/meta.json``.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import hydra
 from hydra.core.config_store import ConfigStore
@@ -21,6 +22,9 @@ from omegaconf import DictConfig
 
 from a2maml.data.autocast import AutocastConfig, AutocastError, convert
 from a2maml.data.storage import DatasetError
+
+# absolute, so the app finds its configs from any working directory (console scripts too)
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 
 
 def register_configs() -> None:
@@ -42,7 +46,7 @@ def compose(overrides=()) -> DictConfig:
         return _compose("autocast", overrides=list(overrides))
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="autocast")
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="autocast")
 def main(cfg: DictConfig) -> None:
     try:
         convert(cfg)

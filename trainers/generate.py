@@ -8,12 +8,16 @@ from __future__ import annotations
 import json
 
 import hydra
+from pathlib import Path
 from omegaconf import DictConfig
 
 from a2maml.config import register_configs
 from a2maml.data.sources import load_data
 from a2maml.data.stats import occlusion_stats
 from a2maml.data.storage import read_meta
+
+# absolute, so the app finds its configs from any working directory (console scripts too)
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 
 register_configs()
 
@@ -30,7 +34,7 @@ def run(cfg: DictConfig) -> str:
     return str(data.path)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> str:
     return run(cfg)
 

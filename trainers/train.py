@@ -30,6 +30,9 @@ from a2maml.data.sources import load_data
 from a2maml.methods import build_method
 from trainers.trainer import Trainer
 
+# absolute, so the app finds its configs from any working directory (console scripts too)
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
 log = logging.getLogger("a2maml")
 register_configs()
 
@@ -119,7 +122,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
     return result
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float:
     result = run(cfg)
     return result["adr"]
