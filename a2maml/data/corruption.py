@@ -144,37 +144,36 @@ class SensorCorruption(torch.nn.Module):
         return td
 
     def _corrupt_rgb(self, agents, kind, u_strength, u_aux):
+        """Only the selected instances are touched (gathered, corrupted, written back)."""
         pixels = agents["rgb", "pixels"]
         if not (kind >= 0).any():
             return
-        img = pixels.float()
         cfg = self.config
+        shape = pixels.shape
+        img = pixels.flatten(0, 1).float()  # [B*A, 3, H, W]
+        kind, u_strength, u_aux = kind.flatten(), u_strength.flatten(), u_aux.flatten()
         # Gaussian noise: a bank image picked per instance, scaled per instance.
-        noise_sel = kind == RGB_TYPES.index("gaussian_noise")
-        if noise_sel.any():
+        sel = (kind == RGB_TYPES.index("gaussian_noise")).nonzero().squeeze(1)
+        if sel.numel():
             bank = self._noise_bank(img.shape[-3:], img.device)
-            pick = (u_aux * _NOISE_BANK_SIZE).long().clamp_max(_NOISE_BANK_SIZE - 1)
-            std = (cfg.noise_std[0] + (cfg.noise_std[1] - cfg.noise_std[0]) * u_strength) * 255.0
-            noise = bank[pick] * std[..., None, None, None]
-            img = torch.where(noise_sel[..., None, None, None], img + noise, img)
+            pick = (u_aux[sel] * _NOISE_BANK_SIZE).long().clamp_max(_NOISE_BANK_SIZE - 1)
+            std = (cfg.noise_std[0] + (cfg.noise_std[1] - cfg.noise_std[0]) * u_strength[sel]) * 255.0
+            img[sel] = img[sel] + bank[pick] * std[:, None, None, None]
         # Motion blur: horizontal box filter of per-instance length, via a cumulative sum.
-        blur_sel = kind == RGB_TYPES.index("motion_blur")
-        if blur_sel.any():
+        sel = (kind == RGB_TYPES.index("motion_blur")).nonzero().squeeze(1)
+        if sel.numel():
             lo, hi = cfg.blur_length
-            half = ((lo + (hi - lo) * u_strength) / 2).long().clamp_min(1)  # [B, A]
+            half = ((lo + (hi - lo) * u_strength[sel]) / 2).long().clamp_min(1)[:, None]  # [n, 1]
             w = img.shape[-1]
-            padded = torch.nn.functional.pad(img.flatten(0, 1), (w, w, 0, 0), mode="replicate")
+            padded = torch.nn.functional.pad(img[sel], (w, w, 0, 0), mode="replicate")
             cs = torch.nn.functional.pad(padded.cumsum(-1), (1, 0))
-            x = torch.arange(w, device=img.device) + w
-            h = half.flatten()[:, None]
-            right = (x[None] + h + 1).clamp_max(cs.shape[-1] - 1)
-            left = (x[None] - h).clamp_min(0)
+            x = torch.arange(w, device=img.device)[None] + w
+            right = (x + half + 1).clamp_max(cs.shape[-1] - 1)
+            left = (x - half).clamp_min(0)
             gather = lambda idx: cs.gather(-1, idx[:, None, None, :].expand(*cs.shape[:-1], w))
-            blurred = (gather(right) - gather(left)) / (2 * h + 1)[:, None, None, :].float()
-            img = torch.where(blur_sel[..., None, None, None], blurred.view_as(img), img)
-        black_sel = kind == RGB_TYPES.index("blackout")
-        img = img.masked_fill(black_sel[..., None, None, None], 0.0)
-        agents["rgb", "pixels"] = img.round().clamp(0, 255).to(torch.uint8)
+            img[sel] = (gather(right) - gather(left)) / (2 * half + 1)[:, None, None, :].float()
+        img[kind == RGB_TYPES.index("blackout")] = 0.0
+        agents["rgb", "pixels"] = img.round_().clamp_(0, 255).to(torch.uint8).view(shape)
 
     def _corrupt_lidar(self, agents, kind, u_strength, index, stream):
         if not (kind >= 0).any():
