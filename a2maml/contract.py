@@ -25,7 +25,7 @@ SPEED = (AGENTS, "speed")  # float32 [B, A], m/s
 LABEL = "label"  # float32 [B], 1.0 = the expert brakes (accident-prone frame)
 SCENARIO_ID = "scenario_id"  # int64 [B]
 TRAIL_ID = "trail_id"  # int64 [B]
-FRAME_ID = "frame_id"  # int64 [B], index of the frame inside its trail
+FRAME_ID = "frame_id"  # int64 [B], frame index inside its trail (the CARLA frame id for AutoCastSim data)
 INDEX = "index"  # int64 [B], global index of the frame in its split (corruption key)
 
 # diagnostics: ground truth that no model may read
