@@ -131,3 +131,9 @@ def test_every_method_trains_and_evaluates_on_every_scenario(tmp_path, data_cach
                           name=f"{method}-{scenario}"))
         assert result["method"] == method and 0.0 <= result["eir"] <= 1.0
         assert result["package_size_kib"] >= 0.0
+
+
+def test_zero_collaborators_runs_end_to_end(tmp_path, data_cache):
+    result = run(_cfg(tmp_path, data_cache, "scenario.sim.min_collaborators=0", "scenario.sim.max_collaborators=0",
+                      "trainer.epochs=1"))
+    assert result["package_size_kib"] == 0.0 and 0.0 <= result["eir"] <= 1.0
