@@ -1,4 +1,5 @@
 # @package _global_
-# CPU scale (default): small camera and encoders, few epochs; about a minute per run on 2 cores.
+# CPU scale (default): small camera and encoders; about 1.5 min per run on 2 cores.
 trainer:
   epochs: 24
+  eval_every: 6   # evaluation does not change training; the last epoch is always evaluated
