@@ -250,7 +250,7 @@ class Trainer:
                 bar.set_postfix(epoch=self.epoch, loss=f"{losses.get('loss_task', 0):.3f}",
                                 adr=f"{metrics['adr']:.3f}", eir=f"{metrics['eir']:.3f}")
                 score = metrics["f1"] if math.isfinite(metrics["f1"]) else -math.inf
-                if score > self.best:
+                if score > self.best or not (self.ckpt_dir / "best.pt").exists():
                     self.best = score
                     self.epoch += 1
                     self.save("best.pt")
