@@ -96,9 +96,12 @@ def aggregate(runs: list[dict]) -> dict:
     return out
 
 
-def _pm(stat, scale=100.0, digits=1):
+def _pm(stat, scale=100.0, digits=1, n=2):
+    """mean±std; a single-seed group shows its value alone (no spread was measured)."""
     if stat is None:
         return "n/a"
+    if n < 2:
+        return f"{stat[0] * scale:.{digits}f}"
     return f"{stat[0] * scale:.{digits}f}±{stat[1] * scale:.{digits}f}"
 
 
@@ -114,7 +117,8 @@ def method_table(agg, methods, p, with_paper=True) -> str:
         cells = []
         for s in SCENARIOS:
             st = agg.get((m, s, p))
-            cells += [_pm(st["adr"]), _pm(st["eir"]), _pm(st["ece"], 1.0, 3)] if st else ["missing"] * 3
+            cells += ([_pm(st["adr"], n=st["n"]), _pm(st["eir"], n=st["n"]), _pm(st["ece"], 1.0, 3, n=st["n"])]
+                      if st else ["missing"] * 3)
         lines.append(f"| {TITLES.get(m, m)} | {ps_txt} | " + " | ".join(cells) + " |")
         if with_paper and m in PAPER:
             paper = PAPER[m]
@@ -134,7 +138,8 @@ def latex_table(agg, methods, p, caption) -> str:
         cells = []
         for s in SCENARIOS:
             st = agg.get((m, s, p))
-            cells += [_pm(st["adr"]).replace("±", "$\\pm$"), _pm(st["eir"]).replace("±", "$\\pm$")] if st else ["--", "--"]
+            cells += ([_pm(st["adr"], n=st["n"]).replace("±", "$\\pm$"), _pm(st["eir"], n=st["n"]).replace("±", "$\\pm$")]
+                      if st else ["--", "--"])
         ps = [agg[(m, s, p)]["package_size_kib"][0] for s in SCENARIOS if (m, s, p) in agg and agg[(m, s, p)]["package_size_kib"]]
         rows.append(f"{TITLES.get(m, m)} & {statistics.mean(ps):.2f} & " + " & ".join(cells) + r" \\" if ps else
                     f"{TITLES.get(m, m)} & -- & " + " & ".join(cells) + r" \\")
@@ -182,7 +187,7 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     done = {(r["method"], r["scenario"], round(float(r["p"]), 3), int(r["seed"])) for r in runs}
     missing = [g for g in (grid or []) if (g["method"], g["scenario"], round(g["p"], 3), g["seed"]) not in done]
     lines = [f"# Results from `{root}`", "",
-             f"{len(runs)} finished runs; mean ± std over seeds; ADR, EIR in %; ECE in [0, 1]; "
+             f"{len(runs)} finished runs; mean ± std over seeds (a value without ± comes from one seed); ADR, EIR in %; ECE in [0, 1]; "
              "PS = KiB received by the ego per in-range collaborator per frame (mean over scenarios). "
              "Rows in *italics* are the paper's numbers (AutoCastSim, 200 epochs, their hardware).", ""]
     ps_all = sorted({k[2] for k in agg})
@@ -196,8 +201,9 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     diag = ["| method | scenario | p | seeds | accept rate clean | accept rate corrupted | wall s/run |",
             "|---|---|---|---|---|---|---|"]
     for (m, s, p), st in sorted(agg.items()):
-        diag.append(f"| {m} | {s} | {p} | {st['n']} | {_pm(st['accept_rate_clean'], 1, 3)} | "
-                    f"{_pm(st['accept_rate_corrupted'], 1, 3)} | {_pm(st['wall_seconds'], 1, 0)} |")
+        n = st["n"]
+        diag.append(f"| {m} | {s} | {p} | {n} | {_pm(st['accept_rate_clean'], 1, 3, n)} | "
+                    f"{_pm(st['accept_rate_corrupted'], 1, 3, n)} | {_pm(st['wall_seconds'], 1, 0, n)} |")
     lines += ["## Selection diagnostics (ground-truth corruption flags; no model reads them)", "", *diag, ""]
     if noise_figure(agg, out / "fig_noise.png"):
         lines += ["## ADR against corruption probability", "", "![noise](fig_noise.png)", ""]
