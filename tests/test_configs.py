@@ -6,7 +6,6 @@ from pathlib import Path
 import pytest
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
-from omegaconf.errors import ConfigKeyError
 
 from tests.conftest import CONF_DIR, compose_config
 

@@ -1,7 +1,6 @@
 """A2MAML's stages against the paper's equations and the issue's invariants."""
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch

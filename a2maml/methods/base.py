@@ -97,6 +97,22 @@ def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
     return stages
 
 
+def collaborator_links(td: TensorDictBase) -> torch.Tensor:
+    """[B, A] bool: the collaborators the ego can talk to (valid, in range, not the ego)."""
+    link = td.get(C.VALID) & td.get(C.IN_RANGE)
+    return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)
+
+
+def agent_level_stages(cfg, enc: EncoderConfig, collaboration, head_in: int) -> list:
+    """The agent-level baselines' pipeline: shared encoders (mean feature) -> AgentEmbedding ->
+    the method's own collaboration stage (writes ("fused", "embedding")) -> the shared head."""
+    return [*build_encoders(enc, sample=False),
+            S.AgentEmbedding(list(enc.modalities), enc.feature_dim, cfg.fusion_dim),
+            collaboration,
+            S.PredictionHead(head_in, cfg.head_hidden, cfg.head_dropout, in_key=(S.FUSED, "embedding"),
+                             ego_speed=cfg.head_ego_speed)]
+
+
 def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
     """Clear errors for batches that do not follow the data contract (docs/data.md)."""
     if C.AGENTS not in td.keys():
@@ -144,5 +160,4 @@ class Method(nn.Module):
 
     def links(self, td: TensorDictBase) -> torch.Tensor:
         """[B, A] collaborators the ego can talk to (valid, in range, not the ego)."""
-        link = td.get(C.VALID) & td.get(C.IN_RANGE)
-        return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)
+        return collaborator_links(td)

@@ -29,7 +29,7 @@ from torch import nn
 
 from .. import contract as C
 from ..models import stages as S
-from .base import EncoderConfig, Method, MethodConfig, build_encoders, register_method
+from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, register_method
 
 FUSED_EMBEDDING = (S.FUSED, "embedding")
 AGENT_EMBEDDING = (C.AGENTS, "embedding")
@@ -114,13 +114,8 @@ class V2VGraphFusion(S.Stage):
 
 class V2VNet(Method):
     def __init__(self, cfg: V2VNetConfig, enc: EncoderConfig, num_agents: int):
-        mods = list(enc.modalities)
-        embedding = S.AgentEmbedding(mods, enc.feature_dim, cfg.fusion_dim)
         graph = V2VGraphFusion(cfg.fusion_dim, cfg.rounds, cfg.aggregation, cfg.compression_ratio, cfg.pose_scale)
-        stages = [*build_encoders(enc, sample=False), embedding, graph,
-                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
-                                  ego_speed=cfg.head_ego_speed)]
-        super().__init__(cfg, enc, num_agents, stages)
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, graph, cfg.fusion_dim))
         self.graph = graph
 
     def message_values(self) -> int:

@@ -36,7 +36,7 @@ from torch import nn
 
 from .. import contract as C
 from ..models import stages as S
-from .base import EncoderConfig, Method, MethodConfig, build_encoders, register_method
+from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, register_method
 
 FUSED_EMBEDDING = (S.FUSED, "embedding")
 AGENT_EMBEDDING = (C.AGENTS, "embedding")
@@ -155,14 +155,9 @@ class V2XViTFusion(S.Stage):
 
 class V2XViT(Method):
     def __init__(self, cfg: V2XViTConfig, enc: EncoderConfig, num_agents: int):
-        mods = list(enc.modalities)
-        embedding = S.AgentEmbedding(mods, enc.feature_dim, cfg.fusion_dim)
         fusion = V2XViTFusion(cfg.fusion_dim, cfg.layers, cfg.heads, cfg.ffn_dim, cfg.dropout, cfg.pose_scale,
                               cfg.speed_scale, cfg.delay_scale)
-        stages = [*build_encoders(enc, sample=False), embedding, fusion,
-                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
-                                  ego_speed=cfg.head_ego_speed)]
-        super().__init__(cfg, enc, num_agents, stages)
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, cfg.fusion_dim))
 
     def message_values(self) -> int:
         """Features + availability flags (M x D + M), pose (3), speed (1) and a timestamp for the delay (1)."""

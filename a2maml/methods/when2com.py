@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 
 from .. import contract as C
 from ..models import stages as S
-from .base import EncoderConfig, Method, MethodConfig, build_encoders, register_method
+from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, register_method
 from .who2com import (AGENT_EMBEDDING, FUSED_EMBEDDING, LINK_USED, LINK_WEIGHT, Handshake, collaborator_links,
                       handshake_package_bytes, masked_softmax, write_selection)
 
@@ -79,14 +79,9 @@ class When2comFusion(S.Stage):
 
 class When2com(Method):
     def __init__(self, cfg: When2comConfig, enc: EncoderConfig, num_agents: int):
-        mods = list(enc.modalities)
-        embedding = S.AgentEmbedding(mods, enc.feature_dim, cfg.fusion_dim)
-        fusion = When2comFusion(mods, cfg.fusion_dim, cfg.query_dim, cfg.key_dim, cfg.handshake_hidden,
-                                cfg.threshold, cfg.ego_bias)
-        stages = [*build_encoders(enc, sample=False), embedding, fusion,
-                  S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
-                                  ego_speed=cfg.head_ego_speed)]
-        super().__init__(cfg, enc, num_agents, stages)
+        fusion = When2comFusion(list(enc.modalities), cfg.fusion_dim, cfg.query_dim, cfg.key_dim,
+                                cfg.handshake_hidden, cfg.threshold, cfg.ego_bias)
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, fusion.out_dim))
         self.fusion = fusion
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:

@@ -33,7 +33,7 @@ from torch import nn
 
 from .. import contract as C
 from ..models import stages as S
-from .base import EncoderConfig, Method, MethodConfig, build_encoders, register_method
+from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, collaborator_links, register_method
 
 FUSED_EMBEDDING = (S.FUSED, "embedding")
 AGENT_EMBEDDING = (C.AGENTS, "embedding")
@@ -53,12 +53,6 @@ def masked_softmax(scores: torch.Tensor, mask: torch.Tensor, dim: int = -1) -> t
     filled = scores.masked_fill(~mask, float("-inf"))
     filled = torch.where(mask.any(dim, keepdim=True), filled, torch.zeros_like(filled))
     return filled.softmax(dim) * mask
-
-
-def collaborator_links(td: TensorDictBase) -> torch.Tensor:
-    """[B, A] bool: valid, in range and not the ego (the same rule as ``Method.links``)."""
-    link = td.get(C.VALID) & td.get(C.IN_RANGE)
-    return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)
 
 
 def write_selection(td: TensorDictBase, modalities: Sequence[str], used: torch.Tensor) -> None:
@@ -131,13 +125,8 @@ def handshake_package_bytes(method: Method, td: TensorDictBase) -> torch.Tensor:
 
 class Who2com(Method):
     def __init__(self, cfg: Who2comConfig, enc: EncoderConfig, num_agents: int):
-        mods = list(enc.modalities)
-        embedding = S.AgentEmbedding(mods, enc.feature_dim, cfg.fusion_dim)
-        fusion = Who2comFusion(mods, cfg.fusion_dim, cfg.query_dim, cfg.key_dim, cfg.handshake_hidden)
-        stages = [*build_encoders(enc, sample=False), embedding, fusion,
-                  S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, in_key=FUSED_EMBEDDING,
-                                  ego_speed=cfg.head_ego_speed)]
-        super().__init__(cfg, enc, num_agents, stages)
+        fusion = Who2comFusion(list(enc.modalities), cfg.fusion_dim, cfg.query_dim, cfg.key_dim, cfg.handshake_hidden)
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, fusion.out_dim))
         self.fusion = fusion
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:

@@ -8,7 +8,7 @@ drives on the right. Layout numbers are documented in docs/simulator.md.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
