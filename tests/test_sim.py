@@ -256,3 +256,32 @@ def test_sim_lidar_in_sensor_frame_and_render():
     assert img.shape == (128, 128, 3) and img.dtype == np.uint8 and img.std() > 5
     fig = plot_frame(obs, info, img, title="t")
     assert fig.axes
+
+
+def test_pose_moves_lidar_returns_into_the_ego_frame():
+    """("agents", "pose") and the sensor-frame returns agree: the encoder's ego-frame
+    alignment (stages.to_ego_frame) lands a collaborator's returns where the world has them."""
+    import torch
+
+    from a2maml.models.stages import to_ego_frame
+
+    sim = make_sim("left_turn", SimConfig(**SMALL))
+    obs, _ = sim.reset(3)
+    x, y, yaw = sim.poses()
+    ag = sim.agents
+    a = obs["agents"]
+    i = 1  # every trail has at least one collaborator
+    pts = a["lidar"]["points"][i][a["lidar"]["mask"][i].astype(bool)]
+    assert len(pts) > 10
+    ci, si = np.cos(yaw[ag[i]]), np.sin(yaw[ag[i]])
+    wx = ci * pts[:, 0] - si * pts[:, 1] + x[ag[i]]
+    wy = si * pts[:, 0] + ci * pts[:, 1] + y[ag[i]]
+    c0, s0 = np.cos(yaw[ag[0]]), np.sin(yaw[ag[0]])
+    ex, ey = c0 * (wx - x[ag[0]]) + s0 * (wy - y[ag[0]]), -s0 * (wx - x[ag[0]]) + c0 * (wy - y[ag[0]])
+    got = to_ego_frame(torch.tensor(pts)[None], torch.tensor(a["pose"][i])[None])[0].numpy()
+    np.testing.assert_allclose(got[:, 0], ex, atol=1e-2)
+    np.testing.assert_allclose(got[:, 1], ey, atol=1e-2)
+    np.testing.assert_allclose(got[:, 2], pts[:, 2])
+    # the ego's own returns do not move
+    ego = torch.tensor(a["lidar"]["points"][0])[None]
+    assert torch.equal(to_ego_frame(ego, torch.zeros(1, 3)), ego)

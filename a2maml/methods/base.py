@@ -38,6 +38,7 @@ class EncoderConfig:
     feature_dim: int
     log_var_bound: float
     point_scale: float
+    lidar_ego_frame: bool  # encode LiDAR returns in the ego frame (via pose) rather than the sensor's
 
 
 @dataclass
@@ -93,7 +94,8 @@ def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
         if name not in table:
             raise ValueError(f"unknown {m} backbone {name!r}; choose from {sorted(table)}")
         stages.append(S.GaussianEncoder(m, table[name](**kwargs), enc.feature_dim, enc.log_var_bound,
-                                        sample=sample, point_scale=enc.point_scale))
+                                        sample=sample, point_scale=enc.point_scale,
+                                        ego_frame=enc.lidar_ego_frame and m == "lidar"))
     return stages
 
 

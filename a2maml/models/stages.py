@@ -67,6 +67,16 @@ class Stage(TensorDictModuleBase):
 
 
 # ------------------------------------------------------------------ Eq. 2: encoding
+def to_ego_frame(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """points [N, P, 3] in each agent's frame, pose [N, 3] (x, y, yaw in the ego frame) -> ego frame.
+
+    A planar rigid transform: z (height above the sensor) is kept.
+    """
+    c, s = torch.cos(pose[:, 2])[:, None], torch.sin(pose[:, 2])[:, None]
+    x, y = points[..., 0], points[..., 1]
+    return torch.stack([c * x - s * y + pose[:, :1], s * x + c * y + pose[:, 1:2], points[..., 2]], dim=-1)
+
+
 class GaussianEncoder(Stage):
     """Stochastic local encoding, Eq. 2: (f_{i,m}, u_{i,m}) = E_m(x_{i,m}) for every agent at once.
 
@@ -77,10 +87,16 @@ class GaussianEncoder(Stage):
     never turn the output into NaN and is weighted ~exp(-bound) in fusion.
     While training, ``sample=True`` draws the "stochastic estimate"
     f + exp(u / 2) * eps; evaluation always uses the mean.
+
+    ``ego_frame=True`` (LiDAR only) moves every agent's returns into the ego
+    frame with ("agents", "pose") before encoding, p_ego = R(yaw_i) p_i + t_i,
+    as Coopernaut does before it aggregates shared points: a feature then
+    describes the same place whichever agent saw it, which is what makes an
+    elementwise average over agents (Eq. 6) meaningful (docs/method.md).
     """
 
     def __init__(self, modality: str, backbone: nn.Module, feature_dim: int, bound: float,
-                 sample: bool = False, point_scale: float = 50.0):
+                 sample: bool = False, point_scale: float = 50.0, ego_frame: bool = False):
         super().__init__()
         if modality not in C.MODALITIES:
             raise ValueError(f"unknown modality {modality!r}; the contract has {C.MODALITIES}")
@@ -91,7 +107,11 @@ class GaussianEncoder(Stage):
         self.sample = sample
         self.point_scale = point_scale
         self.feature_dim = feature_dim
+        if ego_frame and modality != "lidar":
+            raise ValueError("ego_frame alignment applies to LiDAR points only (an image cannot be re-projected)")
+        self.ego_frame = ego_frame
         raw = [(C.AGENTS, "rgb", "pixels")] if modality == "rgb" else [C.LIDAR_POINTS, C.LIDAR_MASK]
+        raw += [C.POSE] if ego_frame else []
         self.in_keys = raw + [C.available_key(modality), C.VALID]
         self.out_keys = [feature_key(modality), log_var_key(modality)]
 
@@ -106,8 +126,10 @@ class GaussianEncoder(Stage):
         pts = td.get(C.LIDAR_POINTS).flatten(0, 1)
         mask = td.get(C.LIDAR_MASK).flatten(0, 1)
         finite = torch.isfinite(pts).flatten(1).all(1)
-        pts = torch.nan_to_num(pts, 0.0, 0.0, 0.0) / self.point_scale
-        return pts, mask, finite
+        pts = torch.nan_to_num(pts, 0.0, 0.0, 0.0)
+        if self.ego_frame:
+            pts = to_ego_frame(pts, td.get(C.POSE).flatten(0, 1))
+        return pts / self.point_scale, mask, finite
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         b, a = td.get(C.VALID).shape

@@ -16,3 +16,4 @@ lidar_ground_z: null        # metres in the sensor frame: returns below count as
 feature_dim: 512
 log_var_bound: 6.0
 point_scale: 50.0
+lidar_ego_frame: true      # LiDAR returns moved into the ego frame with the pose before encoding (docs/method.md)

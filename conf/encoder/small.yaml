@@ -16,3 +16,4 @@ lidar_ground_z: -1.3        # metres in the sensor frame: returns below count as
 feature_dim: 64            # f and u per modality
 log_var_bound: 6.0         # u in [-6, 6] (docs/method.md)
 point_scale: 50.0          # metres -> network units
+lidar_ego_frame: true      # LiDAR returns moved into the ego frame with the pose before encoding (docs/method.md)
