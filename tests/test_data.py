@@ -123,3 +123,27 @@ def test_batches_cover_the_split_and_shard_disjointly(tmp_path):
     r0 = torch.cat([b[C.INDEX] for b in iterate_batches(td, 4, True, g0, shard=(0, 2))])
     r1 = torch.cat([b[C.INDEX] for b in iterate_batches(td, 4, True, g1, shard=(1, 2))])
     assert not set(r0.tolist()) & set(r1.tolist()) and len(r0) == len(r1)
+
+
+def test_concurrent_workers_generate_one_dataset(tmp_path, monkeypatch):
+    """Two sweep workers asking for the same missing dataset: one generates, the other waits and reads it."""
+    import threading
+
+    from a2maml.data import generate as G
+
+    calls = []
+    real = G.generate_dataset
+    monkeypatch.setattr(G, "generate_dataset", lambda *a, **k: calls.append(1) or real(*a, **k))
+    results, errors = [], []
+
+    def worker():
+        try:
+            results.append(G.ensure_dataset(tmp_path, "left_turn", _sim(), TRAILS, seed=0, progress=False)[1])
+        except Exception as e:  # noqa: BLE001 - surfaced below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker) for _ in range(2)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert not errors and len(calls) == 1 and len(results) == 2
+    assert (results[0]["train"] == results[1]["train"]).all()

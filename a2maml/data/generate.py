@@ -8,6 +8,8 @@ directory is validated (complete, hash, file sizes) before it is used.
 """
 from __future__ import annotations
 
+import contextlib
+
 import dataclasses
 import time
 from pathlib import Path
@@ -219,5 +221,28 @@ def ensure_dataset(
     path = dataset_dir(cache_dir, scenario, sim, trails, seed)
     expected = config_hash(generation_config(scenario, sim, trails, seed))
     if not path.exists():
-        generate_dataset(path, scenario, sim, trails, seed, progress=progress)
+        with generation_lock(path):  # parallel sweep workers: one generates, the others wait
+            if not path.exists():
+                generate_dataset(path, scenario, sim, trails, seed, progress=progress)
     return path, open_dataset(path, expected_hash=expected)
+
+
+@contextlib.contextmanager
+def generation_lock(path: Path):
+    """An exclusive advisory lock on ``<path>.lock`` (POSIX flock; a no-op where fcntl is absent).
+
+    Without it, two workers of a joblib sweep that need the same missing dataset
+    would write into the same staging directory.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
