@@ -14,6 +14,7 @@ defaults:
 
 seed: 0          # model init, data order, gumbel noise; corruption has its own seed (corruption.seed)
 resume: false    # continue from <run dir>/checkpoints/last.pt
+skip_done: false # return a finished run's metrics.json instead of training again (same config only)
 run_dir: null    # default: Hydra's output directory
 
 hydra:

@@ -71,6 +71,19 @@ def test_checkpoint_from_another_config_is_refused(tmp_path, data_cache):
         run(_cfg(tmp_path, data_cache, "trainer.epochs=2", "method.fusion_dim=32", "resume=true"))
 
 
+def test_skip_done_reuses_a_finished_run_of_the_same_config_only(tmp_path, data_cache):
+    first = run(_cfg(tmp_path, data_cache, "trainer.epochs=1"))
+
+    def never(*_):
+        raise AssertionError("skip_done trained again")
+
+    again = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", "skip_done=true"),
+                trainer_hooks={"pre_epoch": [never]})
+    assert again == first
+    with pytest.raises(ValueError, match="another config"):
+        run(_cfg(tmp_path, data_cache, "trainer.epochs=2", "skip_done=true"))
+
+
 def test_u_stays_off_its_bound(tmp_path, data_cache):
     from a2maml.data.sources import load_data
     from a2maml.methods import build_method

@@ -36,7 +36,7 @@ log = logging.getLogger("a2maml")
 register_configs()
 
 # config entries that do not change results (excluded from the checkpoint fingerprint)
-_NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "logger", "resume", "run_dir",
+_NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "logger", "resume", "skip_done", "run_dir",
                 "data.progress", "data.cache_dir")
 
 
@@ -66,6 +66,23 @@ def make_logger(cfg: DictConfig, run_dir: Path):
                       **OmegaConf.to_container(cfg.logger.kwargs, resolve=True))
 
 
+def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
+    """The stored metrics of a finished run of the same config in ``run_dir``, else None.
+
+    Lets the Table-1, Table-2 and noise-sweep presets share one sweep directory:
+    a run that two presets both name (A2MAML at p = 0.3, say) is trained once.
+    A run of another config in the same directory is an error, not a silent skip.
+    """
+    path = run_dir / "metrics.json"
+    if not path.is_file():
+        return None
+    stored = json.loads(path.read_text())
+    if stored.get("fingerprint") != config_fingerprint:
+        raise ValueError(f"{path} holds a run of another config (fingerprint {stored.get('fingerprint')} != "
+                         f"{config_fingerprint}); use another hydra.sweep.dir or delete that run")
+    return stored
+
+
 def format_table(metrics: dict, title: str) -> str:
     keys = ["adr", "eir", "precision", "f1", "auroc", "ece", "package_size_kib",
             "accept_rate_clean", "accept_rate_corrupted"]
@@ -81,6 +98,10 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
     if run_dir is None:
         run_dir = Path(cfg.run_dir) if cfg.get("run_dir") else Path(HydraConfig.get().runtime.output_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    done = finished_run(run_dir, fingerprint(cfg)) if cfg.get("skip_done") else None
+    if done is not None:
+        log.info("skip_done: %s already holds the metrics of this exact config", run_dir)
+        return done
     if cfg.trainer.num_threads > 0:
         torch.set_num_threads(cfg.trainer.num_threads)
     torch.manual_seed(cfg.seed)
@@ -111,6 +132,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
         "dataset": str(data.path),
         "parameters": sum(p.numel() for p in model.parameters()),
         "commit": git_commit(),
+        "fingerprint": fingerprint(cfg),
         "note": "metrics of the last epoch's model on the corrupted test split (no test-set model selection)",
     }
     if trainer.dist.main:
