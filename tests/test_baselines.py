@@ -308,3 +308,24 @@ def test_ablation_presets_match_the_overrides(name, selection, bayesian):
     stages = [type(s) for s in build("a2maml", TRAINED_AGENTS, f"method.selection={str(selection).lower()}",
                                      f"method.bayesian_fusion={str(bayesian).lower()}").pipeline]
     assert (S.SelectionPolicy in stages) == selection and (S.BayesianAggregation in stages) == bayesian
+
+
+def test_bandwidth_term_prices_the_expected_package_and_trains_the_policy():
+    """loss_communication = comm_weight x E[KiB per link]: with accept probabilities forced to
+    the hard decisions it equals the package (less the tokens); its gradient reaches pi_theta."""
+    td = batch(frames=8, seed=3)
+    model = build("a2maml")
+    out = run(model, td, True)
+    losses = model.losses(out)
+    policy = next(s for s in model.pipeline if isinstance(s, S.SelectionPolicy))
+    losses["loss_communication"].backward()
+    assert policy.w2.grad is not None and policy.w2.grad.abs().sum() > 0
+    for m in model.modalities:  # hard probabilities: the expectation is the package itself
+        out.set(S.accept_prob_key(m), out.get(S.select_key(m)).detach())
+    links = model.links(out)
+    tokens = len(model.modalities) * 4
+    package = (model.package_bytes(out).sum() - tokens * links.sum()) / links.sum() / 1024
+    torch.testing.assert_close(model.losses(out)["loss_communication"].detach(), model.cfg.comm_weight * package)
+    for name in ("a2maml_wo_selection", "single_agent"):  # nothing to choose: no bandwidth term
+        other = build(name)
+        assert "loss_communication" not in other.losses(run(other, td, True)).keys()

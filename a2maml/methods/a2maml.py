@@ -27,6 +27,7 @@ class A2MAMLConfig(MethodConfig):
     gumbel_tau: float
     sample_features: bool
     uncertainty_weight: float  # lambda of Eq. 8
+    comm_weight: float  # lambda_c: cost per expected KiB received per link (not in the paper)
     ego_skip: bool  # also give the head the ego's own features (not in the paper)
 
 
@@ -63,7 +64,25 @@ class A2MAML(Method):
             reg = reg + ((u + torch.exp(-u) - 1).mean(-1) * avail).sum()
             count = count + avail.sum()
         out["loss_uncertainty"] = self.cfg.uncertainty_weight * reg / max(float(count), 1.0)
+        if self.uses_tokens and self.cfg.comm_weight > 0:
+            out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
         return out
+
+    def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
+        """E[KiB received per link] under the policy's accept probabilities (differentiable in theta).
+
+        The paper's Eq. 8 has no bandwidth term, and without one nothing asks
+        the policy to reject: trained policies accepted every modality
+        (docs/method.md). This prices each accepted modality at its bytes.
+        """
+        link = self.links(td)
+        eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
+        prob = torch.stack([td.get(S.accept_prob_key(m)) for m in self.modalities], dim=-1)
+        kib = (prob * eligible).sum(-1) * self._bytes_per_modality() / 1024
+        return kib.sum() / link.sum().clamp_min(1)
+
+    def _bytes_per_modality(self) -> int:
+        return (2 if self.cfg.bayesian_fusion else 1) * self.feature_dim * self.cfg.bytes_per_value  # f (+ u)
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """Tokens (one scalar per modality, when the policy needs them) + f and u of each accepted modality."""
@@ -72,7 +91,7 @@ class A2MAML(Method):
         if not self.cfg.communicate:
             return torch.zeros_like(link)
         accepted = torch.stack([td.get(S.select_key(m)).detach() for m in self.modalities], dim=-1).sum(-1)
-        per_modality = (2 if self.cfg.bayesian_fusion else 1) * self.feature_dim * bpv  # f (+ u for the weights)
+        per_modality = self._bytes_per_modality()
         tokens = len(self.modalities) * bpv if self.uses_tokens else 0
         return link * (tokens + accepted * per_modality)
 

@@ -166,7 +166,7 @@ class UncertaintyToken(Stage):
 
 
 # ---------------------------------------------------------------- Eq. 3-5: selection
-def _eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
+def eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """[B, A, M]: a collaborator can be selected only if present, in range and holding m."""
     avail = _stack(td, [C.available_key(m) for m in modalities])
     link = (td.get(C.VALID) & td.get(C.IN_RANGE))[..., None]
@@ -232,7 +232,7 @@ class SelectionPolicy(_SelectionBase):
             z = F.gumbel_softmax(logits, tau=self.tau, hard=True)[..., 1]  # Eq. 4-5
         else:
             z = (logits[..., 1] > logits[..., 0]).to(logits.dtype)
-        z = z * _eligible(td, self.modalities)
+        z = z * eligible(td, self.modalities)
         return self._write(td, _with_ego(z, td, self.modalities), prob)
 
 
@@ -240,7 +240,7 @@ class AcceptAll(_SelectionBase):
     """No selection (ablation 'w/o active selection'): every eligible modality is transmitted."""
 
     def forward(self, td):
-        z = _eligible(td, self.modalities).float()
+        z = eligible(td, self.modalities).float()
         return self._write(td, _with_ego(z, td, self.modalities), z)
 
 
@@ -248,7 +248,7 @@ class EgoOnly(_SelectionBase):
     """Every collaborator masked out: the single-agent reference of the same model."""
 
     def forward(self, td):
-        z = torch.zeros_like(_eligible(td, self.modalities), dtype=torch.float32)
+        z = torch.zeros_like(eligible(td, self.modalities), dtype=torch.float32)
         return self._write(td, _with_ego(z, td, self.modalities), z)
 
 

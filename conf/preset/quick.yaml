@@ -1,5 +1,10 @@
 # @package _global_
-# CPU scale (default): small camera and encoders; about 1.5 min per run on 2 cores.
+# CPU scale (default): small camera and encoders, 96 training trails seen 4 times
+# (more trails and fewer epochs generalise better than the reverse at the same cost);
+# about 1 min per run on one core (docs/benchmarks.md).
+data:
+  train_trails: 96
+  test_trails: 48
 trainer:
-  epochs: 24
-  eval_every: 6   # evaluation does not change training; the last epoch is always evaluated
+  epochs: 4
+  eval_every: 4   # evaluation does not change training; the last epoch is always evaluated
