@@ -32,3 +32,23 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
     assert "a2maml / overtaking / p=0.3 / seed=0" not in text.split("Missing")[-1]
     assert (sweep / "table1.tex").read_text().count(r"\\") >= 2
     assert (sweep / "fig_selection.png").exists(), text
+
+
+def test_claims_are_computed_from_the_runs():
+    from trainers.report import aggregate, check_claims
+
+    def r(method, scenario, p, seed, adr, ps=0.5):
+        return {"method": method, "scenario": scenario, "p": p, "seed": seed, "adr": adr,
+                "package_size_kib": ps}
+
+    runs = [r("a2maml", "left_turn", 0.3, s, 0.6, 0.3) for s in (0, 1)]
+    runs += [r("single_agent", "left_turn", 0.3, s, 0.7, 0.0) for s in (0, 1)]
+    runs += [r("v2x_vit", "left_turn", 0.3, s, 0.5, 0.53) for s in (0, 1)]
+    runs += [r("a2maml", "left_turn", 0.7, 0, 0.55), r("v2x_vit", "left_turn", 0.7, 0, 0.3)]
+    lines = check_claims(aggregate(runs))
+    text = "\n".join(lines)
+    assert "Left Turn, p = 0.3: A2MAML has the highest mean ADR of 3 methods: **does not hold**" in text
+    assert "best Single-Agent 70.0" in text
+    assert "Lowest package size among the collaborative methods: holds" in text  # single agent sends nothing
+    assert "falls less from p = 0.3 to 0.7 for A2MAML than for V2X-ViT: holds" in text
+    assert "ablation" not in text  # no ablation runs, no ablation claim

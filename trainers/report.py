@@ -178,6 +178,58 @@ def noise_figure(agg, path: Path, methods=("a2maml", "v2x_vit")) -> bool:
     return True
 
 
+def _mean(agg, key, metric="adr"):
+    st = agg.get(key)
+    return st[metric][0] if st and st.get(metric) else None
+
+
+def check_claims(agg) -> list[str]:
+    """The paper's claims (issue 5's must-shows), each computed from these runs: holds / does not hold."""
+    lines = []
+
+    def verdict(ok):
+        return "holds" if ok else "**does not hold**"
+
+    p = 0.3
+    collab = [m for m in TABLE1 if m != "single_agent"]
+    for s in SCENARIOS:
+        adr = {m: _mean(agg, (m, s, p)) for m in TABLE1 if _mean(agg, (m, s, p)) is not None}
+        if "a2maml" in adr and len(adr) > 1:
+            best = max(adr, key=adr.get)
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML has the highest mean ADR of {len(adr)} methods: "
+                         f"{verdict(best == 'a2maml')} (A2MAML {adr['a2maml'] * 100:.1f}, best "
+                         f"{TITLES.get(best, best)} {adr[best] * 100:.1f})")
+    ps = {}
+    for m in collab:
+        vals = [_mean(agg, (m, s, p), "package_size_kib") for s in SCENARIOS]
+        vals = [v for v in vals if v is not None]
+        if vals:
+            ps[m] = statistics.mean(vals)
+    if "a2maml" in ps and len(ps) > 1:
+        low = min(ps, key=ps.get)
+        lines.append(f"- Lowest package size among the collaborative methods: {verdict(low == 'a2maml')} "
+                     f"(A2MAML {ps['a2maml']:.3f} KiB, lowest {TITLES.get(low, low)} {ps[low]:.3f} KiB)")
+    for s in SCENARIOS:
+        adr = {m: _mean(agg, (m, s, p)) for m in TABLE2}
+        if all(v is not None for v in adr.values()):
+            full = adr["a2maml"] > max(adr[m] for m in TABLE2[1:])
+            order = adr["a2maml_wo_bayesian"] > adr["a2maml_wo_both"]
+            lines.append(f"- {SCENARIO_TITLES[s]}: full A2MAML beats each ablation: {verdict(full)}; "
+                         f"w/o Bayesian fusion beats w/o both: {verdict(order)} (ADR "
+                         + ", ".join(f"{TITLES[m]} {v * 100:.1f}" for m, v in adr.items()) + ")")
+    for s in SCENARIOS:
+        drop = {}
+        for m in ("a2maml", "v2x_vit"):
+            lo, hi = _mean(agg, (m, s, 0.3)), _mean(agg, (m, s, 0.7))
+            if lo is not None and hi is not None:
+                drop[m] = lo - hi
+        if len(drop) == 2:
+            lines.append(f"- {SCENARIO_TITLES[s]}: ADR falls less from p = 0.3 to 0.7 for A2MAML than for V2X-ViT: "
+                         f"{verdict(drop['a2maml'] < drop['v2x_vit'])} (drop A2MAML {drop['a2maml'] * 100:.1f}, "
+                         f"V2X-ViT {drop['v2x_vit'] * 100:.1f} points)")
+    return lines
+
+
 def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Path:
     out = out or root
     out.mkdir(parents=True, exist_ok=True)
@@ -190,6 +242,11 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
              f"{len(runs)} finished runs; mean ± std over seeds (a value without ± comes from one seed); ADR, EIR in %; ECE in [0, 1]; "
              "PS = KiB received by the ego per in-range collaborator per frame (mean over scenarios). "
              "Rows in *italics* are the paper's numbers (AutoCastSim, 200 epochs, their hardware).", ""]
+    commits = sorted({str(r.get("commit", "unknown")) for r in runs})
+    lines += [f"Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.", ""]
+    claims = check_claims(agg)
+    if claims:
+        lines += ["## The paper's claims, checked on these runs", "", *claims, ""]
     ps_all = sorted({k[2] for k in agg})
     for p in ps_all:
         t1 = method_table(agg, TABLE1, p)
