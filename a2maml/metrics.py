@@ -7,6 +7,10 @@
   (everything the receiver needs: tokens, handshakes, features, variances).
 * accept_rate_clean / accept_rate_corrupted - how often an eligible collaborator
   modality was selected when clean / corrupted (ground-truth flags, diagnostics only).
+* adr_ego_sees / adr_only_collaborators_see / adr_nobody_sees - ADR on the brake
+  frames where the ego's sensors hit the hazard, where only a linked collaborator's
+  do, and where nobody's do (ground-truth visibility, diagnostics only): the middle
+  group is where collaboration can help, and ``share_*`` says how large each group is.
 * rho_<m>_clean / rho_<m>_corrupted - mean uncertainty token of clean and corrupted
   sensors (methods that compute rho): whether u tells broken sensors apart.
 """
@@ -26,11 +30,15 @@ from torchmetrics.classification import (
 from . import contract as C
 
 
+VISIBILITY_GROUPS = ("ego_sees", "only_collaborators_see", "nobody_sees")
+
+
 class EvalMetrics:
     """Accumulates over batches; ``compute()`` returns plain floats."""
 
     def __init__(self, modalities, threshold: float = 0.5):
         self.modalities = list(modalities)
+        self.threshold = threshold
         kw = dict(threshold=threshold)
         self.scores = {
             "adr": BinaryRecall(**kw),
@@ -45,6 +53,7 @@ class EvalMetrics:
         self.accept = {"clean": [0.0, 0.0], "corrupted": [0.0, 0.0]}  # [accepted, eligible]
         self.frames = 0
         self.rho = {}  # (modality, clean|corrupted) -> [sum, count]
+        self.by_visibility = {g: [0.0, 0.0] for g in VISIBILITY_GROUPS}  # [detected, brake frames]
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor, links: torch.Tensor) -> None:
@@ -55,6 +64,7 @@ class EvalMetrics:
         self.bytes_sum += float(package_bytes.sum())
         self.links += float(links.sum())
         self.frames += prob.shape[0]
+        self._update_visibility(td, prob >= self.threshold, target.bool(), links)
         for m in self.modalities:
             sel_key = (C.AGENTS, m, "select")
             if sel_key not in td.keys(include_nested=True):
@@ -74,12 +84,29 @@ class EvalMetrics:
                     acc[0] += float(rho[group].sum())
                     acc[1] += float(group.sum())
 
+    def _update_visibility(self, td, detected, brake, links) -> None:
+        keys = [C.hazard_visible_key(m) for m in self.modalities if C.hazard_visible_key(m) in td.keys(include_nested=True)]
+        if not keys:
+            return  # real data without visibility flags
+        seen = torch.stack([td.get(k).bool().cpu() for k in keys]).any(0)  # [B, A], any modality
+        ego = seen[:, 0]
+        collab = (seen & links.bool().cpu())[:, 1:].any(1)
+        groups = {"ego_sees": ego, "only_collaborators_see": ~ego & collab, "nobody_sees": ~ego & ~collab}
+        for name, group in groups.items():
+            self.by_visibility[name][0] += float((detected & brake & group).sum())
+            self.by_visibility[name][1] += float((brake & group).sum())
+
     def compute(self) -> dict[str, float]:
         out = {name: float(metric.compute()) for name, metric in self.scores.items()}
         out["package_size_kib"] = self.bytes_sum / max(self.links, 1.0) / 1024.0
         out["frames"] = self.frames
         for name, (acc, total) in self.accept.items():
             out[f"accept_rate_{name}"] = acc / total if total else float("nan")
+        brakes = sum(n for _, n in self.by_visibility.values())
+        for name, (hit, n) in self.by_visibility.items():
+            if brakes:
+                out[f"adr_{name}"] = hit / n if n else float("nan")
+                out[f"share_{name}"] = n / brakes
         for (m, name), (total, count) in self.rho.items():
             out[f"rho_{m}_{name}"] = total / count if count else float("nan")
         return out

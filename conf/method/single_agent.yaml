@@ -13,7 +13,7 @@ policy_per_modality: true
 gumbel_tau: 1.0
 sample_features: false
 uncertainty_weight: 0.01
-comm_weight: 0.05          # bandwidth term: lambda_c x expected KiB received per link (selection only; docs/method.md)
+comm_weight: 0.01          # bandwidth term: lambda_c x expected KiB received per link (selection only; docs/method.md)
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
 fusion_dim: 64
 head_hidden: 128

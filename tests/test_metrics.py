@@ -1,0 +1,55 @@
+"""Evaluation metrics: ADR/EIR on crafted predictions, and ADR split by who sees the hazard."""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+
+from a2maml import contract as C
+from a2maml.metrics import EvalMetrics
+
+
+def _frames(labels, logits, ego_sees, collab_sees, linked):
+    b = len(labels)
+    vis = torch.zeros(b, 2, dtype=torch.bool)
+    vis[:, 0] = torch.tensor(ego_sees)
+    vis[:, 1] = torch.tensor(collab_sees)
+    agents = TensorDict({"rgb": {"hazard_visible": vis.clone(), "available": torch.ones(b, 2, dtype=torch.bool)},
+                         "lidar": {"hazard_visible": torch.zeros(b, 2, dtype=torch.bool),
+                                   "available": torch.ones(b, 2, dtype=torch.bool)}}, batch_size=[b, 2])
+    td = TensorDict({C.AGENTS: agents, C.LABEL: torch.tensor(labels, dtype=torch.float32),
+                     "logit": torch.tensor(logits, dtype=torch.float32)}, batch_size=[b])
+    links = torch.zeros(b, 2, dtype=torch.bool)
+    links[:, 1] = torch.tensor(linked)
+    return td, links
+
+
+def test_adr_eir_and_adr_by_hazard_visibility():
+    # 6 brake frames: 2 the ego sees (1 detected), 2 only the collaborator sees (both detected),
+    # 1 seen by an unlinked collaborator only (= nobody linked; missed), 1 nobody sees (detected);
+    # 2 non-brake frames, one false alarm.
+    labels = [1, 1, 1, 1, 1, 1, 0, 0]
+    logits = [5, -5, 5, 5, -5, 5, 5, -5]
+    ego = [1, 1, 0, 0, 0, 0, 0, 0]
+    collab = [0, 0, 1, 1, 1, 0, 0, 0]
+    linked = [1, 1, 1, 1, 0, 1, 1, 1]
+    td, links = _frames(labels, logits, ego, collab, linked)
+    m = EvalMetrics(["rgb", "lidar"])
+    m.update(td, torch.zeros(8, 2), links)
+    out = m.compute()
+    assert math.isclose(out["adr"], 4 / 6, rel_tol=1e-6)
+    assert math.isclose(out["eir"], 5 / 8, rel_tol=1e-6)
+    assert out["adr_ego_sees"] == 0.5 and out["adr_only_collaborators_see"] == 1.0
+    assert out["adr_nobody_sees"] == 0.5
+    assert math.isclose(out["share_only_collaborators_see"], 2 / 6)
+    assert math.isclose(sum(out[f"share_{g}"] for g in ("ego_sees", "only_collaborators_see", "nobody_sees")), 1.0)
+
+
+def test_no_visibility_flags_no_visibility_metrics():
+    td, links = _frames([1, 0], [5, -5], [0, 0], [0, 0], [1, 1])
+    for m in ("rgb", "lidar"):
+        del td[C.hazard_visible_key(m)]
+    m = EvalMetrics(["rgb", "lidar"])
+    m.update(td, torch.zeros(2, 2), links)
+    assert not any(k.startswith("adr_") for k in m.compute())
