@@ -20,6 +20,7 @@ VALID = (AGENTS, "valid")  # bool [B, A], slot holds a vehicle
 IN_RANGE = (AGENTS, "in_range")  # bool [B, A], within communication range of the ego
 POSE = (AGENTS, "pose")  # float32 [B, A, 3]: x, y (m), yaw (rad) in the ego frame
 SPEED = (AGENTS, "speed")  # float32 [B, A], m/s
+DELAY = (AGENTS, "delay")  # optional float32 [B, A], seconds of latency (absent = 0; V2X-ViT reads it)
 
 # labels and ids (batch [B])
 LABEL = "label"  # float32 [B], 1.0 = the expert brakes (accident-prone frame)
