@@ -52,3 +52,25 @@ def test_claims_are_computed_from_the_runs():
     assert "Lowest package size among the collaborative methods: holds" in text  # single agent sends nothing
     assert "falls less from p = 0.3 to 0.7 for A2MAML than for V2X-ViT: holds" in text
     assert "ablation" not in text  # no ablation runs, no ablation claim
+
+
+def test_expected_grid_is_the_union_of_launches_sharing_a_directory(tmp_path):
+    """table1 then noise_sweep into one sweep dir: multirun.yaml keeps the last launch only,
+    the jobs' .hydra/hydra.yaml keep theirs; the grid is the union."""
+    from omegaconf import OmegaConf
+
+    from trainers.report import expected_grid
+
+    def job(subdir, params, method, p):
+        d = tmp_path / subdir / ".hydra"
+        d.mkdir(parents=True)
+        OmegaConf.save(OmegaConf.create({"hydra": {"sweeper": {"params": params}, "overrides": {"task": []}}}),
+                       d / "hydra.yaml")
+        OmegaConf.save(OmegaConf.create({"method": {"name": method}, "scenario": {"name": "left_turn"},
+                                         "corruption": {"p": p}, "seed": 0}), d / "config.yaml")
+
+    job("a", {"method": "single_agent,a2maml", "seed": "0,1"}, "a2maml", 0.3)
+    job("b", {"method": "a2maml", "corruption.p": "0.5,0.7"}, "a2maml", 0.5)
+    grid = {(g["method"], g["p"], g["seed"]) for g in expected_grid(tmp_path)}
+    assert grid == {("single_agent", 0.3, 0), ("single_agent", 0.3, 1), ("a2maml", 0.3, 0), ("a2maml", 0.3, 1),
+                    ("a2maml", 0.5, 0), ("a2maml", 0.7, 0)}

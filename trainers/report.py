@@ -54,29 +54,56 @@ def gather(root: Path) -> list[dict]:
     return runs
 
 
-def expected_grid(root: Path) -> list[dict] | None:
-    """The sweep's combinations from Hydra's multirun.yaml (None when there is none)."""
+def _launch_grid(hydra_cfg, job_cfg) -> list[dict]:
+    """The combinations of one Hydra launch: its sweeper params and comma overrides over the job config."""
     from omegaconf import OmegaConf
 
-    files = sorted(root.rglob("multirun.yaml"))
-    if not files:
-        return None
+    params = OmegaConf.to_container(hydra_cfg.sweeper.params) if hydra_cfg.sweeper.get("params") else {}
+    for override in hydra_cfg.overrides.task:
+        key, _, value = override.partition("=")
+        if "," in value and not key.startswith("hydra"):
+            params[key.lstrip("+")] = value
+    base = {"method": job_cfg.method.name, "scenario": job_cfg.scenario.name, "corruption.p": job_cfg.corruption.p,
+            "seed": job_cfg.seed}
+    axes = {k: [v.strip() for v in str(vals).split(",")] for k, vals in params.items()}
+    keys = list(axes)
     grid = []
-    for f in files:
-        cfg = OmegaConf.load(f)
-        params = OmegaConf.to_container(cfg.hydra.sweeper.params) if cfg.hydra.sweeper.get("params") else {}
-        for override in cfg.hydra.overrides.task:
-            key, _, value = override.partition("=")
-            if "," in value and not key.startswith("hydra"):
-                params[key.lstrip("+")] = value
-        base = {"method": cfg.method.name, "scenario": cfg.scenario.name, "corruption.p": cfg.corruption.p,
-                "seed": cfg.seed}
-        axes = {k: [v.strip() for v in str(vals).split(",")] for k, vals in params.items()}
-        keys = list(axes)
-        for combo in itertools.product(*(axes[k] for k in keys)):
-            point = {**base, **dict(zip(keys, combo))}
-            grid.append({"method": str(point["method"]), "scenario": str(point["scenario"]),
-                         "p": float(point["corruption.p"]), "seed": int(point["seed"])})
+    for combo in itertools.product(*(axes[k] for k in keys)):
+        point = {**base, **dict(zip(keys, combo))}
+        grid.append({"method": str(point["method"]), "scenario": str(point["scenario"]),
+                     "p": float(point["corruption.p"]), "seed": int(point["seed"])})
+    return grid
+
+
+def expected_grid(root: Path) -> list[dict] | None:
+    """The union of the sweeps' combinations (None when no launch left a record).
+
+    Hydra keeps one ``multirun.yaml`` per sweep directory, so when several
+    presets share a directory (table1, table2 and noise_sweep with
+    ``skip_done=true``) only the last launch is there; every job's
+    ``.hydra/hydra.yaml`` keeps its own launch's sweeper params, so those are
+    read too.
+    """
+    from omegaconf import OmegaConf
+
+    sources = [(cfg.hydra, cfg) for cfg in map(OmegaConf.load, sorted(root.rglob("multirun.yaml")))]
+    seen_launches = set()
+    for hydra_file in sorted(root.rglob(".hydra/hydra.yaml")):
+        hydra_cfg = OmegaConf.load(hydra_file).hydra
+        job_file = hydra_file.with_name("config.yaml")
+        if not job_file.is_file():
+            continue
+        job_cfg = OmegaConf.load(job_file)
+        params = OmegaConf.to_container(hydra_cfg.sweeper.params) if hydra_cfg.sweeper.get("params") else {}
+        fixed = {k: str(OmegaConf.select(job_cfg, k)) for k in ("method.name", "scenario.name", "corruption.p", "seed")
+                 if k.split(".")[0] not in params and k not in params}
+        launch = (json.dumps(params, sort_keys=True), json.dumps(fixed, sort_keys=True))
+        if launch not in seen_launches:  # one grid per launch, not per job
+            seen_launches.add(launch)
+            sources.append((hydra_cfg, job_cfg))
+    if not sources:
+        return None
+    grid = [point for hydra_cfg, job_cfg in sources for point in _launch_grid(hydra_cfg, job_cfg)]
     unique = {tuple(sorted(g.items())): g for g in grid}
     return list(unique.values())
 
@@ -89,7 +116,8 @@ def aggregate(runs: list[dict]) -> dict:
     for key, rs in groups.items():
         stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
-                       "accept_rate_corrupted", "wall_seconds"):
+                       "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
+                       "adr_nobody_sees", "share_only_collaborators_see"):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -183,6 +211,19 @@ def _mean(agg, key, metric="adr"):
     return st[metric][0] if st and st.get(metric) else None
 
 
+def visibility_table(agg) -> list[str]:
+    rows = [(k, st) for k, st in sorted(agg.items()) if st.get("adr_only_collaborators_see")]
+    if not rows:
+        return []
+    out = ["| method | scenario | p | ADR ego sees | ADR only collaborators see | ADR nobody sees | share only collaborators |",
+           "|---|---|---|---|---|---|---|"]
+    for (m, s, p), st in rows:
+        n = st["n"]
+        out.append(f"| {m} | {s} | {p} | {_pm(st['adr_ego_sees'], n=n)} | {_pm(st['adr_only_collaborators_see'], n=n)} | "
+                   f"{_pm(st['adr_nobody_sees'], n=n)} | {_pm(st['share_only_collaborators_see'], n=n)} |")
+    return out
+
+
 def check_claims(agg) -> list[str]:
     """The paper's claims (issue 5's must-shows), each computed from these runs: holds / does not hold."""
     lines = []
@@ -262,6 +303,13 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
         diag.append(f"| {m} | {s} | {p} | {n} | {_pm(st['accept_rate_clean'], 1, 3, n)} | "
                     f"{_pm(st['accept_rate_corrupted'], 1, 3, n)} | {_pm(st['wall_seconds'], 1, 0, n)} |")
     lines += ["## Selection diagnostics (ground-truth corruption flags; no model reads them)", "", *diag, ""]
+    vis = visibility_table(agg)
+    if vis:
+        lines += ["## Where collaboration can help (ground-truth hazard visibility; no model reads it)", "",
+                  "ADR on the brake frames split by whose sensors hit the hazard actor: the ego's, only a linked "
+                  "collaborator's, or nobody's. Only the middle group needs collaboration; a high single-agent ADR "
+                  "there means the label is predictable from the ego's own state (its speed, the scene layout).", "",
+                  *vis, ""]
     if noise_figure(agg, out / "fig_noise.png"):
         lines += ["## ADR against corruption probability", "", "![noise](fig_noise.png)", ""]
     if qualitative:
