@@ -28,6 +28,7 @@ from torchmetrics.classification import (
 )
 
 from . import contract as C
+from .data.stats import sees_hazard
 
 
 VISIBILITY_GROUPS = ("ego_sees", "only_collaborators_see", "nobody_sees")
@@ -64,7 +65,7 @@ class EvalMetrics:
         self.bytes_sum += float(package_bytes.sum())
         self.links += float(links.sum())
         self.frames += prob.shape[0]
-        self._update_visibility(td, prob >= self.threshold, target.bool(), links)
+        self._update_visibility(td, prob > self.threshold, target.bool(), links)  # torchmetrics' rule
         for m in self.modalities:
             sel_key = (C.AGENTS, m, "select")
             if sel_key not in td.keys(include_nested=True):
@@ -85,10 +86,10 @@ class EvalMetrics:
                     acc[1] += float(group.sum())
 
     def _update_visibility(self, td, detected, brake, links) -> None:
-        keys = [C.hazard_visible_key(m) for m in self.modalities if C.hazard_visible_key(m) in td.keys(include_nested=True)]
-        if not keys:
+        """The grouping of ``a2maml.data.stats.occlusion_stats``, restricted to the ego's links."""
+        if not any(C.hazard_visible_key(m) in td.keys(include_nested=True) for m in C.MODALITIES):
             return  # real data without visibility flags
-        seen = torch.stack([td.get(k).bool().cpu() for k in keys]).any(0)  # [B, A], any modality
+        seen = sees_hazard(td).cpu()
         ego = seen[:, 0]
         collab = (seen & links.bool().cpu())[:, 1:].any(1)
         groups = {"ego_sees": ego, "only_collaborators_see": ~ego & collab, "nobody_sees": ~ego & ~collab}

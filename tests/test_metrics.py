@@ -17,7 +17,9 @@ def _frames(labels, logits, ego_sees, collab_sees, linked):
     vis[:, 1] = torch.tensor(collab_sees)
     agents = TensorDict({"rgb": {"hazard_visible": vis.clone(), "available": torch.ones(b, 2, dtype=torch.bool)},
                          "lidar": {"hazard_visible": torch.zeros(b, 2, dtype=torch.bool),
-                                   "available": torch.ones(b, 2, dtype=torch.bool)}}, batch_size=[b, 2])
+                                   "available": torch.ones(b, 2, dtype=torch.bool)},
+                         "valid": torch.ones(b, 2, dtype=torch.bool), "in_range": torch.ones(b, 2, dtype=torch.bool)},
+                        batch_size=[b, 2])
     td = TensorDict({C.AGENTS: agents, C.LABEL: torch.tensor(labels, dtype=torch.float32),
                      "logit": torch.tensor(logits, dtype=torch.float32)}, batch_size=[b])
     links = torch.zeros(b, 2, dtype=torch.bool)

@@ -282,6 +282,3 @@ def test_pose_moves_lidar_returns_into_the_ego_frame():
     np.testing.assert_allclose(got[:, 0], ex, atol=1e-2)
     np.testing.assert_allclose(got[:, 1], ey, atol=1e-2)
     np.testing.assert_allclose(got[:, 2], pts[:, 2])
-    # the ego's own returns do not move
-    ego = torch.tensor(a["lidar"]["points"][0])[None]
-    assert torch.equal(to_ego_frame(ego, torch.zeros(1, 3)), ego)

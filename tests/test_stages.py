@@ -192,3 +192,24 @@ def test_package_bytes_counts_tokens_features_and_variances():
     expected = link * (2 * 4 + accepted * 2 * d * 4)
     torch.testing.assert_close(got, expected)
     assert (build("single_agent").package_bytes(out) == 0).all()
+
+
+def test_lidar_encoder_in_the_ego_frame_reads_the_pose():
+    """ego_frame=True: moving a collaborator changes its LiDAR feature only; ego_frame=False ignores poses."""
+    from a2maml.models.encoders import PointNet
+    from a2maml.models.stages import GaussianEncoder
+    from a2maml.testing import random_batch
+
+    td = random_batch(2, 3, points=64, seed=5, p_missing=0.0)
+    moved = td.clone()
+    moved.get((C.AGENTS, "pose"))[:, 1] += torch.tensor([15.0, -4.0, 0.7])
+    for ego_frame in (True, False):
+        torch.manual_seed(0)
+        enc = GaussianEncoder("lidar", PointNet(max_points=64), 16, 6.0, ego_frame=ego_frame).eval()
+        assert (C.POSE in enc.in_keys) == ego_frame
+        a = enc(td.clone()).get((C.AGENTS, "lidar", "feature"))
+        b = enc(moved.clone()).get((C.AGENTS, "lidar", "feature"))
+        torch.testing.assert_close(a[:, [0, 2]], b[:, [0, 2]])
+        assert (not torch.allclose(a[:, 1], b[:, 1])) == ego_frame
+    with pytest.raises(ValueError, match="LiDAR points only"):
+        GaussianEncoder("rgb", PointNet(), 16, 6.0, ego_frame=True)

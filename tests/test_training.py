@@ -79,7 +79,7 @@ def test_skip_done_reuses_a_finished_run_of_the_same_config_only(tmp_path, data_
 
     again = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", "skip_done=true"),
                 trainer_hooks={"pre_epoch": [never]})
-    assert again == first
+    assert json.dumps(again, sort_keys=True) == json.dumps(first, sort_keys=True)  # NaN-safe
     with pytest.raises(ValueError, match="another config"):
         run(_cfg(tmp_path, data_cache, "trainer.epochs=2", "skip_done=true"))
 

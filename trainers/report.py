@@ -241,11 +241,10 @@ def check_claims(agg) -> list[str]:
                          f"{verdict(best == 'a2maml')} (A2MAML {adr['a2maml'] * 100:.1f}, best "
                          f"{TITLES.get(best, best)} {adr[best] * 100:.1f})")
     ps = {}
-    for m in collab:
-        vals = [_mean(agg, (m, s, p), "package_size_kib") for s in SCENARIOS]
-        vals = [v for v in vals if v is not None]
-        if vals:
-            ps[m] = statistics.mean(vals)
+    have = [m for m in collab if any(_mean(agg, (m, s, p)) is not None for s in SCENARIOS)]
+    common = [s for s in SCENARIOS if all(_mean(agg, (m, s, p), "package_size_kib") is not None for m in have)]
+    for m in have if common else []:  # the same scenarios for every method, or the mean is biased
+        ps[m] = statistics.mean(_mean(agg, (m, s, p), "package_size_kib") for s in common)
     if "a2maml" in ps and len(ps) > 1:
         low = min(ps, key=ps.get)
         lines.append(f"- Lowest package size among the collaborative methods: {verdict(low == 'a2maml')} "

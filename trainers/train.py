@@ -77,9 +77,16 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
     if not path.is_file():
         return None
     stored = json.loads(path.read_text())
+    if "fingerprint" not in stored:
+        log.warning("skip_done: %s predates config fingerprints; training again", path)
+        return None
     if stored.get("fingerprint") != config_fingerprint:
         raise ValueError(f"{path} holds a run of another config (fingerprint {stored.get('fingerprint')} != "
                          f"{config_fingerprint}); use another hydra.sweep.dir or delete that run")
+    if stored.get("commit") != git_commit():
+        log.warning("skip_done: %s was trained at commit %s, the tree is at %s; the fingerprint covers the "
+                    "config, not the code: delete the run if the model code changed", path, stored.get("commit"),
+                    git_commit())
     return stored
 
 
