@@ -27,7 +27,8 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
                          timeout=300, cwd=ROOT)
     assert rep.returncode == 0, rep.stderr[-3000:]
     text = (sweep / "results.md").read_text()
-    assert "A2MAML" in text and "Single-Agent" in text and "*paper*" in text
+    assert "A2MAML" in text and "Single-Agent" in text and "*paper*" in text and "## AUROC" in text
+    assert "## The paper's claims, checked on these runs" in text
     assert "single_agent / overtaking / p=0.3 / seed=1" in text
     assert "a2maml / overtaking / p=0.3 / seed=0" not in text.split("Missing")[-1]
     assert (sweep / "table1.tex").read_text().count(r"\\") >= 2

@@ -295,6 +295,19 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
         t2 = method_table(agg, TABLE2, p)
         if t2 and any(m != "a2maml" and (m, s, p) in agg for m in TABLE2 for s in SCENARIOS):
             lines += [f"## Table 2 layout (ablations), p = {p}", "", t2, ""]
+    for p in ps_all:
+        rows = [m for m in TABLE1 + TABLE2[1:] if any((m, sc, p) in agg for sc in SCENARIOS)]
+        if rows:
+            lines += [f"## AUROC (threshold-free), p = {p}", "",
+                      "ADR and EIR threshold the brake probability at 0.5, so a model that is a little more or "
+                      "less confident moves them a lot; AUROC ranks frames without a threshold.", "",
+                      "| method | " + " | ".join(SCENARIO_TITLES[sc] for sc in SCENARIOS) + " |",
+                      "|---|" + "---|" * len(SCENARIOS)]
+            for m in rows:
+                cells = [_pm(agg[(m, sc, p)]["auroc"], 1.0, 3, agg[(m, sc, p)]["n"]) if (m, sc, p) in agg else "missing"
+                         for sc in SCENARIOS]
+                lines.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
+            lines.append("")
     diag = ["| method | scenario | p | seeds | accept rate clean | accept rate corrupted | wall s/run |",
             "|---|---|---|---|---|---|---|"]
     for (m, s, p), st in sorted(agg.items()):
