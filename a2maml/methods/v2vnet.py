@@ -31,8 +31,6 @@ from .. import contract as C
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, register_method
 
-FUSED_EMBEDDING = (S.FUSED, "embedding")
-AGENT_EMBEDDING = (C.AGENTS, "embedding")
 
 
 @dataclass
@@ -80,8 +78,8 @@ class V2VGraphFusion(S.Stage):
         self.edge = nn.Linear(2 * embed_dim + 4, embed_dim)  # [h_i, h_j, T(pose_j -> i)] -> E
         self.gru = nn.GRUCell(2 * embed_dim, embed_dim)
         self.embed_dim = embed_dim
-        self.in_keys = [AGENT_EMBEDDING, C.POSE, C.VALID, C.IN_RANGE]
-        self.out_keys = [FUSED_EMBEDDING]
+        self.in_keys = [S.AGENT_EMBEDDING, C.POSE, C.VALID, C.IN_RANGE]
+        self.out_keys = [S.FUSED_EMBEDDING]
 
     def _aggregate(self, messages: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
         """messages [B, i, j, E], edge [B, i, j] -> [B, i, E]; nodes without neighbours get 0."""
@@ -92,7 +90,7 @@ class V2VGraphFusion(S.Stage):
         return torch.where(edge.any(2)[..., None], masked, torch.zeros_like(masked))
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        h = td.get(AGENT_EMBEDDING)
+        h = td.get(S.AGENT_EMBEDDING)
         b, a, e = h.shape
         if self.compress is not None:
             h = self.decompress(self.compress(h))
@@ -108,7 +106,7 @@ class V2VGraphFusion(S.Stage):
             aggregated = self._aggregate(messages, edge)
             h = self.gru(torch.cat([aggregated, h], dim=-1).reshape(b * a, 2 * e), h.reshape(b * a, e)).view(b, a, e)
             h = h * node[..., None]  # absent agents hold no state
-        td.set(FUSED_EMBEDDING, h[:, 0])
+        td.set(S.FUSED_EMBEDDING, h[:, 0])
         return td
 
 

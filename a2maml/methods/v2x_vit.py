@@ -38,9 +38,6 @@ from .. import contract as C
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, register_method
 
-FUSED_EMBEDDING = (S.FUSED, "embedding")
-AGENT_EMBEDDING = (C.AGENTS, "embedding")
-DELAY = (C.AGENTS, "delay")  # optional float [B, A] seconds; not in the contract (0 in our simulator)
 EGO, COLLABORATOR = 0, 1
 NUM_TYPES = 2
 
@@ -129,17 +126,17 @@ class V2XViTFusion(S.Stage):
         self.delay = nn.Linear(dim, dim)
         self.layers = nn.ModuleList(V2XViTLayer(dim, heads, ffn_dim, dropout) for _ in range(layers))
         self.norm = nn.LayerNorm(dim)
-        self.in_keys = [AGENT_EMBEDDING, C.POSE, C.SPEED, C.VALID, C.IN_RANGE]
-        self.optional_in_keys = [DELAY]
-        self.out_keys = [FUSED_EMBEDDING]
+        self.in_keys = [S.AGENT_EMBEDDING, C.POSE, C.SPEED, C.VALID, C.IN_RANGE]
+        self.optional_in_keys = [C.DELAY]
+        self.out_keys = [S.FUSED_EMBEDDING]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        x = td.get(AGENT_EMBEDDING)
+        x = td.get(S.AGENT_EMBEDDING)
         b, a, _ = x.shape
         pose, speed = td.get(C.POSE).to(x.dtype), td.get(C.SPEED).to(x.dtype)
         prior = torch.stack([pose[..., 0] / self.pose_scale, pose[..., 1] / self.pose_scale, torch.sin(pose[..., 2]),
                              torch.cos(pose[..., 2]), speed / self.speed_scale], dim=-1)
-        delay = td.get(DELAY, None)
+        delay = td.get(C.DELAY, None)
         delay = torch.zeros(b, a, dtype=x.dtype, device=x.device) if delay is None else delay.to(x.dtype)
         x = x + self.prior(prior) + self.delay(sinusoidal_encoding(delay * self.delay_scale, self.dim))
         present = td.get(C.VALID) & td.get(C.IN_RANGE)
@@ -149,7 +146,7 @@ class V2XViTFusion(S.Stage):
         types = nn.functional.one_hot(agent_type, NUM_TYPES).to(x.dtype).expand(b, a, NUM_TYPES)
         for layer in self.layers:  # depth, not agents
             x = layer(x, types, present)
-        td.set(FUSED_EMBEDDING, self.norm(x[:, 0]))
+        td.set(S.FUSED_EMBEDDING, self.norm(x[:, 0]))
         return td
 
 

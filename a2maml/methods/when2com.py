@@ -29,8 +29,8 @@ from tensordict import TensorDictBase
 from .. import contract as C
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, agent_level_stages, register_method
-from .who2com import (AGENT_EMBEDDING, FUSED_EMBEDDING, LINK_USED, LINK_WEIGHT, Handshake, collaborator_links,
-                      handshake_package_bytes, masked_softmax, write_selection)
+from .base import collaborator_links
+from .handshake import LINK_USED, LINK_WEIGHT, Handshake, handshake_package_bytes, masked_softmax, write_selection
 
 
 @dataclass
@@ -52,11 +52,11 @@ class When2comFusion(S.Stage):
         self.handshake = Handshake(embed_dim, query_dim, key_dim, hidden)
         self.threshold, self.ego_bias = threshold, ego_bias
         self.out_dim = embed_dim
-        self.in_keys = [AGENT_EMBEDDING, C.VALID, C.IN_RANGE] + [C.available_key(m) for m in self.modalities]
-        self.out_keys = [FUSED_EMBEDDING, LINK_WEIGHT, LINK_USED] + [S.select_key(m) for m in self.modalities]
+        self.in_keys = [S.AGENT_EMBEDDING, C.VALID, C.IN_RANGE] + [C.available_key(m) for m in self.modalities]
+        self.out_keys = [S.FUSED_EMBEDDING, LINK_WEIGHT, LINK_USED] + [S.select_key(m) for m in self.modalities]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        embedding = td.get(AGENT_EMBEDDING)
+        embedding = td.get(S.AGENT_EMBEDDING)
         link = collaborator_links(td)
         participants = link.clone()
         participants[:, 0] = True  # the ego scores its own key
@@ -70,7 +70,7 @@ class When2comFusion(S.Stage):
         else:
             weight = weight * (weight > self.threshold)
             used = link & (weight > 0)
-        td.set(FUSED_EMBEDDING, torch.einsum("ba,bae->be", weight, embedding))
+        td.set(S.FUSED_EMBEDDING, torch.einsum("ba,bae->be", weight, embedding))
         td.set(LINK_WEIGHT, weight)
         td.set(LINK_USED, used)
         write_selection(td, self.modalities, used)

@@ -29,6 +29,8 @@ from .. import contract as C
 from .encoders import GaussianHead
 
 FUSED = "fused"
+AGENT_EMBEDDING = (C.AGENTS, "embedding")  # [B, A, E]: per-agent intermediate fusion (AgentEmbedding)
+FUSED_EMBEDDING = (FUSED, "embedding")  # [B, F]: what the head reads
 
 
 def feature_key(m: str):
@@ -350,7 +352,7 @@ class ModalityFusion(Stage):
         self.in_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
         if ego_skip:
             self.in_keys += [feature_key(m_) for m_ in self.modalities]
-        self.out_keys = [(FUSED, "embedding")]
+        self.out_keys = [FUSED_EMBEDDING]
 
     def forward(self, td):
         f = torch.stack([td.get(fused_key(m, "feature")) for m in self.modalities], dim=1)  # [B, M, D]
@@ -360,7 +362,7 @@ class ModalityFusion(Stage):
         present = torch.stack([td.get(fused_key(m, "present")) for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
         proj = proj * present[..., None]
-        td.set((FUSED, "embedding"), torch.cat([proj.flatten(1), present.float()], dim=1))
+        td.set(FUSED_EMBEDDING, torch.cat([proj.flatten(1), present.float()], dim=1))
         return td
 
 
@@ -374,7 +376,7 @@ class PredictionHead(Stage):
 
     SPEED_SCALE = 10.0  # m/s -> network units
 
-    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=(FUSED, "embedding"),
+    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=FUSED_EMBEDDING,
                  ego_speed: bool = True):
         super().__init__()
         self.ego_speed = ego_speed
@@ -411,11 +413,11 @@ class AgentEmbedding(Stage):
                                   nn.Linear(embed_dim, embed_dim))
         self.embed_dim = embed_dim
         self.in_keys = [feature_key(m_) for m_ in self.modalities] + [C.available_key(m_) for m_ in self.modalities]
-        self.out_keys = [(C.AGENTS, "embedding")]
+        self.out_keys = [AGENT_EMBEDDING]
 
     def forward(self, td):
         f = _stack(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
         avail = _stack(td, [C.available_key(m) for m in self.modalities]).float()
         x = torch.cat([f * avail[..., None], avail[..., None]], dim=-1).flatten(2)
-        td.set((C.AGENTS, "embedding"), self.proj(x))
+        td.set(AGENT_EMBEDDING, self.proj(x))
         return td
