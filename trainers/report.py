@@ -344,8 +344,9 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     (out / "results.md").write_text("\n".join(lines))
     for p in ps_all:
         suffix = "" if p == 0.3 else f"_p{p}"
-        (out / f"table1{suffix}.tex").write_text(latex_table(agg, TABLE1, p, f"Performance (\\%) at p={p}"))
-        (out / f"table2{suffix}.tex").write_text(latex_table(agg, TABLE2, p, f"Ablations (\\%) at p={p}"))
+        for name, methods, caption in (("table1", TABLE1, "Performance"), ("table2", TABLE2, "Ablations")):
+            if sum(any((m, sc, p) in agg for sc in SCENARIOS) for m in methods) >= 2:  # a comparison, not one row
+                (out / f"{name}{suffix}.tex").write_text(latex_table(agg, methods, p, f"{caption} (\\%) at p={p}"))
     return out / "results.md"
 
 
