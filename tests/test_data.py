@@ -147,3 +147,15 @@ def test_concurrent_workers_generate_one_dataset(tmp_path, monkeypatch):
     [t.join() for t in threads]
     assert not errors and len(calls) == 1 and len(results) == 2
     assert (results[0]["train"] == results[1]["train"]).all()
+
+
+def test_file_systems_without_flock_still_generate(tmp_path, monkeypatch):
+    import fcntl
+
+    def refuse(*_):
+        raise OSError(38, "Function not implemented")
+
+    monkeypatch.setattr(fcntl, "flock", refuse)
+    with pytest.warns(UserWarning, match="cannot lock"):
+        path, splits = ensure_dataset(tmp_path, "overtaking", _sim(), TRAILS, seed=0, progress=False)
+    assert path.is_dir() and splits["train"].batch_size[0] > 0

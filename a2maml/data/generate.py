@@ -12,6 +12,7 @@ import contextlib
 
 import dataclasses
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -241,7 +242,13 @@ def generation_lock(path: Path):
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_name(path.name + ".lock"), "w") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        except OSError as err:  # some cluster file systems (Lustre, NFS) refuse flock
+            warnings.warn(f"cannot lock {handle.name} ({err}); parallel workers may generate this dataset "
+                          "twice (each in its own staging directory, so the result stays whole)", stacklevel=3)
+            yield
+            return
         try:
             yield
         finally:

@@ -285,7 +285,7 @@ class Overtaking(Scenario):
         p.hline(LANE - 0.15, p.x0, p.x1, WHITE, 0.25)
 
     def layout(self, b: Builder, mode: str):
-        rng, cfg = b.rng, b.cfg
+        rng = b.rng
         truck = sample_vehicle(rng, "truck", OCCLUDER, self.east, 0.0, 0.0)
         x_t = rng.uniform(20.0, 26.0)
         v_t = 0.0 if rng.random() < 0.5 else rng.uniform(1.0, 3.0)
