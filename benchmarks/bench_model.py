@@ -38,8 +38,8 @@ def matmul_flops(n=1024, reps=10):
     return 2 * n ** 3 * reps / (time.perf_counter() - start)
 
 
-def bench(preset, steps, method="a2maml"):
-    cfg = compose_config([f"preset={preset}", f"method={method}"])
+def bench(preset, steps, method="a2maml", overrides=()):
+    cfg = compose_config([f"preset={preset}", f"method={method}", *overrides])
     model = build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), 4)
     size = SIZES[preset]
     batch = random_batch(32, 4, size["height"], size["width"], size["points"], seed=0)
@@ -81,6 +81,10 @@ def main():
     parser.add_argument("--presets", nargs="+", default=["quick", "paper"])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--variant", action="append", default=[],
+                        help="also time the quick preset with these space-separated Hydra overrides "
+                             "(interleaved with the default, for same-run ratios); repeatable")
+    parser.add_argument("--rounds", type=int, default=1, help="passes over default + variants (median reported)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     peak = matmul_flops()
@@ -90,6 +94,20 @@ def main():
     for preset in args.presets:
         fps, lat, flops = bench(preset, args.steps if preset == "quick" else max(2, args.steps // 5))
         print(f"| {preset} | {fps:.0f} | {lat:.2f} | {flops / 1e9:.2f} | {flops / peak:.3f} |")
+    if args.variant:
+        variants = [("default", [])] + [(v, v.split()) for v in args.variant]
+        runs = {name: [] for name, _ in variants}
+        for _ in range(args.rounds):  # interleaved, so load changes hit every variant alike
+            for name, over in variants:
+                runs[name].append(bench("quick", args.steps, overrides=over)[:2])
+        print("\n| quick variant | train frames/s (median) | latency ms (median) | fps vs default | latency vs default |")
+        print("|---|---|---|---|---|")
+        base_fps = statistics.median(r[0] for r in runs["default"])
+        base_lat = statistics.median(r[1] for r in runs["default"])
+        for name, _ in variants:
+            fps = statistics.median(r[0] for r in runs[name])
+            lat = statistics.median(r[1] for r in runs[name])
+            print(f"| {name} | {fps:.0f} | {lat:.2f} | {fps / base_fps:.2f}x | {lat / base_lat:.2f}x |")
 
 
 if __name__ == "__main__":
