@@ -23,12 +23,14 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
         f"{m}/overtaking/p0.3/seed{s}" for m in ("a2maml", "single_agent") for s in (0, 1)}
     # one run lost: the report must say which
     (sweep / "single_agent/overtaking/p0.3/seed1/metrics.json").unlink()
+    (sweep / "NOTES.md").write_text("Seed 1 of the single agent was lost on purpose.")
     rep = subprocess.run([sys.executable, "-m", "trainers.report", str(sweep)], capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
     assert rep.returncode == 0, rep.stderr[-3000:]
     text = (sweep / "results.md").read_text()
     assert "A2MAML" in text and "Single-Agent" in text and "*paper*" in text and "## AUROC" in text
     assert "## The paper's claims, checked on these runs" in text
+    assert "Seed 1 of the single agent was lost on purpose." in text
     assert "single_agent / overtaking / p=0.3 / seed=1" in text
     assert "a2maml / overtaking / p=0.3 / seed=0" not in text.split("Missing")[-1]
     assert (sweep / "table1.tex").read_text().count(r"\\") >= 2

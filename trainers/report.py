@@ -9,6 +9,9 @@ std), and writes into ``--out`` (default: the directory itself):
 * ``table1.tex``, ``table2.tex``;
 * ``fig_noise.png``: ADR against p per scenario, with error bars (Figure 4);
 * ``fig_selection.png``: a qualitative example like Figure 3 from an A2MAML run.
+
+A hand-written ``NOTES.md`` in the output directory (why a claim holds or not)
+is copied into ``results.md`` under the computed claims.
 """
 from __future__ import annotations
 
@@ -287,6 +290,9 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     claims = check_claims(agg)
     if claims:
         lines += ["## The paper's claims, checked on these runs", "", *claims, ""]
+    notes = out / "NOTES.md"  # hand-written reading of the runs (why a claim does or does not hold)
+    if notes.is_file():
+        lines += ["## Notes by the people who ran this sweep (from NOTES.md)", "", notes.read_text().strip(), ""]
     ps_all = sorted({k[2] for k in agg})
     for p in ps_all:
         t1 = method_table(agg, TABLE1, p)
