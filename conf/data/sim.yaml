@@ -5,7 +5,7 @@ defaults:
 
 source: sim
 cache_dir: ${oc.env:A2MAML_CACHE,.a2maml_cache}
-train_trails: 32    # paper preset: 72 (about 13K frames per split over the three scenarios)
+train_trails: 32    # presets override: quick 96 (40-frame trails), paper 24 (180-frame trails, about 13K frames over the three scenarios)
 test_trails: 16
 seed: 0
 path: null
