@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The whole quick reproduction (Table 1, Table 2, Figure 4) and its wall time per preset.
+#   bash benchmarks/reproduce_quick.sh [sweep dir, default multirun/quick] [report dir, default <sweep dir>]
+# Two joblib workers with one torch thread each (a 2-core machine); runs that two presets
+# share are trained once (skip_done). Prints "<preset> new-or-reused runs, seconds" lines.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+sweep=${1:-multirun/quick}
+out=${2:-$sweep}
+total=0
+for e in table1 table2 noise_sweep; do
+  start=$(date +%s)
+  python -m trainers.train +experiment=$e hydra/launcher=local2 trainer.num_threads=1 \
+    trainer.progress=false data.progress=false skip_done=true hydra.sweep.dir="$sweep"
+  took=$(( $(date +%s) - start ))
+  total=$(( total + took ))
+  echo "$e: ${took} s" | tee -a "$sweep/timing.txt"
+done
+echo "all three presets: ${total} s" | tee -a "$sweep/timing.txt"
+python -m trainers.report "$sweep" --out "$out"
