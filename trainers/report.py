@@ -57,11 +57,15 @@ def gather(root: Path) -> list[dict]:
     return runs
 
 
-def _launch_grid(hydra_cfg, job_cfg) -> list[dict]:
-    """The combinations of one Hydra launch: its sweeper params and comma overrides over the job config."""
+def _sweeper_params(hydra_cfg) -> dict:
     from omegaconf import OmegaConf
 
-    params = OmegaConf.to_container(hydra_cfg.sweeper.params) if hydra_cfg.sweeper.get("params") else {}
+    return OmegaConf.to_container(hydra_cfg.sweeper.params) if hydra_cfg.sweeper.get("params") else {}
+
+
+def _launch_grid(hydra_cfg, job_cfg) -> list[dict]:
+    """The combinations of one Hydra launch: its sweeper params and comma overrides over the job config."""
+    params = _sweeper_params(hydra_cfg)
     for override in hydra_cfg.overrides.task:
         key, _, value = override.partition("=")
         if "," in value and not key.startswith("hydra"):
@@ -97,7 +101,7 @@ def expected_grid(root: Path) -> list[dict] | None:
         if not job_file.is_file():
             continue
         job_cfg = OmegaConf.load(job_file)
-        params = OmegaConf.to_container(hydra_cfg.sweeper.params) if hydra_cfg.sweeper.get("params") else {}
+        params = _sweeper_params(hydra_cfg)
         fixed = {k: str(OmegaConf.select(job_cfg, k)) for k in ("method.name", "scenario.name", "corruption.p", "seed")
                  if k.split(".")[0] not in params and k not in params}
         launch = (json.dumps(params, sort_keys=True), json.dumps(fixed, sort_keys=True))
@@ -109,6 +113,11 @@ def expected_grid(root: Path) -> list[dict] | None:
     grid = [point for hydra_cfg, job_cfg in sources for point in _launch_grid(hydra_cfg, job_cfg)]
     unique = {tuple(sorted(g.items())): g for g in grid}
     return list(unique.values())
+
+
+def has_runs(agg, method: str, p: float) -> bool:
+    """Whether the method has runs at probability p in any scenario."""
+    return any((method, s, p) in agg for s in SCENARIOS)
 
 
 def aggregate(runs: list[dict]) -> dict:
@@ -137,7 +146,7 @@ def _pm(stat, scale=100.0, digits=1, n=2):
 
 
 def method_table(agg, methods, p, with_paper=True) -> str:
-    present = [m for m in methods if any((m, s, p) in agg for s in SCENARIOS)]
+    present = [m for m in methods if has_runs(agg, m, p)]
     if not present:
         return ""
     head = "| method | PS (KiB) | " + " | ".join(f"{SCENARIO_TITLES[s]} ADR | EIR | ECE" for s in SCENARIOS) + " |"
@@ -164,7 +173,7 @@ def method_table(agg, methods, p, with_paper=True) -> str:
 def latex_table(agg, methods, p, caption) -> str:
     rows = []
     for m in methods:
-        if not any((m, s, p) in agg for s in SCENARIOS):
+        if not has_runs(agg, m, p):
             continue
         cells = []
         for s in SCENARIOS:
@@ -302,7 +311,7 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
         if t2 and any(m != "a2maml" and (m, s, p) in agg for m in TABLE2 for s in SCENARIOS):
             lines += [f"## Table 2 layout (ablations), p = {p}", "", t2, ""]
     for p in ps_all:
-        rows = [m for m in TABLE1 + TABLE2[1:] if any((m, sc, p) in agg for sc in SCENARIOS)]
+        rows = [m for m in TABLE1 + TABLE2[1:] if has_runs(agg, m, p)]
         if rows:
             lines += [f"## AUROC (threshold-free), p = {p}", "",
                       "ADR and EIR threshold the brake probability at 0.5, so a model that is a little more or "
@@ -351,7 +360,7 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     for p in ps_all:
         suffix = "" if p == 0.3 else f"_p{p}"
         for name, methods, caption in (("table1", TABLE1, "Performance"), ("table2", TABLE2, "Ablations")):
-            if sum(any((m, sc, p) in agg for sc in SCENARIOS) for m in methods) >= 2:  # a comparison, not one row
+            if sum(has_runs(agg, m, p) for m in methods) >= 2:  # a comparison, not one row
                 (out / f"{name}{suffix}.tex").write_text(latex_table(agg, methods, p, f"{caption} (\\%) at p={p}"))
     return out / "results.md"
 
