@@ -30,6 +30,7 @@ class DataConfig:
     cache_dir: str = ".a2maml_cache"
     train_trails: int = 32
     test_trails: int = 16
+    val_trails: int = 0  # held-out trails for choices (hyper-parameters, variants); 0 = no validation split
     seed: int = 0
     path: Optional[str] = None  # explicit dataset directory (e.g. converted AutoCastSim data)
     progress: bool = True

@@ -329,3 +329,29 @@ def test_bandwidth_term_prices_the_expected_package_and_trains_the_policy():
     for name in ("a2maml_wo_selection", "single_agent"):  # nothing to choose: no bandwidth term
         other = build(name)
         assert "loss_communication" not in other.losses(run(other, td, True)).keys()
+
+
+def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part():
+    """uncertainty_objective=evidence: loss_uncertainty = lambda x mean over available sources of
+    0.5 (f^2 + e^u - u - 1) (zero at the prior f = 0, u = 0), plus a per-source BCE whose
+    gradient reaches its read-out and the encoders' u (docs/method.md)."""
+    td = batch(frames=6, seed=4)
+    model = build("a2maml", TRAINED_AGENTS, "method.uncertainty_objective=evidence")
+    out = run(model, td, True)
+    losses = model.losses(out)
+    assert set(losses.keys()) >= {"loss_task", "loss_evidence", "loss_uncertainty"}
+    avail = S.eligible_sources(out, model.modalities)
+    f = torch.stack([out.get(S.feature_key(m)) for m in model.modalities], 2)[avail]
+    u = torch.stack([out.get(S.log_var_key(m)) for m in model.modalities], 2)[avail]
+    kl = (0.5 * (f ** 2 + u.exp() - u - 1)).mean(-1).mean()
+    torch.testing.assert_close(losses["loss_uncertainty"], model.cfg.uncertainty_weight * kl)
+    sum(losses.values()).backward()
+    assert model.evidence_weight.grad.abs().sum() > 0
+    log_var_grads = [p.grad for n, p in model.named_parameters() if ".head.log_var." in n]
+    assert log_var_grads and all(g is not None and g.abs().sum() > 0 for g in log_var_grads)
+    for m in model.modalities:  # at the prior the bottleneck costs nothing
+        out.set(S.feature_key(m), torch.zeros_like(out.get(S.feature_key(m))))
+        out.set(S.log_var_key(m), torch.zeros_like(out.get(S.log_var_key(m))))
+    assert model.losses(out)["loss_uncertainty"].item() == 0.0
+    with pytest.raises(ValueError, match="uncertainty_objective"):
+        build("a2maml", TRAINED_AGENTS, "method.uncertainty_objective=kl")

@@ -49,6 +49,17 @@ def test_frames_follow_the_contract(tmp_path):
     assert not torch.equal(td[C.RGB_PIXELS][0], splits["test"][C.RGB_PIXELS][0])
 
 
+def test_validation_split_holds_its_own_trails_and_leaves_the_others_unchanged(tmp_path):
+    _, plain = ensure_dataset(tmp_path / "a", "left_turn", _sim(), TRAILS, seed=0, progress=False)
+    _, with_val = ensure_dataset(tmp_path / "b", "left_turn", _sim(), {**TRAILS, "val": 1}, seed=0, progress=False)
+    for split in TRAILS:  # each trail's seed depends on its split, not on which other splits exist
+        assert (plain[split] == with_val[split]).all()
+    val = with_val["val"]
+    assert val.batch_size == (SMALL["episode_length"],)
+    for split in TRAILS:
+        assert not torch.equal(val[C.RGB_PIXELS][0], plain[split][C.RGB_PIXELS][0])
+
+
 def test_cache_is_reused_and_keyed_by_config(tmp_path):
     path, _ = ensure_dataset(tmp_path, "red_light", _sim(), TRAILS, seed=0, progress=False)
     stamp = (path / "meta.json").stat().st_mtime_ns

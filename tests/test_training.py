@@ -29,6 +29,9 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
                 "accept_rate_clean", "accept_rate_corrupted"):
         assert key in metrics
     assert 0.0 <= metrics["adr"] <= 1.0 and metrics["package_size_kib"] > 0
+    # the validation split (TINY: 1 trail) is evaluated beside the test split, under its own corruption
+    assert 0.0 <= metrics["val_adr"] <= 1.0 and "val_auroc" in metrics and "val_accept_rate_clean" in metrics
+    assert metrics["val_eir"] != metrics["eir"] or metrics["val_ece"] != metrics["ece"]
     assert metrics == pytest.approx(json.loads(json.dumps(result)), nan_ok=True)
     assert OmegaConf.load(run_dir / "config.yaml").method.name == "a2maml"
     for name in ("last.pt", "best.pt"):  # plain tensors and containers only
@@ -150,3 +153,8 @@ def test_zero_collaborators_runs_end_to_end(tmp_path, data_cache):
     result = run(_cfg(tmp_path, data_cache, "scenario.sim.min_collaborators=0", "scenario.sim.max_collaborators=0",
                       "trainer.epochs=1"))
     assert result["package_size_kib"] == 0.0 and 0.0 <= result["eir"] <= 1.0
+
+
+def test_no_validation_split_means_no_val_metrics(tmp_path, data_cache):
+    metrics = run(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.epochs=1"))
+    assert "adr" in metrics and not [k for k in metrics if k.startswith("val_")]

@@ -27,7 +27,7 @@ from a2maml.config import register_configs
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.sources import load_data
 from a2maml.methods import build_method
-from trainers.trainer import Trainer
+from trainers.trainer import VAL_STREAM, Trainer
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -126,8 +126,12 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
         for fn in fns:
             trainer.register_op(hook, fn)
     metrics = trainer.fit(resume=bool(cfg.resume))
+    # The validation split (data.val_trails > 0) is where choices between variants are made;
+    # the test metrics above are reported, never chosen on (docs/method.md).
+    val = {f"val_{k}": v for k, v in trainer.evaluate(data.val, stream=VAL_STREAM).items()} if data.val is not None else {}
     result = {
         **metrics,
+        **val,
         "method": cfg.method.name,
         "scenario": cfg.scenario.name,
         "p": float(cfg.corruption.p),

@@ -37,6 +37,10 @@ from a2maml.metrics import EvalMetrics
 HOOKS = ("pre_epoch", "process_optim_batch", "post_loss", "post_optim", "post_steps", "post_epoch")
 
 
+TEST_STREAM = 0  # corruption stream of the test split; training epoch e uses 1 + e
+VAL_STREAM = 0x7FFFFFFF  # the validation split's: no training epoch reaches it
+
+
 class CheckpointError(RuntimeError):
     pass
 
@@ -215,13 +219,13 @@ class Trainer:
         return {k: v / max(steps, 1) for k, v in sums.items()}
 
     @torch.no_grad()
-    def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256) -> dict:
-        """Metrics on the (corrupted, stream 0) test split; deterministic."""
+    def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256, stream: int = TEST_STREAM) -> dict:
+        """Metrics on the corrupted test split (corruption stream 0), or on ``td``; deterministic."""
         td = self.test_td if td is None else td
         self.method.eval()
         metrics = EvalMetrics(self.method.modalities)
         for batch in iterate_batches(td, batch_size, shuffle=False):
-            batch = self.corruption(batch, stream=0).to(self.device)
+            batch = self.corruption(batch, stream=stream).to(self.device)
             with self._autocast():
                 out = self.method(batch)
             metrics.update(out.to("cpu"), self.method.package_bytes(out).cpu(), self.method.links(out).cpu())

@@ -17,7 +17,8 @@ function of ``(seed, stream, frame index, agent, modality)`` through a
 counter-based integer hash, so a frame is corrupted identically whatever the
 batch it lands in, its position in the batch, or the device: every method sees
 the same corrupted test set for a given seed and p. The trainer uses stream 0
-for the test split and ``1 + epoch`` for training (fresh corruption per epoch).
+for the test split, ``1 + epoch`` for training (fresh corruption per epoch) and
+0x7FFFFFFF for the validation split.
 
 Ground-truth flags are written to ``("agents", m, "corrupted")`` and
 ``("agents", m, "corruption_type")``; models never read them.

@@ -27,12 +27,12 @@ from ..sim import SimConfig
 from .storage import DatasetDir, SplitWriter, config_hash, open_dataset
 
 SCENARIO_IDS = {"overtaking": 0, "left_turn": 1, "red_light": 2}
-SPLIT_IDS = {"train": 0, "test": 1}
+SPLIT_IDS = {"train": 0, "test": 1, "val": 2}
 INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible")
 
 
 def trail_seed(data_seed: int, split: str, trail: int) -> int:
-    """Seed of one trail: train and test trails never share a seed."""
+    """Seed of one trail: trails of different splits never share a seed."""
     return int(np.random.SeedSequence([data_seed, SPLIT_IDS[split], trail]).generate_state(1)[0])
 
 

@@ -1,4 +1,4 @@
-"""Data sources selected by ``data.source``: each returns the train and test frames.
+"""Data sources selected by ``data.source``: each returns the train, test and (optional) val frames.
 
 * ``sim``: the built-in simulator; generated on first use into
   ``data.cache_dir/<scenario>-<hash>`` (or read from ``data.path``), validated.
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
@@ -22,13 +22,14 @@ class Data:
     path: Path
     train: TensorDict
     test: TensorDict
+    val: Optional[TensorDict] = None  # held-out trails for choices; never used to train or to report
 
 
-def _splits(path: Path, splits: dict) -> Data:
-    missing = [s for s in ("train", "test") if s not in splits]
+def _splits(path: Path, splits: dict, want_val: bool = False) -> Data:
+    missing = [s for s in ("train", "test") + (("val",) if want_val else ()) if s not in splits]
     if missing:
         raise DatasetError(f"{path} lacks the split(s) {missing}")
-    return Data(path, splits["train"], splits["test"])
+    return Data(path, splits["train"], splits["test"], splits.get("val"))
 
 
 def load_sim(cfg: DictConfig) -> Data:
@@ -39,20 +40,23 @@ def load_sim(cfg: DictConfig) -> Data:
     if not isinstance(sim, SimConfig):
         sim = SimConfig.from_dict(sim)
     trails = {"train": int(cfg.data.train_trails), "test": int(cfg.data.test_trails)}
+    if int(cfg.data.val_trails) > 0:  # only then: configs without a val split keep their dataset hash
+        trails["val"] = int(cfg.data.val_trails)
+    want_val = "val" in trails
     if cfg.data.path:
         expected = config_hash(generation_config(cfg.scenario.name, sim, trails, int(cfg.data.seed)))
         path = Path(cfg.data.path)
-        return _splits(path, open_dataset(path, expected_hash=expected))
+        return _splits(path, open_dataset(path, expected_hash=expected), want_val)
     path, splits = ensure_dataset(cfg.data.cache_dir, cfg.scenario.name, sim, trails, int(cfg.data.seed),
                                   progress=bool(cfg.data.progress))
-    return _splits(path, splits)
+    return _splits(path, splits, want_val)
 
 
 def load_autocast(cfg: DictConfig) -> Data:
     if not cfg.data.path:
         raise ValueError("data.source=autocast needs data.path=<directory written by trainers.convert_autocast>")
     path = Path(cfg.data.path)
-    return _splits(path, open_dataset(path))
+    return _splits(path, open_dataset(path))  # a converted "val" split is used when present
 
 
 SOURCES: dict[str, Callable[[DictConfig], Data]] = {"sim": load_sim, "autocast": load_autocast}

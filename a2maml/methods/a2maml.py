@@ -10,7 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
+from torch import nn
 
 from .. import contract as C
 from ..models import stages as S
@@ -27,6 +29,7 @@ class A2MAMLConfig(MethodConfig):
     gumbel_tau: float
     sample_features: bool
     uncertainty_weight: float  # lambda of Eq. 8
+    uncertainty_objective: str  # "eq8": u + exp(-u) - 1 (Eq. 8 made well-posed); "evidence": per-source VIB
     comm_weight: float  # lambda_c: cost per expected KiB received per link (not in the paper)
     ego_skip: bool  # also give the head the ego's own features (not in the paper)
 
@@ -48,22 +51,47 @@ class A2MAML(Method):
         super().__init__(cfg, enc, num_agents, stages)
         self.uses_tokens = cfg.communicate and cfg.selection
         self.log_var_bound = enc.log_var_bound
+        if cfg.uncertainty_objective not in UNCERTAINTY_OBJECTIVES:
+            raise ValueError(f"method.uncertainty_objective={cfg.uncertainty_objective!r}; "
+                             f"choose from {UNCERTAINTY_OBJECTIVES}")
+        if cfg.uncertainty_objective == "evidence":
+            # one linear read-out per modality: what a single source's feature says about the ego's brake
+            self.evidence_weight = nn.Parameter(torch.zeros(len(mods), enc.feature_dim))
+            self.evidence_bias = nn.Parameter(torch.zeros(len(mods)))
 
     def losses(self, td: TensorDictBase):
-        """Eq. 8 made well-posed: BCE + lambda * mean(u + exp(-u) - 1) over available (agent, modality).
+        """Eq. 8 plus, with selection, the bandwidth term; the uncertainty term has two forms.
 
-        The paper's sum of u alone is unbounded below; adding the precision
-        exp(-u) gives a regulariser with its minimum at u = 0 that still grows
-        like u for large u (docs/method.md).
+        ``eq8``: BCE + lambda * mean(u + exp(-u) - 1) over available (agent, modality).
+        The paper's sum of u alone is unbounded below; adding the precision exp(-u)
+        gives a regulariser with its minimum at u = 0 that still grows like u for
+        large u (docs/method.md).
+
+        ``evidence``: BCE + loss_evidence + lambda * KL. Each available source
+        (agent, modality) predicts the ego's brake on its own from a sample
+        f + exp(u/2) eps through a linear read-out, and pays
+        KL(N(f, e^u) || N(0, 1)) = 0.5 (f^2 + e^u - u - 1): a variational
+        information bottleneck per source. A source whose input carries nothing
+        about the decision (a blacked-out camera) costs least at the prior,
+        u = 0; an informative one buys a lower u. That makes rho = mean(u) an
+        estimate of how much a source can be trusted, which is what the policy
+        (Eq. 3) and the weights exp(-u) (Eq. 6) assume (docs/method.md).
         """
         out = super().losses(td)
-        reg, count = 0.0, 0.0
-        for m in self.modalities:
-            u = td.get(S.log_var_key(m))
-            avail = (td.get(C.available_key(m)) & td.get(C.VALID)).float()
-            reg = reg + ((u + torch.exp(-u) - 1).mean(-1) * avail).sum()
-            count = count + avail.sum()
-        out["loss_uncertainty"] = self.cfg.uncertainty_weight * reg / max(float(count), 1.0)
+        f = torch.stack([td.get(S.feature_key(m)) for m in self.modalities], dim=2).float()  # [B, A, M, D]
+        u = torch.stack([td.get(S.log_var_key(m)) for m in self.modalities], dim=2).float()
+        avail = (S.eligible_sources(td, self.modalities)).float()  # [B, A, M]
+        count = avail.sum().clamp_min(1.0)
+        if self.cfg.uncertainty_objective == "evidence":
+            per_source = 0.5 * (f.square() + torch.exp(u) - u - 1).mean(-1)
+            sample = f + torch.exp(0.5 * u) * torch.randn_like(f) if self.training else f
+            logit = torch.einsum("bamd,md->bam", sample, self.evidence_weight) + self.evidence_bias
+            target = td.get(C.LABEL).float()[:, None, None].expand_as(logit)
+            bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+            out["loss_evidence"] = (bce * avail).sum() / count
+        else:
+            per_source = (u + torch.exp(-u) - 1).mean(-1)
+        out["loss_uncertainty"] = self.cfg.uncertainty_weight * (per_source * avail).sum() / count
         if self.uses_tokens and self.cfg.comm_weight > 0:
             out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
         return out
@@ -95,6 +123,8 @@ class A2MAML(Method):
         tokens = len(self.modalities) * bpv if self.uses_tokens else 0
         return link * (tokens + accepted * per_modality)
 
+
+UNCERTAINTY_OBJECTIVES = ("eq8", "evidence")
 
 for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"):
     register_method(_name, A2MAMLConfig)(A2MAML)

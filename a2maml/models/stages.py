@@ -168,6 +168,11 @@ class UncertaintyToken(Stage):
 
 
 # ---------------------------------------------------------------- Eq. 3-5: selection
+def eligible_sources(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
+    """[B, A, M]: agent slots that exist and hold modality m (the ego included, range ignored)."""
+    return _stack(td, [C.available_key(m) for m in modalities]) & td.get(C.VALID)[..., None]
+
+
 def eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """[B, A, M]: a collaborator can be selected only if present, in range and holding m."""
     avail = _stack(td, [C.available_key(m) for m in modalities])

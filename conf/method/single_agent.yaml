@@ -13,6 +13,7 @@ policy_per_modality: true
 gumbel_tau: 1.0
 sample_features: false
 uncertainty_weight: 0.01
+uncertainty_objective: eq8  # eq8: u + exp(-u) - 1; evidence: per-source information bottleneck (docs/method.md)
 comm_weight: 0.01          # bandwidth term: lambda_c x expected KiB received per link (selection only; docs/method.md)
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
 fusion_dim: 64

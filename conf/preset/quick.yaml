@@ -5,6 +5,7 @@
 data:
   train_trails: 96
   test_trails: 48
+  val_trails: 32  # choices between variants are made here, never on test (docs/method.md)
 trainer:
   epochs: 4
   eval_every: 4   # evaluation does not change training; the last epoch is always evaluated
