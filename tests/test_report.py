@@ -30,6 +30,8 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
     text = (sweep / "results.md").read_text()
     assert "A2MAML" in text and "Single-Agent" in text and "*paper*" in text and "## AUROC" in text
     assert "## The paper's claims, checked on these runs" in text
+    val_section = text.split("## Validation split")[1].split("\n## ")[0]  # TINY has 1 val trail per run
+    assert "| a2maml | overtaking | 0.3 | 2 |" in val_section and "| single_agent | overtaking | 0.3 | 1 |" in val_section
     assert "Seed 1 of the single agent was lost on purpose." in text
     assert "single_agent / overtaking / p=0.3 / seed=1" in text
     assert "a2maml / overtaking / p=0.3 / seed=0" not in text.split("Missing")[-1]

@@ -129,7 +129,7 @@ def aggregate(runs: list[dict]) -> dict:
         stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
-                       "adr_nobody_sees", "share_only_collaborators_see"):
+                       "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc"):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -323,6 +323,14 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                          for sc in SCENARIOS]
                 lines.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
             lines.append("")
+    val_rows = [(k, st) for k, st in sorted(agg.items()) if st["val_adr"] is not None]
+    if val_rows:
+        lines += ["## Validation split (where choices between variants are made; not a result)", "",
+                  "The same metrics on held-out validation trails (`data.val_trails`), under their own "
+                  "corruption draws. Compare variants here, report the tables above.", "",
+                  "| method | scenario | p | seeds | val ADR | val AUROC |", "|---|---|---|---|---|---|"]
+        lines += [f"| {m} | {s} | {p} | {st['n']} | {_pm(st['val_adr'], 100, 1, st['n'])} | "
+                  f"{_pm(st['val_auroc'], 1, 3, st['n'])} |" for (m, s, p), st in val_rows] + [""]
     diag = ["| method | scenario | p | seeds | accept rate clean | accept rate corrupted | wall s/run |",
             "|---|---|---|---|---|---|---|"]
     for (m, s, p), st in sorted(agg.items()):
