@@ -170,3 +170,16 @@ def test_file_systems_without_flock_still_generate(tmp_path, monkeypatch):
     with pytest.warns(UserWarning, match="cannot lock"):
         path, splits = ensure_dataset(tmp_path, "overtaking", _sim(), TRAILS, seed=0, progress=False)
     assert path.is_dir() and splits["train"].batch_size[0] > 0
+
+
+def test_onset_stats_counts_trails_that_start_mid_brake():
+    from tensordict import TensorDict
+
+    from a2maml.data.stats import onset_stats
+
+    # trail 0 brakes from its first frame, trail 1 later, trail 2 never
+    td = TensorDict({C.TRAIL_ID: torch.tensor([0, 0, 0, 1, 1, 1, 2, 2]),
+                     C.FRAME_ID: torch.tensor([0, 1, 2, 0, 1, 2, 0, 1]),
+                     C.LABEL: torch.tensor([1., 1., 0., 0., 1., 1., 0., 0.])}, batch_size=[8])
+    assert onset_stats(td) == {"trails_with_brakes": 2, "braking_from_first_frame": 1,
+                               "share_braking_from_first_frame": 0.5}

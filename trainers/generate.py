@@ -1,6 +1,7 @@
 """Generate (or find) a scenario's dataset: ``python -m trainers.generate scenario=<name> [overrides]``.
 
-Prints the dataset directory, then its label balance and occlusion statistics.
+Prints the dataset directory, then per split its label balance, occlusion statistics and
+how many braking trails start mid-brake (no visible onset).
 Uses the same config tree as training (scenario.sim.*, data.*).
 """
 from __future__ import annotations
@@ -13,7 +14,7 @@ from omegaconf import DictConfig
 
 from a2maml.config import register_configs
 from a2maml.data.sources import load_data
-from a2maml.data.stats import occlusion_stats
+from a2maml.data.stats import occlusion_stats, onset_stats
 from a2maml.data.storage import read_meta
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
@@ -25,8 +26,8 @@ register_configs()
 def run(cfg: DictConfig) -> str:
     data = load_data(cfg)
     meta = read_meta(data.path)
-    summary = {split: {**meta["splits"][split], **occlusion_stats(td)}
-               for split, td in (("train", data.train), ("test", data.test))}
+    splits = [("train", data.train), ("test", data.test)] + ([("val", data.val)] if data.val is not None else [])
+    summary = {split: {**meta["splits"][split], **occlusion_stats(td), **onset_stats(td)} for split, td in splits}
     for info in summary.values():
         info.pop("files", None)
     print(str(data.path))

@@ -30,3 +30,18 @@ def occlusion_stats(td: TensorDictBase) -> dict[str, float]:
         "ego_sees": frac(ego),
         "nobody_sees": frac(~ego & ~collab),
     }
+
+
+def onset_stats(td: TensorDictBase) -> dict[str, float]:
+    """Over trails with any brake frame: how many are braking from their first frame already.
+
+    A trail that starts mid-brake shows no onset: its brake frames can only be told
+    from the later no-brake frames by the scene's timing, not by a hazard appearing.
+    """
+    trail, brake = td.get(C.TRAIL_ID), td.get(C.LABEL) > 0.5
+    first = td.get(C.FRAME_ID) == 0
+    with_brakes = set(torch.unique(trail[brake]).tolist())
+    from_start = set(trail[first & brake].tolist())
+    n = len(with_brakes)
+    return {"trails_with_brakes": n, "braking_from_first_frame": len(from_start),
+            "share_braking_from_first_frame": len(from_start) / n if n else float("nan")}
