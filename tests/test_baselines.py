@@ -355,3 +355,15 @@ def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part()
     assert model.losses(out)["loss_uncertainty"].item() == 0.0
     with pytest.raises(ValueError, match="uncertainty_objective"):
         build("a2maml", TRAINED_AGENTS, "method.uncertainty_objective=kl")
+
+
+def test_a2maml_variants_start_from_the_single_agent_weights():
+    """Common random numbers: for one seed, the encoders, fusion and head of A2MAML and of every
+    ablation are initialised exactly as the single-agent reference's; only their own stages differ."""
+    reference = build("single_agent").state_dict()
+    for name in ("a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"):
+        state = build(name).state_dict()
+        shared = [k for k in state if k in reference]
+        assert any(".head." in k for k in shared) and any("net." in k for k in shared), shared
+        for k in shared:
+            assert torch.equal(state[k], reference[k]), (name, k)

@@ -37,14 +37,19 @@ class A2MAMLConfig(MethodConfig):
 class A2MAML(Method):
     def __init__(self, cfg: A2MAMLConfig, enc: EncoderConfig, num_agents: int):
         mods = list(enc.modalities)
-        if not cfg.communicate:
-            selector = S.EgoOnly(mods)
-        elif cfg.selection:
-            selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality)
-        else:
-            selector = S.AcceptAll(mods)
-        aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
-                     else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
+        # Common random numbers: the stages that differ between A2MAML, its ablations and the
+        # single-agent reference draw their initial weights aside, so for one seed every variant
+        # starts from the same encoders, fusion and head (and sees the same batches): a paired
+        # comparison whose differences come from the method, not from the initialisation.
+        with torch.random.fork_rng(devices=[]):
+            if not cfg.communicate:
+                selector = S.EgoOnly(mods)
+            elif cfg.selection:
+                selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality)
+            else:
+                selector = S.AcceptAll(mods)
+            aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
+                         else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
         fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim, ego_skip=cfg.ego_skip)
         stages = [*build_encoders(enc, sample=cfg.sample_features), S.UncertaintyToken(mods), selector,
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
