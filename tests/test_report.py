@@ -46,7 +46,7 @@ def test_claims_are_computed_from_the_runs():
         return {"method": method, "scenario": scenario, "p": p, "seed": seed, "adr": adr,
                 "package_size_kib": ps}
 
-    runs = [r("a2maml", "left_turn", 0.3, s, 0.6, 0.3) for s in (0, 1)]
+    runs = [r("a2maml", "left_turn", 0.3, s, adr, 0.3) for s, adr in ((0, 0.75), (1, 0.45))]
     runs += [r("single_agent", "left_turn", 0.3, s, 0.7, 0.0) for s in (0, 1)]
     runs += [r("v2x_vit", "left_turn", 0.3, s, 0.5, 0.53) for s in (0, 1)]
     runs += [r("a2maml", "left_turn", 0.7, 0, 0.55), r("v2x_vit", "left_turn", 0.7, 0, 0.3)]
@@ -57,6 +57,9 @@ def test_claims_are_computed_from_the_runs():
     assert "Lowest package size among the collaborative methods: holds" in text  # single agent sends nothing
     assert "falls less from p = 0.3 to 0.7 for A2MAML than for V2X-ViT: holds" in text
     assert "ablation" not in text  # no ablation runs, no ablation claim
+    # issue 3: mean 60.0 vs 70.0, but seed 0 wins its pair
+    assert ("Left Turn, p = 0.3: A2MAML beats the single-agent reference on mean ADR: **does not hold** "
+            "(60.0 vs 70.0; higher on 1 of 2 paired seeds)") in text
 
 
 def test_expected_grid_is_the_union_of_launches_sharing_a_directory(tmp_path):

@@ -133,6 +133,13 @@ def aggregate(runs: list[dict]) -> dict:
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
+    for (m, s, p), stats in out.items():  # seed-by-seed against the single agent (same seeds, same init)
+        if m != "single_agent" and ("single_agent", s, p) in out:
+            mine = {r["seed"]: r["adr"] for r in groups[(m, s, p)]}
+            ref = {r["seed"]: r["adr"] for r in groups[("single_agent", s, p)]}
+            both = sorted(set(mine) & set(ref))
+            if both:
+                stats["paired_wins_over_single"] = (sum(mine[k] > ref[k] for k in both), len(both))
     return out
 
 
@@ -252,6 +259,13 @@ def check_claims(agg) -> list[str]:
             lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML has the highest mean ADR of {len(adr)} methods: "
                          f"{verdict(best == 'a2maml')} (A2MAML {adr['a2maml'] * 100:.1f}, best "
                          f"{TITLES.get(best, best)} {adr[best] * 100:.1f})")
+    for s in SCENARIOS:  # issue 3: the same model with every collaborator masked out
+        a2, single = _mean(agg, ("a2maml", s, p)), _mean(agg, ("single_agent", s, p))
+        if a2 is not None and single is not None:
+            wins = agg[("a2maml", s, p)].get("paired_wins_over_single")
+            paired = f"; higher on {wins[0]} of {wins[1]} paired seeds" if wins else ""
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML beats the single-agent reference on mean ADR: "
+                         f"{verdict(a2 > single)} ({a2 * 100:.1f} vs {single * 100:.1f}{paired})")
     ps = {}
     have = [m for m in collab if any(_mean(agg, (m, s, p)) is not None for s in SCENARIOS)]
     common = [s for s in SCENARIOS if all(_mean(agg, (m, s, p), "package_size_kib") is not None for m in have)]

@@ -13,6 +13,7 @@ method:
   gumbel_tau: 1.0
   sample_features: false
   uncertainty_weight: 0.01
+  uncertainty_objective: eq8
   comm_weight: 0.01
   ego_skip: true
 scenario:
@@ -101,13 +102,14 @@ logger:
   kwargs: {}
 data:
   source: sim
-  cache_dir: .a2maml_cache
+  cache_dir: /work/main/.a2maml_cache
   train_trails: 96
   test_trails: 48
+  val_trails: 32
   seed: 0
   path: null
   progress: false
 seed: 0
 resume: false
-skip_done: true
+skip_done: false
 run_dir: null
