@@ -36,6 +36,9 @@ class A2MAMLConfig(MethodConfig):
 
 class A2MAML(Method):
     def __init__(self, cfg: A2MAMLConfig, enc: EncoderConfig, num_agents: int):
+        if cfg.uncertainty_objective not in UNCERTAINTY_OBJECTIVES:
+            raise ValueError(f"method.uncertainty_objective={cfg.uncertainty_objective!r}; "
+                             f"choose from {UNCERTAINTY_OBJECTIVES}")
         mods = list(enc.modalities)
         # Common random numbers: the stages that differ between A2MAML, its ablations and the
         # single-agent reference draw their initial weights aside, so for one seed every variant
@@ -56,9 +59,6 @@ class A2MAML(Method):
         super().__init__(cfg, enc, num_agents, stages)
         self.uses_tokens = cfg.communicate and cfg.selection
         self.log_var_bound = enc.log_var_bound
-        if cfg.uncertainty_objective not in UNCERTAINTY_OBJECTIVES:
-            raise ValueError(f"method.uncertainty_objective={cfg.uncertainty_objective!r}; "
-                             f"choose from {UNCERTAINTY_OBJECTIVES}")
         if cfg.uncertainty_objective == "evidence":
             # one linear read-out per modality: what a single source's feature says about the ego's brake
             self.evidence_weight = nn.Parameter(torch.zeros(len(mods), enc.feature_dim))
@@ -85,7 +85,7 @@ class A2MAML(Method):
         out = super().losses(td)
         f = torch.stack([td.get(S.feature_key(m)) for m in self.modalities], dim=2).float()  # [B, A, M, D]
         u = torch.stack([td.get(S.log_var_key(m)) for m in self.modalities], dim=2).float()
-        avail = (S.eligible_sources(td, self.modalities)).float()  # [B, A, M]
+        avail = S.eligible_sources(td, self.modalities).float()  # [B, A, M]
         count = avail.sum().clamp_min(1.0)
         if self.cfg.uncertainty_objective == "evidence":
             per_source = 0.5 * (f.square() + torch.exp(u) - u - 1).mean(-1)

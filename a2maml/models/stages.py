@@ -175,9 +175,7 @@ def eligible_sources(td: TensorDictBase, modalities: Sequence[str]) -> torch.Ten
 
 def eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """[B, A, M]: a collaborator can be selected only if present, in range and holding m."""
-    avail = _stack(td, [C.available_key(m) for m in modalities])
-    link = (td.get(C.VALID) & td.get(C.IN_RANGE))[..., None]
-    return avail & link
+    return eligible_sources(td, modalities) & td.get(C.IN_RANGE)[..., None]
 
 
 def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
