@@ -32,6 +32,7 @@ class A2MAMLConfig(MethodConfig):
     uncertainty_objective: str  # "eq8": u + exp(-u) - 1 (Eq. 8 made well-posed); "evidence": per-source VIB
     comm_weight: float  # lambda_c: cost per expected KiB received per link (not in the paper)
     ego_skip: bool  # also give the head the ego's own features (not in the paper)
+    pose_embedding: bool  # add a learned embedding of each agent's pose to its features (not in the paper)
 
 
 class A2MAML(Method):
@@ -53,8 +54,9 @@ class A2MAML(Method):
                 selector = S.AcceptAll(mods)
             aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
                          else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
+            pose = [S.PoseEmbedding(mods, enc.feature_dim)] if cfg.pose_embedding else []
         fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim, ego_skip=cfg.ego_skip)
-        stages = [*build_encoders(enc, sample=cfg.sample_features), S.UncertaintyToken(mods), selector,
+        stages = [*build_encoders(enc, sample=cfg.sample_features), *pose, S.UncertaintyToken(mods), selector,
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
         self.uses_tokens = cfg.communicate and cfg.selection

@@ -167,6 +167,34 @@ class UncertaintyToken(Stage):
         return td
 
 
+class PoseEmbedding(Stage):
+    """Optional (not in the paper): f_{i,m} += W_m [x_i / s, y_i / s, sin yaw_i, cos yaw_i].
+
+    Eq. 6 averages features over agents, which forgets where each view was
+    taken from; V2VNet and V2X-ViT give their fusion the senders' poses. This
+    adds a learned linear embedding of agent i's pose in the ego frame to each
+    of its features before the average (a positional encoding, as in a
+    transformer), batched over agents and modalities. Off by default.
+    """
+
+    def __init__(self, modalities: Sequence[str], feature_dim: int, scale: float = 50.0):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.scale = scale
+        self.weight = nn.Parameter(torch.zeros(len(self.modalities), 4, feature_dim))
+        self.in_keys = [feature_key(m) for m in self.modalities] + [C.POSE]
+        self.out_keys = [feature_key(m) for m in self.modalities]
+
+    def forward(self, td):
+        pose = td.get(C.POSE).float()
+        code = torch.cat([pose[..., :2] / self.scale, torch.sin(pose[..., 2:]), torch.cos(pose[..., 2:])], -1)
+        shift = torch.einsum("bak,mkd->bamd", code, self.weight)  # [B, A, M, D]
+        for i, m in enumerate(self.modalities):  # M <= 2 key writes
+            f = td.get(feature_key(m))
+            td.set(feature_key(m), f + shift[:, :, i].to(f.dtype))
+        return td
+
+
 # ---------------------------------------------------------------- Eq. 3-5: selection
 def eligible_sources(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """[B, A, M]: agent slots that exist and hold modality m (the ego included, range ignored)."""

@@ -16,6 +16,7 @@ uncertainty_weight: 0.01   # lambda of Eq. 8 (regulariser u + exp(-u) - 1, see d
 uncertainty_objective: eq8  # eq8: u + exp(-u) - 1; evidence: per-source information bottleneck (docs/method.md)
 comm_weight: 0.01          # bandwidth term: lambda_c x expected KiB received per link (selection only; docs/method.md)
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
+pose_embedding: false      # add a learned embedding of each agent's pose to its features before fusion (not in the paper; docs/method.md)
 fusion_dim: 64             # per-modality projection before concatenation into F
 head_hidden: 128           # three-layer MLP head
 head_dropout: 0.0
