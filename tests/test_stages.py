@@ -213,3 +213,21 @@ def test_lidar_encoder_in_the_ego_frame_reads_the_pose():
         assert (not torch.allclose(a[:, 1], b[:, 1])) == ego_frame
     with pytest.raises(ValueError, match="LiDAR points only"):
         GaussianEncoder("rgb", PointNet(), 16, 6.0, ego_frame=True)
+
+
+def test_pose_embedding_adds_a_linear_code_of_each_agents_pose():
+    td = _fusion_input(b=2, a=3, d=5)
+    td[C.POSE] = torch.tensor([[0.0, 0.0, 0.0], [25.0, -5.0, 1.0], [-10.0, 40.0, -2.0]]).expand(2, 3, 3).clone()
+    stage = S.PoseEmbedding(MODS, feature_dim=5)
+    before = {m: td[S.feature_key(m)].clone() for m in MODS}
+    stage(td)
+    for m in MODS:  # zero-initialised: the identity until trained
+        assert torch.equal(td[S.feature_key(m)], before[m])
+    with torch.no_grad():
+        stage.weight.normal_()
+    out = stage(td.clone())
+    x, y, yaw = 25.0, -5.0, torch.tensor(1.0)
+    code = torch.tensor([x / 50, y / 50, torch.sin(yaw), torch.cos(yaw)])
+    for i, m in enumerate(MODS):
+        torch.testing.assert_close(out[S.feature_key(m)][:, 1] - td[S.feature_key(m)][:, 1],
+                                   (code @ stage.weight[i]).expand(2, 5))
