@@ -40,9 +40,9 @@ def load_sim(cfg: DictConfig) -> Data:
     if not isinstance(sim, SimConfig):
         sim = SimConfig.from_dict(sim)
     trails = {"train": int(cfg.data.train_trails), "test": int(cfg.data.test_trails)}
-    if int(cfg.data.val_trails) > 0:  # only then: configs without a val split keep their dataset hash
+    want_val = int(cfg.data.val_trails) > 0
+    if want_val:  # only then: configs without a val split keep their dataset hash
         trails["val"] = int(cfg.data.val_trails)
-    want_val = "val" in trails
     if cfg.data.path:
         expected = config_hash(generation_config(cfg.scenario.name, sim, trails, int(cfg.data.seed)))
         path = Path(cfg.data.path)

@@ -85,8 +85,8 @@ class A2MAML(Method):
         (Eq. 3) and the weights exp(-u) (Eq. 6) assume (docs/method.md).
         """
         out = super().losses(td)
-        f = torch.stack([td.get(S.feature_key(m)) for m in self.modalities], dim=2).float()  # [B, A, M, D]
-        u = torch.stack([td.get(S.log_var_key(m)) for m in self.modalities], dim=2).float()
+        f = S.stack_keys(td, [S.feature_key(m) for m in self.modalities]).float()  # [B, A, M, D]
+        u = S.stack_keys(td, [S.log_var_key(m) for m in self.modalities]).float()
         avail = S.eligible_sources(td, self.modalities).float()  # [B, A, M]
         count = avail.sum().clamp_min(1.0)
         if self.cfg.uncertainty_objective == "evidence":
@@ -112,7 +112,7 @@ class A2MAML(Method):
         """
         link = self.links(td)
         eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
-        prob = torch.stack([td.get(S.accept_prob_key(m)) for m in self.modalities], dim=-1)
+        prob = S.stack_keys(td, [S.accept_prob_key(m) for m in self.modalities])
         kib = (prob * eligible).sum(-1) * self._bytes_per_modality() / 1024
         return kib.sum() / link.sum().clamp_min(1)
 

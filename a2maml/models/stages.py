@@ -57,7 +57,7 @@ def fused_key(m: str, leaf: str):
     return (FUSED, m, leaf)
 
 
-def _stack(td: TensorDictBase, keys) -> torch.Tensor:
+def stack_keys(td: TensorDictBase, keys) -> torch.Tensor:
     return torch.stack([td.get(k) for k in keys], dim=2)  # [B, A, M, ...]
 
 
@@ -198,7 +198,7 @@ class PoseEmbedding(Stage):
 # ---------------------------------------------------------------- Eq. 3-5: selection
 def eligible_sources(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """[B, A, M]: agent slots that exist and hold modality m (the ego included, range ignored)."""
-    return _stack(td, [C.available_key(m) for m in modalities]) & td.get(C.VALID)[..., None]
+    return stack_keys(td, [C.available_key(m) for m in modalities]) & td.get(C.VALID)[..., None]
 
 
 def eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
@@ -208,7 +208,7 @@ def eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
 
 def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """The ego always keeps its own available modalities (agent index 0)."""
-    ego_avail = _stack(td, [C.available_key(m) for m in modalities])[:, :1].to(select.dtype)
+    ego_avail = stack_keys(td, [C.available_key(m) for m in modalities])[:, :1].to(select.dtype)
     return torch.cat([ego_avail, select[:, 1:]], dim=1)
 
 
@@ -258,7 +258,7 @@ class SelectionPolicy(_SelectionBase):
         return torch.einsum("bamh,mhk->bamk", h, w2) + b2
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        rho = _stack(td, [rho_key(m) for m in self.modalities])
+        rho = stack_keys(td, [rho_key(m) for m in self.modalities])
         logits = self.logits(rho)
         prob = logits.softmax(-1)[..., 1]
         if self.training:
@@ -311,9 +311,9 @@ class BayesianAggregation(Stage):
         self.out_keys = [fused_key(m, leaf) for m in self.modalities for leaf in ("feature", "log_var", "present")]
 
     def forward(self, td):
-        f = _stack(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
-        u = _stack(td, [log_var_key(m) for m in self.modalities])
-        z = _stack(td, [select_key(m) for m in self.modalities])[..., None]  # [B, A, M, 1]
+        f = stack_keys(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
+        u = stack_keys(td, [log_var_key(m) for m in self.modalities])
+        z = stack_keys(td, [select_key(m) for m in self.modalities])[..., None]  # [B, A, M, 1]
         chosen = z.detach() > 0
         neg_u = (-u).masked_fill(~chosen, float("-inf"))
         ref = neg_u.amax(dim=1, keepdim=True).detach()
@@ -346,8 +346,8 @@ class ConcatAggregation(Stage):
         self.out_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
 
     def forward(self, td):
-        f = _stack(td, [feature_key(m) for m in self.modalities])
-        z = _stack(td, [select_key(m) for m in self.modalities])
+        f = stack_keys(td, [feature_key(m) for m in self.modalities])
+        z = stack_keys(td, [select_key(m) for m in self.modalities])
         b, a = z.shape[:2]
         if a != self.num_agents:
             raise ValueError(
@@ -447,8 +447,8 @@ class AgentEmbedding(Stage):
         self.out_keys = [AGENT_EMBEDDING]
 
     def forward(self, td):
-        f = _stack(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
-        avail = _stack(td, [C.available_key(m) for m in self.modalities]).float()
+        f = stack_keys(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
+        avail = stack_keys(td, [C.available_key(m) for m in self.modalities]).float()
         x = torch.cat([f * avail[..., None], avail[..., None]], dim=-1).flatten(2)
         td.set(AGENT_EMBEDDING, self.proj(x))
         return td
