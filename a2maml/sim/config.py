@@ -9,6 +9,9 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 
+EXPERT_KNOWS = ("fleet", "all")
+
+
 @dataclass
 class CameraConfig:
     """Front pinhole RGB camera (square pixels, level with the ground)."""
@@ -47,6 +50,10 @@ class SimConfig:
     p_missing_rgb: float = 0.25  # per collaborator; never together with a missing LiDAR
     p_missing_lidar: float = 0.25
     expert_horizon: float = 3.0  # seconds the expert looks ahead
+    # what the expert reacts to: "fleet" = only vehicles some connected agent's sensor
+    # has seen so far in the trail (labels the fleet could have inferred); "all" = the
+    # whole scene, omniscient (the sessions-1-3 benchmark). docs/simulator.md
+    expert_knows: str = "all"
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
@@ -104,6 +111,8 @@ class SimConfig:
                 bad(name, f"must be > 0, got {v!r}")
         if not isinstance(self.episode_length, int) or self.episode_length < 1:
             bad("episode_length", f"must be an integer >= 1, got {self.episode_length!r}")
+        if self.expert_knows not in EXPERT_KNOWS:
+            bad("expert_knows", f"must be one of {EXPERT_KNOWS}, got {self.expert_knows!r}")
         for name in ("hazard_prob", "p_missing_rgb", "p_missing_lidar"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:

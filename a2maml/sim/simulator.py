@@ -52,6 +52,8 @@ class Simulator:
         self.has_lidar = np.array([acts[i].has_lidar for i in self.agents])
         self.movers = np.flatnonzero(self.roles[1:] != BUILDING) + 1  # what the expert predicts
         self._armed = [False] * len(tr.zones)
+        # actors some connected agent's sensor has hit so far (what a fleet-grounded expert knows)
+        self._seen = np.zeros(len(acts), bool)
         self.frame = 0
         self.done = False
         return self._observe()
@@ -94,7 +96,10 @@ class Simulator:
         speed along its path within the horizon. When the ego is about to enter
         (or is inside) a commit zone (the oncoming lane while overtaking, the
         intersection box) the horizon is extended until it would leave the zone,
-        because stopping inside such a zone is not safe."""
+        because stopping inside such a zone is not safe. With ``expert_knows="fleet"``
+        (default) it predicts only the vehicles that some connected agent's sensor
+        has hit in this trail so far, so every brake is explained by what the fleet
+        sensed; ``"all"`` predicts every vehicle (omniscient)."""
         cfg, tr = self.cfg, self.trail
         dt = cfg.dt
         n_h = max(1, int(round(cfg.expert_horizon / dt)))
@@ -108,6 +113,8 @@ class Simulator:
                 n = max(n, min(int(np.searchsorted(s_nom, z1)) + 1, n_max))
         t = dt * np.arange(1, n + 1)
         m = self.movers
+        if cfg.expert_knows == "fleet":
+            m = m[self._seen[m]]
         if len(m) == 0:
             return 0
         pe = self.table.pose(np.zeros(n, np.int64), s_nom[:n])
@@ -161,6 +168,7 @@ class Simulator:
         in_range[:n] = np.hypot(dx, dy) <= cfg.comm_range
         speed = np.zeros(A, np.float32)
         speed[:n] = self.v[ag]
+        self._seen[keep[self._hit_boxes(r, in_range[:n].astype(bool), len(keep))]] = True
         vis = np.zeros((A, 2), np.int8)
         hz = self.trail.hazard
         if hz >= 0 and lookup[hz] >= 0:
@@ -174,6 +182,22 @@ class Simulator:
         info = {"expert_brake": self.expert_brake(), "hazard_present": bool(self.trail.hazard_present),
                 "hazard_visible": vis, "trail_seed": self.seed, "frame": self.frame}
         return obs, info
+
+    def _hit_boxes(self, r, connected: np.ndarray, n_boxes: int) -> np.ndarray:
+        """Indices of the boxes hit by >= MIN_PIXELS camera pixels or >= MIN_LIDAR_RETURNS
+        LiDAR returns of one connected agent (the same test as ``hazard_visible``)."""
+        hit = np.zeros(n_boxes, bool)
+        for ids, has, least in ((r["cam_id"], self.has_rgb, MIN_PIXELS),
+                                (r["lidar_id"], self.has_lidar, MIN_LIDAR_RETURNS)):
+            rows = np.flatnonzero(connected & has)
+            if len(rows) == 0 or n_boxes == 0:
+                continue
+            flat = ids[rows].reshape(len(rows), -1)
+            ok = flat >= 0  # SKY_ID and GROUND_ID are negative
+            agent = np.broadcast_to(np.arange(len(rows))[:, None], flat.shape)[ok]
+            counts = np.bincount(agent * n_boxes + flat[ok], minlength=len(rows) * n_boxes)
+            hit |= (counts.reshape(len(rows), n_boxes) >= least).any(0)
+        return np.flatnonzero(hit)
 
     # ------------------------------------------------------------------------------
     def render_topdown(self, size_px: int = 384, extent: float = 110.0) -> np.ndarray:
