@@ -179,20 +179,32 @@ def generate_dataset(
     for split, n_trails in trails.items():
         writer = None
         cursor = 0
+        draw = 0  # trail seeds drawn so far in this split; runs ahead of `trail` after a skip
+        skipped = 0
         for trail in range(n_trails):
-            ro = rollout_trail(env, trail_seed(seed, split, trail), steps)
-            if ro.batch_size[0] != steps:
-                raise RuntimeError(
-                    f"{scenario} trail {trail} ({split}) ended after {ro.batch_size[0]} of {steps} "
-                    "frames: the expert collided; this is a simulator bug"
-                )
+            while True:
+                ro = rollout_trail(env, trail_seed(seed, split, draw), steps)
+                draw += 1
+                if ro.batch_size[0] == steps:
+                    break
+                if sim.expert_knows != "fleet":
+                    raise RuntimeError(
+                        f"{scenario} trail {trail} ({split}) ended after {ro.batch_size[0]} of {steps} "
+                        "frames: the omniscient expert collided; this is a simulator bug"
+                    )
+                # a fleet-grounded expert can be too late when no connected sensor sees the
+                # hazard in time: an accident nobody could have detected, so not a sample
+                skipped += 1
+                if skipped > n_trails:
+                    raise RuntimeError(f"{scenario} ({split}): the fleet-grounded expert collided in "
+                                       f"{skipped} trails; the scenario hides its hazard from every sensor")
             frames = frames_from_rollout(ro, SCENARIO_IDS[scenario], trail, cursor)
             if writer is None:
                 writer = SplitWriter(staging / split, frames[0], n_trails * steps)
             writer.write(frames)
             cursor += steps
             bar.update(steps)
-        meta["splits"][split] = {"trails": n_trails, **writer.close()}
+        meta["splits"][split] = {"trails": n_trails, "skipped_unavoidable": skipped, **writer.close()}
     bar.close()
     env.close()
     meta["generation_seconds"] = round(time.perf_counter() - started, 3)
