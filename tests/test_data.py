@@ -183,3 +183,29 @@ def test_onset_stats_counts_trails_that_start_mid_brake():
                      C.LABEL: torch.tensor([1., 1., 0., 0., 1., 1., 0., 0.])}, batch_size=[8])
     assert onset_stats(td) == {"trails_with_brakes": 2, "braking_from_first_frame": 1,
                                "share_braking_from_first_frame": 0.5}
+
+
+@pytest.mark.parametrize("knows", ["fleet", "all"])
+def test_a_trail_the_expert_crashes_in_is_skipped_only_for_the_fleet_expert(tmp_path, monkeypatch, knows):
+    """A fleet-grounded expert that nobody warned in time crashes: that trail seed is
+    replaced by the next one and counted; an omniscient expert crashing is a bug."""
+    import a2maml.data.generate as G
+
+    real, calls = G.rollout_trail, []
+
+    def crash_first(env, seed, steps):
+        calls.append(seed)
+        ro = real(env, seed, steps)
+        return ro[: steps // 2] if len(calls) == 1 else ro
+
+    monkeypatch.setattr(G, "rollout_trail", crash_first)
+    if knows == "all":
+        with pytest.raises(RuntimeError, match="omniscient expert collided"):
+            ensure_dataset(tmp_path, "red_light", _sim(expert_knows=knows), TRAILS, seed=0, progress=False)
+        return
+    path, splits = ensure_dataset(tmp_path, "red_light", _sim(expert_knows=knows), TRAILS, seed=0, progress=False)
+    meta = json.loads((path / "meta.json").read_text())
+    assert meta["splits"]["train"]["skipped_unavoidable"] == 1
+    assert meta["splits"]["test"]["skipped_unavoidable"] == 0
+    assert splits["train"].batch_size[0] == TRAILS["train"] * SMALL["episode_length"]
+    assert len(set(calls)) == sum(TRAILS.values()) + 1  # one extra seed drawn, none reused

@@ -124,6 +124,7 @@ def test_value_errors():
         (dict(lidar=LidarConfig(max_range=0.0)), "lidar.max_range"),
         (dict(dt=0.0), "dt"),
         (dict(episode_length=0), "episode_length"),
+        (dict(expert_knows="oracle"), "expert_knows"),
     ]
     for kw, field in bad:
         for name in NAMES:
@@ -136,13 +137,13 @@ def test_value_errors():
 
 
 # ---------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def expert_stats():
-    """12 fixed trails per scenario driven by the expert at default sizes."""
-    out = {}
+@pytest.fixture(scope="module", params=["fleet", "all"])
+def expert_stats(request):
+    """12 fixed trails per scenario driven by each kind of expert at default sizes."""
+    out = {"knows": request.param}
     for name in NAMES:
-        sim = make_sim(name, SimConfig())
-        labels, occ, coll, present = [], [], 0, []
+        sim = make_sim(name, SimConfig(expert_knows=request.param))
+        labels, occ, seen, coll, present = [], [], [], 0, []
         for seed in range(12):
             frames, term = rollout(sim, seed)
             coll += int(term)
@@ -151,14 +152,50 @@ def expert_stats():
                 labels.append(info["expert_brake"])
                 v = info["hazard_visible"]
                 occ.append(bool(v[0].sum() == 0 and v[1:].sum() > 0))
+                seen.append(bool(v.sum() > 0))
         labels = np.array(labels)
-        out[name] = dict(labels=labels, occ=np.array(occ), collisions=coll, present=np.array(present))
+        out[name] = dict(labels=labels, occ=np.array(occ), seen=np.array(seen), collisions=coll,
+                         present=np.array(present))
     return out
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_expert_never_collides(expert_stats, name):
-    assert expert_stats[name]["collisions"] == 0
+    """The omniscient expert never collides; the fleet-grounded one only when no
+    connected sensor saw the hazard in time, which is rare (generation skips those trails)."""
+    limit = 0 if expert_stats["knows"] == "all" else 1
+    assert expert_stats[name]["collisions"] <= limit
+
+
+def test_fleet_expert_ignores_what_no_connected_sensor_has_seen(monkeypatch):
+    """With nothing ever seen the fleet-grounded expert never brakes; the omniscient one does."""
+    from a2maml.sim.simulator import Simulator
+
+    brakes = {}
+    for knows in ("all", "fleet"):
+        sim = make_sim("red_light", SimConfig(expert_knows=knows, **SMALL))
+        if knows == "fleet":
+            monkeypatch.setattr(Simulator, "_hit_boxes", lambda self, r, connected, n: np.zeros(0, np.int64))
+        brakes[knows] = sum(info["expert_brake"] for seed in range(6) for _, info in rollout(sim, seed)[0])
+    assert brakes["all"] > 0 and brakes["fleet"] == 0
+
+
+def test_fleet_expert_reacts_to_less_unseen_hazard_than_the_omniscient_one(expert_stats):
+    """Its brake frames are ones where somebody sees the hazard more often (the point of it)."""
+    if expert_stats["knows"] != "fleet":
+        pytest.skip("compares the fleet expert against the omniscient one")
+    alls = {}
+    for name in NAMES:
+        sim = make_sim(name, SimConfig(expert_knows="all"))
+        nobody = []
+        for seed in range(12):
+            for _, info in rollout(sim, seed)[0]:
+                if info["expert_brake"]:
+                    nobody.append(info["hazard_visible"].sum() == 0)
+        alls[name] = np.mean(nobody)
+    fleet = {n: np.mean([not o for o, l in zip(expert_stats[n]["seen"], expert_stats[n]["labels"]) if l])
+             for n in NAMES}
+    assert sum(fleet.values()) < sum(alls.values()), (fleet, alls)
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -53,7 +53,7 @@ class SimConfig:
     # what the expert reacts to: "fleet" = only vehicles some connected agent's sensor
     # has seen so far in the trail (labels the fleet could have inferred); "all" = the
     # whole scene, omniscient (the sessions-1-3 benchmark). docs/simulator.md
-    expert_knows: str = "all"
+    expert_knows: str = "fleet"
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 

@@ -15,6 +15,6 @@ sim:
   p_missing_rgb: 0.25     # asymmetric fleets: a collaborator lacks RGB ...
   p_missing_lidar: 0.25   # ... or LiDAR (never both)
   expert_horizon: 3.0
-  expert_knows: all       # all = omniscient expert; fleet = reacts only to what a connected sensor saw
+  expert_knows: fleet     # fleet = reacts only to what a connected sensor has seen; all = omniscient
   camera: {height: 48, width: 48, fov_deg: 90.0}
   lidar: {channels: 16, azimuth_steps: 64, max_range: 60.0, fov_up_deg: 5.0, fov_down_deg: -25.0}
