@@ -319,3 +319,13 @@ def test_pose_moves_lidar_returns_into_the_ego_frame():
     np.testing.assert_allclose(got[:, 0], ex, atol=1e-2)
     np.testing.assert_allclose(got[:, 1], ey, atol=1e-2)
     np.testing.assert_allclose(got[:, 2], pts[:, 2])
+
+
+def test_label_stats_cli_prints_one_row_per_scenario_and_expert(capsys):
+    from a2maml.sim.labelstats import expert_label_stats, main
+
+    s = expert_label_stats("left_turn", SimConfig(**SMALL), range(3))
+    assert all(0.0 <= s[k] <= 1.0 for k in ("brake_fraction", "trails_with_hazard"))
+    main(["--trails", "1"])
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert len(rows) == 1 + 2 * len(NAMES)
