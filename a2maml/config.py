@@ -49,6 +49,7 @@ class TrainerConfig:
     num_threads: int = 0  # 0 = torch default
     progress: bool = True
     compile: bool = False
+    class_balance: bool = False  # weight brake frames by n_no_brake / n_brake of the training split
 
 
 @dataclass

@@ -158,3 +158,35 @@ def test_zero_collaborators_runs_end_to_end(tmp_path, data_cache):
 def test_no_validation_split_means_no_val_metrics(tmp_path, data_cache):
     metrics = run(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.epochs=1"))
     assert "adr" in metrics and not [k for k in metrics if k.startswith("val_")]
+
+
+def test_class_balance_weights_brake_frames_by_the_label_ratio():
+    from tensordict import TensorDict
+
+    from a2maml import contract as C
+    from a2maml.methods.base import Method
+    from trainers.trainer import class_balance_weight
+
+    train = TensorDict({C.LABEL: torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])}, batch_size=[6])
+    w = class_balance_weight(train)
+    assert float(w) == pytest.approx(2.0)  # 4 no-brake / 2 brake frames
+    logit, label = torch.tensor([0.3, -1.2, 2.0]), torch.tensor([1.0, 0.0, 1.0])
+    td = TensorDict({"logit": logit, C.LABEL: label}, batch_size=[3])
+    m = Method.__new__(Method)  # losses() needs no stages
+    torch.nn.Module.__init__(m)
+    plain = float(m.losses(td)["loss_task"])
+    m.brake_weight = w
+    by_hand = -(2.0 * label * torch.nn.functional.logsigmoid(logit)
+                + (1 - label) * torch.nn.functional.logsigmoid(-logit)).mean()
+    assert float(m.losses(td)["loss_task"]) == pytest.approx(float(by_hand), rel=1e-6)
+    assert float(m.losses(td)["loss_task"]) > plain
+    with pytest.raises(ValueError, match="both labels"):
+        class_balance_weight(TensorDict({C.LABEL: torch.zeros(4)}, batch_size=[4]))
+
+
+def test_class_balance_changes_training_end_to_end(tmp_path, data_cache):
+    both_labels = "data.seed=2"  # the tiny test split of data seed 0 has no brake frame
+    plain = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", both_labels, name="plain"))
+    balanced = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", both_labels, "trainer.class_balance=true",
+                        name="bal"))
+    assert plain["auroc"] > 0 and plain["ece"] != balanced["ece"]

@@ -30,6 +30,7 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from a2maml import contract as C
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
 from a2maml.metrics import EvalMetrics
@@ -73,6 +74,16 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"trainer.device={name} but CUDA is not available on this machine")
     return device
+
+
+def class_balance_weight(train: TensorDictBase) -> torch.Tensor:
+    """n_no_brake / n_brake over the training frames: BCE's pos_weight for balanced classes."""
+    label = train.get(C.LABEL)
+    pos = float((label > 0.5).sum())
+    if pos == 0 or pos == label.numel():
+        raise ValueError(f"trainer.class_balance=true needs both labels in the training split; it has "
+                         f"{int(pos)} brake frames of {label.numel()}")
+    return torch.tensor((label.numel() - pos) / pos)
 
 
 def atomic_save(obj, path: Path) -> None:
@@ -122,6 +133,8 @@ class Trainer:
         self.device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
         self.dist = init_distributed(self.device)
         self.method = model.to(self.device)  # unwrapped: evaluation, package_bytes, state_dict
+        if cfg.class_balance:
+            self.method.brake_weight = class_balance_weight(train)
         self.step = TrainStep(self.method)
         if self.dist.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None

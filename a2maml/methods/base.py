@@ -151,9 +151,15 @@ class Method(nn.Module):
         validate_batch(td, self.modalities)
         return self.pipeline(td)
 
+    # weight of brake frames in the task BCE (None = 1); set by the trainer with
+    # trainer.class_balance, never saved (the config fingerprint already covers it)
+    brake_weight: torch.Tensor | None = None
+
     def losses(self, td: TensorDictBase) -> TensorDict:
         """``loss_*`` entries (TorchRL convention); the trainer sums them."""
-        task = F.binary_cross_entropy_with_logits(td.get("logit").float(), td.get(C.LABEL).float())
+        logit = td.get("logit").float()
+        w = None if self.brake_weight is None else self.brake_weight.to(logit.device)
+        task = F.binary_cross_entropy_with_logits(logit, td.get(C.LABEL).float(), pos_weight=w)
         return TensorDict({"loss_task": task}, batch_size=[])
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:

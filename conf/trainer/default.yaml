@@ -14,3 +14,4 @@ amp: false           # bf16 autocast on GPU
 num_threads: 0       # 0 = torch default
 progress: true       # tqdm bar with loss and metrics
 compile: false
+class_balance: false  # true: BCE weights brake frames by n_no_brake / n_brake of the train split (docs/method.md)
