@@ -180,13 +180,14 @@ def test_class_balance_weights_brake_frames_by_the_label_ratio():
                 + (1 - label) * torch.nn.functional.logsigmoid(-logit)).mean()
     assert float(m.losses(td)["loss_task"]) == pytest.approx(float(by_hand), rel=1e-6)
     assert float(m.losses(td)["loss_task"]) > plain
-    with pytest.raises(ValueError, match="both labels"):
-        class_balance_weight(TensorDict({C.LABEL: torch.zeros(4)}, batch_size=[4]))
+    with pytest.warns(UserWarning, match="nothing to balance"):
+        assert float(class_balance_weight(TensorDict({C.LABEL: torch.zeros(4)}, batch_size=[4]))) == 1.0
 
 
 def test_class_balance_changes_training_end_to_end(tmp_path, data_cache):
     both_labels = "data.seed=2"  # the tiny test split of data seed 0 has no brake frame
-    plain = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", both_labels, name="plain"))
+    plain = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", both_labels, "trainer.class_balance=false",
+                     name="plain"))
     balanced = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", both_labels, "trainer.class_balance=true",
                         name="bal"))
     assert plain["auroc"] > 0 and plain["ece"] != balanced["ece"]

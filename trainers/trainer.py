@@ -20,6 +20,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,8 +82,9 @@ def class_balance_weight(train: TensorDictBase) -> torch.Tensor:
     label = train.get(C.LABEL)
     pos = float((label > 0.5).sum())
     if pos == 0 or pos == label.numel():
-        raise ValueError(f"trainer.class_balance=true needs both labels in the training split; it has "
-                         f"{int(pos)} brake frames of {label.numel()}")
+        warnings.warn(f"trainer.class_balance: the training split has {int(pos)} brake frames of "
+                      f"{label.numel()}, so there is nothing to balance; brake frames keep weight 1")
+        return torch.tensor(1.0)
     return torch.tensor((label.numel() - pos) / pos)
 
 

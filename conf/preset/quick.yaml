@@ -7,5 +7,7 @@ data:
   test_trails: 48
   val_trails: 32  # choices between variants are made here, never on test (docs/method.md)
 trainer:
+  class_balance: true  # brake frames weighted n_no_brake/n_brake: without it every method learns
+                       # "never brake" on red light at this scale (docs/method.md)
   epochs: 4
   eval_every: 4   # evaluation does not change training; the last epoch is always evaluated
