@@ -175,7 +175,7 @@ def test_fleet_expert_ignores_what_no_connected_sensor_has_seen(monkeypatch):
     for knows in ("all", "fleet"):
         sim = make_sim("red_light", SimConfig(expert_knows=knows, **SMALL))
         if knows == "fleet":
-            monkeypatch.setattr(Simulator, "_hit_boxes", lambda self, r, connected, n: np.zeros(0, np.int64))
+            monkeypatch.setattr(Simulator, "_sensor_hits", staticmethod(lambda r, n, b: np.zeros((n, 2, b), bool)))
         brakes[knows] = sum(info["expert_brake"] for seed in range(6) for _, info in rollout(sim, seed)[0])
     assert brakes["all"] > 0 and brakes["fleet"] == 0
 

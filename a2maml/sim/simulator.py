@@ -168,13 +168,12 @@ class Simulator:
         in_range[:n] = np.hypot(dx, dy) <= cfg.comm_range
         speed = np.zeros(A, np.float32)
         speed[:n] = self.v[ag]
-        self._seen[keep[self._hit_boxes(r, in_range[:n].astype(bool), len(keep))]] = True
+        hits = self._sensor_hits(r, n, len(keep))  # [n, 2, boxes]
+        self._seen[keep[hits[in_range[:n].astype(bool)].any(axis=(0, 1))]] = True
         vis = np.zeros((A, 2), np.int8)
         hz = self.trail.hazard
         if hz >= 0 and lookup[hz] >= 0:
-            hc = lookup[hz]
-            vis[:n, 0] = (r["cam_id"] == hc).reshape(n, -1).sum(1) >= MIN_PIXELS
-            vis[:n, 1] = (r["lidar_id"] == hc).sum(1) >= MIN_LIDAR_RETURNS
+            vis[:n] = hits[:, :, lookup[hz]]
         obs = {"agents": {
             "rgb": {"pixels": rgb, "available": rgb_av},
             "lidar": {"points": pts, "mask": mask, "available": lid_av},
@@ -183,21 +182,19 @@ class Simulator:
                 "hazard_visible": vis, "trail_seed": self.seed, "frame": self.frame}
         return obs, info
 
-    def _hit_boxes(self, r, connected: np.ndarray, n_boxes: int) -> np.ndarray:
-        """Indices of the boxes hit by >= MIN_PIXELS camera pixels or >= MIN_LIDAR_RETURNS
-        LiDAR returns of one connected agent (the same test as ``hazard_visible``)."""
-        hit = np.zeros(n_boxes, bool)
-        for ids, has, least in ((r["cam_id"], self.has_rgb, MIN_PIXELS),
-                                (r["lidar_id"], self.has_lidar, MIN_LIDAR_RETURNS)):
-            rows = np.flatnonzero(connected & has)
-            if len(rows) == 0 or n_boxes == 0:
-                continue
-            flat = ids[rows].reshape(len(rows), -1)
+    @staticmethod
+    def _sensor_hits(r, n: int, n_boxes: int) -> np.ndarray:
+        """[n, 2, boxes] bool: agent k's camera hits the box with >= MIN_PIXELS pixels
+        (modality 0) or its LiDAR with >= MIN_LIDAR_RETURNS returns (modality 1).
+        An agent without the sensor has only SKY_ID hits, so it sees nothing."""
+        hits = np.zeros((n, 2, n_boxes), bool)
+        for k, (ids, least) in enumerate(((r["cam_id"], MIN_PIXELS), (r["lidar_id"], MIN_LIDAR_RETURNS))):
+            flat = ids.reshape(n, -1)
             ok = flat >= 0  # SKY_ID and GROUND_ID are negative
-            agent = np.broadcast_to(np.arange(len(rows))[:, None], flat.shape)[ok]
-            counts = np.bincount(agent * n_boxes + flat[ok], minlength=len(rows) * n_boxes)
-            hit |= (counts.reshape(len(rows), n_boxes) >= least).any(0)
-        return np.flatnonzero(hit)
+            agent = np.broadcast_to(np.arange(n)[:, None], flat.shape)[ok]
+            counts = np.bincount(agent * n_boxes + flat[ok], minlength=n * n_boxes)
+            hits[:, k] = counts.reshape(n, n_boxes) >= least
+        return hits
 
     # ------------------------------------------------------------------------------
     def render_topdown(self, size_px: int = 384, extent: float = 110.0) -> np.ndarray:
