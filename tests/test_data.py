@@ -186,26 +186,55 @@ def test_onset_stats_counts_trails_that_start_mid_brake():
 
 
 @pytest.mark.parametrize("knows", ["fleet", "all"])
-def test_a_trail_the_expert_crashes_in_is_skipped_only_for_the_fleet_expert(tmp_path, monkeypatch, knows):
-    """A fleet-grounded expert that nobody warned in time crashes: that trail seed is
-    replaced by the next one and counted; an omniscient expert crashing is a bug."""
+def test_a_trail_that_ends_in_a_collision_keeps_its_frames(tmp_path, monkeypatch, knows):
+    """A collision ends a trail early: its frames before the crash are kept (variable-length
+    trails, the split trimmed to what was written) and counted; only an omniscient expert
+    crashing while it drives is a bug."""
     import a2maml.data.generate as G
 
     real, calls = G.rollout_trail, []
 
-    def crash_first(env, seed, steps):
+    def crash_first(env, seed, steps, policy):
         calls.append(seed)
-        ro = real(env, seed, steps)
-        return ro[: steps // 2] if len(calls) == 1 else ro
+        ro, collided = real(env, seed, steps, policy)
+        return (ro[: steps // 2], True) if len(calls) == 1 else (ro, collided)
 
     monkeypatch.setattr(G, "rollout_trail", crash_first)
+    sim = _sim(expert_knows=knows)
+    sim.behaviour.expert_share = 1.0  # the expert drives: its crash is checked
     if knows == "all":
         with pytest.raises(RuntimeError, match="omniscient expert collided"):
-            ensure_dataset(tmp_path, "red_light", _sim(expert_knows=knows), TRAILS, seed=0, progress=False)
+            ensure_dataset(tmp_path, "red_light", sim, TRAILS, seed=0, progress=False)
         return
-    path, splits = ensure_dataset(tmp_path, "red_light", _sim(expert_knows=knows), TRAILS, seed=0, progress=False)
+    path, splits = ensure_dataset(tmp_path, "red_light", sim, TRAILS, seed=0, progress=False)
     meta = json.loads((path / "meta.json").read_text())
-    assert meta["splits"]["train"]["skipped_unavoidable"] == 1
-    assert meta["splits"]["test"]["skipped_unavoidable"] == 0
-    assert splits["train"].batch_size[0] == TRAILS["train"] * SMALL["episode_length"]
-    assert len(set(calls)) == sum(TRAILS.values()) + 1  # one extra seed drawn, none reused
+    assert meta["splits"]["train"]["expert_collisions"] == meta["splits"]["train"]["collisions"] == 1
+    assert meta["splits"]["test"]["collisions"] == 0
+    n = SMALL["episode_length"]
+    train = splits["train"]
+    assert train.batch_size[0] == n // 2 + n == meta["splits"]["train"]["frames"]
+    assert torch.equal(train[C.INDEX], torch.arange(train.batch_size[0]))
+    assert torch.equal(train[C.TRAIL_ID], torch.tensor([0] * (n // 2) + [1] * n))
+    assert len(set(calls)) == sum(TRAILS.values())  # no seed skipped or drawn twice
+
+
+def test_behaviour_policy_drives_the_recorded_trails(tmp_path):
+    """With the random policy driving every trail the ego's speed ignores the expert; with the
+    expert driving it brakes exactly when labelled (speed falls after a brake label)."""
+    def ego_speeds(share):
+        sim = _sim(episode_length=30)
+        sim.behaviour.expert_share = share
+        _, splits = ensure_dataset(tmp_path / str(share), "overtaking", sim, {"train": 4, "test": 1}, seed=3,
+                                   progress=False)
+        td = splits["train"]
+        return td[C.SPEED][:, 0], td[C.LABEL], td[C.TRAIL_ID]
+
+    for share in (0.0, 1.0):
+        speed, label, trail = ego_speeds(share)
+        same = trail[1:] == trail[:-1]
+        braked = ((speed[1:] < speed[:-1]) | ((speed[1:] == 0) & (speed[:-1] == 0)))[same]
+        followed = (braked == (label[:-1][same] > 0.5)).float().mean()
+        if share == 1.0:
+            assert followed == 1.0
+        else:
+            assert followed < 0.9 and 0 < braked.float().mean() < 0.6

@@ -321,11 +321,88 @@ def test_pose_moves_lidar_returns_into_the_ego_frame():
     np.testing.assert_allclose(got[:, 2], pts[:, 2])
 
 
-def test_label_stats_cli_prints_one_row_per_scenario_and_expert(capsys):
-    from a2maml.sim.labelstats import expert_label_stats, main
+def test_label_stats_cli_prints_one_row_per_scenario(capsys):
+    from a2maml.sim.labelstats import COLUMNS, main
 
-    s = expert_label_stats("left_turn", SimConfig(**SMALL), range(3))
-    assert all(0.0 <= s[k] <= 1.0 for k in ("brake_fraction", "trails_with_hazard"))
-    main(["--trails", "1"])
-    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| ") and "---" not in ln]
-    assert len(rows) == 1 + 2 * len(NAMES)
+    main(["--train-trails", "2", "--test-trails", "2", "--meta-trails", "8"])
+    out = capsys.readouterr().out
+    rows = [ln for ln in out.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert len(rows) == 1 + len(NAMES)
+    assert all(len(r.split("|")) == len(COLUMNS) + 3 for r in rows)
+
+
+# --- issue 11: a benchmark that needs the sensors --------------------------------------
+def _collaborators(trail):
+    return [(a.kind, a.s0, a.speed, a.length, a.has_rgb, a.has_lidar, a.path.pose(np.array([a.s0]))[0][0])
+            for a in (trail.actors[i] for i in trail.collaborators)]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_collaborators_do_not_depend_on_the_hazard_mode(name):
+    """The same random stream with the hazard mode forced to each of the three values gives
+    the same collaborators (kind, place, speed, sensors), and only the conflict mode a
+    conflicting hazard: a collaborator's pose and speed cannot give the hazard away."""
+    from a2maml.sim.scenarios import HAZARD_MODES
+
+    scenario, cfg = SCENARIOS[name](), SimConfig()
+    present = {m: 0 for m in HAZARD_MODES}
+    for seed in range(25):
+        trails = {m: scenario.sample(np.random.default_rng(seed), cfg, mode=m) for m in HAZARD_MODES}
+        assert _collaborators(trails["conflict"]) == _collaborators(trails["harmless"]) == _collaborators(trails["none"])
+        for m, t in trails.items():
+            present[m] += int(t.hazard_present)
+    assert present["conflict"] >= 23 and present["harmless"] == 0 and present["none"] == 0
+    with pytest.raises(ValueError, match="hazard mode"):
+        scenario.sample(np.random.default_rng(0), cfg, mode="sometimes")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_collaborator_metadata_does_not_predict_the_hazard(name):
+    """Statistical check over many trails (issue 11 asks <= 0.6; 0.57 leaves room for the
+    noise of 200 + 200 trails): a classifier of hazard_present from the collaborators'
+    broadcast metadata, fit on some trails, scores no better than chance on others."""
+    from a2maml.sim.labelstats import metadata_hazard_auroc
+
+    assert metadata_hazard_auroc(name, SimConfig(), n_train=200, n_test=200) <= 0.57
+
+
+def test_speed_alone_does_not_rank_the_labels():
+    """Behaviour-policy data: the ego's speed is no proxy for the label (issue 11 asks <= 0.65,
+    here 0.62 on 16 trails per scenario), while the expert driving every trail makes it one."""
+    from a2maml.sim.labelstats import auroc, roll
+
+    for name in NAMES:
+        r = roll(name, SimConfig(), range(16))
+        assert auroc(r["speed"], r["label"], direction_free=True) <= 0.62, name
+    expert = SimConfig()
+    expert.behaviour.expert_share = 1.0
+    r = roll("overtaking", expert, range(16))
+    assert auroc(r["speed"], r["label"], direction_free=True) > 0.7
+
+
+def test_behaviour_policy_is_deterministic_for_a_seed():
+    from a2maml.sim.behaviour import BehaviourConfig, BehaviourPolicy
+
+    cfg = BehaviourConfig(expert_share=0.0, brake_prob=0.5, segment_min=2, segment_max=4)
+    a, b, c = BehaviourPolicy(cfg, 7, 40), BehaviourPolicy(cfg, 7, 40), BehaviourPolicy(cfg, 8, 40)
+    assert np.array_equal(a.schedule, b.schedule) and not np.array_equal(a.schedule, c.schedule)
+    assert [a.act(t, 1 - a.schedule[t]) for t in range(40)] == a.schedule.tolist()  # ignores the expert
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[-1, a.schedule, -1]) != 0))
+    assert runs[:-1].min() >= 2  # segments of at least segment_min frames (the last one is cut)
+    drives = [BehaviourPolicy(BehaviourConfig(expert_share=0.3), s, 40).expert_drives for s in range(400)]
+    assert 0.24 < np.mean(drives) < 0.36
+    always = BehaviourPolicy(BehaviourConfig(expert_share=1.0), 3, 40)
+    assert always.expert_drives and [always.act(t, t % 2) for t in range(6)] == [0, 1, 0, 1, 0, 1]
+    for bad in (dict(expert_share=1.5), dict(segment_min=0), dict(segment_min=5, segment_max=4)):
+        with pytest.raises(ValueError, match="behaviour"):
+            SimConfig(behaviour=BehaviourConfig(**bad)).validate()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_braking_trails_show_their_onset(name):
+    """Trails start far enough from the conflict zone that the expert is not braking at frame 0."""
+    from a2maml.sim.labelstats import roll
+
+    r = roll(name, SimConfig(), range(16))
+    first = r["frame"] == 0
+    assert r["label"][first].sum() <= 1

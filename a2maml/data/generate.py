@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from .. import contract as C
 from ..sim import SimConfig
+from ..sim.behaviour import BehaviourPolicy
 from .storage import DatasetDir, SplitWriter, config_hash, open_dataset
 
 SCENARIO_IDS = {"overtaking": 0, "left_turn": 1, "red_light": 2}
@@ -98,6 +99,20 @@ def expert_policy() -> TensorDictModule:
     return TensorDictModule(lambda brake: brake.clone(), in_keys=["expert_brake"], out_keys=["action"])
 
 
+def behaviour_policy(sim: SimConfig, seed: int) -> TensorDictModule:
+    """The ego's driver for trail ``seed`` (a2maml.sim.behaviour): the expert on a share of
+    the trails, a random segment policy on the others; the expert's label is recorded either way."""
+    driver = BehaviourPolicy(sim.behaviour, seed, sim.episode_length)
+    frame = [0]
+
+    def act(brake: torch.Tensor) -> torch.Tensor:
+        action = driver.act(frame[0], int(brake))
+        frame[0] += 1
+        return torch.full_like(brake, action)
+
+    return TensorDictModule(act, in_keys=["expert_brake"], out_keys=["action"])
+
+
 def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_index: int) -> TensorDict:
     """Rollout [T] (GymWrapper layout) -> contract frames [T] with the agent dimension set."""
     steps = ro.batch_size[0]
@@ -139,17 +154,22 @@ def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_i
     )
 
 
-def rollout_trail(env, seed: int, steps: int) -> TensorDict:
-    """All observations of one trail [T] with the expert's info, the final one included.
+def rollout_trail(env, seed: int, steps: int, policy: TensorDictModule | None = None) -> tuple[TensorDict, bool]:
+    """(observations of one trail [T] with the expert's info, whether it ended in a collision).
 
     TorchRL's rollout keeps the observation reached by the last step only under
-    ``"next"``; a trail of T observations is T - 1 steps, so it is appended.
+    ``"next"``; a trail of T observations is T - 1 steps, so it is appended, unless
+    the last step collided: a crashed state is no driving decision, so such a trail
+    keeps the frames before the collision only.
     """
     env.set_seed(seed)
     with torch.no_grad():
-        ro = env.rollout(steps, policy=expert_policy(), break_when_any_done=True)
+        ro = env.rollout(steps, policy=policy or expert_policy(), break_when_any_done=True)
     keys = [C.AGENTS, *INFO_KEYS]
-    return torch.cat([ro.select(*keys), ro["next"][-1:].select(*keys)], dim=0)
+    collided = bool(ro["next", "terminated"][-1].item())
+    if collided:
+        return ro.select(*keys), True
+    return torch.cat([ro.select(*keys), ro["next"][-1:].select(*keys)], dim=0), False
 
 
 def generate_dataset(
@@ -179,32 +199,30 @@ def generate_dataset(
     for split, n_trails in trails.items():
         writer = None
         cursor = 0
-        draw = 0  # trail seeds drawn so far in this split; runs ahead of `trail` after a skip
-        skipped = 0
+        counts = {"collisions": 0, "expert_collisions": 0, "expert_trails": 0}
         for trail in range(n_trails):
-            while True:
-                ro = rollout_trail(env, trail_seed(seed, split, draw), steps)
-                draw += 1
-                if ro.batch_size[0] == steps:
-                    break
-                if sim.expert_knows != "fleet":
+            seed_k = trail_seed(seed, split, trail)
+            policy = behaviour_policy(sim, seed_k)
+            ro, collided = rollout_trail(env, seed_k, steps, policy)
+            expert_drove = BehaviourPolicy(sim.behaviour, seed_k, steps).expert_drives
+            counts["expert_trails"] += int(expert_drove)
+            counts["collisions"] += int(collided)
+            if collided and expert_drove:
+                if sim.expert_knows == "all":
                     raise RuntimeError(
                         f"{scenario} trail {trail} ({split}) ended after {ro.batch_size[0]} of {steps} "
                         "frames: the omniscient expert collided; this is a simulator bug"
                     )
                 # a fleet-grounded expert can be too late when no connected sensor sees the
-                # hazard in time: an accident nobody could have detected, so not a sample
-                skipped += 1
-                if skipped > n_trails:
-                    raise RuntimeError(f"{scenario} ({split}): the fleet-grounded expert collided in "
-                                       f"{skipped} trails; the scenario hides its hazard from every sensor")
+                # hazard in time: the frames before are still valid samples, counted here
+                counts["expert_collisions"] += 1
             frames = frames_from_rollout(ro, SCENARIO_IDS[scenario], trail, cursor)
             if writer is None:
                 writer = SplitWriter(staging / split, frames[0], n_trails * steps)
             writer.write(frames)
-            cursor += steps
+            cursor += frames.batch_size[0]
             bar.update(steps)
-        meta["splits"][split] = {"trails": n_trails, "skipped_unavoidable": skipped, **writer.close()}
+        meta["splits"][split] = {"trails": n_trails, **counts, **writer.close(trim=True)}
     bar.close()
     env.close()
     meta["generation_seconds"] = round(time.perf_counter() - started, 3)

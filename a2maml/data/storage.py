@@ -71,11 +71,22 @@ class SplitWriter:
         self.store[self.cursor : self.cursor + n] = chunk
         self.cursor += n
 
-    def close(self) -> dict[str, Any]:
-        if self.cursor != self.store.batch_size[0]:
-            raise DatasetError(
-                f"{self.directory}: wrote {self.cursor} of {self.store.batch_size[0]} frames"
-            )
+    def close(self, trim: bool = False) -> dict[str, Any]:
+        """Finish the split. ``trim``: fewer frames than preallocated are expected (trails
+        that end in a collision are shorter); the memmaps are cut to the frames written."""
+        capacity = self.store.batch_size[0]
+        if self.cursor != capacity and not (trim and 0 < self.cursor < capacity):
+            raise DatasetError(f"{self.directory}: wrote {self.cursor} of {capacity} frames")
+        if self.cursor < capacity:
+            trimmed_dir = self.directory.with_name(self.directory.name + ".trim")
+            trimmed = self.store[: self.cursor].memmap_like(str(trimmed_dir))
+            for start in range(0, self.cursor, 1024):  # chunks: paper-scale splits do not fit in RAM
+                end = min(start + 1024, self.cursor)
+                trimmed[start:end] = self.store[start:end]
+            del self.store
+            shutil.rmtree(self.directory)
+            os.replace(trimmed_dir, self.directory)
+            self.store = trimmed  # memmaps follow the renamed files (same inodes)
         info = label_balance(self.store)
         del self.store
         return info

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from .behaviour import BehaviourConfig
 
 EXPERT_KNOWS = ("fleet", "all")
 
@@ -46,7 +47,11 @@ class SimConfig:
     comm_range: float = 150.0  # metres
     episode_length: int = 40  # observations per trail (frames 0 .. episode_length-1)
     dt: float = 0.1  # seconds per frame
-    hazard_prob: float = 0.75  # fraction of trails whose hazard is on a conflicting course
+    # fraction of trails whose hazard is on a conflicting course; the others have a harmless
+    # one or none, half and half. 0.5 since issue 11 (0.75 before): with 3 trails in 4
+    # conflicting, being near the conflict zone alone predicted the label (sensor-blind
+    # AUROC 0.75-0.84 on the behaviour-policy data), so the sensors were not needed
+    hazard_prob: float = 0.5
     p_missing_rgb: float = 0.25  # per collaborator; never together with a missing LiDAR
     p_missing_lidar: float = 0.25
     expert_horizon: float = 3.0  # seconds the expert looks ahead
@@ -54,6 +59,9 @@ class SimConfig:
     # has seen so far in the trail (labels the fleet could have inferred); "all" = the
     # whole scene, omniscient (the sessions-1-3 benchmark). docs/simulator.md
     expert_knows: str = "fleet"
+    # who drives the ego while recording (the expert labels every frame either way):
+    # the expert on a share of trails, a random segment policy on the rest (behaviour.py)
+    behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
@@ -71,7 +79,10 @@ class SimConfig:
             raise ValueError(f"SimConfig: unknown field(s) {sorted(unknown)}; valid: {sorted(names)}")
         cam = d.pop("camera", None)
         lid = d.pop("lidar", None)
+        beh = d.pop("behaviour", None)
         cfg = cls(**d)
+        if beh is not None:
+            cfg.behaviour = beh if isinstance(beh, BehaviourConfig) else BehaviourConfig(**dict(beh))
         if cam is not None:
             cfg.camera = cam if isinstance(cam, CameraConfig) else CameraConfig(**dict(cam))
         if lid is not None:
@@ -123,6 +134,7 @@ class SimConfig:
                 f"p_missing_rgb + p_missing_lidar = {self.p_missing_rgb + self.p_missing_lidar} > 1: "
                 "a collaborator never lacks both sensors, so the two events must fit in one draw",
             )
+        self.behaviour.validate()
         c, l = self.camera, self.lidar
         for name, v in (("camera.height", c.height), ("camera.width", c.width),
                         ("lidar.channels", l.channels), ("lidar.azimuth_steps", l.azimuth_steps)):

@@ -1,73 +1,193 @@
-"""Label balance and who sees the hazard, per scenario and kind of expert.
+"""Statistics that keep the benchmark honest, per scenario (docs/simulator.md).
 
-    python -m a2maml.sim.labelstats [--trails 24] [--first-seed 0]
+    python -m a2maml.sim.labelstats [--train-trails 96] [--test-trails 48] [--expert-knows fleet]
 
-prints the markdown table of docs/simulator.md ("Measured label balance and
-occlusion"): the expert drives each trail; fractions of brake frames are over the
-frames it brakes in. A brake frame where nobody sees the hazard is one whose label
-no sensor of the fleet explains at that moment.
+Drives every trail with the data generation's behaviour policy (a2maml.sim.behaviour;
+the expert labels every frame) and prints one markdown row per scenario:
+
+* label balance, and who sees the hazard in the brake frames ("collaborator only" = no
+  ego sensor but at least one collaborator sensor hits it; the share a collaborative
+  method can win);
+* ``speed AUROC``: how well the ego's speed alone ranks the labels (direction-free:
+  max(AUROC, 1 - AUROC));
+* ``meta -> hazard AUROC``: a small classifier on what the collaborators broadcast besides
+  sensors (slot validity and range, pose, speed, sensor availability) at the first frame
+  of 400 trails, measured on 400 other trails (one independent sample per trail), for
+  ``hazard_present``: whether the collaborators' placement gives the hazard away;
+* ``meta -> label AUROC``: the same classifier on every non-sensor input a model gets (the
+  collaborators' metadata and the ego's speed) for the label: the sensor-blind floor;
+* braking from the first frame (trails without an onset), collisions of the behaviour policy
+  and of the expert where it drove.
+
+A benchmark that needs the sensors keeps the three AUROCs near 0.5 (issue 11 asks
+<= 0.65 for speed and <= 0.6 for the metadata, tests check both with a margin).
 """
 from __future__ import annotations
 
 import argparse
 
 import numpy as np
+import torch
 
 from . import make_sim
-from .config import EXPERT_KNOWS, SimConfig
+from .behaviour import BehaviourPolicy
+from .config import SimConfig
 from .scenarios import SCENARIOS
 
 
-def expert_label_stats(name: str, cfg: SimConfig, seeds) -> dict[str, float]:
-    """Drive the expert through trails ``seeds`` of scenario ``name`` and summarise its labels."""
+def roll(name: str, cfg: SimConfig, seeds) -> dict[str, np.ndarray]:
+    """Every frame of trails ``seeds`` driven by the behaviour policy, as arrays per frame."""
     sim = make_sim(name, cfg)
-    labels, ego, collab, onset, braking_trails, hazard_trails, collisions = [], [], [], 0, 0, 0, 0
+    out: dict[str, list] = {k: [] for k in ("label", "hazard", "ego_sees", "collab_sees", "speed", "meta",
+                                             "trail", "frame")}
+    onset, braking_trails, collisions, expert_collisions = 0, 0, 0, 0
     for seed in seeds:
-        _, info = sim.reset(seed)
-        hazard_trails += int(info["hazard_present"])
+        obs, info = sim.reset(seed)
+        driver = BehaviourPolicy(cfg.behaviour, seed, cfg.episode_length)
         trail = []
         while True:
             trail.append(info["expert_brake"])
-            vis = info["hazard_visible"]
-            ego.append(bool(vis[0].any()))
-            collab.append(bool(vis[1:].any()))
+            vis, ag = info["hazard_visible"], obs["agents"]
+            out["ego_sees"].append(bool(vis[0].any()))
+            out["collab_sees"].append(bool(vis[1:].any()))
+            out["hazard"].append(bool(info["hazard_present"]))
+            out["speed"].append(float(ag["speed"][0]))
+            out["meta"].append(metadata_features(ag, with_ego_speed=False))
+            out["trail"].append(seed)
+            out["frame"].append(info["frame"])
             if sim.done:
                 break
-            _, _, terminated, _, info = sim.step(info["expert_brake"])
-            collisions += int(terminated and info["collision"])
-        labels += trail
+            obs, _, terminated, _, info = sim.step(driver.act(info["frame"], info["expert_brake"]))
+            if terminated and info["collision"]:
+                collisions += 1
+                expert_collisions += int(driver.expert_drives)
+                break  # the crashed state is not kept (as in data generation)
+        out["label"] += trail
         if any(trail):
             braking_trails += 1
             onset += int(trail[0])
-    lab = np.array(labels, bool)
-    ego, collab = np.array(ego)[lab], np.array(collab)[lab]
+    arrays = {k: np.asarray(v) for k, v in out.items()}
+    arrays["counts"] = np.array([onset, braking_trails, collisions, expert_collisions])
+    return arrays
+
+
+def metadata_features(agents: dict, with_ego_speed: bool) -> np.ndarray:
+    """What the collaborators broadcast besides sensors, one vector per frame (slots 1..A-1)."""
+    link = (agents["valid"][1:] * agents["in_range"][1:]).astype(np.float32)
+    pose = agents["pose"][1:]
+    cols = [link, pose[:, 0] / 50.0, pose[:, 1] / 50.0, np.cos(pose[:, 2]), np.sin(pose[:, 2]),
+            agents["speed"][1:] / 10.0, agents["rgb"]["available"][1:], agents["lidar"]["available"][1:]]
+    feats = np.stack([c.astype(np.float32) * link for c in cols], axis=1).ravel()
+    if with_ego_speed:
+        feats = np.r_[feats, np.float32(agents["speed"][0] / 10.0)]
+    return feats
+
+
+def auroc(score: np.ndarray, target: np.ndarray, direction_free: bool = False) -> float:
+    from torchmetrics.functional.classification import binary_auroc
+
+    if target.min() == target.max():
+        return float("nan")
+    a = float(binary_auroc(torch.as_tensor(score, dtype=torch.float32), torch.as_tensor(target).long()))
+    return max(a, 1.0 - a) if direction_free else a
+
+
+def classifier_auroc(x_train, y_train, x_test, y_test, seed: int = 0, epochs: int = 300) -> float:
+    """Test AUROC of a small MLP fit on (x_train, y_train): how much x tells about y."""
+    if y_train.min() == y_train.max() or y_test.min() == y_test.max():
+        return float("nan")
+    g = torch.Generator().manual_seed(seed)
+    xt, yt = torch.as_tensor(x_train, dtype=torch.float32), torch.as_tensor(y_train, dtype=torch.float32)
+    mean, std = xt.mean(0), xt.std(0) + 1e-3
+    net = torch.nn.Sequential(torch.nn.Linear(xt.shape[1], 64), torch.nn.ReLU(), torch.nn.Linear(64, 64),
+                              torch.nn.ReLU(), torch.nn.Linear(64, 1))
+    for p in net.parameters():
+        with torch.no_grad():
+            p.copy_(torch.randn(p.shape, generator=g) * (0.1 if p.dim() > 1 else 0.0))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-4)
+    for _ in range(epochs):
+        opt.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(net((xt - mean) / std).squeeze(-1), yt)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        score = net((torch.as_tensor(x_test, dtype=torch.float32) - mean) / std).squeeze(-1).numpy()
+    return auroc(score, y_test)
+
+
+def first_frames(name: str, cfg: SimConfig, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """(collaborator metadata at frame 0, hazard_present) of many trails: one independent
+    sample per trail, so the metadata test is not fooled by frames of the same trail."""
+    sim = make_sim(name, cfg)
+    feats, hazard = [], []
+    for seed in seeds:
+        obs, info = sim.reset(seed)
+        feats.append(metadata_features(obs["agents"], with_ego_speed=False))
+        hazard.append(bool(info["hazard_present"]))
+    return np.stack(feats), np.array(hazard)
+
+
+def metadata_hazard_auroc(name: str, cfg: SimConfig, n_train: int = 400, n_test: int = 400,
+                          first_seed: int = 10_000) -> float:
+    """Test AUROC of a classifier of ``hazard_present`` from the collaborators' frame-0 metadata."""
+    x_tr, y_tr = first_frames(name, cfg, range(first_seed, first_seed + n_train))
+    x_te, y_te = first_frames(name, cfg, range(first_seed + n_train, first_seed + n_train + n_test))
+    return classifier_auroc(x_tr, y_tr, x_te, y_te)
+
+
+def benchmark_stats(name: str, cfg: SimConfig, train_seeds, test_seeds, meta_trails: int = 400) -> dict[str, float]:
+    tr, te = roll(name, cfg, train_seeds), roll(name, cfg, test_seeds)
+    lab = np.r_[tr["label"], te["label"]].astype(bool)
+    ego, collab = np.r_[tr["ego_sees"], te["ego_sees"]][lab], np.r_[tr["collab_sees"], te["collab_sees"]][lab]
+    onset, braking, collisions, expert_collisions = tr["counts"] + te["counts"]
+    n_trails = len(train_seeds) + len(test_seeds)
     frac = lambda x: float(x.mean()) if lab.any() else float("nan")
+    hazard_trails = len(set(np.r_[tr["trail"], te["trail"]][np.r_[tr["hazard"], te["hazard"]]].tolist()))
+    blind_tr = np.c_[tr["meta"], tr["speed"] / 10.0]
+    blind_te = np.c_[te["meta"], te["speed"] / 10.0]
     return {
-        "trails_with_hazard": hazard_trails / len(seeds),
+        "trails_with_hazard": hazard_trails / n_trails,
         "brake_fraction": float(lab.mean()),
         "collaborator_only": frac(~ego & collab),
         "ego_sees": frac(ego),
         "nobody_sees": frac(~ego & ~collab),
-        "braking_from_first_frame": onset / braking_trails if braking_trails else float("nan"),
-        "expert_collisions": collisions,
+        "speed_auroc": auroc(te["speed"], te["label"], direction_free=True),
+        "meta_hazard_auroc": metadata_hazard_auroc(name, cfg, meta_trails, meta_trails),
+        "meta_label_auroc": classifier_auroc(blind_tr, tr["label"], blind_te, te["label"]),
+        "braking_from_first_frame": onset / braking if braking else float("nan"),
+        "collisions": int(collisions),
+        "expert_collisions": int(expert_collisions),
     }
+
+
+COLUMNS = ["trails_with_hazard", "brake_fraction", "collaborator_only", "ego_sees", "nobody_sees", "speed_auroc",
+           "meta_hazard_auroc", "meta_label_auroc", "braking_from_first_frame", "collisions", "expert_collisions"]
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trails", type=int, default=24)
+    ap.add_argument("--train-trails", type=int, default=96)
+    ap.add_argument("--test-trails", type=int, default=48)
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--expert-knows", default="fleet")
+    ap.add_argument("--meta-trails", type=int, default=400, help="trails per side of the metadata test")
+    ap.add_argument("--expert-share", type=float, default=None, help="override SimConfig.behaviour.expert_share")
     args = ap.parse_args(argv)
-    seeds = range(args.first_seed, args.first_seed + args.trails)
-    cols = ["trails_with_hazard", "brake_fraction", "collaborator_only", "ego_sees", "nobody_sees",
-            "braking_from_first_frame", "expert_collisions"]
-    print("| scenario | expert_knows | " + " | ".join(c.replace("_", " ") for c in cols) + " |")
-    print("|---|---|" + "---|" * len(cols))
+    cfg = SimConfig(expert_knows=args.expert_knows)
+    if args.expert_share is not None:
+        cfg.behaviour.expert_share = args.expert_share
+    cfg.validate()
+    s0 = args.first_seed
+    train = range(s0, s0 + args.train_trails)
+    test = range(s0 + args.train_trails, s0 + args.train_trails + args.test_trails)
+    print(f"expert_knows={cfg.expert_knows}, behaviour={cfg.behaviour}, {args.train_trails} train / "
+          f"{args.test_trails} test trails")
+    print("| scenario | " + " | ".join(c.replace("_", " ") for c in COLUMNS) + " |")
+    print("|---|" + "---|" * len(COLUMNS))
     for name in SCENARIOS:
-        for knows in EXPERT_KNOWS:
-            s = expert_label_stats(name, SimConfig(expert_knows=knows), seeds)
-            cells = [f"{s[c]:.2f}" if isinstance(s[c], float) else str(s[c]) for c in cols]
-            print(f"| {name} | {knows} | " + " | ".join(cells) + " |")
+        s = benchmark_stats(name, cfg, train, test, args.meta_trails)
+        cells = [f"{s[c]:.2f}" if isinstance(s[c], float) else str(s[c]) for c in COLUMNS]
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,14 @@ from .raycast import GroundMap
 
 LANE = 3.5  # lane width (m)
 EXTRA_COMMIT = 6.0  # max seconds the expert extends its horizon to clear a commit zone
+# a collaborator in the hazard's lane passes the conflict point this many seconds
+# after the ego would (negative: before); retried while it conflicts with the ego
+SLOT_WINDOW = (-6.0, 8.0)
+HAZARD_MODES = ("conflict", "harmless", "none")
+# metres between the ego's start and where its commit zone begins, per scenario: far
+# enough that the expert is not yet braking at frame 0 (the 3 s horizon reaches the
+# zone later), so every braking trail shows its onset (issue 11; sessions 1-4: 15-45 m)
+START = {"overtaking": (28.0, 55.0), "left_turn": (26.0, 50.0), "red_light": (32.0, 55.0)}
 
 GRASS = np.array([85, 115, 65], np.uint8)
 ROAD = np.array([62, 62, 68], np.uint8)
@@ -40,6 +48,7 @@ class Trail:
     hazard_present: bool  # the hazard is on a conflicting course with the (never braking) ego
     ego_target_speed: float
     zones: list[tuple[float, float]]  # commit zones along the ego path (arc length)
+    mode: str = "conflict"  # how the hazard was drawn: "conflict", "harmless" or "none" (diagnostic)
 
 
 @dataclass
@@ -141,10 +150,15 @@ class Builder:
         self.poses.append(a.traj(self.t))
         return len(self.actors) - 1
 
-    def try_add(self, a: Actor, allow_ego_conflict: bool = False) -> int | None:
-        if (allow_ego_conflict or not self.conflict_with_ego(a)) and self.clear_of_others(a):
+    def try_add(self, a: Actor) -> int | None:
+        """Add ``a`` unless it would conflict with the never-braking ego or overlap another actor."""
+        if not self.conflict_with_ego(a) and self.clear_of_others(a):
             return self.add(a)
         return None
+
+    def remove_last(self) -> None:
+        self.actors.pop()
+        self.poses.pop()
 
     def kind(self, kinds, p=None) -> str:
         return str(kinds[self.rng.choice(len(kinds), p=p)])
@@ -171,14 +185,25 @@ class Scenario:
         raise NotImplementedError
 
     # ------------------------------------------------------------------------------
-    def sample(self, rng: np.random.Generator, cfg: SimConfig) -> Trail:
-        """Draw one trail. All randomness comes from ``rng``."""
+    def sample(self, rng: np.random.Generator, cfg: SimConfig, mode: str | None = None) -> Trail:
+        """Draw one trail. All randomness comes from ``rng``.
+
+        Order matters for the benchmark (issue 11): the collaborators are placed
+        *before* the hazard, by slots that do not know the trail's hazard mode, so
+        that what they broadcast (pose, speed, which slots exist) has the same
+        distribution in trails with a conflicting hazard, a harmless one or none.
+        The hazard is then placed clear of them. ``mode`` forces the hazard mode
+        (tests); the random stream is the same either way, so a trail drawn with
+        another mode differs in its hazard only.
+        """
         b = Builder(rng, cfg)
         # hazard_prob of trails get a conflicting hazard; of the rest, half a harmless one
-        u = rng.random()
-        mode = "conflict" if u < cfg.hazard_prob else ("harmless" if rng.random() < 0.5 else "none")
-        hazard, zones, slots, lanes = self.layout(b, mode)
-        present = hazard >= 0 and b.conflict_with_ego(b.actors[hazard])
+        u, v = rng.random(2)
+        drawn = "conflict" if u < cfg.hazard_prob else ("harmless" if v < 0.5 else "none")
+        mode = drawn if mode is None else mode
+        if mode not in HAZARD_MODES:
+            raise ValueError(f"unknown hazard mode {mode!r}; choose from {HAZARD_MODES}")
+        place_hazard, zones, slots, lanes = self.layout(b)
         # collaborators: random slots, each retried a few times
         n_c = int(rng.integers(cfg.min_collaborators, cfg.max_collaborators + 1))
         collabs: list[int] = []
@@ -193,22 +218,27 @@ class Scenario:
                     got = fn()
                     if got is None:
                         continue
-                    idx = got if isinstance(got, int) else b.try_add(*got)
+                    new = not isinstance(got, int)
+                    idx = b.try_add(got) if new else got
                     if idx is not None and self._in_range(b, idx):
                         b.actors[idx].role = COLLABORATOR
                         collabs.append(idx)
                         slots[slot] = None
                         break
+                    if new and idx is not None:  # placed but out of range: take it back
+                        b.remove_last()
         if len(collabs) < cfg.min_collaborators:
             raise RuntimeError(f"{self.name}: could only place {len(collabs)} collaborators")
         for i in collabs:
             self._sensors(rng, cfg, b.actors[i])
+        hazard = place_hazard(mode)
+        present = hazard >= 0 and b.conflict_with_ego(b.actors[hazard])
         self._background(b, lanes, cfg.num_background)
         ego = b.actors[0]
         ego.has_rgb = ego.has_lidar = True
         d = [np.hypot(*(b.poses[i][0][0] - b.poses[0][0][0], b.poses[i][1][0] - b.poses[0][1][0])) for i in collabs]
         collabs = [collabs[i] for i in np.argsort(d, kind="stable")]
-        return Trail(b.actors, collabs, hazard, bool(present), b.v_target, zones)
+        return Trail(b.actors, collabs, hazard, bool(present), b.v_target, zones, mode)
 
     def _in_range(self, b: Builder, i: int) -> bool:
         dx = b.poses[i][0][0] - b.ego_nominal[0][0]
@@ -234,15 +264,26 @@ class Scenario:
                 if b.try_add(a) is not None:
                     break
 
-    def layout(self, b: Builder, mode: str):  # pragma: no cover - abstract
-        """Place ego, occluders and hazard; return (hazard index, zones, slots, lanes).
+    def layout(self, b: Builder):  # pragma: no cover - abstract
+        """Place ego and occluders; return (place_hazard, zones, slots, lanes).
 
-        ``slots``: callables returning ``(Actor, allow_ego_conflict)`` candidates or
-        an existing actor index; ``lanes``: background lanes.
+        ``place_hazard(mode)`` places the hazard (after the collaborators) and returns
+        its index or -1; ``slots``: callables returning an ``Actor`` candidate or an
+        existing actor index, none of which may depend on the hazard mode;
+        ``lanes``: background lanes.
         """
         raise NotImplementedError
 
     # helpers ------------------------------------------------------------------------
+    @staticmethod
+    def _slot_time(b: Builder, t_conf: float) -> float:
+        """When a collaborator that drives in the hazard's lane passes the conflict point:
+        anywhere in a window around the ego's arrival, drawn the same way whatever the
+        trail's hazard mode, so its pose and speed say nothing about the hazard (issue 11)."""
+        if not np.isfinite(t_conf):
+            return float(b.rng.uniform(0.0, b.t[-1]))
+        return float(t_conf + b.rng.uniform(*SLOT_WINDOW))
+
     @staticmethod
     def _time_hazard(b: Builder, make: Callable[[float], Actor], s_conf_h: float, v: float,
                      t_conf: float, mode: str) -> int:
@@ -284,7 +325,7 @@ class Overtaking(Scenario):
         p.hline(-LANE + 0.15, p.x0, p.x1, WHITE, 0.25)
         p.hline(LANE - 0.15, p.x0, p.x1, WHITE, 0.25)
 
-    def layout(self, b: Builder, mode: str):
+    def layout(self, b: Builder):
         rng = b.rng
         truck = sample_vehicle(rng, "truck", OCCLUDER, self.east, 0.0, 0.0)
         x_t = rng.uniform(20.0, 26.0)
@@ -304,7 +345,7 @@ class Overtaking(Scenario):
         path = Path(pts)
         v_target = rng.uniform(8.5, 10.5)
         s_p0 = path.project((x_p0, -LANE / 2))
-        s_start = s_p0 - rng.uniform(15.0, 45.0)
+        s_start = s_p0 - rng.uniform(*START["overtaking"])
         ego = sample_vehicle(rng, "sedan", EGO, path, s_start, rng.uniform(6.0, v_target))
         b.v_target = v_target
         b.set_ego(ego, v_target)
@@ -320,28 +361,25 @@ class Overtaking(Scenario):
         def make(s0):
             hz.s0 = s0
             return hz
-        hazard = self._time_hazard(b, make, 600.0 - x_m, v_h, t_m, mode)
+
+        def place_hazard(mode):
+            return self._time_hazard(b, make, 600.0 - x_m, v_h, t_m, mode)
         x_e0 = b.ego_nominal[0][0]
 
         def ahead(lo, hi):
-            return lambda: (sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.east,
-                                           front + rng.uniform(lo, hi) + 300.0, rng.uniform(10.5, 12.5)), False)
+            return lambda: sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.east,
+                                          front + rng.uniform(lo, hi) + 300.0, rng.uniform(10.5, 12.5))
 
         def oncoming():
-            k = b.kind(("sedan", "suv", "van"))
-            if hazard >= 0:
-                h = b.actors[hazard]
-                s0 = h.s0 - h.length / 2 - rng.uniform(12.0, 30.0)
-                return sample_vehicle(rng, k, COLLABORATOR, self.west, s0, h.speed), present_now()
-            return sample_vehicle(rng, k, COLLABORATOR, self.west, 600.0 - (x_t + rng.uniform(40, 200)),
-                                  rng.uniform(8.0, 13.0)), False
-
-        def present_now():
-            return hazard >= 0 and b.conflict_with_ego(b.actors[hazard])
+            # a car in the oncoming lane at the hazard's speed (a platoon: they never catch up),
+            # timed by _slot_time, not by the hazard: the same in trails without one
+            t_f = self._slot_time(b, t_m)
+            return sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.west,
+                                  600.0 - x_m - v_h * t_f, v_h)
 
         def parked():
             return sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.park_n,
-                                  600.0 - (x_t + rng.uniform(0.0, 40.0)), 0.0), False
+                                  600.0 - (x_t + rng.uniform(0.0, 40.0)), 0.0)
 
         slots = [ahead(8.0, 25.0), ahead(30.0, 55.0), oncoming, parked]
         lanes = [
@@ -351,7 +389,7 @@ class Overtaking(Scenario):
             Lane(self.park_s, -140.0 + 300.0, 280.0 + 300.0, (0.0, 0.0), ("sedan", "suv", "van")),
             Lane(self.park_n, 600.0 - 280.0, 600.0 + 140.0, (0.0, 0.0), ("sedan", "suv", "van")),
         ]
-        return hazard, zones, slots, lanes
+        return place_hazard, zones, slots, lanes
 
 
 # ====================================================================================
@@ -406,7 +444,7 @@ class _Intersection(Scenario):
         def make():
             a = sample_vehicle(rng, b.kind(kinds), COLLABORATOR, path, 0.0, 0.0)
             a.s0 = stop_s - a.length / 2 - rng.uniform(*extra)
-            return a, False
+            return a
         return make
 
     def _lanes_common(self):
@@ -426,7 +464,7 @@ class LeftTurn(_Intersection):
 
     name = "left_turn"
 
-    def layout(self, b: Builder, mode: str):
+    def layout(self, b: Builder):
         rng, R, h = b.rng, self.R, LANE / 2
         W = 2 * LANE
         centre, rad = (-W, -W), W + h  # arc from (h, -W) heading north to (-W, h) heading west
@@ -436,7 +474,7 @@ class LeftTurn(_Intersection):
         s_stop = R - W  # ego centre at the stop line y = -W
         ego = sample_vehicle(rng, "sedan", EGO, path, 0.0, 0.0)
         z0 = s_stop - ego.length / 2 - 1.0
-        ego.s0 = z0 - rng.uniform(15.0, 40.0)
+        ego.s0 = z0 - rng.uniform(*START["left_turn"])
         ego.speed = rng.uniform(5.0, v_target)
         b.v_target = v_target
         b.set_ego(ego, v_target)
@@ -457,22 +495,21 @@ class LeftTurn(_Intersection):
         def make(s0):
             hz.s0 = s0
             return hz
-        hazard = self._time_hazard(b, make, R - y_c, v_h, b.ego_time_at(s_conf_e), mode)
+        t_conf = b.ego_time_at(s_conf_e)
+
+        def place_hazard(mode):
+            return self._time_hazard(b, make, R - y_c, v_h, t_conf, mode)
 
         def follower():
-            k = b.kind(("sedan", "suv", "van"))
-            if hazard >= 0:
-                hh = b.actors[hazard]
-                s0 = hh.s0 - hh.length / 2 - rng.uniform(10.0, 25.0)
-                present = b.conflict_with_ego(hh)
-                return sample_vehicle(rng, k, COLLABORATOR, self.sb_t, s0, hh.speed), present
-            return sample_vehicle(rng, k, COLLABORATOR, self.sb_t, R - rng.uniform(40.0, 120.0),
-                                  rng.uniform(9.0, 14.0)), False
+            # a car in the oncoming through lane at the hazard's speed, timed by _slot_time
+            t_f = self._slot_time(b, t_conf)
+            return sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.sb_t,
+                                  R - y_c - v_h * t_f, v_h)
 
         def behind_truck():
             a = sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.sb_l, 0.0, 0.0)
             a.s0 = truck.s0 - truck.length / 2 - rng.uniform(1.5, 3.0) - a.length / 2
-            return a, False
+            return a
 
         slots = [follower, behind_truck,
                  self._waiting(b, self.wb_i, R - W - 0.5), self._waiting(b, self.eb_i, R - W - 0.5)]
@@ -481,7 +518,7 @@ class LeftTurn(_Intersection):
             Lane(self.sb_l, R - 60.0, R - 20.0, (0.0, 0.0)),  # queue behind the truck
             Lane(self.sb_t, R - 120.0, R - 40.0, (9.0, 14.0)),  # oncoming, only if harmless
         ]
-        return hazard, zones, slots, lanes
+        return place_hazard, zones, slots, lanes
 
 
 class RedLight(_Intersection):
@@ -490,14 +527,14 @@ class RedLight(_Intersection):
 
     name = "red_light"
 
-    def layout(self, b: Builder, mode: str):
+    def layout(self, b: Builder):
         rng, R, h = b.rng, self.R, LANE / 2
         W = 2 * LANE
         path = self.nb_t
         v_target = rng.uniform(8.5, 10.5)
         ego = sample_vehicle(rng, "sedan", EGO, path, 0.0, 0.0)
         z0 = R - W - ego.length / 2 - 1.0
-        ego.s0 = z0 - rng.uniform(15.0, 40.0)
+        ego.s0 = z0 - rng.uniform(*START["red_light"])
         ego.speed = rng.uniform(6.0, v_target)
         b.v_target = v_target
         b.set_ego(ego, v_target)
@@ -517,7 +554,10 @@ class RedLight(_Intersection):
         def make(s0):
             hz.s0 = s0
             return hz
-        hazard = self._time_hazard(b, make, R + 3 * h, v_h, b.ego_time_at(R - 3 * h), mode)
+        t_conf = b.ego_time_at(R - 3 * h)
+
+        def place_hazard(mode):
+            return self._time_hazard(b, make, R + 3 * h, v_h, t_conf, mode)
 
         slots = [lambda: i_q1,  # the first queued vehicle itself is connected
                  self._waiting(b, self.wb_i, R - W - 0.5),
@@ -529,7 +569,7 @@ class RedLight(_Intersection):
             Lane(self.sb_t, R - 120.0, R + 120.0, (8.0, 12.0)),
             Lane(self.sb_l, R - 60.0, R - 15.0, (0.0, 0.0)),
         ]
-        return hazard, zones, slots, lanes
+        return place_hazard, zones, slots, lanes
 
 
 SCENARIOS: dict[str, type[Scenario]] = {

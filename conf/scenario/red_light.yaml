@@ -11,7 +11,7 @@ sim:
   comm_range: 150.0       # metres
   episode_length: 40      # frames per trail
   dt: 0.1
-  hazard_prob: 0.75
+  hazard_prob: 0.5       # conflicting hazards; the rest: harmless or none, half and half
   p_missing_rgb: 0.25     # asymmetric fleets: a collaborator lacks RGB ...
   p_missing_lidar: 0.25   # ... or LiDAR (never both)
   expert_horizon: 3.0
