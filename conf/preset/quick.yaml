@@ -4,7 +4,7 @@
 # about 1 min per run on one core (docs/benchmarks.md).
 data:
   train_trails: 96
-  test_trails: 48
+  test_trails: 96  # issue 11: brake frames come from few trails; 96 halves the variance of test AUROC
   val_trails: 32  # choices between variants are made here, never on test (docs/method.md)
 trainer:
   class_balance: true  # brake frames weighted n_no_brake/n_brake: without it every method learns
