@@ -13,6 +13,7 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
+from .data.controls import CONTROLS
 from .data.corruption import CorruptionConfig
 from .methods import METHODS, EncoderConfig
 from .sim.config import SimConfig
@@ -59,6 +60,15 @@ class LoggerConfig:
     kwargs: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class EvalConfig:
+    """Evaluation only (not in the checkpoint fingerprint, trains nothing differently):
+    the sensor-blind controls run on the test split after training (a2maml/data/controls.py)."""
+
+    controls: list[str] = field(default_factory=lambda: list(CONTROLS))  # subset of none | ego | shuffle_meta
+    shuffle_seed: int = 0  # seed of shuffle_meta's donor frames (the same for every run and method)
+
+
 SCHEMAS = {
     "scenario": ScenarioConfig,
     "data": DataConfig,
@@ -66,6 +76,7 @@ SCHEMAS = {
     "corruption": CorruptionConfig,
     "trainer": TrainerConfig,
     "logger": LoggerConfig,
+    "eval": EvalConfig,
 }
 
 

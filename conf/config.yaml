@@ -9,6 +9,7 @@ defaults:
   - trainer: default
   - logger: csv
   - data: sim
+  - eval: default
   - preset: quick
   - _self_
 

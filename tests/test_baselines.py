@@ -190,7 +190,8 @@ def test_package_bytes_follow_the_documented_convention():
     links = (td.get(C.VALID) & td.get(C.IN_RANGE)).float()
     links[:, 0] = 0
     message = 2 * (64 + 1)  # M x D features + M availability flags, float32
-    expected = {"v2vnet": message + 3, "v2x_vit": message + 5}
+    # blind: pose (3) + speed (1) + one availability flag per modality (2), no sensor data
+    expected = {"v2vnet": message + 3, "v2x_vit": message + 5, "blind": 3 + 1 + 2}
     for name, values in expected.items():
         model = build(name)
         torch.testing.assert_close(model.package_bytes(run(model, td, False)), links * values * 4)

@@ -4,8 +4,11 @@ Reads every ``metrics.json`` under the directory, averages over seeds (mean and
 std), and writes into ``--out`` (default: the directory itself):
 
 * ``results.md``: Table 1 / Table 2 layouts with the paper's numbers beside
-  ours, plus EIR, package size, ECE and selection diagnostics, and the list of
-  runs that are missing or failed (expected grid from Hydra's ``multirun.yaml``);
+  ours, plus EIR, package size, ECE and selection diagnostics, the sensor-blind
+  controls (AUROC / ADR with sensors=none, sensors=ego, shuffle_meta and the
+  AUROC gain over the ``blind`` method; a run's ``controls.json`` fills in what
+  its ``metrics.json`` lacks), and the list of runs that are missing or failed
+  (expected grid from Hydra's ``multirun.yaml``);
 * ``table1.tex``, ``table2.tex``;
 * ``fig_noise.png``: ADR against p per scenario, with error bars (Figure 4);
 * ``fig_selection.png``: a qualitative example like Figure 3 from an A2MAML run.
@@ -23,13 +26,20 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
+from a2maml.data.controls import CONTROL_PREFIX
+
 SCENARIOS = ["overtaking", "left_turn", "red_light"]
 SCENARIO_TITLES = {"overtaking": "Overtaking", "left_turn": "Left Turn", "red_light": "Red Light Violation"}
-TABLE1 = ["single_agent", "v2vnet", "who2com", "when2com", "v2x_vit", "a2maml"]
+TABLE1 = ["single_agent", "v2vnet", "who2com", "when2com", "v2x_vit", "a2maml", "blind"]
+# Controls, not competitors: in the tables, never in the paper's claims (which compare the paper's methods).
+CONTROL_METHODS = ("blind",)
+PAPER_TABLE1 = [m for m in TABLE1 if m not in CONTROL_METHODS]
+# The sensor-blind controls' metrics (a2maml/data/controls.py): <prefix>_<metric>
+CONTROL_METRICS = [f"{prefix}_{metric}" for prefix in CONTROL_PREFIX.values() for metric in ("auroc", "adr")]
 TABLE2 = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"]
 TITLES = {"single_agent": "Single-Agent", "v2vnet": "V2VNet", "who2com": "Who2com", "when2com": "When2com",
           "v2x_vit": "V2X-ViT", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
-          "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both"}
+          "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both", "blind": "Sensor-blind"}
 
 # The paper's numbers (%, mean over 4 seeds), Tables 1 and 2: (ADR, EIR) per scenario, and PS (KB).
 PAPER = {
@@ -46,12 +56,23 @@ PAPER = {
 
 
 def gather(root: Path) -> list[dict]:
+    """Every run's metrics.json; control keys it lacks come from the run's controls.json (written by
+    ``python -m trainers.evaluate`` for runs trained before the controls) when its fingerprint matches."""
     runs = []
     for path in sorted(root.rglob("metrics.json")):
         try:
             m = json.loads(path.read_text())
         except json.JSONDecodeError:
             continue
+        extra = path.with_name("controls.json")
+        if extra.is_file():
+            try:
+                controls = json.loads(extra.read_text())
+            except json.JSONDecodeError:
+                controls = {}
+            if controls.get("fingerprint") == m.get("fingerprint"):
+                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values())
+                m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
         m["_dir"] = str(path.parent)
         runs.append(m)
     return runs
@@ -129,7 +150,7 @@ def aggregate(runs: list[dict]) -> dict:
         stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
-                       "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc"):
+                       "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -243,6 +264,44 @@ def visibility_table(agg) -> list[str]:
     return out
 
 
+def clearly_above_blind(agg, method: str, scenario: str, p: float) -> bool:
+    """Mean AUROC above the blind method's by more than the two seed stds together (one seed: any margin)."""
+    mine, blind = (agg.get((m, scenario, p), {}).get("auroc") for m in (method, "blind"))
+    return bool(mine and blind) and mine[0] - blind[0] > mine[1] + blind[1]
+
+
+def _cell(stat, scale, digits, n):
+    """_pm, with "–" where the runs lack the metric (runs from before the controls)."""
+    return "–" if stat is None else _pm(stat, scale, digits, n)
+
+
+def controls_table(agg, methods, p) -> list[str]:
+    """Per method and scenario: AUROC / ADR with sensors, under each control, and the AUROC gain over blind."""
+    rows = [(m, s) for m in methods for s in SCENARIOS if (m, s, p) in agg]
+    if not rows:
+        return []
+    titles = {"sensors_none": "none", "sensors_ego": "ego", "shuffle_meta": "shuffle meta"}
+    prefixes = list(CONTROL_PREFIX.values())
+    out = ["| method | scenario | seeds | AUROC | ADR | " + " | ".join(
+               f"{titles.get(pre, pre)} AUROC | {titles.get(pre, pre)} ADR" for pre in prefixes) + " | AUROC − blind |",
+           "|---|---|---|" + "---|" * (3 + 2 * len(prefixes))]
+    for m, s in rows:
+        st = agg[(m, s, p)]
+        n = st["n"]
+        cells = [_cell(st["auroc"], 1.0, 3, n), _cell(st["adr"], 100.0, 1, n)]
+        for pre in prefixes:
+            cells += [_cell(st.get(f"{pre}_auroc"), 1.0, 3, n), _cell(st.get(f"{pre}_adr"), 100.0, 1, n)]
+        blind = agg.get(("blind", s, p), {}).get("auroc")
+        if m == "blind":
+            gain = "(reference)"
+        elif blind and st["auroc"]:
+            gain = f"{st['auroc'][0] - blind[0]:+.3f}" + (" *" if clearly_above_blind(agg, m, s, p) else "")
+        else:
+            gain = "–"
+        out.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[s]} | {n} | " + " | ".join(cells) + f" | {gain} |")
+    return out
+
+
 def check_claims(agg) -> list[str]:
     """The paper's claims (issue 5's must-shows), each computed from these runs: holds / does not hold."""
     lines = []
@@ -251,9 +310,9 @@ def check_claims(agg) -> list[str]:
         return "holds" if ok else "**does not hold**"
 
     p = 0.3
-    collab = [m for m in TABLE1 if m != "single_agent"]
+    collab = [m for m in PAPER_TABLE1 if m != "single_agent"]
     for s in SCENARIOS:
-        adr = {m: _mean(agg, (m, s, p)) for m in TABLE1 if _mean(agg, (m, s, p)) is not None}
+        adr = {m: _mean(agg, (m, s, p)) for m in PAPER_TABLE1 if _mean(agg, (m, s, p)) is not None}
         if "a2maml" in adr and len(adr) > 1:
             best = max(adr, key=adr.get)
             lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML has the highest mean ADR of {len(adr)} methods: "
@@ -283,6 +342,15 @@ def check_claims(agg) -> list[str]:
             lines.append(f"- {SCENARIO_TITLES[s]}: full A2MAML beats each ablation: {verdict(full)}; "
                          f"w/o Bayesian fusion beats w/o both: {verdict(order)} (ADR "
                          + ", ".join(f"{TITLES[m]} {v * 100:.1f}" for m, v in adr.items()) + ")")
+    for s in SCENARIOS:  # issue 11: a result counts only where the sensor-blind control is clearly below it
+        blind = agg.get(("blind", s, p), {}).get("auroc")
+        mine = agg.get(("a2maml", s, p), {}).get("auroc")
+        if blind and mine:
+            above = [TITLES.get(m, m) for m in PAPER_TABLE1 if clearly_above_blind(agg, m, s, p)]
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML's AUROC is clearly above the sensor-blind "
+                         f"control's: {verdict(clearly_above_blind(agg, 'a2maml', s, p))} (A2MAML "
+                         f"{mine[0]:.3f}±{mine[1]:.3f}, blind {blind[0]:.3f}±{blind[1]:.3f}; clearly above it: "
+                         f"{', '.join(above) or 'no method'})")
     for s in SCENARIOS:
         drop = {}
         for m in ("a2maml", "v2x_vit"):
@@ -337,6 +405,19 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                          for sc in SCENARIOS]
                 lines.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
             lines.append("")
+    for p in ps_all:
+        ctrl = controls_table(agg, TABLE1 + TABLE2[1:], p)
+        if ctrl:
+            lines += [f"## Sensor-blind controls, p = {p}", "",
+                      "The test metrics again with the sensors taken away at test time, on top of the same test "
+                      "corruption (a2maml/data/controls.py): *none* = every agent's RGB and LiDAR blacked out, "
+                      "*ego* = only the collaborators' sensors blacked out, *shuffle meta* = the collaborators' "
+                      "poses and speeds taken from other test frames. *AUROC − blind* = the method's mean AUROC "
+                      "minus the mean AUROC of the `blind` method (pose, speed and sensor flags only, no sensor "
+                      "data) in the same scenario; * = clearly above it (by more than the two seed stds together). "
+                      "A result says something about the sensors only where blind is clearly below it and "
+                      "*none* falls; – = the runs predate the controls (`python -m trainers.evaluate run=<dir>` "
+                      "adds them).", "", *ctrl, ""]
     val_rows = [(k, st) for k, st in sorted(agg.items()) if st["val_adr"] is not None]
     if val_rows:
         lines += ["## Validation split (where choices between variants are made; not a result)", "",

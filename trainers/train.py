@@ -6,7 +6,9 @@
     torchrun --nproc_per_node=2 -m trainers.train trainer.epochs=2
 
 Generates the scenario's dataset when it is missing, trains with the common
-trainer, evaluates on the corrupted test split, writes ``metrics.json`` and the
+trainer, evaluates on the corrupted test split, and again under each
+sensor-blind control of ``eval.controls`` (``sensors_none_*``, ``sensors_ego_*``,
+``shuffle_meta_*``; a2maml/data/controls.py), writes ``metrics.json`` and the
 resolved ``config.yaml`` into the run directory and prints a metrics table.
 """
 from __future__ import annotations
@@ -24,6 +26,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from a2maml.config import register_configs
+from a2maml.data.controls import CONTROL_PREFIX, check_controls
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.sources import load_data
 from a2maml.methods import build_method
@@ -35,9 +38,13 @@ CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 log = logging.getLogger("a2maml")
 register_configs()
 
-# config entries that do not change results (excluded from the checkpoint fingerprint)
+# config entries that do not change the trained model (excluded from the checkpoint fingerprint).
+# ``eval`` (the sensor-blind controls) is evaluation only: it adds keys to metrics.json but trains
+# nothing differently, so a checkpoint serves any eval setting (trainers/evaluate.py relies on it)
+# and runs from before the controls keep their fingerprint. A skip_done hit returns the stored
+# metrics as they are; `python -m trainers.evaluate run=<dir>` adds missing controls (controls.json).
 _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "logger", "resume", "skip_done", "run_dir",
-                "data.progress", "data.cache_dir")
+                "data.progress", "data.cache_dir", "eval")
 
 
 def fingerprint(cfg: DictConfig) -> str:
@@ -99,6 +106,16 @@ def format_table(metrics: dict, title: str) -> str:
     return f"\n{title}\n{head}\n{sep}\n{row}\n"
 
 
+def format_controls(metrics: dict, title: str, keys=("auroc", "adr", "eir")) -> str:
+    """The test metrics beside each sensor-blind control present in ``metrics`` (``<prefix>_<metric>``)."""
+    rows = [("sensors", "")] + [(name, f"{prefix}_") for name, prefix in CONTROL_PREFIX.items()
+                                 if f"{prefix}_{keys[0]}" in metrics]
+    lines = [f"\n{title}", "| control | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    lines += [f"| {name} | " + " | ".join(f"{metrics.get(pre + k, float('nan')):.3f}" for k in keys) + " |"
+              for name, pre in rows]
+    return "\n".join(lines) + "\n"
+
+
 def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None = None) -> dict:
     """Everything the Hydra app does, callable from tests with a composed config."""
     started = time.perf_counter()
@@ -109,6 +126,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
     if done is not None:
         log.info("skip_done: %s already holds the metrics of this exact config", run_dir)
         return done
+    controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
     if cfg.trainer.num_threads > 0:
         torch.set_num_threads(cfg.trainer.num_threads)
     torch.manual_seed(cfg.seed)
@@ -129,9 +147,13 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
     # The validation split (data.val_trails > 0) is where choices between variants are made;
     # the test metrics above are reported, never chosen on (docs/method.md).
     val = {f"val_{k}": v for k, v in trainer.evaluate(data.val, stream=VAL_STREAM).items()} if data.val is not None else {}
+    # The sensor-blind controls: the same test metrics with the sensors (or the metadata) taken
+    # away; a result counts only where they are clearly below it (docs/results/README.md).
+    control_metrics = trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed))
     result = {
         **metrics,
         **val,
+        **control_metrics,
         "method": cfg.method.name,
         "scenario": cfg.scenario.name,
         "p": float(cfg.corruption.p),
@@ -151,6 +173,8 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         print(format_table(result, f"{cfg.method.name} on {cfg.scenario.name}, p={cfg.corruption.p}, "
                                    f"seed={cfg.seed} -> {run_dir}"))
+        if control_metrics:
+            print(format_controls(result, "sensor-blind controls (test split)"))
     return result
 
 

@@ -32,6 +32,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from a2maml import contract as C
+from a2maml.data.controls import CONTROL_PREFIX, check_controls, make_control
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
 from a2maml.metrics import EvalMetrics
@@ -105,6 +106,42 @@ def load_checkpoint(path: Path, fingerprint: str) -> dict:
             f"checkpoint {path} was made with another config (fingerprint {ckpt.get('fingerprint')}, "
             f"this run {fingerprint}); refusing to load it. Start a fresh run directory or restore the config.")
     return ckpt
+
+
+def autocast(device: torch.device, amp: bool):
+    """bf16 autocast on GPU when ``amp``; a no-op elsewhere."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(amp) and device.type == "cuda")
+
+
+@torch.no_grad()
+def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
+                    stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
+                    control: Callable[[TensorDictBase], TensorDictBase] | None = None) -> dict:
+    """EvalMetrics of ``method`` on ``td`` under corruption ``stream``, then ``control`` (a
+    sensor-blind control of a2maml/data/controls.py, or None); deterministic."""
+    method.eval()
+    metrics = EvalMetrics(method.modalities)
+    for batch in iterate_batches(td, batch_size, shuffle=False):
+        batch = corruption(batch, stream=stream)
+        if control is not None:  # on top of the test corruption: the control is the only difference
+            batch = control(batch)
+        batch = batch.to(device)
+        with autocast(device, amp):
+            out = method(batch)
+        metrics.update(out.to("cpu"), method.package_bytes(out).cpu(), method.links(out).cpu())
+    return metrics.compute()
+
+
+def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
+                      controls, shuffle_seed: int = 0, stream: int = TEST_STREAM, amp: bool = False) -> dict:
+    """The metrics of ``evaluate_method`` under each control, keyed ``<prefix>_<metric>``
+    (``sensors_none_auroc``, ``sensors_ego_adr``, ``shuffle_meta_auroc``, ...)."""
+    out = {}
+    for name in check_controls(controls):
+        metrics = evaluate_method(method, td, corruption, device, stream, amp=amp,
+                                  control=make_control(name, td, shuffle_seed))
+        out.update({f"{CONTROL_PREFIX[name]}_{k}": v for k, v in metrics.items()})
+    return out
 
 
 class TrainStep(torch.nn.Module):
@@ -197,8 +234,7 @@ class Trainer:
 
     # -------------------------------------------------------------- training
     def _autocast(self):
-        enabled = bool(self.cfg.amp) and self.device.type == "cuda"
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
+        return autocast(self.device, self.cfg.amp)
 
     def train_epoch(self, bar) -> dict:
         self.method.train()
@@ -233,18 +269,16 @@ class Trainer:
         self.train_frames += frames * self.dist.world
         return {k: v / max(steps, 1) for k, v in sums.items()}
 
-    @torch.no_grad()
-    def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256, stream: int = TEST_STREAM) -> dict:
+    def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256, stream: int = TEST_STREAM,
+                 control: Callable[[TensorDictBase], TensorDictBase] | None = None) -> dict:
         """Metrics on the corrupted test split (corruption stream 0), or on ``td``; deterministic."""
         td = self.test_td if td is None else td
-        self.method.eval()
-        metrics = EvalMetrics(self.method.modalities)
-        for batch in iterate_batches(td, batch_size, shuffle=False):
-            batch = self.corruption(batch, stream=stream).to(self.device)
-            with self._autocast():
-                out = self.method(batch)
-            metrics.update(out.to("cpu"), self.method.package_bytes(out).cpu(), self.method.links(out).cpu())
-        return metrics.compute()
+        return evaluate_method(self.method, td, self.corruption, self.device, stream, batch_size, self.cfg.amp, control)
+
+    def evaluate_controls(self, controls, shuffle_seed: int = 0) -> dict:
+        """The test metrics under each sensor-blind control (``<prefix>_<metric>``)."""
+        return evaluate_controls(self.method, self.test_td, self.corruption, self.device, controls, shuffle_seed,
+                                 amp=self.cfg.amp)
 
     def steps_per_epoch(self) -> int:
         n = self.train_td.batch_size[0] // self.dist.world

@@ -83,6 +83,27 @@ class CorruptionConfig:
             raise ValueError(f"corruption.drop_fraction must be 0 <= lo <= hi <= 1, got {self.drop_fraction}")
 
 
+def blackout(agents: TensorDictBase, modality: str, which: torch.Tensor) -> TensorDictBase:
+    """The blackout corruption, in place on the ``agents`` group: where ``which`` [B, A] is True,
+    RGB pixels become 0 and LiDAR has no return (mask False, points 0).
+
+    The one definition of "a sensor that sends nothing": the corruption stage
+    uses it for its blackout type, and the sensor-blind controls
+    (a2maml/data/controls.py) for ``sensors=none|ego``. Availability flags are
+    left alone: the sensor is there, its data is empty.
+    """
+    if modality == "rgb":
+        pixels = agents["rgb", "pixels"]
+        agents["rgb", "pixels"] = pixels.masked_fill(which.view(*which.shape, 1, 1, 1), 0)
+    elif modality == "lidar":
+        gone = which[..., None]
+        agents["lidar", "mask"] = agents["lidar", "mask"] & ~gone
+        agents["lidar", "points"] = agents["lidar", "points"].masked_fill(gone[..., None], 0.0)
+    else:
+        raise ValueError(f"unknown modality {modality!r}; the contract has {C.MODALITIES}")
+    return agents
+
+
 # stream slots so that no two draws share a key
 _SLOT_FLAG, _SLOT_TYPE, _SLOT_STRENGTH, _SLOT_AUX, _SLOT_POINT = range(5)
 
@@ -173,8 +194,8 @@ class SensorCorruption(torch.nn.Module):
             left = (x - half).clamp_min(0)
             gather = lambda idx: cs.gather(-1, idx[:, None, None, :].expand(*cs.shape[:-1], w))
             img[sel] = (gather(right) - gather(left)) / (2 * half + 1)[:, None, None, :].float()
-        img[kind == RGB_TYPES.index("blackout")] = 0.0
         agents["rgb", "pixels"] = img.round_().clamp_(0, 255).to(torch.uint8).view(shape)
+        blackout(agents, "rgb", kind.view(shape[:2]) == RGB_TYPES.index("blackout"))
 
     def _corrupt_lidar(self, agents, kind, u_strength, index, stream):
         if not (kind >= 0).any():
@@ -192,7 +213,6 @@ class SensorCorruption(torch.nn.Module):
             torch.arange(n_points, device=index.device).view(1, 1, -1),
         ).to(mask.device)
         dropped = drop_sel[..., None] & (u_point < frac[..., None])
-        blackout = (kind == LIDAR_TYPES.index("blackout"))[..., None].expand_as(mask)
-        gone = dropped | blackout
-        agents["lidar", "mask"] = mask & ~gone
-        agents["lidar", "points"] = points.masked_fill(gone[..., None], 0.0)
+        agents["lidar", "mask"] = mask & ~dropped
+        agents["lidar", "points"] = points.masked_fill(dropped[..., None], 0.0)
+        blackout(agents, "lidar", kind == LIDAR_TYPES.index("blackout"))

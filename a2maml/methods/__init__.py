@@ -5,5 +5,6 @@ from . import v2vnet  # noqa: F401
 from . import who2com  # noqa: F401
 from . import when2com  # noqa: F401
 from . import v2x_vit  # noqa: F401
+from . import blind  # noqa: F401  (the sensor-blind control)
 
 __all__ = ["METHODS", "EncoderConfig", "Method", "MethodConfig", "build_method", "register_method"]

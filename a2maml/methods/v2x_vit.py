@@ -65,6 +65,18 @@ def typed_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, type
     return torch.einsum("bai,tio,bat->bao", x, weight, types) + types @ bias
 
 
+def attention_inputs(td: TensorDictBase, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For tokens x [B, A, E]: the agents that may be attended [B, A] (the ego, and every
+    collaborator present and in range) and the one-hot agent types [B, A, T] (ego, collaborator)."""
+    b, a = x.shape[:2]
+    present = td.get(C.VALID) & td.get(C.IN_RANGE)
+    present = torch.cat([torch.ones_like(present[:, :1]), present[:, 1:]], dim=1)
+    agent_type = torch.full((a,), COLLABORATOR, dtype=torch.long, device=x.device)
+    agent_type[0] = EGO
+    types = nn.functional.one_hot(agent_type, NUM_TYPES).to(x.dtype).expand(b, a, NUM_TYPES)
+    return present, types
+
+
 class HeterogeneousAttention(nn.Module):
     """HMSA: type-dependent Q, K, V and output projections, relation-dependent W_att and W_msg."""
 
@@ -139,11 +151,7 @@ class V2XViTFusion(S.Stage):
         delay = td.get(C.DELAY, None)
         delay = torch.zeros(b, a, dtype=x.dtype, device=x.device) if delay is None else delay.to(x.dtype)
         x = x + self.prior(prior) + self.delay(sinusoidal_encoding(delay * self.delay_scale, self.dim))
-        present = td.get(C.VALID) & td.get(C.IN_RANGE)
-        present = torch.cat([torch.ones_like(present[:, :1]), present[:, 1:]], dim=1)
-        agent_type = torch.full((a,), COLLABORATOR, dtype=torch.long, device=x.device)
-        agent_type[0] = EGO
-        types = nn.functional.one_hot(agent_type, NUM_TYPES).to(x.dtype).expand(b, a, NUM_TYPES)
+        present, types = attention_inputs(td, x)
         for layer in self.layers:  # depth, not agents
             x = layer(x, types, present)
         td.set(S.FUSED_EMBEDDING, self.norm(x[:, 0]))

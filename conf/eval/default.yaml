@@ -1,0 +1,13 @@
+# Sensor-blind controls on the test split after training (a2maml/data/controls.py,
+# docs/results/README.md): each writes the test metrics again under its prefix in metrics.json,
+#   none         -> sensors_none_*   every agent's RGB and LiDAR blacked out
+#   ego          -> sensors_ego_*    the collaborators' sensors blacked out, the ego's kept
+#   shuffle_meta -> shuffle_meta_*   the collaborators' poses and speeds from other test frames
+# Evaluation only: not in the checkpoint fingerprint (trainers/train.py). eval.controls=[] skips them;
+# `python -m trainers.evaluate run=<run dir>` adds them to a finished run (controls.json).
+defaults:
+  - eval_schema
+  - _self_
+
+controls: [none, ego, shuffle_meta]
+shuffle_seed: 0

@@ -1,0 +1,20 @@
+# Sensor-blind control (issue 11): the shared head over an agent-level fusion of what every
+# agent broadcasts besides sensors (pose, speed, sensor availability flags; valid & in range as
+# the attention mask). No encoders: no pixel, no LiDAR return is read. V2X-ViT's attention stack
+# and sizes, so v2x_vit minus blind is what V2X-ViT's sensors are worth (docs/methods.md).
+defaults:
+  - blind_schema
+  - _self_
+
+name: blind
+layers: 3                # as v2x_vit
+heads: 4                 # as v2x_vit: 4 heads of 32 for 128-d tokens
+dropout: 0.3             # as v2x_vit
+ffn_dim: 128             # as v2x_vit
+pose_scale: 50.0         # metres -> network units for the pose
+speed_scale: 10.0        # m/s -> network units for the speed
+fusion_dim: 128          # width E of the metadata tokens (as v2x_vit's agent tokens)
+head_hidden: 128         # the shared three-layer MLP head
+head_dropout: 0.0
+head_ego_speed: true     # ego speed into the head, shared by every method (docs/method.md)
+bytes_per_value: 4       # float32 on the wire: (3 pose + 1 speed + M flags) x 4 = 24 B per link with M = 2

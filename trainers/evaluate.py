@@ -1,0 +1,137 @@
+"""Sensor-blind controls of a finished run: ``python -m trainers.evaluate run=<run dir>`` / ``a2maml-evaluate``.
+
+    python -m trainers.evaluate run=outputs/a2maml/overtaking/p0.3/seed0
+    python -m trainers.evaluate run=<run dir> eval.controls=[none] trainer.device=cpu
+
+Rebuilds the run's model from ``<run>/config.yaml`` and ``<run>/checkpoints/last.pt``
+(loaded with ``weights_only=True``; a checkpoint of another config is refused),
+evaluates its test split under the usual test corruption and then each control of
+``eval.controls`` (a2maml/data/controls.py), writes the metrics as
+``<prefix>_<metric>`` into ``<run>/controls.json`` (merged with what an earlier call
+wrote there) and prints them beside the run's own test metrics. This is how runs
+trained before the controls existed get them; the report reads ``controls.json``
+where ``metrics.json`` lacks the keys.
+
+Overrides are ``key=value`` (OmegaConf dotlist, lists as ``[a,b]``) on the run's
+config. Only settings outside the fingerprint may change (``eval.*``,
+``trainer.device``, ``trainer.num_threads``, ``data.cache_dir``, ...): any other
+override makes the checkpoint's fingerprint differ and is refused.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from a2maml import contract as C
+from a2maml.config import EvalConfig
+from a2maml.data.controls import check_controls
+from a2maml.data.corruption import CorruptionConfig, SensorCorruption
+from a2maml.data.sources import load_data
+from a2maml.methods import METHODS, EncoderConfig, build_method
+from trainers.train import fingerprint, format_controls, git_commit
+from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_controls, load_checkpoint, resolve_device
+
+log = logging.getLogger("a2maml")
+USAGE = "usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] [key=value ...]"
+
+
+def run_config(run_dir: Path, overrides: list[str] = ()) -> DictConfig:
+    """The run's resolved config.yaml with ``overrides``; runs older than the ``eval`` group get its defaults."""
+    if not run_dir.is_dir():
+        raise SystemExit(f"a2maml-evaluate: run directory {run_dir} does not exist")
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise SystemExit(f"a2maml-evaluate: {run_dir} has no config.yaml (written by trainers.train when a run "
+                         "finishes); is this a run directory?")
+    cfg = OmegaConf.load(path)
+    if "eval" not in cfg:
+        cfg.eval = OmegaConf.structured(EvalConfig)
+    cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    cfg.eval = OmegaConf.merge(OmegaConf.structured(EvalConfig), cfg.eval)  # typed: a misspelt key fails here
+    check_controls(cfg.eval.controls)
+    return cfg
+
+
+def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
+    """Evaluate the controls of ``eval.controls`` on a finished run; write and return controls.json's content."""
+    run_dir = Path(run_dir)
+    cfg = run_config(run_dir, overrides)
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    if not ckpt_path.is_file():
+        raise SystemExit(f"a2maml-evaluate: {ckpt_path} does not exist (the run did not finish an epoch, or its "
+                         "checkpoints were not kept)")
+    config_fingerprint = fingerprint(cfg)
+    ckpt = load_checkpoint(ckpt_path, config_fingerprint)  # refuses another config's checkpoint
+    if cfg.trainer.num_threads > 0:
+        torch.set_num_threads(cfg.trainer.num_threads)
+    data = load_data(cfg)
+    stored_path = run_dir / "metrics.json"
+    stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}
+    if stored.get("dataset") and stored["dataset"] != str(data.path):
+        log.warning("%s was evaluated on %s; these controls use %s (a changed simulator or data config makes a new "
+                    "dataset), so they do not compare with metrics.json", run_dir, stored["dataset"], data.path)
+    method_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(METHODS[cfg.method.name].config_cls),
+                                                     cfg.method))
+    enc_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EncoderConfig), cfg.encoder))
+    model = build_method(method_cfg, enc_cfg, data.train.get(C.AGENTS).batch_size[1])
+    model.load_state_dict(ckpt["model"])
+    device = resolve_device(cfg.trainer.device)
+    model.to(device)
+    corruption = SensorCorruption(OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(CorruptionConfig),
+                                                                      cfg.corruption)))
+    metrics = evaluate_controls(model, data.test, corruption, device, list(cfg.eval.controls),
+                                int(cfg.eval.shuffle_seed), stream=TEST_STREAM, amp=bool(cfg.trainer.amp))
+    out_path = run_dir / "controls.json"
+    result = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    if result.get("fingerprint") != config_fingerprint:
+        result = {}  # another config's controls (the run directory was reused): start again
+    result.update(metrics)
+    result.update({
+        "controls": sorted(set(result.get("controls", [])) | set(cfg.eval.controls)),
+        "shuffle_seed": int(cfg.eval.shuffle_seed),
+        "method": cfg.method.name,
+        "scenario": cfg.scenario.name,
+        "p": float(cfg.corruption.p),
+        "seed": int(cfg.seed),
+        "epoch": int(ckpt["epoch"]),
+        "checkpoint": str(ckpt_path.relative_to(run_dir)),
+        "dataset": str(data.path),
+        "commit": git_commit(),
+        "fingerprint": config_fingerprint,
+        "note": "test metrics of the last checkpoint under the sensor-blind controls (trainers/evaluate.py)",
+    })
+    out_path.write_text(json.dumps(result, indent=2, sort_keys=True))
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help") for a in args):
+        print(__doc__)
+        return
+    runs = [a for a in args if a.startswith("run=")]
+    if len(runs) != 1:
+        raise SystemExit(f"a2maml-evaluate: name one run directory with run=<dir>\n{USAGE}")
+    bad = [a for a in args if "=" not in a]
+    if bad:
+        raise SystemExit(f"a2maml-evaluate: expected key=value arguments, got {bad}\n{USAGE}")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    run_dir = Path(runs[0].partition("=")[2])
+    try:
+        result = evaluate_run(run_dir, [a for a in args if not a.startswith("run=")])
+    except CheckpointError as err:
+        raise SystemExit(f"a2maml-evaluate: {err}") from err
+    stored_path = run_dir / "metrics.json"
+    stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}
+    shown = {**{k: v for k, v in stored.items() if isinstance(v, (int, float))}, **result}
+    print(format_controls(shown, f"{result['method']} on {result['scenario']}, p={result['p']}, seed={result['seed']} "
+                                 f"-> {run_dir / 'controls.json'} (the controls just evaluated; other rows from metrics.json)"))
+
+
+if __name__ == "__main__":
+    main()
