@@ -238,3 +238,17 @@ def test_behaviour_policy_drives_the_recorded_trails(tmp_path):
             assert followed == 1.0
         else:
             assert followed < 0.9 and 0 < braked.float().mean() < 0.6
+
+
+def test_record_every_keeps_every_kth_frame_of_the_same_trails(tmp_path):
+    """record_every=k stores frames 0, k, 2k, ... of the very trails record_every=1 stores."""
+    _, full = ensure_dataset(tmp_path / "a", "left_turn", _sim(), TRAILS, seed=0, progress=False)
+    _, every3 = ensure_dataset(tmp_path / "b", "left_turn", _sim(record_every=3), TRAILS, seed=0, progress=False)
+    a, b = full["train"], every3["train"]
+    keep = (a[C.FRAME_ID] % 3) == 0
+    assert b.batch_size[0] == int(keep.sum())
+    for key in (C.RGB_PIXELS, C.LIDAR_POINTS, C.LABEL, C.POSE, C.FRAME_ID, C.TRAIL_ID):
+        assert torch.equal(a[key][keep], b[key]), key
+    assert torch.equal(b[C.INDEX], torch.arange(b.batch_size[0]))
+    with pytest.raises(ValueError, match="record_every"):
+        _sim(record_every=0).validate()

@@ -399,10 +399,13 @@ def test_behaviour_policy_is_deterministic_for_a_seed():
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_braking_trails_show_their_onset(name):
-    """Trails start far enough from the conflict zone that the expert is not braking at frame 0."""
+def test_later_starts_put_the_onset_inside_the_trail(name):
+    """start_extra=13: the ego starts far enough from the conflict zone that the expert is not
+    braking at frame 0 (at most 1 of 16 trails); the default starts closer, and more trails
+    brake from frame 0 (the trade-off of docs/simulator.md)."""
     from a2maml.sim.labelstats import roll
 
-    r = roll(name, SimConfig(), range(16))
-    first = r["frame"] == 0
-    assert r["label"][first].sum() <= 1
+    far = roll(name, SimConfig(start_extra=13.0), range(16))
+    near = roll(name, SimConfig(), range(16))
+    assert far["label"][far["frame"] == 0].sum() <= 1
+    assert near["label"][near["frame"] == 0].sum() >= far["label"][far["frame"] == 0].sum()

@@ -113,8 +113,12 @@ def behaviour_policy(sim: SimConfig, seed: int) -> TensorDictModule:
     return TensorDictModule(act, in_keys=["expert_brake"], out_keys=["action"])
 
 
-def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_index: int) -> TensorDict:
-    """Rollout [T] (GymWrapper layout) -> contract frames [T] with the agent dimension set."""
+def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_index: int,
+                        record_every: int = 1) -> TensorDict:
+    """Rollout [T] (GymWrapper layout) -> contract frames with the agent dimension set: every
+    ``record_every``-th frame (0, k, 2k, ...), FRAME_ID the frame's index in the trail."""
+    frame_ids = torch.arange(0, ro.batch_size[0], record_every, dtype=torch.int64)
+    ro = ro[frame_ids]
     steps = ro.batch_size[0]
     agents_in = ro[C.AGENTS]
     num_agents = agents_in["valid"].shape[-1]
@@ -147,7 +151,7 @@ def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_i
             C.HAZARD_PRESENT: ro["hazard_present"].to(torch.bool).reshape(steps),
             C.SCENARIO_ID: torch.full((steps,), scenario_id, dtype=torch.int64),
             C.TRAIL_ID: torch.full((steps,), trail_id, dtype=torch.int64),
-            C.FRAME_ID: torch.arange(steps, dtype=torch.int64),
+            C.FRAME_ID: frame_ids,
             C.INDEX: torch.arange(first_index, first_index + steps, dtype=torch.int64),
         },
         batch_size=[steps],
@@ -216,9 +220,9 @@ def generate_dataset(
                 # a fleet-grounded expert can be too late when no connected sensor sees the
                 # hazard in time: the frames before are still valid samples, counted here
                 counts["expert_collisions"] += 1
-            frames = frames_from_rollout(ro, SCENARIO_IDS[scenario], trail, cursor)
+            frames = frames_from_rollout(ro, SCENARIO_IDS[scenario], trail, cursor, sim.record_every)
             if writer is None:
-                writer = SplitWriter(staging / split, frames[0], n_trails * steps)
+                writer = SplitWriter(staging / split, frames[0], n_trails * -(-steps // sim.record_every))
             writer.write(frames)
             cursor += frames.batch_size[0]
             bar.update(steps)

@@ -62,6 +62,15 @@ class SimConfig:
     # who drives the ego while recording (the expert labels every frame either way):
     # the expert on a share of trails, a random segment policy on the rest (behaviour.py)
     behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
+    # data generation keeps every k-th frame of a trail (the simulator still steps at dt):
+    # consecutive frames at 10 Hz are near copies, so at the same number of stored frames
+    # k times more trails give k times more distinct scenes to learn perception from
+    record_every: int = 1
+    # metres added to every scenario's ego start distance before its commit zone (scenarios.START):
+    # 0 = trails start near the zone (sensors see the hazard early; some braking trails brake
+    # from frame 0); 13 = every onset inside the trail, but position then predicts the label
+    # better (sensor-blind control 0.67-0.72 vs 0.56; docs/simulator.md)
+    start_extra: float = 0.0
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
@@ -116,12 +125,16 @@ class SimConfig:
                 bad(name, f"must be a non-negative integer, got {v!r}")
         if self.min_collaborators > self.max_collaborators:
             bad("min_collaborators", f"({self.min_collaborators}) must be <= max_collaborators ({self.max_collaborators})")
+        if not 0.0 <= self.start_extra <= 200.0:
+            bad("start_extra", f"must lie in [0, 200] metres, got {self.start_extra!r}")
         for name in ("comm_range", "dt", "expert_horizon"):
             v = getattr(self, name)
             if not v > 0:
                 bad(name, f"must be > 0, got {v!r}")
         if not isinstance(self.episode_length, int) or self.episode_length < 1:
             bad("episode_length", f"must be an integer >= 1, got {self.episode_length!r}")
+        if not isinstance(self.record_every, int) or isinstance(self.record_every, bool) or self.record_every < 1:
+            bad("record_every", f"must be an integer >= 1, got {self.record_every!r}")
         if self.expert_knows not in EXPERT_KNOWS:
             bad("expert_knows", f"must be one of {EXPERT_KNOWS}, got {self.expert_knows!r}")
         for name in ("hazard_prob", "p_missing_rgb", "p_missing_lidar"):

@@ -25,10 +25,10 @@ EXTRA_COMMIT = 6.0  # max seconds the expert extends its horizon to clear a comm
 # after the ego would (negative: before); retried while it conflicts with the ego
 SLOT_WINDOW = (-6.0, 8.0)
 HAZARD_MODES = ("conflict", "harmless", "none")
-# metres between the ego's start and where its commit zone begins, per scenario: far
-# enough that the expert is not yet braking at frame 0 (the 3 s horizon reaches the
-# zone later), so every braking trail shows its onset (issue 11; sessions 1-4: 15-45 m)
-START = {"overtaking": (28.0, 55.0), "left_turn": (26.0, 50.0), "red_light": (32.0, 55.0)}
+# metres between the ego's start and where its commit zone begins, per scenario
+# (SimConfig.start_extra moves both ends back: 13 m puts every braking trail's onset
+# inside the trail, at the price of a stronger position prior; docs/simulator.md)
+START = {"overtaking": (15.0, 45.0), "left_turn": (15.0, 40.0), "red_light": (15.0, 40.0)}
 
 GRASS = np.array([85, 115, 65], np.uint8)
 ROAD = np.array([62, 62, 68], np.uint8)
@@ -345,7 +345,7 @@ class Overtaking(Scenario):
         path = Path(pts)
         v_target = rng.uniform(8.5, 10.5)
         s_p0 = path.project((x_p0, -LANE / 2))
-        s_start = s_p0 - rng.uniform(*START["overtaking"])
+        s_start = s_p0 - (rng.uniform(*START["overtaking"]) + b.cfg.start_extra)
         ego = sample_vehicle(rng, "sedan", EGO, path, s_start, rng.uniform(6.0, v_target))
         b.v_target = v_target
         b.set_ego(ego, v_target)
@@ -474,7 +474,7 @@ class LeftTurn(_Intersection):
         s_stop = R - W  # ego centre at the stop line y = -W
         ego = sample_vehicle(rng, "sedan", EGO, path, 0.0, 0.0)
         z0 = s_stop - ego.length / 2 - 1.0
-        ego.s0 = z0 - rng.uniform(*START["left_turn"])
+        ego.s0 = z0 - (rng.uniform(*START["left_turn"]) + b.cfg.start_extra)
         ego.speed = rng.uniform(5.0, v_target)
         b.v_target = v_target
         b.set_ego(ego, v_target)
@@ -534,7 +534,7 @@ class RedLight(_Intersection):
         v_target = rng.uniform(8.5, 10.5)
         ego = sample_vehicle(rng, "sedan", EGO, path, 0.0, 0.0)
         z0 = R - W - ego.length / 2 - 1.0
-        ego.s0 = z0 - rng.uniform(*START["red_light"])
+        ego.s0 = z0 - (rng.uniform(*START["red_light"]) + b.cfg.start_extra)
         ego.speed = rng.uniform(6.0, v_target)
         b.v_target = v_target
         b.set_ego(ego, v_target)

@@ -1,11 +1,16 @@
 # @package _global_
-# CPU scale (default): small camera and encoders, 96 training trails seen 4 times
-# (more trails and fewer epochs generalise better than the reverse at the same cost);
-# about 1 min per run on one core (docs/benchmarks.md).
+# CPU scale (default): small camera and encoders, 384 training trails of which every 4th
+# frame is stored (3,840 frames, seen 4 times): consecutive 10 Hz frames are near copies, and
+# with 96 trails x 40 frames (sessions 2-4) no model learnt to use its sensors on the
+# issue-11 benchmark (single agent 0.626 AUROC with and without them, overtaking seed 0;
+# 384 x 10: 0.656 with, 0.585 without). About 1 min per run on one core (docs/benchmarks.md).
 data:
-  train_trails: 96
-  test_trails: 96  # issue 11: brake frames come from few trails; 96 halves the variance of test AUROC
-  val_trails: 32  # choices between variants are made here, never on test (docs/method.md)
+  train_trails: 384
+  test_trails: 192  # brake frames come from few trails: more test trails, steadier test AUROC
+  val_trails: 64  # choices between variants are made here, never on test (docs/method.md)
+scenario:
+  sim:
+    record_every: 4
 trainer:
   class_balance: true  # brake frames weighted n_no_brake/n_brake: without it every method learns
                        # "never brake" on red light at this scale (docs/method.md)
