@@ -295,3 +295,25 @@ def test_report_has_the_sensor_blind_controls_table(tmp_path):
     assert ("Left Turn, p = 0.3: A2MAML's AUROC is clearly above the sensor-blind control's: holds "
             "(A2MAML 0.820±0.028, blind 0.710±0.014; clearly above it: V2VNet, V2X-ViT, A2MAML)") in claims
     assert "Sensor-blind" not in claims.replace("sensor-blind control", ""), "blind is a control, not a competitor"
+
+
+def test_report_checks_whether_the_benchmark_needs_the_sensors(tmp_path):
+    """Issue 11's validity checks: each verdict follows its threshold on the runs' mean AUROC."""
+    from trainers.report import aggregate, benchmark_checks, gather
+
+    ego = lambda a: {f"{p}_{k}": v for p in ("sensors_none", "sensors_ego", "shuffle_meta")
+                     for k, v in (("auroc", a), ("adr", 0.5))}
+    for seed in (0, 1):
+        _write(tmp_path, "blind", "overtaking", seed, 0.60, 0.5)
+        _write(tmp_path, "single_agent", "overtaking", seed, 0.66, 0.5)
+        _write(tmp_path, "v2x_vit", "overtaking", seed, 0.70, 0.5, controls=ego(0.67))  # gain 0.04, 0.03 removed
+        _write(tmp_path, "v2vnet", "overtaking", seed, 0.68, 0.5, controls=ego(0.679))  # gain 0.02, nearly none removed
+    lines = benchmark_checks(aggregate(gather(tmp_path)))
+    assert len(lines) == 1
+    line = lines[0]
+    assert "blind 0.600 <= 0.70: holds" in line
+    assert "single agent 0.660 >= blind + 0.05: holds" in line
+    assert "best collaborative (V2X-ViT) 0.700 >= single + 0.03: holds" in line
+    assert "V2X-ViT's gain over the single agent (+0.040) is at least half removed" in line
+    assert line.split("V2X-ViT's gain")[1].split(";")[0].endswith("holds")
+    assert line.split("V2VNet's gain")[1].split(";")[0].endswith("**does not hold**")

@@ -364,6 +364,42 @@ def check_claims(agg) -> list[str]:
     return lines
 
 
+def benchmark_checks(agg, p: float = 0.3) -> list[str]:
+    """Issue 11's validity checks of the benchmark itself, on mean test AUROC over seeds: the
+    sensor-blind control at most 0.70; the single agent at least 0.05 above it; some
+    collaborative method at least 0.03 above the single agent; and, per collaborative
+    method with a gain over the single agent, blacking out only the collaborators' sensors
+    removes at least half of that gain (the gain comes from what collaborators sense)."""
+    lines = []
+
+    def verdict(ok):
+        return "holds" if ok else "**does not hold**"
+
+    def auroc(m, s, key="auroc"):
+        st = agg.get((m, s, p), {}).get(key)
+        return None if not st else st[0]
+
+    collab = [m for m in PAPER_TABLE1 if m != "single_agent"]
+    for s in SCENARIOS:
+        blind, single = auroc("blind", s), auroc("single_agent", s)
+        if blind is None or single is None:
+            continue
+        best = max((m for m in collab if auroc(m, s) is not None), key=lambda m: auroc(m, s), default=None)
+        parts = [f"blind {blind:.3f} <= 0.70: {verdict(blind <= 0.70)}",
+                 f"single agent {single:.3f} >= blind + 0.05: {verdict(single >= blind + 0.05)}"]
+        if best is not None:
+            parts.append(f"best collaborative ({TITLES.get(best, best)}) {auroc(best, s):.3f} >= single + 0.03: "
+                         f"{verdict(auroc(best, s) >= single + 0.03)}")
+        for m in collab:
+            mine, ego_only = auroc(m, s), auroc(m, s, "sensors_ego_auroc")
+            if mine is not None and ego_only is not None and mine > single:
+                parts.append(f"{TITLES.get(m, m)}'s gain over the single agent ({mine - single:+.3f}) is at least "
+                             f"half removed without the collaborators' sensors ({ego_only:.3f}): "
+                             f"{verdict(mine - ego_only >= (mine - single) / 2)}")
+        lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: " + "; ".join(parts))
+    return lines
+
+
 def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Path:
     out = out or root
     out.mkdir(parents=True, exist_ok=True)
@@ -378,6 +414,9 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
              "Rows in *italics* are the paper's numbers (AutoCastSim, 200 epochs, their hardware).", ""]
     commits = sorted({str(r.get("commit", "unknown")) for r in runs})
     lines += [f"Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.", ""]
+    validity = benchmark_checks(agg)
+    if validity:
+        lines += ["## Does the benchmark need the sensors? (issue 11's checks, mean test AUROC)", "", *validity, ""]
     claims = check_claims(agg)
     if claims:
         lines += ["## The paper's claims, checked on these runs", "", *claims, ""]
