@@ -118,7 +118,7 @@ def test_impossible_requests_fail_clearly(tmp_path, bad, match):
 @pytest.mark.parametrize("scenario", ["overtaking", "left_turn", "red_light"])
 def test_occlusion_only_collaborators_see_the_hazard(tmp_path, scenario):
     """On the test split, >= 30% of brake frames have the hazard seen by collaborators only."""
-    _, splits = ensure_dataset(tmp_path, scenario, SimConfig(), {"train": 1, "test": 8}, seed=0, progress=False)
+    _, splits = ensure_dataset(tmp_path, scenario, SimConfig(), {"train": 1, "test": 16}, seed=0, progress=False)
     stats = occlusion_stats(splits["test"])
     assert stats["brake_frames"] > 20
     assert stats["only_collaborators_see"] >= 0.30, stats
