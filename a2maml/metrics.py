@@ -58,7 +58,14 @@ class EvalMetrics:
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor, links: torch.Tensor) -> None:
-        prob = torch.sigmoid(td.get("logit").float()).cpu()
+        logit = td.get("logit").float()
+        if not bool(torch.isfinite(logit).all()):
+            # a NaN or Inf prediction is a broken model or input, never a score (issue 12, M12):
+            # torchmetrics would rank NaN logits as AUROC 1.0
+            bad = int((~torch.isfinite(logit)).sum())
+            raise ValueError(f"the model predicted {bad} non-finite logit(s) of {logit.numel()}; refusing to score "
+                             "them (check the inputs for NaN/Inf poses, speeds or sensor values)")
+        prob = torch.sigmoid(logit).cpu()
         target = td.get(C.LABEL).long().cpu()
         for metric in self.scores.values():
             metric.update(prob, target)

@@ -780,7 +780,7 @@ class Converter:
                 frames = eps[trace_id]["frames"]
                 if frames == 0:
                     continue
-                store = TensorDict.load_memmap(str(self.work / split / str(trace_id)))
+                store = TensorDict.load_memmap(str(self.work / split / str(trace_id)), allow_pickle=False)
                 for s in range(0, frames, cfg.chunk_frames):
                     part = store[s: min(frames, s + cfg.chunk_frames)].clone()
                     part[C.INDEX] = torch.arange(writer.cursor, writer.cursor + part.batch_size[0])

@@ -169,7 +169,9 @@ def open_dataset(path: str | os.PathLike, expected_hash: str | None = None) -> d
                 f"{split_dir} is damaged: missing files {missing[:5]}, wrong sizes {wrong[:5]}"
             )
         try:
-            td = TensorDict.load_memmap(str(split_dir))
+            # allow_pickle=False: a dataset is data, never code. tensordict would otherwise
+            # unpickle a non-tensor sidecar found in the directory (issue 12, probe S5)
+            td = TensorDict.load_memmap(str(split_dir), allow_pickle=False)
         except Exception as err:  # tensordict raises assorted errors on bad metadata
             raise DatasetError(f"cannot load {split_dir}: {err}") from err
         if td.batch_size[0] != info["frames"]:

@@ -136,6 +136,29 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
         raise ValueError("agent slot 0 must be the ego and valid in every frame")
 
 
+def drop_broken_messages(td: TensorDictBase) -> TensorDictBase:
+    """A collaborator whose broadcast pose, speed or delay is NaN or Inf is a faulty message:
+    its link is dropped for that frame (``in_range`` False) and the values zeroed, so one bad
+    packet, even in a padded slot, cannot turn the ego's whole batch into NaN (issue 12, M3-M5).
+    The ego's own pose or speed non-finite is an input error. Finite inputs are untouched."""
+    keys = [k for k in (C.POSE, C.SPEED, C.DELAY) if k in td.keys(include_nested=True)]
+    finite = torch.ones_like(td.get(C.VALID))
+    for k in keys:
+        v = td.get(k)
+        finite &= torch.isfinite(v).all(-1) if v.dim() == 3 else torch.isfinite(v)
+    if bool(finite.all()):
+        return td
+    if not bool(finite[:, 0].all()):
+        raise ValueError(f"the ego's (agent 0) pose, speed or delay is NaN or Inf in {int((~finite[:, 0]).sum())} "
+                         "frame(s); see docs/data.md")
+    for k in keys:
+        v = td.get(k)
+        bad = ~finite[..., None] if v.dim() == 3 else ~finite
+        td.set(k, torch.where(bad, torch.zeros_like(v), v))
+    td.set(C.IN_RANGE, td.get(C.IN_RANGE) & finite)
+    return td
+
+
 class Method(nn.Module):
     """A collaboration method: stages in a TensorDictSequential, its loss and its package size."""
 
@@ -149,7 +172,7 @@ class Method(nn.Module):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         validate_batch(td, self.modalities)
-        return self.pipeline(td)
+        return self.pipeline(drop_broken_messages(td))
 
     # weight of brake frames in the task BCE (None = 1); set by the trainer with
     # trainer.class_balance, never saved (the config fingerprint already covers it)
