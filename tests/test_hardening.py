@@ -82,3 +82,32 @@ def test_a_non_finite_ego_speed_is_an_input_error():
     td[C.SPEED][1, 0] = float("nan")
     with pytest.raises(ValueError, match="ego"):
         model(td)
+
+
+@pytest.mark.parametrize("override,match", [
+    ("trainer.batch_size=-4", "trainer.batch_size"), ("trainer.batch_size=0", "trainer.batch_size"),
+    ("trainer.epochs=0", "trainer.epochs"), ("trainer.lr=0", "trainer.lr"),
+    ("data.val_trails=-1", "data.val_trails"), ("trainer.compile=true", "trainer.compile"),
+])
+def test_run_settings_that_cannot_train_are_refused_before_anything_runs(tmp_path, override, match):
+    from tests.conftest import TINY, compose_config
+    from trainers.train import run
+
+    cfg = compose_config([*TINY, f"data.cache_dir={tmp_path / 'cache'}", override])
+    with pytest.raises(ValueError, match=match):
+        run(cfg, run_dir=tmp_path / "run")
+    assert not (tmp_path / "cache").exists()  # refused before the data was generated
+
+
+def test_a_finished_run_of_another_config_is_never_overwritten(tmp_path):
+    from trainers.train import fingerprint, refuse_foreign_run
+    from tests.conftest import TINY, compose_config
+
+    cfg = compose_config(TINY)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.json").write_text(json.dumps({"fingerprint": fingerprint(cfg), "adr": 0.5}))
+    refuse_foreign_run(run_dir, fingerprint(cfg))  # the same config: rerunning is fine
+    other = compose_config([*TINY, "trainer.lr=0.01"])
+    with pytest.raises(ValueError, match="another config"):
+        refuse_foreign_run(run_dir, fingerprint(other))

@@ -97,6 +97,41 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
     return stored
 
 
+def check_run_config(cfg: DictConfig) -> None:
+    """Values the schema types cannot rule out, refused before any data or model is built (issue 12)."""
+    t, d = cfg.trainer, cfg.data
+    rules = [("trainer.epochs", t.epochs >= 1, "an integer >= 1"),
+             ("trainer.batch_size", t.batch_size >= 1, "an integer >= 1"),
+             ("trainer.lr", t.lr > 0, "> 0"),
+             ("trainer.grad_clip", t.grad_clip >= 0, ">= 0 (0 = off)"),
+             ("trainer.num_threads", t.num_threads >= 0, ">= 0 (0 = torch's default)"),
+             ("data.train_trails", d.train_trails >= 1, "an integer >= 1"),
+             ("data.test_trails", d.test_trails >= 1, "an integer >= 1"),
+             ("data.val_trails", d.val_trails >= 0, ">= 0 (0 = no validation split)")]
+    for name, ok, need in rules:
+        if not ok:
+            raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
+    if t.compile:
+        raise ValueError("trainer.compile=true is not implemented (the trainer never compiles the model); "
+                         "leave it false")
+
+
+def refuse_foreign_run(run_dir: Path, config_fingerprint: str) -> None:
+    """A run directory that holds the finished run of another config is never overwritten (issue 12, T4):
+    two runs differing only in a key the default directory name omits (trainer.lr, say) would
+    otherwise silently replace each other's metrics, config and checkpoints."""
+    path = run_dir / "metrics.json"
+    if not path.is_file():
+        return
+    try:
+        stored = json.loads(path.read_text()).get("fingerprint")
+    except (json.JSONDecodeError, AttributeError):
+        stored = None
+    if stored is not None and stored != config_fingerprint:
+        raise ValueError(f"{run_dir} holds a finished run of another config (fingerprint {stored} != "
+                         f"{config_fingerprint}); set run_dir=<another directory> (or hydra.run.dir) or delete it")
+
+
 def format_table(metrics: dict, title: str) -> str:
     keys = ["adr", "eir", "precision", "f1", "auroc", "ece", "package_size_kib",
             "accept_rate_clean", "accept_rate_corrupted"]
@@ -121,11 +156,14 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
     started = time.perf_counter()
     if run_dir is None:
         run_dir = Path(cfg.run_dir) if cfg.get("run_dir") else Path(HydraConfig.get().runtime.output_dir)
+    check_run_config(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     done = finished_run(run_dir, fingerprint(cfg)) if cfg.get("skip_done") else None
     if done is not None:
         log.info("skip_done: %s already holds the metrics of this exact config", run_dir)
         return done
+    if not cfg.get("resume"):  # resume checks the checkpoint's own fingerprint
+        refuse_foreign_run(run_dir, fingerprint(cfg))
     controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
     if cfg.trainer.num_threads > 0:
         torch.set_num_threads(cfg.trainer.num_threads)
