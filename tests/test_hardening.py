@@ -111,3 +111,24 @@ def test_a_finished_run_of_another_config_is_never_overwritten(tmp_path):
     other = compose_config([*TINY, "trainer.lr=0.01"])
     with pytest.raises(ValueError, match="another config"):
         refuse_foreign_run(run_dir, fingerprint(other))
+
+
+def test_staging_left_by_a_killed_writer_is_removed(tmp_path):
+    from a2maml.data.storage import DatasetDir
+
+    target = DatasetDir(tmp_path / "overtaking-abc")
+    dead = tmp_path / "overtaking-abc.partial-999999999"  # no such pid
+    alive = tmp_path / f"overtaking-abc.partial-{os.getppid()}"
+    other = tmp_path / "left_turn-abc.partial-999999999"
+    for d in (dead, alive, other):
+        (d / "train").mkdir(parents=True)
+    staging = target.begin()
+    assert staging.is_dir() and not dead.exists() and alive.exists() and other.exists()
+
+
+def test_a_truncated_metrics_json_is_named_not_a_traceback(tmp_path):
+    from trainers.train import finished_run
+
+    (tmp_path / "metrics.json").write_text('{"adr": 0.5')
+    with pytest.raises(ValueError, match="metrics.json is not valid JSON"):
+        finished_run(tmp_path, "abc")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -83,8 +84,12 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
     path = run_dir / "metrics.json"
     if not path.is_file():
         return None
-    stored = json.loads(path.read_text())
-    if "fingerprint" not in stored:
+    try:
+        stored = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err}): a run killed while writing it? delete it to train "
+                         "this run again") from err
+    if not isinstance(stored, dict) or "fingerprint" not in stored:
         log.warning("skip_done: %s predates config fingerprints; training again", path)
         return None
     if stored.get("fingerprint") != config_fingerprint:
@@ -95,6 +100,13 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
                     "config, not the code: delete the run if the model code changed", path, stored.get("commit"),
                     git_commit())
     return stored
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: a kill leaves the old file or the new one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def check_run_config(cfg: DictConfig) -> None:
@@ -207,8 +219,9 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
         "note": "metrics of the last epoch's model on the corrupted test split (no test-set model selection)",
     }
     if trainer.dist.main:
-        (run_dir / "metrics.json").write_text(json.dumps(result, indent=2, sort_keys=True))
-        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        # config first, metrics last and atomically: metrics.json is what marks a run finished
+        write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        write_atomic(run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
         print(format_table(result, f"{cfg.method.name} on {cfg.scenario.name}, p={cfg.corruption.p}, "
                                    f"seed={cfg.seed} -> {run_dir}"))
         if control_metrics:

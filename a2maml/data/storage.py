@@ -105,8 +105,28 @@ class DatasetDir:
     def begin(self) -> Path:
         if self.staging.exists():
             shutil.rmtree(self.staging)
+        self.remove_stale_staging()
         self.staging.mkdir(parents=True)
         return self.staging
+
+    def remove_stale_staging(self) -> list[Path]:
+        """Delete staging directories of this dataset left by killed writers (their pid is gone),
+        which would otherwise fill the disk (issue 12, D15). A live writer's staging is kept."""
+        removed = []
+        for stale in self.path.parent.glob(self.path.name + ".partial-*"):
+            pid = stale.name.rsplit("-", 1)[-1]
+            if not pid.isdigit() or int(pid) == os.getpid():
+                continue
+            try:
+                os.kill(int(pid), 0)  # signal 0: only asks whether the process exists
+                continue
+            except ProcessLookupError:
+                pass
+            except PermissionError:  # exists, owned by someone else
+                continue
+            shutil.rmtree(stale, ignore_errors=True)
+            removed.append(stale)
+        return removed
 
     def commit(self, meta: dict[str, Any]) -> None:
         staging = self.staging
