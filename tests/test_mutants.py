@@ -172,3 +172,25 @@ def test_every_experiment_sweeps_registered_methods_and_scenarios(experiment):  
         assert name.strip() in SCENARIOS, f"{experiment}: unknown scenario {name!r}"
     for seed in str(params.get("seed", "0")).split(","):
         assert int(seed) >= 0
+
+
+@pytest.mark.parametrize("method", ["a2maml", "single_agent", "v2vnet", "who2com", "when2com", "v2x_vit", "blind",
+                                    "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"])
+def test_no_method_reads_a_diagnostic_key_even_undeclared(method):  # M21
+    """Flipping every diagnostic (ground-truth corruption flags and types, hazard visibility,
+    label, hazard_present) leaves the outputs bit-identical: a stage that td.get()s one inside
+    forward without declaring it is caught, which the in_keys check cannot do."""
+    model = build(method).eval()
+    base = random_batch(batch=5, height=24, width=24, points=128)
+    outs = []
+    for flag in (False, True):
+        td = base.clone()
+        for m in ("rgb", "lidar"):
+            td.set(C.corrupted_key(m), torch.full((5, 4), flag))
+            td.set(C.corruption_type_key(m), torch.full((5, 4), 1 if flag else -1, dtype=torch.int8))
+            td.set(C.hazard_visible_key(m), torch.full((5, 4), flag))
+        td.set(C.LABEL, torch.full((5,), float(flag)))
+        td.set(C.HAZARD_PRESENT, torch.full((5,), flag))
+        with torch.no_grad():
+            outs.append(model(td)["logit"])
+    assert torch.equal(outs[0], outs[1])
