@@ -427,3 +427,25 @@ def test_resume_with_another_config_is_refused(recordings, tmp_path):
         AC.convert(cfg_for(recordings, out, "lidar.voxel_size=0.25"))
     AC.convert(cfg_for(recordings, out, "lidar.voxel_size=0.25", "resume=false"))
     assert open_dataset(out)["train"].batch_size[0] == 5
+
+
+@pytest.mark.parametrize("field", ["brake", "collaborator_velocity", "ego_velocity", "transform"])
+def test_non_finite_measurements_are_skipped_never_stored(recordings, tmp_path, field):
+    """JSON's NaN / Infinity in a brake, a speed or a pose skips that frame with its reason
+    (issue 12, M13 / A6): `brake: NaN` used to become label 0 and `Infinity` a stored speed."""
+    path = recordings / "Val" / "12" / "episode_00012" / "measurements" / "31001.json"
+    meas = json.loads(path.read_text())
+    if field == "brake":
+        meas["brake"] = float("nan")
+    elif field == "collaborator_velocity":
+        meas["other_actors"][str(MID)]["velocity"] = float("inf")
+    elif field == "ego_velocity":
+        meas["other_actors"][str(EGO)]["velocity"] = float("inf")
+    else:
+        meas["other_actors"][str(NEAR)]["transform"]["x"] = float("nan")
+    path.write_text(json.dumps(meas))  # json writes NaN / Infinity literals, as a careless logger would
+    meta = AC.convert(cfg_for(recordings, tmp_path / "o"))
+    assert meta["splits"]["test"]["skipped"] == {"nonfinite_measurement": 1}
+    te = open_dataset(tmp_path / "o")["test"]
+    assert 31001 not in te[C.FRAME_ID].tolist()
+    assert torch.isfinite(te[C.SPEED]).all() and torch.isfinite(te[C.POSE]).all()

@@ -431,23 +431,31 @@ def empty_frame(cfg: AutocastConfig) -> TensorDict:
     }, batch_size=[])
 
 
-def _speed(entry: dict[str, Any]) -> float:
+def _speed(entry: dict[str, Any], where: str = "measurement") -> float:
     v = entry.get("velocity")
     if isinstance(v, (int, float)):
-        return float(v)
-    vec = entry.get("velocity_vec") if isinstance(entry.get("velocity_vec"), dict) else v
-    if isinstance(vec, dict):
-        return float(math.sqrt(sum(float(vec.get(k, 0.0)) ** 2 for k in ("x", "y", "z", "vx", "vy", "vz"))))
-    return 0.0
+        speed = float(v)
+    else:
+        vec = entry.get("velocity_vec") if isinstance(entry.get("velocity_vec"), dict) else v
+        if isinstance(vec, dict):
+            speed = float(math.sqrt(sum(float(vec.get(k, 0.0)) ** 2 for k in ("x", "y", "z", "vx", "vy", "vz"))))
+        else:
+            speed = 0.0
+    if not math.isfinite(speed):  # JSON's Infinity / NaN (issue 12, M13): never stored
+        raise AutocastError(f"{where}: speed {speed} is not finite", "nonfinite_measurement")
+    return speed
 
 
 def _transform(d: Any, where: str) -> dict[str, float]:
     if not isinstance(d, dict) or any(k not in d for k in ("x", "y", "yaw")):
         raise AutocastError(f"{where}: transform must have x, y, yaw (and z, roll, pitch)", "bad_measurement")
     try:
-        return {k: float(d.get(k, 0.0)) for k in ("x", "y", "z", "roll", "pitch", "yaw")}
+        tf = {k: float(d.get(k, 0.0)) for k in ("x", "y", "z", "roll", "pitch", "yaw")}
     except (TypeError, ValueError) as err:
         raise AutocastError(f"{where}: non-numeric transform ({err})", "bad_measurement") from err
+    if not all(math.isfinite(v) for v in tf.values()):
+        raise AutocastError(f"{where}: transform {tf} is not finite", "nonfinite_measurement")
+    return tf
 
 
 @dataclass
@@ -466,7 +474,7 @@ def select_agents(meas: dict[str, Any], ep: Episode, cfg: AutocastConfig, where:
     ego_entry = actors.get(str(ego_id), {})
     ego_tf = _transform(meas.get("ego_vehicle_transform", ego_entry.get("transform")), f"{where} ego")
     bbox = lambda e: (e.get("bounding_box") or {}).get("extent_z")  # noqa: E731
-    ego_speed = _speed(ego_entry) if ego_entry else _speed({"velocity_vec": meas.get("ego_velocity", {})})
+    ego_speed = _speed(ego_entry, where) if ego_entry else _speed({"velocity_vec": meas.get("ego_velocity", {})}, where)
     ego = Agent(ego_id, (0.0, 0.0, 0.0), 0.0, ego_speed, bbox(ego_entry))
     cands = []
     for key, entry in actors.items():
@@ -482,7 +490,7 @@ def select_agents(meas: dict[str, Any], ep: Episode, cfg: AutocastConfig, where:
         pose = contract_pose(relative_matrix(ego_tf, tf))
         dist = math.hypot(pose[0], pose[1])
         if dist <= cfg.comm_range:
-            cands.append(Agent(actor, pose, dist, _speed(entry), bbox(entry)))
+            cands.append(Agent(actor, pose, dist, _speed(entry, f"{where} actor {actor}"), bbox(entry)))
     cands.sort(key=lambda a: (a.distance, a.actor))
     return [ego] + cands[: cfg.max_collaborators]
 
@@ -507,6 +515,8 @@ def convert_frame(ep: Episode, frame: int, cfg: AutocastConfig, stats: Counter) 
         brake = float(meas["brake"])
     except (TypeError, ValueError):
         raise AutocastError(f"{where}: brake {meas['brake']!r} is not a number", "bad_measurement") from None
+    if not math.isfinite(brake):  # NaN > threshold is False: it would become label 0 silently (issue 12, A6)
+        raise AutocastError(f"{where}: brake {brake} is not finite", "nonfinite_measurement")
     agents = select_agents(meas, ep, cfg, where)
     a, (h, w), p = 1 + cfg.max_collaborators, cfg.image_size, cfg.lidar.npoints
     out = {
