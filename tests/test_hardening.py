@@ -132,3 +132,19 @@ def test_a_truncated_metrics_json_is_named_not_a_traceback(tmp_path):
     (tmp_path / "metrics.json").write_text('{"adr": 0.5')
     with pytest.raises(ValueError, match="metrics.json is not valid JSON"):
         finished_run(tmp_path, "abc")
+
+
+def test_a_second_process_in_the_same_run_dir_is_refused(tmp_path):
+    import fcntl
+
+    from trainers.train import run_dir_lock
+
+    with run_dir_lock(tmp_path):
+        with open(tmp_path / ".run.lock", "w") as other:  # what a second process would try
+            with pytest.raises(BlockingIOError):
+                fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ValueError, match="another process is training"):
+            with run_dir_lock(tmp_path):  # flock is per open file: a second open conflicts like a process
+                pass
+    with run_dir_lock(tmp_path):  # released afterwards
+        pass

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import contextlib
 import logging
 import os
 import subprocess
@@ -163,19 +164,55 @@ def format_controls(metrics: dict, title: str, keys=("auroc", "adr", "eir")) -> 
     return "\n".join(lines) + "\n"
 
 
+@contextlib.contextmanager
+def run_dir_lock(run_dir: Path):
+    """Only one process trains in a run directory at a time (issue 12, T11): a second one gets a
+    clear error instead of writing every log row twice. The main process of a DDP job holds it
+    (ranks > 0 share the directory by design); a no-op where flock does not exist."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        yield
+        return
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    with open(run_dir / ".run.lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"another process is training in {run_dir} right now; wait for it or use another "
+                             "run_dir") from None
+        except OSError:  # file systems that refuse flock: run unlocked
+            yield
+            return
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None = None) -> dict:
     """Everything the Hydra app does, callable from tests with a composed config."""
-    started = time.perf_counter()
     if run_dir is None:
         run_dir = Path(cfg.run_dir) if cfg.get("run_dir") else Path(HydraConfig.get().runtime.output_dir)
     check_run_config(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
+    with run_dir_lock(run_dir):
+        return _run(cfg, run_dir, trainer_hooks)
+
+
+def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
+    started = time.perf_counter()
     done = finished_run(run_dir, fingerprint(cfg)) if cfg.get("skip_done") else None
     if done is not None:
         log.info("skip_done: %s already holds the metrics of this exact config", run_dir)
         return done
     if not cfg.get("resume"):  # resume checks the checkpoint's own fingerprint
         refuse_foreign_run(run_dir, fingerprint(cfg))
+        if (run_dir / "checkpoints" / "last.pt").is_file() and not (run_dir / "metrics.json").is_file():
+            log.warning("%s holds an unfinished run (checkpoints/last.pt, no metrics.json); training from scratch. "
+                        "Pass resume=true to continue it instead (issue 12, T3)", run_dir)
     controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
     if cfg.trainer.num_threads > 0:
         torch.set_num_threads(cfg.trainer.num_threads)
