@@ -148,3 +148,13 @@ def test_a_second_process_in_the_same_run_dir_is_refused(tmp_path):
                 pass
     with run_dir_lock(tmp_path):  # released afterwards
         pass
+
+
+@pytest.mark.parametrize("field,value", [("noise_std", [0.3]), ("noise_std", [0.6, 0.25]), ("blur_length", [0, 0]),
+                                         ("drop_fraction", [0.5, 1.5]), ("drop_fraction", [0.2, 0.4, 0.6])])
+def test_corruption_ranges_are_checked(field, value):
+    from a2maml.data.corruption import CorruptionConfig, SensorCorruption
+
+    with pytest.raises(ValueError, match=f"corruption.{field}"):
+        SensorCorruption(CorruptionConfig(**{field: value}))
+    SensorCorruption(CorruptionConfig())  # the defaults pass

@@ -78,9 +78,15 @@ class CorruptionConfig:
             bad = [t for t in getattr(self, name) if t not in allowed]
             if bad:
                 raise ValueError(f"corruption.{name}: unknown {bad}; choose from {list(allowed)}")
-        lo, hi = self.drop_fraction
-        if not 0.0 <= lo <= hi <= 1.0:
-            raise ValueError(f"corruption.drop_fraction must be 0 <= lo <= hi <= 1, got {self.drop_fraction}")
+        # [lo, hi] ranges: exactly two numbers, ordered, inside what the corruption can do (issue 12)
+        for name, low, high in (("noise_std", 0.0, None), ("blur_length", 1, None), ("drop_fraction", 0.0, 1.0)):
+            rng = list(getattr(self, name))
+            if len(rng) != 2:
+                raise ValueError(f"corruption.{name} must be a range [lo, hi] of two numbers, got {rng}")
+            lo, hi = rng
+            if not (low <= lo <= hi and (high is None or hi <= high)):
+                bound = f"{low} <= lo <= hi" + (f" <= {high}" if high is not None else "")
+                raise ValueError(f"corruption.{name} must satisfy {bound}, got {rng}")
 
 
 def blackout(agents: TensorDictBase, modality: str, which: torch.Tensor) -> TensorDictBase:
