@@ -158,3 +158,16 @@ def test_corruption_ranges_are_checked(field, value):
     with pytest.raises(ValueError, match=f"corruption.{field}"):
         SensorCorruption(CorruptionConfig(**{field: value}))
     SensorCorruption(CorruptionConfig())  # the defaults pass
+
+
+def test_a_split_that_cannot_fit_on_the_disk_is_refused_before_writing(tmp_path, monkeypatch):
+    import collections
+
+    from a2maml.data import storage
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(storage.shutil, "disk_usage", lambda p: usage(10**6, 10**6 - 1000, 1000))
+    frame = random_batch(batch=1)[0]
+    with pytest.raises(DatasetError, match="MiB free"):
+        storage.SplitWriter(tmp_path / "train", frame, 100)
+    assert not (tmp_path / "train").exists()

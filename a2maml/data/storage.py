@@ -60,6 +60,11 @@ class SplitWriter:
 
     def __init__(self, directory: Path, template: TensorDictBase, num_frames: int):
         # template: one frame with batch [] (its "agents" group with batch [A])
+        need = num_frames * sum(t.numel() * t.element_size() for t in template.values(True, True))
+        free = shutil.disk_usage(directory.parent).free
+        if need > free:  # a full disk mid-write kills the process with SIGBUS, without a message (issue 12, D16)
+            raise DatasetError(f"{directory}: the split needs {need / 2**20:.0f} MiB but {directory.parent} has "
+                               f"{free / 2**20:.0f} MiB free; free space or set data.cache_dir elsewhere")
         self.directory = directory
         self.store = template.unsqueeze(0).expand(num_frames).memmap_like(str(directory))
         self.cursor = 0
