@@ -171,3 +171,20 @@ def test_a_split_that_cannot_fit_on_the_disk_is_refused_before_writing(tmp_path,
     with pytest.raises(DatasetError, match="MiB free"):
         storage.SplitWriter(tmp_path / "train", frame, 100)
     assert not (tmp_path / "train").exists()
+
+
+@pytest.mark.parametrize("change,match", [
+    (lambda td: td.set(C.RGB_PIXELS, td.get(C.RGB_PIXELS).float()), "pixels.*uint8"),
+    (lambda td: td.set(C.RGB_PIXELS, td.get(C.RGB_PIXELS)[:, :, :1].contiguous()), "3 colour channels"),
+    (lambda td: td.set(C.LIDAR_MASK, td.get(C.LIDAR_MASK).float()), "mask.*bool"),
+    (lambda td: td.set(C.VALID, td.get(C.VALID).float()), "valid.*bool"),
+    (lambda td: td.set(C.POSE, td.get(C.POSE)[..., :2].contiguous()), "pose"),
+    (lambda td: td.set(C.SPEED, td.get(C.SPEED).long()), "speed.*floating"),
+    (lambda td: td.get(C.AGENTS).del_("pose"), "lacks.*pose"),
+])
+def test_off_contract_batches_fail_with_the_key_named(change, match):
+    model = build("a2maml").eval()
+    td = random_batch(batch=3, height=24, width=24, points=64)
+    change(td)
+    with pytest.raises(ValueError, match=match):
+        model(td)

@@ -132,6 +132,36 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
     for key in (C.VALID, C.IN_RANGE, *[C.available_key(m) for m in modalities]):
         if key not in td.keys(include_nested=True):
             raise ValueError(f"batch lacks {key}; see docs/data.md")
+    b, a = agents.batch_size
+    # the contract's shapes and dtypes (docs/data.md), so a wrong input fails here with its key
+    # named rather than deep inside a convolution (issue 12, M9)
+    expect = {C.VALID: (torch.bool, 2), C.IN_RANGE: (torch.bool, 2), C.POSE: ("float", 3), C.SPEED: ("float", 2),
+              **{C.available_key(m): (torch.bool, 2) for m in modalities}}
+    if "rgb" in modalities:
+        expect[C.RGB_PIXELS] = (torch.uint8, 5)
+    if "lidar" in modalities:
+        expect[C.LIDAR_POINTS], expect[C.LIDAR_MASK] = ("float", 4), (torch.bool, 3)
+    for key, (dtype, dims) in expect.items():
+        if key not in td.keys(include_nested=True):
+            raise ValueError(f"batch lacks {key}; see docs/data.md")
+        v = td.get(key)
+        ok = v.is_floating_point() if dtype == "float" else v.dtype == dtype
+        if not ok or v.dim() != dims:
+            want = "a floating dtype" if dtype == "float" else str(dtype)
+            raise ValueError(f"{key}: expected {want} with {dims} dims [B={b}, A={a}, ...], got {v.dtype} "
+                             f"{tuple(v.shape)}; see docs/data.md")
+    if C.POSE in expect and td.get(C.POSE).shape[-1] != 3:
+        raise ValueError(f"{C.POSE}: the last dimension must be (x, y, yaw), got {tuple(td.get(C.POSE).shape)}")
+    if "rgb" in modalities and td.get(C.RGB_PIXELS).shape[2] != 3:
+        raise ValueError(f"{C.RGB_PIXELS}: expected 3 colour channels [B, A, 3, H, W], got "
+                         f"{tuple(td.get(C.RGB_PIXELS).shape)}")
+    if "lidar" in modalities:
+        pts, mask = td.get(C.LIDAR_POINTS), td.get(C.LIDAR_MASK)
+        if pts.shape[-1] != 3 or pts.shape[:3] != mask.shape:
+            raise ValueError(f"{C.LIDAR_POINTS} {tuple(pts.shape)} and {C.LIDAR_MASK} {tuple(mask.shape)} must be "
+                             "[B, A, P, 3] and [B, A, P]")
+    if b == 0:
+        raise ValueError("the batch holds no frame")
     if not bool(td.get(C.VALID)[:, 0].all()):
         raise ValueError("agent slot 0 must be the ego and valid in every frame")
 
