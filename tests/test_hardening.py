@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -188,3 +189,30 @@ def test_off_contract_batches_fail_with_the_key_named(change, match):
     change(td)
     with pytest.raises(ValueError, match=match):
         model(td)
+
+
+def test_best_checkpoint_is_chosen_on_validation_when_there_is_one(tiny_cfg, monkeypatch):
+    """best.pt follows the validation F1, never the test split's, and the reported val metrics
+    are the final model's (evaluated once, reused)."""
+    import trainers.trainer as T
+    from trainers.train import run
+
+    calls = []
+    real = T.Trainer.evaluate
+
+    def spy(self, td=None, batch_size=256, stream=T.TEST_STREAM, control=None):
+        calls.append("val" if td is self.val_td and td is not None else ("test" if control is None else "control"))
+        return real(self, td, batch_size=batch_size, stream=stream, control=control)
+
+    monkeypatch.setattr(T.Trainer, "evaluate", spy)
+    tiny_cfg.trainer.eval_every = 1
+    result = run(tiny_cfg)
+    epochs = tiny_cfg.trainer.epochs
+    assert calls.count("val") == epochs  # one per evaluated epoch, none extra at the end
+    last = torch.load(Path(tiny_cfg.run_dir) / "checkpoints" / "last.pt", weights_only=True)
+    best = torch.load(Path(tiny_cfg.run_dir) / "checkpoints" / "best.pt", weights_only=True)
+    history = json.loads(last["history"])
+    val_f1 = [rec["val"]["f1"] for rec in history]
+    test_f1 = [rec["eval"]["f1"] for rec in history]
+    assert best["best"] == max(val_f1) and best["epoch"] == 1 + val_f1.index(max(val_f1))
+    assert result["val_f1"] == val_f1[-1] and result["f1"] == test_f1[-1]

@@ -226,14 +226,18 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     corruption = SensorCorruption(OmegaConf.to_object(cfg.corruption))
     logger = make_logger(cfg, run_dir)
     trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,
-                      fingerprint(cfg), logger=logger)
+                      fingerprint(cfg), logger=logger, val=data.val)
     for hook, fns in (trainer_hooks or {}).items():
         for fn in fns:
             trainer.register_op(hook, fn)
     metrics = trainer.fit(resume=bool(cfg.resume))
     # The validation split (data.val_trails > 0) is where choices between variants are made;
     # the test metrics above are reported, never chosen on (docs/method.md).
-    val = {f"val_{k}": v for k, v in trainer.evaluate(data.val, stream=VAL_STREAM).items()} if data.val is not None else {}
+    if data.val is not None:  # the last epoch already evaluated the final model on val (deterministic): reuse it
+        final_val = trainer.last_val if trainer.last_val is not None else trainer.evaluate(data.val, stream=VAL_STREAM)
+        val = {f"val_{k}": v for k, v in final_val.items()}
+    else:
+        val = {}
     # The sensor-blind controls: the same test metrics with the sensors (or the metadata) taken
     # away; a result counts only where they are clearly below it (docs/results/README.md).
     control_metrics = trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed))

@@ -160,8 +160,12 @@ class TrainStep(torch.nn.Module):
 class Trainer:
     def __init__(self, model: torch.nn.Module, train: TensorDictBase, test: TensorDictBase,
                  corruption: SensorCorruption, cfg, run_dir: Path, seed: int, fingerprint: str,
-                 logger=None):
+                 logger=None, val: TensorDictBase | None = None):
         self.cfg = cfg
+        # best.pt is chosen on the validation split when there is one, never on test (issue 12);
+        # without one, on the test split's F1 (reported metrics are the last epoch's either way)
+        self.val_td = val
+        self.last_val: dict | None = None  # the validation metrics of the model after the last epoch
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.seed = seed
@@ -302,7 +306,12 @@ class Trainer:
                 record["eval"] = metrics
                 bar.set_postfix(epoch=self.epoch, loss=f"{losses.get('loss_task', 0):.3f}",
                                 adr=f"{metrics['adr']:.3f}", eir=f"{metrics['eir']:.3f}")
-                score = metrics["f1"] if math.isfinite(metrics["f1"]) else -math.inf
+                chooser = metrics
+                if self.val_td is not None:
+                    chooser = record["val"] = self.evaluate(self.val_td, stream=VAL_STREAM)
+                    if is_last:
+                        self.last_val = chooser
+                score = chooser["f1"] if math.isfinite(chooser["f1"]) else -math.inf
                 if score > self.best or not (self.ckpt_dir / "best.pt").exists():
                     self.best = score
                     self.epoch += 1
