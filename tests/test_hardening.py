@@ -216,3 +216,42 @@ def test_best_checkpoint_is_chosen_on_validation_when_there_is_one(tiny_cfg, mon
     test_f1 = [rec["eval"]["f1"] for rec in history]
     assert best["best"] == max(val_f1) and best["epoch"] == 1 + val_f1.index(max(val_f1))
     assert result["val_f1"] == val_f1[-1] and result["f1"] == test_f1[-1]
+
+
+METHODS = ["a2maml", "single_agent", "v2vnet", "who2com", "when2com", "v2x_vit", "blind"]
+_BAD = [float("nan"), float("inf"), float("-inf"), 1e30, -1e30, 0.0, 1e-30]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_fuzz_bad_values_in_any_input_key_give_finite_logits_or_a_clear_error(method):
+    """Property-based (hypothesis): NaN, Inf, huge, tiny and zero values written into random
+    slots of any float input key (poses, speeds, delays, LiDAR points) and an empty LiDAR mask
+    give finite logits, or a ValueError that names the problem; never a NaN."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    model = build(method).eval()
+    keys = [C.POSE, C.SPEED, C.DELAY, C.LIDAR_POINTS]
+
+    @settings(max_examples=12, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+    @given(key=st.sampled_from(keys), value=st.sampled_from(_BAD),
+           slots=st.lists(st.integers(0, 3), min_size=1, max_size=4, unique=True),
+           frames=st.lists(st.integers(0, 2), min_size=1, max_size=3, unique=True), empty_mask=st.booleans())
+    def check(key, value, slots, frames, empty_mask):
+        td = random_batch(batch=3, height=16, width=16, points=32)
+        td.set(C.DELAY, torch.zeros(3, 4))
+        v = td.get(key).clone()
+        idx = torch.tensor(frames)[:, None], torch.tensor(slots)[None, :]
+        v[idx] = value
+        td.set(key, v)
+        if empty_mask:
+            td.set(C.LIDAR_MASK, torch.zeros_like(td.get(C.LIDAR_MASK)))
+        try:
+            with torch.no_grad():
+                logit = model(td)["logit"]
+        except ValueError as err:
+            assert "ego" in str(err) and 0 in slots  # only the ego's own broken metadata may refuse
+            return
+        assert torch.isfinite(logit).all(), (key, value, slots, frames)
+
+    check()

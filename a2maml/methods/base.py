@@ -166,26 +166,33 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
         raise ValueError("agent slot 0 must be the ego and valid in every frame")
 
 
+# a broadcast value beyond these is a broken message, not a vehicle: metres of a pose (x, y; yaw
+# is an angle), m/s of a speed, seconds of a delay. Far above anything a 150 m link can carry,
+# far below what overflows attention (1e30 turned V2X-ViT's logits into NaN)
+PLAUSIBLE = {C.POSE: 1.0e4, C.SPEED: 1.0e3, C.DELAY: 1.0e3}
+
+
 def drop_broken_messages(td: TensorDictBase) -> TensorDictBase:
-    """A collaborator whose broadcast pose, speed or delay is NaN or Inf is a faulty message:
-    its link is dropped for that frame (``in_range`` False) and the values zeroed, so one bad
-    packet, even in a padded slot, cannot turn the ego's whole batch into NaN (issue 12, M3-M5).
-    The ego's own pose or speed non-finite is an input error. Finite inputs are untouched."""
+    """A collaborator whose broadcast pose, speed or delay is NaN, Inf or beyond ``PLAUSIBLE`` is a
+    faulty message: its link is dropped for that frame (``in_range`` False) and the values zeroed,
+    so one bad packet, even in a padded slot, cannot turn the ego's whole batch into NaN (issue 12,
+    M3-M5). The ego's own pose or speed broken is an input error. Other inputs are untouched."""
     keys = [k for k in (C.POSE, C.SPEED, C.DELAY) if k in td.keys(include_nested=True)]
-    finite = torch.ones_like(td.get(C.VALID))
+    ok = torch.ones_like(td.get(C.VALID))
     for k in keys:
         v = td.get(k)
-        finite &= torch.isfinite(v).all(-1) if v.dim() == 3 else torch.isfinite(v)
-    if bool(finite.all()):
+        good = torch.isfinite(v) & (v.abs() <= PLAUSIBLE[k])
+        ok &= good.all(-1) if v.dim() == 3 else good
+    if bool(ok.all()):
         return td
-    if not bool(finite[:, 0].all()):
-        raise ValueError(f"the ego's (agent 0) pose, speed or delay is NaN or Inf in {int((~finite[:, 0]).sum())} "
-                         "frame(s); see docs/data.md")
+    if not bool(ok[:, 0].all()):
+        raise ValueError(f"the ego's (agent 0) pose, speed or delay is NaN, Inf or implausible in "
+                         f"{int((~ok[:, 0]).sum())} frame(s); see docs/data.md")
     for k in keys:
         v = td.get(k)
-        bad = ~finite[..., None] if v.dim() == 3 else ~finite
+        bad = ~ok[..., None] if v.dim() == 3 else ~ok
         td.set(k, torch.where(bad, torch.zeros_like(v), v))
-    td.set(C.IN_RANGE, td.get(C.IN_RANGE) & finite)
+    td.set(C.IN_RANGE, td.get(C.IN_RANGE) & ok)
     return td
 
 
