@@ -449,3 +449,12 @@ def test_non_finite_measurements_are_skipped_never_stored(recordings, tmp_path, 
     te = open_dataset(tmp_path / "o")["test"]
     assert 31001 not in te[C.FRAME_ID].tolist()
     assert torch.isfinite(te[C.SPEED]).all() and torch.isfinite(te[C.POSE]).all()
+
+
+def test_the_converter_requires_out_and_root(recordings, tmp_path, monkeypatch):
+    """Without out= the dataset used to be written into a folder named '???' (issue 12, A4)."""
+    monkeypatch.chdir(tmp_path)
+    cfg = AC.as_config(compose([f"root={recordings}", "image_size=[16,16]", "lidar.npoints=32", "progress=false"]))
+    with pytest.raises(ValueError, match="out: is required"):
+        AC.convert(cfg)
+    assert not (tmp_path / "???").exists()

@@ -50,7 +50,7 @@ def compose(overrides=()) -> DictConfig:
 def main(cfg: DictConfig) -> None:
     try:
         convert(cfg)
-    except (AutocastError, DatasetError, ValueError) as err:
+    except (AutocastError, DatasetError, ValueError, OSError) as err:  # OSError: an out path that cannot be made
         print(f"convert_autocast: error: {err}", file=sys.stderr)
         sys.exit(2)
 
