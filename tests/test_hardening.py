@@ -13,7 +13,7 @@ from tensordict import TensorDict
 
 from a2maml import contract as C
 from a2maml.data.generate import ensure_dataset
-from a2maml.data.storage import DatasetError, _file_sizes, open_dataset
+from a2maml.data.storage import DatasetError, _file_digests, _file_sizes, open_dataset
 from a2maml.metrics import EvalMetrics
 from a2maml.sim import SimConfig
 from a2maml.testing import random_batch
@@ -39,7 +39,8 @@ def test_a_pickle_in_a_dataset_directory_is_refused_and_never_run(tmp_path):
     shutil.rmtree(split)
     td.memmap(str(split))
     meta = json.loads((path / "meta.json").read_text())
-    meta["splits"]["train"]["files"] = _file_sizes(split)  # a careful attacker keeps the sizes right
+    meta["splits"]["train"]["files"] = _file_sizes(split)  # a careful attacker keeps sizes and checksums right
+    meta["splits"]["train"]["digests"] = _file_digests(split)
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="cannot load"):
         open_dataset(path)
@@ -255,3 +256,36 @@ def test_fuzz_bad_values_in_any_input_key_give_finite_logits_or_a_clear_error(me
         assert torch.isfinite(logit).all(), (key, value, slots, frames)
 
     check()
+
+
+def test_a_same_size_overwrite_of_a_data_file_is_detected(tmp_path):
+    """meta.json holds a checksum per file (issue 12, D9): labels overwritten with 7.0, same size."""
+    sim = SimConfig(episode_length=6)
+    sim.camera.height = sim.camera.width = 12
+    path, _ = ensure_dataset(tmp_path / "cache", "overtaking", sim, {"train": 1, "test": 1}, seed=0, progress=False)
+    open_dataset(path)  # intact: opens
+    label = path / "train" / "label.memmap"
+    size = label.stat().st_size
+    label.write_bytes(torch.full((size // 4,), 7.0).numpy().tobytes())
+    with pytest.raises(DatasetError, match="label.memmap"):
+        open_dataset(path)
+    open_dataset(path, verify="sizes")  # the fast mode checks sizes only
+    with pytest.raises(ValueError, match="verify"):
+        open_dataset(path, verify="nothing")
+
+
+def test_a_dataset_with_a_non_tensor_entry_is_refused(tmp_path):
+    sim = SimConfig(episode_length=6)
+    sim.camera.height = sim.camera.width = 12
+    path, _ = ensure_dataset(tmp_path / "cache", "overtaking", sim, {"train": 1, "test": 1}, seed=0, progress=False)
+    split = path / "train"
+    td = TensorDict.load_memmap(str(split)).to_tensordict()
+    td.set_non_tensor("note", "a plain string, no pickle")
+    shutil.rmtree(split)
+    td.memmap(str(split))
+    meta = json.loads((path / "meta.json").read_text())
+    meta["splits"]["train"]["files"] = _file_sizes(split)
+    meta["splits"]["train"]["digests"] = _file_digests(split)
+    (path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="non-tensor|cannot load"):
+        open_dataset(path)

@@ -48,6 +48,19 @@ def _file_sizes(split_dir: Path) -> dict[str, int]:
     }
 
 
+def _file_digests(split_dir: Path) -> dict[str, str]:
+    """blake2b of every file of a split (the memmaps and tensordict's own meta files)."""
+    out = {}
+    for p in sorted(split_dir.rglob("*")):
+        if p.is_file():
+            h = hashlib.blake2b(digest_size=16)
+            with open(p, "rb") as f:
+                for block in iter(lambda: f.read(1 << 22), b""):
+                    h.update(block)
+            out[str(p.relative_to(split_dir))] = h.hexdigest()
+    return out
+
+
 def label_balance(td: TensorDictBase) -> dict[str, float]:
     labels = td[C.LABEL].float()
     n = int(labels.numel())
@@ -137,6 +150,7 @@ class DatasetDir:
         staging = self.staging
         for split in meta["splits"]:
             meta["splits"][split]["files"] = _file_sizes(staging / split)
+            meta["splits"][split]["digests"] = _file_digests(staging / split)
         meta["complete"] = True
         (staging / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
         if self.path.exists():  # a concurrent writer finished first: keep theirs
@@ -167,13 +181,18 @@ def read_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
-def open_dataset(path: str | os.PathLike, expected_hash: str | None = None) -> dict[str, TensorDict]:
+def open_dataset(path: str | os.PathLike, expected_hash: str | None = None,
+                 verify: str = "checksums") -> dict[str, TensorDict]:
     """Open a finished dataset directory; returns {split: memmap TensorDict [N]}.
 
     Raises ``DatasetError`` when the directory is missing, partial, damaged
-    (files missing or of the wrong size) or, given ``expected_hash``, made with
-    another config.
+    (files missing, of the wrong size, or, with ``verify="checksums"`` and digests in
+    meta.json, of other contents), holds anything but tensors, or, given
+    ``expected_hash``, was made with another config. ``verify="sizes"`` skips the digests
+    (they read every byte: about 1 s per GB); datasets written before session 5 have none.
     """
+    if verify not in ("checksums", "sizes"):
+        raise ValueError(f"verify must be 'checksums' or 'sizes', got {verify!r}")
     path = Path(path)
     meta = read_meta(path)
     if expected_hash is not None and meta.get("config_hash") != expected_hash:
@@ -193,12 +212,25 @@ def open_dataset(path: str | os.PathLike, expected_hash: str | None = None) -> d
             raise DatasetError(
                 f"{split_dir} is damaged: missing files {missing[:5]}, wrong sizes {wrong[:5]}"
             )
+        if verify == "checksums" and "digests" in info:  # a same-size overwrite (issue 12, D9)
+            digests = _file_digests(split_dir)
+            changed = sorted(k for k, v in info["digests"].items() if digests.get(k) != v)
+            if changed:
+                raise DatasetError(f"{split_dir} is damaged: the contents of {changed[:5]} differ from meta.json's "
+                                   "checksums; regenerate it (delete the directory)")
         try:
             # allow_pickle=False: a dataset is data, never code. tensordict would otherwise
             # unpickle a non-tensor sidecar found in the directory (issue 12, probe S5)
             td = TensorDict.load_memmap(str(split_dir), allow_pickle=False)
         except Exception as err:  # tensordict raises assorted errors on bad metadata
             raise DatasetError(f"cannot load {split_dir}: {err}") from err
+        # tensordict hides non-tensor entries from its leaves by default: ask for every entry that is
+        # not a nested TensorDict, then refuse whatever is not a tensor
+        keys = td.keys(True, True, is_leaf=lambda cls: not issubclass(cls, TensorDictBase))
+        strangers = [".".join(k) if isinstance(k, tuple) else k for k in keys
+                     if not isinstance(td.get(k), torch.Tensor)]
+        if strangers:  # a dataset holds tensors only (issue 12)
+            raise DatasetError(f"{split_dir} holds non-tensor entries {strangers[:5]}; refusing it")
         if td.batch_size[0] != info["frames"]:
             raise DatasetError(
                 f"{split_dir} holds {td.batch_size[0]} frames, meta.json says {info['frames']}"
