@@ -289,3 +289,21 @@ def test_a_dataset_with_a_non_tensor_entry_is_refused(tmp_path):
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="non-tensor|cannot load"):
         open_dataset(path)
+
+
+def test_a_fresh_start_in_a_used_run_dir_does_not_append_to_the_old_logs(tiny_cfg):
+    from trainers.train import run
+
+    tiny_cfg.trainer.epochs = 1
+    run(tiny_cfg)
+    run_dir = Path(tiny_cfg.run_dir)
+    old = sorted(p.relative_to(run_dir / "logs") for p in (run_dir / "logs").rglob("*") if p.is_file())
+    assert any(r.suffix == ".csv" for r in old)
+    (run_dir / "metrics.json").unlink()  # as if the first run had crashed before finishing
+    run(tiny_cfg)
+    assert (run_dir / "logs.previous-1").is_dir()
+    for rel in old:  # every log file of the new run starts afresh: no file holds two runs' rows
+        if rel.suffix == ".csv":
+            new_rows = (run_dir / "logs" / rel).read_text().splitlines()
+            old_rows = (run_dir / "logs.previous-1" / rel).read_text().splitlines()
+            assert len(new_rows) == len(old_rows)

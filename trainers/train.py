@@ -213,6 +213,10 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         if (run_dir / "checkpoints" / "last.pt").is_file() and not (run_dir / "metrics.json").is_file():
             log.warning("%s holds an unfinished run (checkpoints/last.pt, no metrics.json); training from scratch. "
                         "Pass resume=true to continue it instead (issue 12, T3)", run_dir)
+        if (run_dir / "logs").is_dir():  # a fresh start: its log rows must not be appended to the old run's
+            k = 1 + sum(1 for _ in run_dir.glob("logs.previous-*"))
+            os.replace(run_dir / "logs", run_dir / f"logs.previous-{k}")
+            log.warning("moved the previous run's logs of %s to logs.previous-%d", run_dir, k)
     controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
     if cfg.trainer.num_threads > 0:
         torch.set_num_threads(cfg.trainer.num_threads)
