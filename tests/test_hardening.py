@@ -307,3 +307,23 @@ def test_a_fresh_start_in_a_used_run_dir_does_not_append_to_the_old_logs(tiny_cf
             new_rows = (run_dir / "logs" / rel).read_text().splitlines()
             old_rows = (run_dir / "logs.previous-1" / rel).read_text().splitlines()
             assert len(new_rows) == len(old_rows)
+
+
+def test_meta_json_of_the_wrong_shape_is_a_dataset_error(tmp_path):
+    (tmp_path / "meta.json").write_text("[1, 2]")
+    with pytest.raises(DatasetError, match="JSON object"):
+        open_dataset(tmp_path)
+
+
+def test_a_checkpoint_that_cannot_be_written_names_the_path_and_leaves_no_temp_file(tmp_path, monkeypatch):
+    import trainers.trainer as T
+
+    def full_disk(obj, f):
+        Path(f).write_bytes(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 266112 vs 266016")
+
+    monkeypatch.setattr(T.torch, "save", full_disk)
+    (tmp_path / "last.pt").write_bytes(b"previous")
+    with pytest.raises(OSError, match="cannot write checkpoint .*last.pt.*MiB free"):
+        T.atomic_save({"x": 1}, tmp_path / "last.pt")
+    assert (tmp_path / "last.pt").read_bytes() == b"previous" and not (tmp_path / "last.pt.tmp").exists()

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import time
 import warnings
 from collections import defaultdict
@@ -90,8 +91,16 @@ def class_balance_weight(train: TensorDictBase) -> torch.Tensor:
 
 
 def atomic_save(obj, path: Path) -> None:
+    """torch.save through a temporary file and a rename: a failed save leaves the previous file.
+    A failure (a full disk shows up as torch's "unexpected pos" error) names the path and the
+    free space, and removes the partial temporary file (issue 12, T12)."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
+    try:
+        torch.save(obj, tmp)
+    except (OSError, RuntimeError) as err:
+        tmp.unlink(missing_ok=True)
+        free = shutil.disk_usage(path.parent).free
+        raise OSError(f"cannot write checkpoint {path} ({free / 2**20:.1f} MiB free on its disk; full?): {err}") from err
     os.replace(tmp, path)
 
 

@@ -172,6 +172,8 @@ def read_meta(path: Path) -> dict[str, Any]:
         meta = json.loads(meta_file.read_text())
     except json.JSONDecodeError as err:
         raise DatasetError(f"{meta_file} is not valid JSON ({err}); the dataset is damaged") from err
+    if not isinstance(meta, dict) or not isinstance(meta.get("splits", {}), dict):
+        raise DatasetError(f"{meta_file} must hold a JSON object with a 'splits' object; the dataset is damaged")
     if not meta.get("complete", False):
         raise DatasetError(f"{path} is marked incomplete: generation did not finish")
     if meta.get("format") != FORMAT_VERSION:
