@@ -180,10 +180,10 @@ def test_fleet_expert_ignores_what_no_connected_sensor_has_seen(monkeypatch):
     assert brakes["all"] > 0 and brakes["fleet"] == 0
 
 
+@pytest.mark.parametrize("expert_stats", ["fleet"], indirect=True)  # only the fleet case applies: never skipped
 def test_fleet_expert_reacts_to_less_unseen_hazard_than_the_omniscient_one(expert_stats):
     """Its brake frames are ones where somebody sees the hazard more often (the point of it)."""
-    if expert_stats["knows"] != "fleet":
-        pytest.skip("compares the fleet expert against the omniscient one")
+    assert expert_stats["knows"] == "fleet"
     alls = {}
     for name in NAMES:
         sim = make_sim(name, SimConfig(expert_knows="all"))
