@@ -21,7 +21,8 @@ hydra:
     _target_: hydra._internal.core_plugins.basic_sweeper.BasicSweeper
     max_batch_size: null
     params:
-      method: a2maml,a2maml_wo_selection,a2maml_wo_bayesian,a2maml_wo_both
+      method: a2maml,v2x_vit
+      corruption.p: 0.3,0.5,0.7
       scenario: overtaking,left_turn,red_light
       seed: 0,1,2,3
   help:
@@ -127,7 +128,7 @@ hydra:
     - hydra/launcher=local2
     - hydra.sweep.dir=/work/sweep5/repro
     task:
-    - +experiment=table2
+    - +experiment=noise_sweep
     - seed=0,1
     - trainer.num_threads=1
     - trainer.progress=false
@@ -136,7 +137,7 @@ hydra:
   job:
     name: train
     chdir: false
-    override_dirname: +experiment=table2,data.progress=false,seed=0,1,skip_done=true,trainer.num_threads=1,trainer.progress=false
+    override_dirname: +experiment=noise_sweep,data.progress=false,seed=0,1,skip_done=true,trainer.num_threads=1,trainer.progress=false
     id: ???
     num: ???
     config_name: config
@@ -163,7 +164,7 @@ hydra:
       provider: schema
     output_dir: ???
     choices:
-      experiment: table2
+      experiment: noise_sweep
       preset: quick
       eval: default
       data: sim
