@@ -82,3 +82,21 @@ def test_expected_grid_is_the_union_of_launches_sharing_a_directory(tmp_path):
     grid = {(g["method"], g["p"], g["seed"]) for g in expected_grid(tmp_path)}
     assert grid == {("single_agent", 0.3, 0), ("single_agent", 0.3, 1), ("a2maml", 0.3, 0), ("a2maml", 0.3, 1),
                     ("a2maml", 0.5, 0), ("a2maml", 0.7, 0)}
+
+
+def test_a_single_valued_override_narrows_the_expected_grid(tmp_path):
+    """`+experiment=table1 seed=0`: the grid has one seed, not the experiment's four."""
+    from omegaconf import OmegaConf
+
+    from trainers.report import expected_grid
+
+    d = tmp_path / "a" / ".hydra"
+    d.mkdir(parents=True)
+    OmegaConf.save(OmegaConf.create({"hydra": {"sweeper": {"params": {"method": "single_agent,a2maml",
+                                                                      "seed": "0,1,2,3"}},
+                                                "overrides": {"task": ["+experiment=table1", "seed=0"]}}}),
+                   d / "hydra.yaml")
+    OmegaConf.save(OmegaConf.create({"method": {"name": "a2maml"}, "scenario": {"name": "left_turn"},
+                                     "corruption": {"p": 0.3}, "seed": 0}), d / "config.yaml")
+    grid = {(g["method"], g["seed"]) for g in expected_grid(tmp_path)}
+    assert grid == {("single_agent", 0), ("a2maml", 0)}

@@ -89,8 +89,11 @@ def _launch_grid(hydra_cfg, job_cfg) -> list[dict]:
     params = _sweeper_params(hydra_cfg)
     for override in hydra_cfg.overrides.task:
         key, _, value = override.partition("=")
-        if "," in value and not key.startswith("hydra"):
-            params[key.lstrip("+")] = value
+        key = key.lstrip("+")
+        # a comma list sweeps; a single value that names a sweeper axis narrows it (seed=0 on
+        # +experiment=table1 runs one seed, not four: no phantom missing runs)
+        if ("," in value or key in params) and not key.startswith("hydra"):
+            params[key] = value
     base = {"method": job_cfg.method.name, "scenario": job_cfg.scenario.name, "corruption.p": job_cfg.corruption.p,
             "seed": job_cfg.seed}
     axes = {k: [v.strip() for v in str(vals).split(",")] for k, vals in params.items()}
