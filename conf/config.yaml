@@ -20,9 +20,17 @@ run_dir: null    # default: Hydra's output directory
 
 hydra:
   run:
-    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}
+    # the overrides that are not in the path already name a sub-directory, so the README's
+    # examples (main job, ablation, paper preset, ...) never share a run directory (issue 13);
+    # a run directory holding another config's finished run is refused (trainers/train.py)
+    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${hydra:job.override_dirname}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}
   job:
     chdir: false
+    config:
+      override_dirname:
+        # keys already in the path, or that do not change results (the fingerprint's _NOT_RESULTS)
+        exclude_keys: [method, scenario, corruption.p, seed, trainer.progress, data.progress, trainer.num_threads,
+                       trainer.device, data.cache_dir, logger, resume, skip_done, run_dir]
