@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
 # The whole quick reproduction (Table 1, Table 2, Figure 4) and its wall time per preset.
-#   bash benchmarks/reproduce_quick.sh [sweep dir, default multirun/quick] [report dir, default <sweep dir>]
+#   bash benchmarks/reproduce_quick.sh [sweep dir, default multirun/quick] [report dir, default <sweep dir>] [override ...]
+# Overrides after the two directories go to every launch, e.g. a tiny form:
+#   bash benchmarks/reproduce_quick.sh /tmp/sw /tmp/sw data.train_trails=3 data.test_trails=2 trainer.epochs=1
 # Two joblib workers with one torch thread each (a 2-core machine); runs that two presets
 # share are trained once (skip_done). Prints "<preset> new-or-reused runs, seconds" lines.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 sweep=${1:-multirun/quick}
 out=${2:-$sweep}
+shift $(( $# < 2 ? $# : 2 ))
+extra=("$@")
 total=0
 for e in table1 table2 noise_sweep; do
   start=$(date +%s)
   python -m trainers.train +experiment=$e hydra/launcher=local2 trainer.num_threads=1 \
-    trainer.progress=false data.progress=false skip_done=true hydra.sweep.dir="$sweep"
+    trainer.progress=false data.progress=false skip_done=true hydra.sweep.dir="$sweep" ${extra[@]+"${extra[@]}"}
   took=$(( $(date +%s) - start ))
   total=$(( total + took ))
   echo "$e: ${took} s" | tee -a "$sweep/timing.txt"
