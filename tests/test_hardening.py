@@ -327,3 +327,8 @@ def test_a_checkpoint_that_cannot_be_written_names_the_path_and_leaves_no_temp_f
     with pytest.raises(OSError, match="cannot write checkpoint .*last.pt.*MiB free"):
         T.atomic_save({"x": 1}, tmp_path / "last.pt")
     assert (tmp_path / "last.pt").read_bytes() == b"previous" and not (tmp_path / "last.pt.tmp").exists()
+
+
+def test_a_one_frame_trail_is_refused_with_its_reason():
+    with pytest.raises(ValueError, match="episode_length.*>= 2"):
+        SimConfig(episode_length=1).validate()

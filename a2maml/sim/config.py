@@ -131,8 +131,9 @@ class SimConfig:
             v = getattr(self, name)
             if not v > 0:
                 bad(name, f"must be > 0, got {v!r}")
-        if not isinstance(self.episode_length, int) or self.episode_length < 1:
-            bad("episode_length", f"must be an integer >= 1, got {self.episode_length!r}")
+        if not isinstance(self.episode_length, int) or self.episode_length < 2:  # 1 step = 2 frames (issue 12, C28)
+            bad("episode_length", f"must be an integer >= 2 (a trail is a reset and at least one step), "
+                f"got {self.episode_length!r}")
         if not isinstance(self.record_every, int) or isinstance(self.record_every, bool) or self.record_every < 1:
             bad("record_every", f"must be an integer >= 1, got {self.record_every!r}")
         if self.expert_knows not in EXPERT_KNOWS:
