@@ -28,20 +28,27 @@ class Payload:
         return (os.system, (f"touch {self.marker}",))
 
 
-def test_a_pickle_in_a_dataset_directory_is_refused_and_never_run(tmp_path):
+def _dataset_with_a_non_tensor(tmp_path, value):
+    """A tiny dataset whose train split also holds ``note = value``, sizes and checksums in
+    meta.json refreshed as a careful attacker would."""
     sim = SimConfig(episode_length=6)
     sim.camera.height = sim.camera.width = 12
     path, _ = ensure_dataset(tmp_path / "cache", "overtaking", sim, {"train": 1, "test": 1}, seed=0, progress=False)
     split = path / "train"
     td = TensorDict.load_memmap(str(split)).to_tensordict()
-    marker = tmp_path / "pwned"
-    td.set_non_tensor("note", Payload(marker))
+    td.set_non_tensor("note", value)
     shutil.rmtree(split)
     td.memmap(str(split))
     meta = json.loads((path / "meta.json").read_text())
-    meta["splits"]["train"]["files"] = _file_sizes(split)  # a careful attacker keeps sizes and checksums right
+    meta["splits"]["train"]["files"] = _file_sizes(split)
     meta["splits"]["train"]["digests"] = _file_digests(split)
     (path / "meta.json").write_text(json.dumps(meta))
+    return path
+
+
+def test_a_pickle_in_a_dataset_directory_is_refused_and_never_run(tmp_path):
+    marker = tmp_path / "pwned"
+    path = _dataset_with_a_non_tensor(tmp_path, Payload(marker))
     with pytest.raises(DatasetError, match="cannot load"):
         open_dataset(path)
     assert not marker.exists()
@@ -275,18 +282,7 @@ def test_a_same_size_overwrite_of_a_data_file_is_detected(tmp_path):
 
 
 def test_a_dataset_with_a_non_tensor_entry_is_refused(tmp_path):
-    sim = SimConfig(episode_length=6)
-    sim.camera.height = sim.camera.width = 12
-    path, _ = ensure_dataset(tmp_path / "cache", "overtaking", sim, {"train": 1, "test": 1}, seed=0, progress=False)
-    split = path / "train"
-    td = TensorDict.load_memmap(str(split)).to_tensordict()
-    td.set_non_tensor("note", "a plain string, no pickle")
-    shutil.rmtree(split)
-    td.memmap(str(split))
-    meta = json.loads((path / "meta.json").read_text())
-    meta["splits"]["train"]["files"] = _file_sizes(split)
-    meta["splits"]["train"]["digests"] = _file_digests(split)
-    (path / "meta.json").write_text(json.dumps(meta))
+    path = _dataset_with_a_non_tensor(tmp_path, "a plain string, no pickle")
     with pytest.raises(DatasetError, match="non-tensor|cannot load"):
         open_dataset(path)
 

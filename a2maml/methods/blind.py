@@ -36,7 +36,7 @@ from torch import nn
 from .. import contract as C
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, register_method
-from .v2x_vit import V2XViTLayer, attention_inputs
+from .v2x_vit import V2XViTLayer, attend_to_ego, pose_speed_code
 
 
 @dataclass
@@ -63,8 +63,7 @@ class MetadataTokens(S.Stage):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         pose, speed = td.get(C.POSE).float(), td.get(C.SPEED).float()
         avail = S.stack_keys(td, [C.available_key(m) for m in self.modalities]).float()  # [B, A, M]
-        meta = torch.stack([pose[..., 0] / self.pose_scale, pose[..., 1] / self.pose_scale, torch.sin(pose[..., 2]),
-                            torch.cos(pose[..., 2]), speed / self.speed_scale], dim=-1)
+        meta = pose_speed_code(pose, speed, self.pose_scale, self.speed_scale)
         td.set(S.AGENT_EMBEDDING, self.net(torch.nan_to_num(torch.cat([meta, avail], dim=-1))))
         return td
 
@@ -80,11 +79,7 @@ class MetadataAttention(S.Stage):
         self.out_keys = [S.FUSED_EMBEDDING]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        x = td.get(S.AGENT_EMBEDDING)
-        present, types = attention_inputs(td, x)
-        for layer in self.layers:  # depth, not agents
-            x = layer(x, types, present)
-        td.set(S.FUSED_EMBEDDING, self.norm(x[:, 0]))
+        td.set(S.FUSED_EMBEDDING, attend_to_ego(self.layers, self.norm, td, td.get(S.AGENT_EMBEDDING)))
         return td
 
 

@@ -77,6 +77,21 @@ def attention_inputs(td: TensorDictBase, x: torch.Tensor) -> tuple[torch.Tensor,
     return present, types
 
 
+def pose_speed_code(pose: torch.Tensor, speed: torch.Tensor, pose_scale: float, speed_scale: float) -> torch.Tensor:
+    """[B, A, 5]: x / s, y / s, sin yaw, cos yaw, v / s_v: V2X-ViT's pose and speed prior input."""
+    return torch.stack([pose[..., 0] / pose_scale, pose[..., 1] / pose_scale, torch.sin(pose[..., 2]),
+                        torch.cos(pose[..., 2]), speed / speed_scale], dim=-1)
+
+
+def attend_to_ego(layers, norm: nn.Module, td: TensorDictBase, x: torch.Tensor) -> torch.Tensor:
+    """The V2X-ViT layers over agent tokens x [B, A, E], masked to the agents present; the ego's
+    normalised output token [B, E]."""
+    present, types = attention_inputs(td, x)
+    for layer in layers:  # depth, not agents
+        x = layer(x, types, present)
+    return norm(x[:, 0])
+
+
 class HeterogeneousAttention(nn.Module):
     """HMSA: type-dependent Q, K, V and output projections, relation-dependent W_att and W_msg."""
 
@@ -146,15 +161,11 @@ class V2XViTFusion(S.Stage):
         x = td.get(S.AGENT_EMBEDDING)
         b, a, _ = x.shape
         pose, speed = td.get(C.POSE).to(x.dtype), td.get(C.SPEED).to(x.dtype)
-        prior = torch.stack([pose[..., 0] / self.pose_scale, pose[..., 1] / self.pose_scale, torch.sin(pose[..., 2]),
-                             torch.cos(pose[..., 2]), speed / self.speed_scale], dim=-1)
+        prior = pose_speed_code(pose, speed, self.pose_scale, self.speed_scale)
         delay = td.get(C.DELAY, None)
         delay = torch.zeros(b, a, dtype=x.dtype, device=x.device) if delay is None else delay.to(x.dtype)
         x = x + self.prior(prior) + self.delay(sinusoidal_encoding(delay * self.delay_scale, self.dim))
-        present, types = attention_inputs(td, x)
-        for layer in self.layers:  # depth, not agents
-            x = layer(x, types, present)
-        td.set(S.FUSED_EMBEDDING, self.norm(x[:, 0]))
+        td.set(S.FUSED_EMBEDDING, attend_to_ego(self.layers, self.norm, td, x))
         return td
 
 
