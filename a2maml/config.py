@@ -13,6 +13,7 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
+from .data.balance import BalanceConfig
 from .data.controls import CONTROLS
 from .data.corruption import CorruptionConfig
 from .methods import METHODS, EncoderConfig
@@ -35,6 +36,9 @@ class DataConfig:
     seed: int = 0
     path: Optional[str] = None  # explicit dataset directory (e.g. converted AutoCastSim data)
     progress: bool = True
+    # which stored frames train and score: none = all; kinematics = as many brake as no-brake frames
+    # per (ego speed, zone distance) cell, so the ego's motion alone predicts nothing (issue 11)
+    balance: BalanceConfig = field(default_factory=BalanceConfig)
 
 
 @dataclass
@@ -49,7 +53,8 @@ class TrainerConfig:
     amp: bool = False  # mixed precision (bf16 on GPU)
     num_threads: int = 0  # 0 = torch default
     progress: bool = True
-    compile: bool = False
+    compile: bool = False  # torch.compile the training step (forward + loss); evaluation runs eagerly
+    compile_backend: str = "inductor"  # any of torch.compiler.list_backends(); "eager" only traces (tests)
     class_balance: bool = False  # weight brake frames by n_no_brake / n_brake of the training split
 
 
@@ -80,7 +85,31 @@ SCHEMAS = {
 }
 
 
+MAX_DIRNAME = 120  # characters of a run directory's override part; file systems allow 255
+
+
+def short_dirname(overrides: str, world_size=1) -> str:
+    """A run directory's override part (Hydra's ``job.override_dirname``), cut to MAX_DIRNAME
+    characters with a hash of the whole, so many overrides never make a name the file system
+    refuses (issue 13: the README's examples at test size did) and two cut names never collide.
+    A DDP run (``WORLD_SIZE`` > 1) trains differently from the one-process run of its config, so
+    it gets its own directory (``ddp<N>``) instead of replacing that run's results."""
+    overrides = str(overrides or "")
+    if int(world_size) > 1:
+        overrides = f"{overrides},ddp{int(world_size)}" if overrides else f"ddp{int(world_size)}"
+    if len(overrides) <= MAX_DIRNAME:
+        return overrides
+    import hashlib
+
+    digest = hashlib.blake2b(overrides.encode(), digest_size=6).hexdigest()
+    return f"{overrides[:MAX_DIRNAME - 13]}-{digest}"
+
+
 def register_configs() -> None:
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver("a2maml.dirname"):
+        OmegaConf.register_new_resolver("a2maml.dirname", short_dirname)
     cs = ConfigStore.instance()
     for group, node in SCHEMAS.items():
         cs.store(group=group, name=f"{group}_schema", node=node)

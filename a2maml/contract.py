@@ -31,6 +31,9 @@ INDEX = "index"  # int64 [B], global index of the frame in its split (corruption
 
 # diagnostics: ground truth that no model may read
 HAZARD_PRESENT = "hazard_present"  # bool [B], a hazard actor causes the expert's brake
+# optional float32 [B]: metres of the ego's path past the start of its next commit zone (negative
+# before it; built-in simulator only). Kinematic balancing reads it (a2maml/data/balance.py).
+ZONE_DISTANCE = "zone_distance"
 
 
 def available_key(modality: str) -> tuple[str, str, str]:
@@ -54,4 +57,4 @@ def corruption_type_key(modality: str) -> tuple[str, str, str]:
 
 # Keys a model must never read (tests check the method graphs against this).
 DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type")
-DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT)
+DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT, ZONE_DISTANCE)

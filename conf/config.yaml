@@ -23,7 +23,8 @@ hydra:
     # the overrides that are not in the path already name a sub-directory, so the README's
     # examples (main job, ablation, paper preset, ...) never share a run directory (issue 13);
     # a run directory holding another config's finished run is refused (trainers/train.py)
-    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${hydra:job.override_dirname}
+    # (cut to 120 characters plus a hash of the whole, and ddp<N> for a DDP run: a2maml.config.short_dirname)
+    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${oc.env:WORLD_SIZE,1}}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}

@@ -69,3 +69,12 @@ def test_launchers_compose(launcher, target):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True)
     assert target in cfg.hydra.launcher._target_.lower()
+
+
+def test_long_override_lists_give_short_distinct_run_directory_names():
+    from a2maml.config import MAX_DIRNAME, short_dirname
+
+    base = ",".join(f"scenario.sim.lidar.channels={i}" for i in range(12))
+    a, b = short_dirname(base + ",trainer.lr=0.1"), short_dirname(base + ",trainer.lr=0.2")
+    assert len(a) == len(b) == MAX_DIRNAME and a != b and a[:50] == base[:50]
+    assert short_dirname("trainer.lr=0.1") == "trainer.lr=0.1"

@@ -96,13 +96,15 @@ def test_a_non_finite_ego_speed_is_an_input_error():
 @pytest.mark.parametrize("override,match", [
     ("trainer.batch_size=-4", "trainer.batch_size"), ("trainer.batch_size=0", "trainer.batch_size"),
     ("trainer.epochs=0", "trainer.epochs"), ("trainer.lr=0", "trainer.lr"),
-    ("data.val_trails=-1", "data.val_trails"), ("trainer.compile=true", "trainer.compile"),
+    ("data.val_trails=-1", "data.val_trails"),
+    ("trainer.compile=true trainer.compile_backend=nope", "trainer.compile_backend"),
+    ("data.balance.mode=bogus", "data.balance.mode"), ("data.balance.speed_bin=0", "data.balance.speed_bin"),
 ])
 def test_run_settings_that_cannot_train_are_refused_before_anything_runs(tmp_path, override, match):
     from tests.conftest import TINY, compose_config
     from trainers.train import run
 
-    cfg = compose_config([*TINY, f"data.cache_dir={tmp_path / 'cache'}", override])
+    cfg = compose_config([*TINY, f"data.cache_dir={tmp_path / 'cache'}", *override.split()])
     with pytest.raises(ValueError, match=match):
         run(cfg, run_dir=tmp_path / "run")
     assert not (tmp_path / "cache").exists()  # refused before the data was generated

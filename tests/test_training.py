@@ -191,3 +191,14 @@ def test_class_balance_changes_training_end_to_end(tmp_path, data_cache):
     balanced = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", both_labels, "trainer.class_balance=true",
                         name="bal"))
     assert plain["auroc"] > 0 and plain["ece"] != balanced["ece"]
+
+
+def test_compiled_training_gives_the_eager_result(tmp_path, data_cache):
+    """trainer.compile=true traces the training step with torch.compile (issue 12: the key was
+    accepted and never read); the "eager" backend runs the traced graph op by op, so the run must
+    give the uncompiled run's numbers."""
+    eager = run(_cfg(tmp_path, data_cache, "method=single_agent", "trainer.epochs=1", name="eager"))
+    traced = run(_cfg(tmp_path, data_cache, "method=single_agent", "trainer.epochs=1", "trainer.compile=true",
+                      "trainer.compile_backend=eager", name="compiled"))
+    for key in ("auroc", "ece", "loss_task" if "loss_task" in eager else "adr"):
+        assert traced[key] == pytest.approx(eager[key], abs=1e-5), key

@@ -27,7 +27,8 @@ def run(cfg: DictConfig) -> str:
     data = load_data(cfg)
     meta = read_meta(data.path)
     splits = [("train", data.train), ("test", data.test)] + ([("val", data.val)] if data.val is not None else [])
-    summary = {split: {**meta["splits"][split], **occlusion_stats(td), **onset_stats(td)} for split, td in splits}
+    summary = {split: {**meta["splits"][split], "frames_after_balance": int(td.batch_size[0]), **occlusion_stats(td),
+                       **onset_stats(td)} for split, td in splits}
     for info in summary.values():
         info.pop("files", None)
     print(str(data.path))

@@ -57,6 +57,9 @@ def fingerprint(cfg: DictConfig) -> str:
             c.get(node, {}).pop(rest[0], None)
         else:
             c.pop(node, None)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:  # DDP trains on other batches: not the one-process run's result (single runs keep their hash)
+        c["world_size"] = world
     return hashlib.sha256(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -125,8 +128,9 @@ def check_run_config(cfg: DictConfig) -> None:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
     if t.compile:
-        raise ValueError("trainer.compile=true is not implemented (the trainer never compiles the model); "
-                         "leave it false")
+        backends = torch.compiler.list_backends(exclude_tags=())
+        if t.compile_backend not in backends:
+            raise ValueError(f"trainer.compile_backend must be one of {sorted(backends)}, got {t.compile_backend!r}")
 
 
 def refuse_foreign_run(run_dir: Path, config_fingerprint: str) -> None:
@@ -258,6 +262,8 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         "train_frames_per_s": trainer.throughput(),
         "wall_seconds": time.perf_counter() - started,
         "dataset": str(data.path),
+        "train_split_frames": int(data.train.batch_size[0]),  # after data.balance ("frames": the test split's)
+        **{f"frames_stored_{k}": v for k, v in data.stored_frames.items()},  # before data.balance
         "parameters": sum(p.numel() for p in model.parameters()),
         "commit": git_commit(),
         "fingerprint": fingerprint(cfg),

@@ -191,6 +191,8 @@ class Trainer:
         if self.dist.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.step = torch.nn.parallel.DistributedDataParallel(self.step, device_ids=ids, find_unused_parameters=True)
+        if cfg.compile:  # the same module, traced: parameters, state_dict and evaluation are the eager method's
+            self.step = torch.compile(self.step, backend=cfg.compile_backend)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=max(cfg.epochs, 1))
         self.hooks: dict[str, list[Callable]] = defaultdict(list)

@@ -29,7 +29,7 @@ from .storage import DatasetDir, SplitWriter, config_hash, open_dataset
 
 SCENARIO_IDS = {"overtaking": 0, "left_turn": 1, "red_light": 2}
 SPLIT_IDS = {"train": 0, "test": 1, "val": 2}
-INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible")
+INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "zone_distance")
 
 
 def trail_seed(data_seed: int, split: str, trail: int) -> int:
@@ -89,6 +89,7 @@ def make_torchrl_env(scenario: str, sim: SimConfig):
         expert_brake=Unbounded(shape=(), dtype=torch.int64),
         hazard_present=Unbounded(shape=(), dtype=torch.bool),
         hazard_visible=Unbounded(shape=(num_agents, 2), dtype=torch.int8),
+        zone_distance=Unbounded(shape=(), dtype=torch.float32),
     )
     env.set_info_dict_reader(_NumpyInfoReader(list(INFO_KEYS), spec=info_spec))
     return env
@@ -149,6 +150,7 @@ def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_i
             C.AGENTS: agents,
             C.LABEL: ro["expert_brake"].to(torch.float32).reshape(steps),
             C.HAZARD_PRESENT: ro["hazard_present"].to(torch.bool).reshape(steps),
+            C.ZONE_DISTANCE: ro["zone_distance"].to(torch.float32).reshape(steps),
             C.SCENARIO_ID: torch.full((steps,), scenario_id, dtype=torch.int64),
             C.TRAIL_ID: torch.full((steps,), trail_id, dtype=torch.int64),
             C.FRAME_ID: frame_ids,

@@ -14,6 +14,7 @@ from typing import Callable, Optional
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
+from .balance import BalanceConfig, balance_split
 from .storage import DatasetError, config_hash, open_dataset
 
 
@@ -23,6 +24,7 @@ class Data:
     train: TensorDict
     test: TensorDict
     val: Optional[TensorDict] = None  # held-out trails for choices; never used to train or to report
+    stored_frames: Optional[dict] = None  # frames per split before balancing (data.balance)
 
 
 def _splits(path: Path, splits: dict, want_val: bool = False) -> Data:
@@ -63,6 +65,18 @@ SOURCES: dict[str, Callable[[DictConfig], Data]] = {"sim": load_sim, "autocast":
 
 
 def load_data(cfg: DictConfig) -> Data:
+    """The source's splits, each balanced by ``data.balance`` (a2maml/data/balance.py)."""
     if cfg.data.source not in SOURCES:
         raise ValueError(f"unknown data.source {cfg.data.source!r}; choose from {sorted(SOURCES)}")
-    return SOURCES[cfg.data.source](cfg)
+    balance = cfg.data.get("balance")
+    # a run written before balancing existed has no data.balance: it used every frame
+    balance = BalanceConfig(**OmegaConf.to_container(balance)) if balance is not None else BalanceConfig(mode="none")
+    balance.validate()  # before the source generates anything
+    data = SOURCES[cfg.data.source](cfg)
+    data.stored_frames = {name: int(td.batch_size[0]) for name, td in
+                          (("train", data.train), ("test", data.test), ("val", data.val)) if td is not None}
+    data.train = balance_split(data.train, balance, "train")
+    data.test = balance_split(data.test, balance, "test")
+    if data.val is not None:
+        data.val = balance_split(data.val, balance, "val")
+    return data

@@ -124,6 +124,16 @@ class Simulator:
         do = (self.dims[m, 0, None], self.dims[m, 1, None])
         return int(overlap_any(pe, de, po, do, speed_b=self.v[m, None]).any())
 
+    def zone_distance(self) -> float:
+        """Metres of the ego's path past the start of the first commit zone it has not left
+        (negative before it; the last zone's once all are left): where the ego is relative
+        to its decision point, the cell key of kinematic balancing (a2maml/data/balance.py)."""
+        zones = self.trail.zones
+        if not zones:
+            return float("nan")
+        z0 = next((a for a, b in zones if self.s[0] < b), zones[-1][0])
+        return float(self.s[0] - z0)
+
     # ------------------------------------------------------------------------------
     def _observe(self):
         cfg = self.cfg
@@ -179,7 +189,8 @@ class Simulator:
             "lidar": {"points": pts, "mask": mask, "available": lid_av},
             "valid": valid, "in_range": in_range, "pose": pose, "speed": speed}}
         info = {"expert_brake": self.expert_brake(), "hazard_present": bool(self.trail.hazard_present),
-                "hazard_visible": vis, "trail_seed": self.seed, "frame": self.frame}
+                "hazard_visible": vis, "trail_seed": self.seed, "frame": self.frame,
+                "zone_distance": self.zone_distance()}
         return obs, info
 
     @staticmethod
