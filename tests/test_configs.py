@@ -9,7 +9,8 @@ from omegaconf import OmegaConf
 
 from tests.conftest import CONF_DIR, compose_config
 
-GROUPS = sorted(p.name for p in Path(CONF_DIR).iterdir() if p.is_dir() and p.name not in ("experiment",))
+# shared/: fragments merged into group configs by their defaults lists, not a group of its own
+GROUPS = sorted(p.name for p in Path(CONF_DIR).iterdir() if p.is_dir() and p.name not in ("experiment", "shared"))
 
 
 def _options(group):
@@ -78,3 +79,30 @@ def test_long_override_lists_give_short_distinct_run_directory_names():
     a, b = short_dirname(base + ",trainer.lr=0.1"), short_dirname(base + ",trainer.lr=0.2")
     assert len(a) == len(b) == MAX_DIRNAME and a != b and a[:50] == base[:50]
     assert short_dirname("trainer.lr=0.1") == "trainer.lr=0.1"
+
+
+@pytest.mark.parametrize("variant,delta", [
+    ("a2maml_wo_selection", ["method.selection=false"]),
+    ("a2maml_wo_bayesian", ["method.bayesian_fusion=false"]),
+    ("a2maml_wo_both", ["method.selection=false", "method.bayesian_fusion=false"]),
+    ("single_agent", ["method.selection=false", "method.communicate=false"]),
+])
+def test_ablations_are_a2maml_plus_their_documented_delta(variant, delta):
+    """Issue 14: the ablation and single-agent yamls are deltas of conf/method/a2maml.yaml, so a
+    change to A2MAML's defaults reaches them (they were full copies)."""
+    from tests.conftest import compose_config
+
+    got = OmegaConf.to_container(compose_config([f"method={variant}"]).method)
+    want = OmegaConf.to_container(compose_config(["method=a2maml", *delta]).method)
+    assert got == {**want, "name": variant}
+
+
+def test_config_facts_are_written_once():
+    """The head's fields live in conf/shared/method_head.yaml, the simulator's in SimConfig."""
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    head = OmegaConf.load(conf / "shared" / "method_head.yaml")
+    for f in sorted((conf / "method").glob("*.yaml")):
+        own = OmegaConf.load(f)
+        assert not set(head) & set(own), f"{f.name} repeats {sorted(set(head) & set(own))}"
+    for f in sorted((conf / "scenario").glob("*.yaml")):
+        assert "sim" not in OmegaConf.load(f), f"{f.name} repeats SimConfig's defaults"

@@ -1,6 +1,7 @@
 # A2MAML (paper Sec. 3): Gaussian encoders, token-based pairwise selection, Bayesian fusion.
 defaults:
   - a2maml_schema
+  - /shared/method_head@_here_
   - _self_
 
 name: a2maml
@@ -17,7 +18,3 @@ comm_weight: 0.01          # bandwidth term: lambda_c x expected KiB received pe
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
 pose_embedding: false      # add a learned embedding of each agent's pose to its features before fusion (not in the paper; docs/method.md)
 fusion_dim: 64             # per-modality projection before concatenation into F
-head_hidden: 128           # three-layer MLP head
-head_dropout: 0.0
-head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
-bytes_per_value: 4         # float32 on the wire

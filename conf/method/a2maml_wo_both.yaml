@@ -1,24 +1,9 @@
 # A2MAML w/o active selection and w/o Bayesian fusion (Table 2): accept all, projection and
 # concatenation over agent slots (fixes the number of slots).
 defaults:
-  - a2maml_wo_both_schema
+  - a2maml
   - _self_
 
 name: a2maml_wo_both
-selection: false           # learned pairwise policy pi_theta (Eq. 3-5); false = accept all (ablation)
-bayesian_fusion: false     # inverse-variance aggregation (Eq. 6-7); false = projection + concat (ablation)
-communicate: true          # false masks every collaborator out (single-agent reference)
-policy_hidden: 16          # width of pi_theta's hidden layer
-policy_per_modality: true  # separate pi_theta weights per modality (u scales differ)
-gumbel_tau: 1.0            # Gumbel-softmax temperature of Eq. 4
-sample_features: false     # train on f + exp(u/2) * eps, the "stochastic estimate" (off: see docs/method.md)
-uncertainty_weight: 0.01   # lambda of Eq. 8 (regulariser u + exp(-u) - 1, see docs/method.md)
-uncertainty_objective: eq8  # eq8: u + exp(-u) - 1; evidence: per-source information bottleneck (docs/method.md)
-comm_weight: 0.01          # bandwidth term: lambda_c x expected KiB received per link (selection only; docs/method.md)
-ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
-pose_embedding: false      # add a learned embedding of each agent's pose to its features before fusion (not in the paper; docs/method.md)
-fusion_dim: 64             # per-modality projection before concatenation into F
-head_hidden: 128           # three-layer MLP head
-head_dropout: 0.0
-head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
-bytes_per_value: 4         # float32 on the wire
+selection: false
+bayesian_fusion: false

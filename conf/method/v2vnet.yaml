@@ -2,6 +2,7 @@
 # no selection. Shared encoders (mean feature), AgentEmbedding, head (docs/methods.md).
 defaults:
   - v2vnet_schema
+  - /shared/method_head@_here_
   - _self_
 
 name: v2vnet
@@ -10,7 +11,3 @@ aggregation: mean        # masked mean over neighbours (V2VNet); max is an optio
 compression_ratio: 1     # message compressed to fusion_dim / r values; 1 = off (OpenCOOD default)
 pose_scale: 50.0         # metres -> network units for the relative pose
 fusion_dim: 128          # width E of the per-agent embedding and GNN state (A2MAML's head sees 2 x 64 + 2)
-head_hidden: 128         # the shared three-layer MLP head
-head_dropout: 0.0
-head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
-bytes_per_value: 4       # float32 on the wire

@@ -3,6 +3,7 @@
 # Multi-scale window attention is omitted: our per-agent features have no spatial positions.
 defaults:
   - v2x_vit_schema
+  - /shared/method_head@_here_
   - _self_
 
 name: v2x_vit
@@ -14,7 +15,3 @@ pose_scale: 50.0         # metres -> network units for the pose prior
 speed_scale: 10.0        # m/s -> network units for the speed prior
 delay_scale: 10.0        # seconds -> 100 ms steps for the sinusoidal delay encoding (delay is 0 here)
 fusion_dim: 128          # width E of the agent tokens (A2MAML's head sees 2 x 64 + 2)
-head_hidden: 128         # the shared three-layer MLP head
-head_dropout: 0.0
-head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
-bytes_per_value: 4       # float32 on the wire

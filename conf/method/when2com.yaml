@@ -2,6 +2,7 @@
 # training, links with weight > threshold at evaluation (no renormalisation, the ego included).
 defaults:
   - when2com_schema
+  - /shared/method_head@_here_
   - _self_
 
 name: when2com
@@ -11,7 +12,3 @@ handshake_hidden: 64     # hidden width of the query and key generators
 threshold: 0.2           # activated mode of the reference code
 ego_bias: 0.0            # coperception adds 0.001 to the ego's (diagonal) weight; 0 = off
 fusion_dim: 128          # width E of the per-agent embedding (= the head's input)
-head_hidden: 128         # the shared three-layer MLP head
-head_dropout: 0.0
-head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
-bytes_per_value: 4       # float32 on the wire

@@ -2,6 +2,7 @@
 # training, exactly one supporter (argmax) at evaluation; the ego's key is not scored.
 defaults:
   - who2com_schema
+  - /shared/method_head@_here_
   - _self_
 
 name: who2com
@@ -9,7 +10,3 @@ query_dim: 8             # reference: 8 (kept; the ego's query is sent, not rece
 key_dim: 64              # reference: 1024 for a 256x16x16 map; scaled to D = 64 (docs/methods.md)
 handshake_hidden: 64     # hidden width of the query and key generators
 fusion_dim: 128          # width E of the per-agent embedding; the head sees [e_0, support] = 2E
-head_hidden: 128         # the shared three-layer MLP head
-head_dropout: 0.0
-head_ego_speed: true      # ego speed into the head, shared by every method (docs/method.md)
-bytes_per_value: 4       # float32 on the wire
