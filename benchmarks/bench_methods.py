@@ -19,25 +19,18 @@ import os
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
-import a2maml.config
-from a2maml.methods import METHODS, build_method
+from a2maml.methods import METHODS
 from a2maml.testing import random_batch
+from trainers.experiment import build_model, compose
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 BATCH, AGENTS, HEIGHT, WIDTH, POINTS = 32, 4, 48, 48, 1024
 
 
 def build(name: str):
-    a2maml.config.register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=[f"method={name}", "encoder=small", "preset=quick"])
-    return build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), AGENTS)
+    return build_model(compose([f"method={name}", "encoder=small", "preset=quick"]), AGENTS)
 
 
 class TrainStep:

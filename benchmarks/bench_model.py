@@ -18,13 +18,11 @@ import statistics
 import time
 
 import torch
-from omegaconf import OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from a2maml.methods import build_method
 from a2maml.testing import random_batch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.conftest import compose_config  # noqa: E402  (Hydra compose helper)
+from trainers.experiment import build_model, compose  # noqa: E402  (the one config -> model assembly)
 
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
 
@@ -39,8 +37,7 @@ def matmul_flops(n=1024, reps=10):
 
 
 def bench(preset, steps, method="a2maml", overrides=()):
-    cfg = compose_config([f"preset={preset}", f"method={method}", *overrides])
-    model = build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), 4)
+    model = build_model(compose([f"preset={preset}", f"method={method}", *overrides]), 4)
     size = SIZES[preset]
     batch = random_batch(32, 4, size["height"], size["width"], size["points"], seed=0)
     opt = torch.optim.Adam(model.parameters(), 1e-3)

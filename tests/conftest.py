@@ -1,28 +1,22 @@
 """Shared fixtures: Hydra-composed configs and models at test sizes."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from trainers.experiment import CONF_DIR  # noqa: E402,F401  (tests read the same conf/ as the apps)
 
 
 def compose_config(overrides=()):
-    from a2maml.config import register_configs
+    from trainers.experiment import compose
 
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+    return compose(overrides)
 
 
 def build(method: str = "a2maml", num_agents: int = 4, overrides=()):
-    from a2maml.methods import build_method
+    from trainers.experiment import build_model
 
-    cfg = compose_config([f"method={method}", *overrides])
-    return build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), num_agents)
+    return build_model(compose_config([f"method={method}", *overrides]), num_agents)
 
 
 # data.balance.mode=none: tiny splits have too few frames per kinematic cell (tests/test_balance.py covers it)

@@ -1,7 +1,6 @@
 """Kinematic balancing (issue 11): the ego's speed and zone distance carry no label information."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict

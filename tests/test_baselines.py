@@ -9,22 +9,19 @@ can use none or several (docs/methods.md).
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from trainers.experiment import compose
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch import nn
 
-import a2maml.config
 from a2maml import contract as C
 from a2maml.methods import METHODS, build_method
 from a2maml.models import stages as S
 from a2maml.testing import random_batch
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 TRAINED_AGENTS = 4
 FUSED = (S.FUSED, "embedding")
 SIZES = dict(height=16, width=16, points=64)  # random_batch image/point sizes (small_cnn pools globally)
@@ -42,9 +39,7 @@ NO_GRADIENT_BY_DESIGN = {
 
 @functools.lru_cache(maxsize=None)
 def method_config(name: str, *overrides: str):
-    a2maml.config.register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=[f"method={name}", "encoder=small", *overrides])
+    cfg = compose([f"method={name}", "encoder=small", *overrides])
     return OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder)
 
 

@@ -2,7 +2,6 @@
 ../shared/docs/test-audit.md, M03-M23): each test names the mutant it kills."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest

@@ -202,3 +202,19 @@ def test_compiled_training_gives_the_eager_result(tmp_path, data_cache):
                       "trainer.compile_backend=eager", name="compiled"))
     for key in ("auroc", "ece", "loss_task" if "loss_task" in eager else "adr"):
         assert traced[key] == pytest.approx(eager[key], abs=1e-5), key
+
+
+def test_a_finished_run_is_rebuilt_from_its_directory_in_two_lines(tmp_path, data_cache):
+    """trainers.experiment.load_run (issue 14): the model of config.yaml with the last checkpoint's
+    weights gives the run's own test metrics; another config's checkpoint is refused."""
+    from trainers.experiment import load_run
+    from trainers.trainer import TEST_STREAM, evaluate_method
+
+    result = run(_cfg(tmp_path, data_cache, "method=single_agent", "trainer.epochs=1"))
+    rebuilt = load_run(tmp_path / "run")
+    again = evaluate_method(rebuilt.model, rebuilt.data().test, rebuilt.corruption, torch.device("cpu"), TEST_STREAM)
+    assert again["auroc"] == pytest.approx(result["auroc"], abs=1e-6, nan_ok=True)
+    assert again["ece"] == pytest.approx(result["ece"], abs=1e-6)
+    assert rebuilt.checkpoint["num_agents"] == rebuilt.model.num_agents
+    with pytest.raises(CheckpointError, match="another config"):
+        load_run(tmp_path / "run", overrides=["method.fusion_dim=32"])

@@ -25,48 +25,24 @@ import sys
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 
-from a2maml import contract as C
-from a2maml.config import EvalConfig
 from a2maml.data.controls import check_controls
-from a2maml.data.corruption import CorruptionConfig, SensorCorruption
 from a2maml.data.sources import load_data
-from a2maml.methods import METHODS, EncoderConfig, build_method
+from trainers.experiment import load_run
 from trainers.train import fingerprint, format_controls, git_commit
-from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_controls, load_checkpoint, resolve_device
+from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_controls, resolve_device
 
 log = logging.getLogger("a2maml")
 USAGE = "usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] [key=value ...]"
 
 
-def run_config(run_dir: Path, overrides: list[str] = ()) -> DictConfig:
-    """The run's resolved config.yaml with ``overrides``; runs older than the ``eval`` group get its defaults."""
-    if not run_dir.is_dir():
-        raise SystemExit(f"a2maml-evaluate: run directory {run_dir} does not exist")
-    path = run_dir / "config.yaml"
-    if not path.is_file():
-        raise SystemExit(f"a2maml-evaluate: {run_dir} has no config.yaml (written by trainers.train when a run "
-                         "finishes); is this a run directory?")
-    cfg = OmegaConf.load(path)
-    if "eval" not in cfg:
-        cfg.eval = OmegaConf.structured(EvalConfig)
-    cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
-    cfg.eval = OmegaConf.merge(OmegaConf.structured(EvalConfig), cfg.eval)  # typed: a misspelt key fails here
-    check_controls(cfg.eval.controls)
-    return cfg
-
-
 def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     """Evaluate the controls of ``eval.controls`` on a finished run; write and return controls.json's content."""
     run_dir = Path(run_dir)
-    cfg = run_config(run_dir, overrides)
-    ckpt_path = run_dir / "checkpoints" / "last.pt"
-    if not ckpt_path.is_file():
-        raise SystemExit(f"a2maml-evaluate: {ckpt_path} does not exist (the run did not finish an epoch, or its "
-                         "checkpoints were not kept)")
+    run = load_run(run_dir, "last.pt", overrides)  # refuses another config's checkpoint
+    cfg, ckpt, ckpt_path, model = run.cfg, run.checkpoint, run_dir / "checkpoints" / "last.pt", run.model
+    check_controls(cfg.eval.controls)
     config_fingerprint = fingerprint(cfg)
-    ckpt = load_checkpoint(ckpt_path, config_fingerprint)  # refuses another config's checkpoint
     if cfg.trainer.num_threads > 0:
         torch.set_num_threads(cfg.trainer.num_threads)
     data = load_data(cfg)
@@ -75,16 +51,9 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     if stored.get("dataset") and stored["dataset"] != str(data.path):
         log.warning("%s was evaluated on %s; these controls use %s (a changed simulator or data config makes a new "
                     "dataset), so they do not compare with metrics.json", run_dir, stored["dataset"], data.path)
-    method_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(METHODS[cfg.method.name].config_cls),
-                                                     cfg.method))
-    enc_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EncoderConfig), cfg.encoder))
-    model = build_method(method_cfg, enc_cfg, data.train.get(C.AGENTS).batch_size[1])
-    model.load_state_dict(ckpt["model"])
     device = resolve_device(cfg.trainer.device)
     model.to(device)
-    corruption = SensorCorruption(OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(CorruptionConfig),
-                                                                      cfg.corruption)))
-    metrics = evaluate_controls(model, data.test, corruption, device, list(cfg.eval.controls),
+    metrics = evaluate_controls(model, data.test, run.corruption, device, list(cfg.eval.controls),
                                 int(cfg.eval.shuffle_seed), stream=TEST_STREAM, amp=bool(cfg.trainer.amp))
     out_path = run_dir / "controls.json"
     result = json.loads(out_path.read_text()) if out_path.is_file() else {}
@@ -124,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
     run_dir = Path(runs[0].partition("=")[2])
     try:
         result = evaluate_run(run_dir, [a for a in args if not a.startswith("run=")])
-    except CheckpointError as err:
+    except (CheckpointError, FileNotFoundError) as err:
         raise SystemExit(f"a2maml-evaluate: {err}") from err
     stored_path = run_dir / "metrics.json"
     stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}

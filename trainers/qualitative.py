@@ -4,28 +4,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from a2maml import contract as C
-from a2maml.data.corruption import RGB_TYPES, LIDAR_TYPES, SensorCorruption
-from a2maml.data.sources import load_data
+from a2maml.data.corruption import RGB_TYPES, LIDAR_TYPES
 from a2maml.data.storage import iterate_batches
-from a2maml.methods import METHODS, EncoderConfig, build_method
+from trainers import experiment
 
 
 def load_run(run_dir: Path):
-    """Rebuild a run's model (last checkpoint), its test split and its corruption from its config.yaml."""
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    method_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(METHODS[cfg.method.name].config_cls), cfg.method))
-    enc_cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EncoderConfig), cfg.encoder))
-    from a2maml.data.corruption import CorruptionConfig
-
-    data = load_data(cfg)
-    model = build_method(method_cfg, enc_cfg, data.test.get(C.AGENTS).batch_size[1])
-    state = torch.load(run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)["model"]
-    model.load_state_dict(state)
-    corruption = SensorCorruption(OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(CorruptionConfig), cfg.corruption)))
-    return cfg, model.eval(), data.test, corruption
+    """A run's model (last checkpoint, refused if made with another config), test split and corruption."""
+    run = experiment.load_run(run_dir)
+    return run.cfg, run.model, run.data().test, run.corruption
 
 
 def pick_frame(out) -> int:

@@ -29,9 +29,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls
-from a2maml.data.corruption import SensorCorruption
+from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
-from a2maml.methods import build_method
 from trainers.trainer import VAL_STREAM, Trainer
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
@@ -228,10 +227,8 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
 
     data = load_data(cfg)
     num_agents = data.train.get("agents").batch_size[1]
-    method_cfg = OmegaConf.to_object(cfg.method)
-    enc_cfg = OmegaConf.to_object(cfg.encoder)
-    model = build_method(method_cfg, enc_cfg, num_agents)
-    corruption = SensorCorruption(OmegaConf.to_object(cfg.corruption))
+    model = build_model(cfg, num_agents)
+    corruption = build_corruption(cfg)
     logger = make_logger(cfg, run_dir)
     trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,
                       fingerprint(cfg), logger=logger, val=data.val)

@@ -228,6 +228,7 @@ class Trainer:
             "fingerprint": self.fingerprint,
             "train_seconds": self.train_seconds,
             "train_frames": self.train_frames,
+            "num_agents": int(self.method.num_agents),  # rebuilds the model without its data (trainers/experiment.py)
         }
 
     def save(self, name: str) -> None:
