@@ -110,6 +110,7 @@ def test_explicit_data_path_made_with_another_config_is_refused(tmp_path):
     (dict(max_collaborators=40), "collaborators"),
 ])
 def test_impossible_requests_fail_clearly(tmp_path, bad, match):
+    bad = dict(bad)  # the parameter object is shared by reruns (mutmut runs each test twice): never mutate it
     scenario = bad.pop("scenario", "overtaking")
     with pytest.raises(ValueError, match=match):
         ensure_dataset(tmp_path, scenario, _sim(**bad), TRAILS, seed=0, progress=False)
