@@ -36,6 +36,43 @@ HAZARD_PRESENT = "hazard_present"  # bool [B], a hazard actor causes the expert'
 ZONE_DISTANCE = "zone_distance"
 
 
+# outputs of the stages (batch [B] or [B, A]; docs/data.md "Keys the stages write")
+LOGIT = "logit"  # float32 [B]: the brake logit of the prediction head
+FUSED = "fused"
+AGENT_EMBEDDING = (AGENTS, "embedding")  # float32 [B, A, E]: per-agent intermediate fusion (AgentEmbedding)
+FUSED_EMBEDDING = (FUSED, "embedding")  # float32 [B, F]: what the head reads
+
+
+def feature_key(modality: str) -> tuple[str, str, str]:
+    """float32 [B, A, D]: the Gaussian encoder's mean f (Eq. 2)."""
+    return (AGENTS, modality, "feature")
+
+
+def log_var_key(modality: str) -> tuple[str, str, str]:
+    """float32 [B, A, D] (or a map): the encoder's log-variance u (Eq. 2)."""
+    return (AGENTS, modality, "log_var")
+
+
+def rho_key(modality: str) -> tuple[str, str, str]:
+    """float32 [B, A]: the uncertainty token rho, the global mean of u (Sec. 3.2)."""
+    return (AGENTS, modality, "rho")
+
+
+def select_key(modality: str) -> tuple[str, str, str]:
+    """float32 [B, A]: 1 = that agent's modality is accepted (Eq. 3-5; the ego's own is always 1)."""
+    return (AGENTS, modality, "select")
+
+
+def accept_prob_key(modality: str) -> tuple[str, str, str]:
+    """float32 [B, A]: the policy's acceptance probability (Eq. 3)."""
+    return (AGENTS, modality, "accept_prob")
+
+
+def fused_key(modality: str, leaf: str) -> tuple[str, str, str]:
+    """The aggregation's output of one modality: leaf "feature" | "log_var" | "present" (Eq. 6-7)."""
+    return (FUSED, modality, leaf)
+
+
 def available_key(modality: str) -> tuple[str, str, str]:
     return (AGENTS, modality, "available")
 

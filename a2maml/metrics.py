@@ -58,7 +58,7 @@ class EvalMetrics:
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor, links: torch.Tensor) -> None:
-        logit = td.get("logit").float()
+        logit = td.get(C.LOGIT).float()
         if not bool(torch.isfinite(logit).all()):
             # a NaN or Inf prediction is a broken model or input, never a score (issue 12, M12):
             # torchmetrics would rank NaN logits as AUROC 1.0
@@ -74,14 +74,14 @@ class EvalMetrics:
         self.frames += prob.shape[0]
         self._update_visibility(td, prob > self.threshold, target.bool(), links)  # torchmetrics' rule
         for m in self.modalities:
-            sel_key = (C.AGENTS, m, "select")
+            sel_key = C.select_key(m)
             if sel_key not in td.keys(include_nested=True):
                 continue
             eligible = links & td.get(C.available_key(m))
             corrupted = td.get(C.corrupted_key(m)) if C.corrupted_key(m) in td.keys(include_nested=True) \
                 else torch.zeros_like(eligible)
             selected = td.get(sel_key).detach() > 0.5
-            rho = td.get((C.AGENTS, m, "rho")) if (C.AGENTS, m, "rho") in td.keys(include_nested=True) else None
+            rho = td.get(C.rho_key(m)) if C.rho_key(m) in td.keys(include_nested=True) else None
             for name, group in (("clean", eligible & ~corrupted), ("corrupted", eligible & corrupted)):
                 self.accept[name][0] += float((selected & group).sum())
                 self.accept[name][1] += float(group.sum())

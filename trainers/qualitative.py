@@ -21,9 +21,9 @@ def pick_frame(out) -> int:
     """A frame where some collaborator modality is corrupted and rejected while a clean one is accepted."""
     score = torch.zeros(out.batch_size[0])
     for m in C.MODALITIES:
-        if (C.AGENTS, m, "select") not in out.keys(include_nested=True):
+        if C.select_key(m) not in out.keys(include_nested=True):
             continue
-        sel = out[C.AGENTS, m, "select"][:, 1:] > 0.5
+        sel = out[C.select_key(m)][:, 1:] > 0.5
         bad = out[C.corrupted_key(m)][:, 1:]
         ok = out[C.available_key(m)][:, 1:] & out[C.VALID][:, 1:] & ~bad
         score += 2.0 * (bad & ~sel).any(1).float() + (ok & sel).any(1).float()
@@ -52,8 +52,8 @@ def selection_figure(run_dir: Path, path: Path) -> Path:
                 info.append(f"{m}: absent")
                 continue
             kind = int(frame[C.corruption_type_key(m)][a])
-            rho = float(frame[C.AGENTS, m, "rho"][a])
-            sel = "ego" if a == 0 else ("ACCEPT" if float(frame[C.AGENTS, m, "select"][a]) > 0.5 else "reject")
+            rho = float(frame[C.rho_key(m)][a])
+            sel = "ego" if a == 0 else ("ACCEPT" if float(frame[C.select_key(m)][a]) > 0.5 else "reject")
             info.append(f"{m}: {names[m][kind] if kind >= 0 else 'clean'}, rho={rho:.2f}, {sel}")
         ax = axes[0, a]
         if bool(frame[C.available_key("rgb")][a]):
@@ -68,7 +68,7 @@ def selection_figure(run_dir: Path, path: Path) -> Path:
         ax.set_aspect("equal")
         ax.set_title("LiDAR (BEV, x forward)", fontsize=7)
     label = int(frame[C.LABEL])
-    prob = float(torch.sigmoid(frame["logit"]))
+    prob = float(torch.sigmoid(frame[C.LOGIT]))
     fig.suptitle(f"{cfg.scenario.name}, test frame {i}: expert brake = {label}, A2MAML p(brake) = {prob:.2f}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -217,7 +217,7 @@ class Method(nn.Module):
 
     def losses(self, td: TensorDictBase) -> TensorDict:
         """``loss_*`` entries (TorchRL convention); the trainer sums them."""
-        logit = td.get("logit").float()
+        logit = td.get(C.LOGIT).float()
         w = None if self.brake_weight is None else self.brake_weight.to(logit.device)
         task = F.binary_cross_entropy_with_logits(logit, td.get(C.LABEL).float(), pos_weight=w)
         return TensorDict({"loss_task": task}, batch_size=[])

@@ -28,33 +28,9 @@ from torch import nn
 from .. import contract as C
 from .encoders import GaussianHead
 
-FUSED = "fused"
-AGENT_EMBEDDING = (C.AGENTS, "embedding")  # [B, A, E]: per-agent intermediate fusion (AgentEmbedding)
-FUSED_EMBEDDING = (FUSED, "embedding")  # [B, F]: what the head reads
-
-
-def feature_key(m: str):
-    return (C.AGENTS, m, "feature")
-
-
-def log_var_key(m: str):
-    return (C.AGENTS, m, "log_var")
-
-
-def rho_key(m: str):
-    return (C.AGENTS, m, "rho")
-
-
-def select_key(m: str):
-    return (C.AGENTS, m, "select")
-
-
-def accept_prob_key(m: str):
-    return (C.AGENTS, m, "accept_prob")
-
-
-def fused_key(m: str, leaf: str):
-    return (FUSED, m, leaf)
+# the keys the stages write are part of the data contract (a2maml/contract.py, docs/data.md)
+from ..contract import (AGENT_EMBEDDING, FUSED, FUSED_EMBEDDING, LOGIT, accept_prob_key, feature_key,  # noqa: E402,F401
+                        fused_key, log_var_key, rho_key, select_key)
 
 
 def stack_keys(td: TensorDictBase, keys) -> torch.Tensor:
@@ -417,14 +393,14 @@ class PredictionHead(Stage):
             nn.Linear(hidden, 1),
         )
         self.in_keys = [in_key, C.SPEED] if ego_speed else [in_key]
-        self.out_keys = ["logit"]
+        self.out_keys = [LOGIT]
 
     def forward(self, td):
         x = td.get(self.in_keys[0])
         if self.ego_speed:
             speed = td.get(C.SPEED)[:, :1].float() / self.SPEED_SCALE
             x = torch.cat([x, torch.nan_to_num(speed)], dim=-1)
-        td.set("logit", self.net(x).squeeze(-1))
+        td.set(LOGIT, self.net(x).squeeze(-1))
         return td
 
 
