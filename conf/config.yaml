@@ -27,11 +27,12 @@ hydra:
     dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${oc.env:WORLD_SIZE,1}}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}
+    # as run.dir: two jobs of one sweep that differ in any other key never share a directory
+    subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${oc.env:WORLD_SIZE,1}}
   job:
     chdir: false
     config:
       override_dirname:
         # keys already in the path, or that do not change results (the fingerprint's _NOT_RESULTS)
-        exclude_keys: [method, scenario, corruption.p, seed, trainer.progress, data.progress, trainer.num_threads,
+        exclude_keys: [method, scenario, corruption.p, seed, experiment, +experiment, trainer.progress, data.progress, trainer.num_threads,
                        trainer.device, data.cache_dir, logger, resume, skip_done, run_dir]

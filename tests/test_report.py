@@ -18,11 +18,14 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
     assert out.returncode == 0, out.stderr[-3000:]
     runs = sorted(sweep.rglob("metrics.json"))
     assert len(runs) == 4
-    # the sweep names method, scenario, p and seed in its output directories
-    assert {p.parent.relative_to(sweep).as_posix() for p in runs} == {
+    # the sweep names method, scenario, p and seed in its output directories, then the other
+    # overrides (so jobs differing in any other key never share a directory), the same for all four
+    parts = [p.parent.relative_to(sweep).parts for p in runs]
+    assert {"/".join(x[:4]) for x in parts} == {
         f"{m}/overtaking/p0.3/seed{s}" for m in ("a2maml", "single_agent") for s in (0, 1)}
+    assert len({x[4:] for x in parts}) == 1 and "data.train_trails=3" in parts[0][4]
     # one run lost: the report must say which
-    (sweep / "single_agent/overtaking/p0.3/seed1/metrics.json").unlink()
+    next((sweep / "single_agent/overtaking/p0.3/seed1").rglob("metrics.json")).unlink()
     (sweep / "NOTES.md").write_text("Seed 1 of the single agent was lost on purpose.")
     rep = subprocess.run([sys.executable, "-m", "trainers.report", str(sweep)], capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
