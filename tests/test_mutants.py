@@ -177,7 +177,7 @@ def test_every_experiment_sweeps_registered_methods_and_scenarios(experiment):  
                                     "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"])
 def test_no_method_reads_a_diagnostic_key_even_undeclared(method):  # M21
     """Flipping every diagnostic (ground-truth corruption flags and types, hazard visibility,
-    label, hazard_present) leaves the outputs bit-identical: a stage that td.get()s one inside
+    label, hazard_present, zone_distance) leaves the outputs bit-identical: a stage that td.get()s one inside
     forward without declaring it is caught, which the in_keys check cannot do."""
     model = build(method).eval()
     base = random_batch(batch=5, height=24, width=24, points=128)
@@ -190,6 +190,7 @@ def test_no_method_reads_a_diagnostic_key_even_undeclared(method):  # M21
             td.set(C.hazard_visible_key(m), torch.full((5, 4), flag))
         td.set(C.LABEL, torch.full((5,), float(flag)))
         td.set(C.HAZARD_PRESENT, torch.full((5,), flag))
+        td.set(C.ZONE_DISTANCE, torch.full((5,), 30.0 if flag else -30.0))
         with torch.no_grad():
             outs.append(model(td)["logit"])
     assert torch.equal(outs[0], outs[1])

@@ -1,0 +1,27 @@
+"""Every method's forward pass, losses and package size on a fixed batch equal the pinned
+golden values (tests/golden_forward.py): a refactor that changes behaviour fails here (issue 14)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from a2maml.methods import METHODS
+from tests.golden_forward import GOLDEN, golden_outputs
+
+PINNED = json.loads(GOLDEN.read_text())
+
+
+def test_every_registered_method_is_pinned():
+    assert sorted(PINNED) == sorted(METHODS), "new method: run python -m tests.golden_forward and commit the file"
+
+
+@pytest.mark.parametrize("method", sorted(PINNED))
+def test_forward_pass_losses_and_package_equal_the_golden_values(method):
+    got, want = golden_outputs(method), PINNED[method]
+    assert got["logits"] == pytest.approx(want["logits"], abs=2e-6)
+    assert got["losses"] == pytest.approx(want["losses"], abs=2e-6)
+    assert got["package_bytes"] == want["package_bytes"]
+    assert sorted(got["intermediates"]) == sorted(want["intermediates"])
+    for key, (total, mean_abs) in want["intermediates"].items():
+        assert got["intermediates"][key] == pytest.approx([total, mean_abs], rel=1e-5, abs=2e-4), key
