@@ -20,12 +20,12 @@ from __future__ import annotations
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from .. import contract as C
+from . import equations as eq
 from .encoders import GaussianHead
 
 # the keys the stages write are part of the data contract (a2maml/contract.py, docs/data.md)
@@ -139,7 +139,7 @@ class UncertaintyToken(Stage):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         for k_in, k_out in zip(self.in_keys, self.out_keys):  # M <= 2 key renames, no compute loop
-            td.set(k_out, td.get(k_in).mean(-1))
+            td.set(k_out, eq.uncertainty_token(td.get(k_in)))
         return td
 
 
@@ -227,21 +227,14 @@ class SelectionPolicy(_SelectionBase):
 
     def logits(self, rho: torch.Tensor) -> torch.Tensor:
         """rho [B, A, M] -> logits [B, A, M, 2] (k=0 reject, k=1 accept)."""
-        pair = torch.stack([rho[:, :1].expand_as(rho), rho], dim=-1)
         g = slice(None) if self.per_modality else [0] * rho.shape[-1]
-        w1, b1, w2, b2 = self.w1[g], self.b1[g], self.w2[g], self.b2[g]
-        h = torch.relu(torch.einsum("bamk,mkh->bamh", pair, w1) + b1)
-        return torch.einsum("bamh,mhk->bamk", h, w2) + b2
+        return eq.pairwise_logits(rho, self.w1[g], self.b1[g], self.w2[g], self.b2[g])
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         rho = stack_keys(td, [rho_key(m) for m in self.modalities])
         logits = self.logits(rho)
         prob = logits.softmax(-1)[..., 1]
-        if self.training:
-            z = F.gumbel_softmax(logits, tau=self.tau, hard=True)[..., 1]  # Eq. 4-5
-        else:
-            z = (logits[..., 1] > logits[..., 0]).to(logits.dtype)
-        z = z * eligible(td, self.modalities)
+        z = eq.select(logits, self.tau, self.training) * eligible(td, self.modalities)
         return self._write(td, _with_ego(z, td, self.modalities), prob)
 
 
@@ -290,16 +283,7 @@ class BayesianAggregation(Stage):
         f = stack_keys(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
         u = stack_keys(td, [log_var_key(m) for m in self.modalities])
         z = stack_keys(td, [select_key(m) for m in self.modalities])[..., None]  # [B, A, M, 1]
-        chosen = z.detach() > 0
-        neg_u = (-u).masked_fill(~chosen, float("-inf"))
-        ref = neg_u.amax(dim=1, keepdim=True).detach()
-        ref = torch.where(torch.isfinite(ref), ref, torch.zeros_like(ref))
-        w = z * torch.exp(torch.where(chosen, -u - ref, torch.zeros_like(u)))  # 0 where not chosen
-        denom = w.sum(dim=1)  # [B, M, D]
-        present = chosen.any(dim=1).squeeze(-1)  # [B, M]
-        safe = denom.clamp_min(1e-30)
-        fused = torch.where(present[..., None], (w * f).sum(dim=1) / safe, torch.zeros_like(denom))
-        fused_u = torch.where(present[..., None], -(torch.log(safe) + ref.squeeze(1)), torch.full_like(denom, self.bound))
+        fused, fused_u, present = eq.inverse_variance_fusion(f, u, z, self.bound)
         for i, m in enumerate(self.modalities):
             td.set(fused_key(m, "feature"), fused[:, i])
             td.set(fused_key(m, "log_var"), fused_u[:, i])

@@ -1,0 +1,56 @@
+"""The paper's equations as pure tensor functions (issue 14): no keys, no modules, no state.
+
+The stages in ``stages.py`` only route TensorDict keys to these and back, so each equation can
+be read as a few lines of tensors and tested against a hand computation (tests/test_equations.py).
+Shapes: B frames, A agent slots (the ego at index 0), M modalities, D feature channels.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def uncertainty_token(u: torch.Tensor) -> torch.Tensor:
+    """Sec. 3.2: rho = the global average of the log-variance map u over its last dimension."""
+    return u.mean(-1)
+
+
+def pairwise_logits(rho: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
+                    b2: torch.Tensor) -> torch.Tensor:
+    """Eq. 3: pi_theta([rho_ego, rho_i]) per agent and modality, a two-layer MLP per modality.
+
+    rho [B, A, M]; w1 [M, 2, H], b1 [M, H], w2 [M, H, 2], b2 [M, 2] -> logits [B, A, M, 2]
+    (k = 0 reject, k = 1 accept)."""
+    pair = torch.stack([rho[:, :1].expand_as(rho), rho], dim=-1)
+    h = torch.relu(torch.einsum("bamk,mkh->bamh", pair, w1) + b1)
+    return torch.einsum("bamh,mhk->bamk", h, w2) + b2
+
+
+def select(logits: torch.Tensor, tau: float, training: bool) -> torch.Tensor:
+    """Eq. 4-5: the accept decision Z in {0, 1} [B, A, M]. Training: Gumbel-softmax straight
+    through, Z = stopgrad(onehot(argmax(l + g)) - p) + p, so gradients reach the logits;
+    evaluation: argmax of the logits, no noise."""
+    if training:
+        return F.gumbel_softmax(logits, tau=tau, hard=True)[..., 1]
+    return (logits[..., 1] > logits[..., 0]).to(logits.dtype)
+
+
+def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, bound: float):
+    """Eq. 6-7, elementwise over D: f_fused = sum_i z_i w_i f_i / sum_i z_i w_i with w = exp(-u).
+
+    f, u [B, A, M, D]; z [B, A, M, 1] (0/1 decisions, straight-through values allowed).
+    Returns (fused feature [B, M, D], fused log-variance -log sum_i z_i w_i [B, M, D], present
+    [B, M]). The max of -u over the chosen agents is subtracted before exp (no overflow);
+    where no agent is chosen the feature is 0, the log-variance ``bound`` and present False.
+    """
+    chosen = z.detach() > 0
+    neg_u = (-u).masked_fill(~chosen, float("-inf"))
+    ref = neg_u.amax(dim=1, keepdim=True).detach()
+    ref = torch.where(torch.isfinite(ref), ref, torch.zeros_like(ref))
+    w = z * torch.exp(torch.where(chosen, -u - ref, torch.zeros_like(u)))  # 0 where not chosen
+    denom = w.sum(dim=1)  # [B, M, D]
+    present = chosen.any(dim=1).squeeze(-1)  # [B, M]
+    safe = denom.clamp_min(1e-30)
+    fused = torch.where(present[..., None], (w * f).sum(dim=1) / safe, torch.zeros_like(denom))
+    fused_u = torch.where(present[..., None], -(torch.log(safe) + ref.squeeze(1)), torch.full_like(denom, bound))
+    return fused, fused_u, present

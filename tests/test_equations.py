@@ -1,0 +1,54 @@
+"""The paper's equations (a2maml/models/equations.py) against hand computations (issue 14)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from a2maml.models import equations as eq
+
+
+def test_token_is_the_mean_of_u():
+    u = torch.tensor([[[0.0, 2.0, 4.0], [1.0, 1.0, 4.0]]])  # [B=1, A=2, D=3]
+    assert eq.uncertainty_token(u).tolist() == [[2.0, 2.0]]
+
+
+def test_pairwise_logits_by_hand():
+    # one modality, hidden width 1: h = relu(rho_ego * 1 + rho_i * (-1)); logits = [0, 2h + 0.5]
+    w1 = torch.tensor([[[1.0], [-1.0]]])
+    b1, w2, b2 = torch.zeros(1, 1), torch.tensor([[[0.0, 2.0]]]), torch.tensor([[0.0, 0.5]])
+    rho = torch.tensor([[[3.0], [1.0], [5.0]]])  # ego 3, collaborators 1 and 5
+    logits = eq.pairwise_logits(rho, w1, b1, w2, b2)
+    assert logits.shape == (1, 3, 1, 2)
+    # ego: relu(3 - 3) = 0; collaborator 1: relu(3 - 1) = 2 -> 4.5; collaborator 2: relu(-2) = 0
+    assert logits[0, :, 0, 1].tolist() == [0.5, 4.5, 0.5] and logits[..., 0].abs().sum() == 0
+
+
+def test_select_is_argmax_at_evaluation_and_straight_through_while_training():
+    logits = torch.tensor([[[[1.0, 0.0]], [[0.0, 1.0]], [[0.3, 0.2]]]], requires_grad=True)
+    assert eq.select(logits, 1.0, training=False).flatten().tolist() == [0.0, 1.0, 0.0]
+    torch.manual_seed(0)
+    z = eq.select(logits, 1.0, training=True)
+    assert set(z.flatten().tolist()) <= {0.0, 1.0}
+    z.sum().backward()  # straight through: the hard decision carries the softmax's gradient
+    assert logits.grad is not None and logits.grad.abs().sum() > 0
+
+
+def test_inverse_variance_fusion_by_hand():
+    # two agents, one modality, one channel: f = (1, 3), u = (0, ln 3) -> w = (1, 1/3)
+    f = torch.tensor([1.0, 3.0]).view(1, 2, 1, 1)
+    u = torch.tensor([0.0, math.log(3.0)]).view(1, 2, 1, 1)
+    fused, fused_u, present = eq.inverse_variance_fusion(f, u, torch.ones(1, 2, 1, 1), bound=5.0)
+    assert float(fused) == pytest.approx((1 * 1 + 3 / 3) / (1 + 1 / 3))  # 1.5
+    assert float(fused_u) == pytest.approx(-math.log(1 + 1 / 3))  # precisions add up
+    assert present.tolist() == [[True]]
+    # the second agent rejected: exactly the ego's feature and log-variance
+    fused, fused_u, _ = eq.inverse_variance_fusion(f, u, torch.tensor([1.0, 0.0]).view(1, 2, 1, 1), bound=5.0)
+    assert float(fused) == 1.0 and float(fused_u) == 0.0
+    # nobody chosen: 0, the bound, not present; huge u never overflow to NaN
+    fused, fused_u, present = eq.inverse_variance_fusion(f, u, torch.zeros(1, 2, 1, 1), bound=5.0)
+    assert float(fused) == 0.0 and float(fused_u) == 5.0 and present.tolist() == [[False]]
+    fused, _, _ = eq.inverse_variance_fusion(f, torch.tensor([-1e4, -1e4 + math.log(3.0)]).view(1, 2, 1, 1),
+                                             torch.ones(1, 2, 1, 1), bound=5.0)
+    assert float(fused) == pytest.approx(1.5, abs=1e-4)  # float32 holds 1e4 - ln 3 to about 5e-4
