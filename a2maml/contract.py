@@ -41,6 +41,9 @@ LOGIT = "logit"  # float32 [B]: the brake logit of the prediction head
 FUSED = "fused"
 AGENT_EMBEDDING = (AGENTS, "embedding")  # float32 [B, A, E]: per-agent intermediate fusion (AgentEmbedding)
 FUSED_EMBEDDING = (FUSED, "embedding")  # float32 [B, F]: what the head reads
+# the accounting every method's forward writes last (a2maml/methods/base.py Method.forward)
+PACKAGE_BYTES = (AGENTS, "package_bytes")  # float32 [B, A]: bytes the ego receives from each slot (ego 0)
+LINK = (AGENTS, "link")  # bool [B, A]: collaborators the ego can talk to (valid, in range, not the ego)
 
 
 def feature_key(modality: str) -> tuple[str, str, str]:

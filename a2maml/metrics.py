@@ -57,7 +57,12 @@ class EvalMetrics:
         self.by_visibility = {g: [0.0, 0.0] for g in VISIBILITY_GROUPS}  # [detected, brake frames]
 
     @torch.no_grad()
-    def update(self, td: TensorDictBase, package_bytes: torch.Tensor, links: torch.Tensor) -> None:
+    def update(self, td: TensorDictBase, package_bytes: torch.Tensor | None = None,
+               links: torch.Tensor | None = None) -> None:
+        """One forward pass's output; the package and link accounting come from its keys
+        (C.PACKAGE_BYTES, C.LINK, written by every method) unless given."""
+        package_bytes = td.get(C.PACKAGE_BYTES) if package_bytes is None else package_bytes
+        links = td.get(C.LINK) if links is None else links
         logit = td.get(C.LOGIT).float()
         if not bool(torch.isfinite(logit).all()):
             # a NaN or Inf prediction is a broken model or input, never a score (issue 12, M12):

@@ -43,13 +43,17 @@ def num_agents_of(cfg: DictConfig) -> int:
     return 1 + int(cfg.scenario.sim.max_collaborators)
 
 
-def build_model(cfg: DictConfig, num_agents: int | None = None) -> Method:
-    """The method of ``cfg.method`` with ``cfg.encoder``, for ``num_agents`` agent slots."""
+def build_model(cfg: DictConfig, num_agents: int | None = None, brake_weight=None) -> Method:
+    """The method of ``cfg.method`` with ``cfg.encoder``, for ``num_agents`` agent slots.
+    ``brake_weight``: the task BCE's weight of brake frames (``trainer.class_balance``;
+    trainers.trainer.class_balance_weight of the training split), fixed here, never by the trainer."""
     if cfg.method.name not in METHODS:
         raise ValueError(f"unknown method {cfg.method.name!r}; registered: {sorted(METHODS)}")
     method_cfg = typed(cfg.method, METHODS[cfg.method.name].config_cls)
-    return build_method(method_cfg, typed(cfg.encoder, EncoderConfig),
-                        num_agents_of(cfg) if num_agents is None else int(num_agents))
+    model = build_method(method_cfg, typed(cfg.encoder, EncoderConfig),
+                         num_agents_of(cfg) if num_agents is None else int(num_agents))
+    model.brake_weight = brake_weight
+    return model
 
 
 def build_corruption(cfg: DictConfig) -> SensorCorruption:

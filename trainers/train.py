@@ -31,7 +31,7 @@ from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls
 from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
-from trainers.trainer import VAL_STREAM, Trainer
+from trainers.trainer import VAL_STREAM, Trainer, class_balance_weight
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -227,7 +227,8 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
 
     data = load_data(cfg)
     num_agents = data.train.get("agents").batch_size[1]
-    model = build_model(cfg, num_agents)
+    weight = class_balance_weight(data.train) if cfg.trainer.class_balance else None
+    model = build_model(cfg, num_agents, brake_weight=weight)
     corruption = build_corruption(cfg)
     logger = make_logger(cfg, run_dir)
     trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,

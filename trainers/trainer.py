@@ -137,7 +137,7 @@ def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption, de
         batch = batch.to(device)
         with autocast(device, amp):
             out = method(batch)
-        metrics.update(out.to("cpu"), method.package_bytes(out).cpu(), method.links(out).cpu())
+        metrics.update(out.to("cpu"))  # the accounting is in the output (C.PACKAGE_BYTES, C.LINK)
     return metrics.compute()
 
 
@@ -184,9 +184,10 @@ class Trainer:
         self.corruption = corruption
         self.device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
         self.dist = init_distributed(self.device)
-        self.method = model.to(self.device)  # unwrapped: evaluation, package_bytes, state_dict
-        if cfg.class_balance:
-            self.method.brake_weight = class_balance_weight(train)
+        self.method = model.to(self.device)  # unwrapped: evaluation, state_dict
+        if cfg.class_balance and self.method.brake_weight is None:  # fixed when the model is built, not here
+            raise ValueError("trainer.class_balance=true needs a model built with its brake weight: "
+                             "build_model(cfg, num_agents, brake_weight=class_balance_weight(train))")
         self.step = TrainStep(self.method)
         if self.dist.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None

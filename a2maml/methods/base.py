@@ -208,11 +208,16 @@ class Method(nn.Module):
         self.pipeline = TensorDictSequential(*stages)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        """The pipeline, then the accounting as its last step, so the batch flows one way
+        (storage -> corruption -> forward -> loss and metrics; issue 14)."""
         validate_batch(td, self.modalities)
-        return self.pipeline(drop_broken_messages(td))
+        td = self.pipeline(drop_broken_messages(td))
+        td.set(C.PACKAGE_BYTES, self.package_bytes(td).float())
+        td.set(C.LINK, self.links(td))
+        return td
 
-    # weight of brake frames in the task BCE (None = 1); set by the trainer with
-    # trainer.class_balance, never saved (the config fingerprint already covers it)
+    # weight of brake frames in the task BCE (None = 1): fixed when the model is assembled
+    # (trainers.experiment.build_model, trainer.class_balance), never saved (the fingerprint covers it)
     brake_weight: torch.Tensor | None = None
 
     def losses(self, td: TensorDictBase) -> TensorDict:
