@@ -55,10 +55,12 @@ class SimConfig:
     p_missing_rgb: float = 0.25  # per collaborator; never together with a missing LiDAR
     p_missing_lidar: float = 0.25
     expert_horizon: float = 3.0  # seconds the expert looks ahead
-    # what the expert reacts to: "fleet" = only vehicles some connected agent's sensor
-    # has seen so far in the trail (labels the fleet could have inferred); "all" = the
-    # whole scene, omniscient (the sessions-1-3 benchmark). docs/simulator.md
-    expert_knows: str = "fleet"
+    # what the expert reacts to: "all" = the whole scene, omniscient (default since session 6);
+    # "fleet" = only vehicles some connected agent's sensor has seen so far in the trail (the
+    # session 4-5 default). With fleet labels, where the collaborators stand tells when a brake
+    # is possible at all: the sensor-blind control scored 0.765 test AUROC in left turn, above
+    # the single agent (0.684); with all, 0.61 vs 0.70 (docs/simulator.md, issue 11)
+    expert_knows: str = "all"
     # who drives the ego while recording (the expert labels every frame either way):
     # the expert on a share of trails, a random segment policy on the rest (behaviour.py)
     behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)

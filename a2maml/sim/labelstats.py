@@ -1,6 +1,6 @@
 """Statistics that keep the benchmark honest, per scenario (docs/simulator.md).
 
-    python -m a2maml.sim.labelstats [--train-trails 96] [--test-trails 48] [--expert-knows fleet]
+    python -m a2maml.sim.labelstats [--train-trails 96] [--test-trails 48] [--expert-knows all|fleet]
 
 Drives every trail with the data generation's behaviour policy (a2maml.sim.behaviour;
 the expert labels every frame) and prints one markdown row per scenario:
@@ -169,7 +169,7 @@ def main(argv=None) -> None:
     ap.add_argument("--train-trails", type=int, default=96)
     ap.add_argument("--test-trails", type=int, default=48)
     ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--expert-knows", default="fleet")
+    ap.add_argument("--expert-knows", default=SimConfig.expert_knows)
     ap.add_argument("--meta-trails", type=int, default=400, help="trails per side of the metadata test")
     ap.add_argument("--expert-share", type=float, default=None, help="override SimConfig.behaviour.expert_share")
     args = ap.parse_args(argv)
