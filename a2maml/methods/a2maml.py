@@ -125,7 +125,7 @@ class A2MAML(Method):
         link = self.links(td).float()
         if not self.cfg.communicate:
             return torch.zeros_like(link)
-        accepted = torch.stack([td.get(S.select_key(m)).detach() for m in self.modalities], dim=-1).sum(-1)
+        accepted = S.stack_keys(td, [S.select_key(m) for m in self.modalities]).detach().sum(2)
         per_modality = self._bytes_per_modality()
         tokens = len(self.modalities) * bpv if self.uses_tokens else 0
         return link * (tokens + accepted * per_modality)

@@ -33,8 +33,17 @@ from ..contract import (AGENT_EMBEDDING, FUSED, FUSED_EMBEDDING, LOGIT, accept_p
                         fused_key, log_var_key, rho_key, select_key)
 
 
-def stack_keys(td: TensorDictBase, keys) -> torch.Tensor:
-    return torch.stack([td.get(k) for k in keys], dim=2)  # [B, A, M, ...]
+def stack_keys(td: TensorDictBase, keys, dim: int = 2) -> torch.Tensor:
+    """The modality axis in: one key per modality -> a tensor with M at ``dim``
+    ([B, A, M, ...] for per-agent keys at the default dim 2, [B, M, ...] with dim=1)."""
+    return torch.stack([td.get(k) for k in keys], dim=dim)
+
+
+def unstack_keys(td: TensorDictBase, keys, x: torch.Tensor, dim: int = 2) -> TensorDictBase:
+    """The modality axis out, the inverse of ``stack_keys``: slice ``dim`` of ``x`` into one key each."""
+    for k, xi in zip(keys, x.unbind(dim)):  # M <= a few key writes, no compute
+        td.set(k, xi)
+    return td
 
 
 class Stage(TensorDictModuleBase):
@@ -165,10 +174,8 @@ class PoseEmbedding(Stage):
         pose = td.get(C.POSE).float()
         code = torch.cat([pose[..., :2] / self.scale, torch.sin(pose[..., 2:]), torch.cos(pose[..., 2:])], -1)
         shift = torch.einsum("bak,mkd->bamd", code, self.weight)  # [B, A, M, D]
-        for i, m in enumerate(self.modalities):  # M <= 2 key writes
-            f = td.get(feature_key(m))
-            td.set(feature_key(m), f + shift[:, :, i].to(f.dtype))
-        return td
+        f = stack_keys(td, self.out_keys)
+        return unstack_keys(td, self.out_keys, f + shift.to(f.dtype))
 
 
 # ---------------------------------------------------------------- Eq. 3-5: selection
@@ -197,10 +204,8 @@ class _SelectionBase(Stage):
         self.out_keys = [select_key(m) for m in self.modalities] + [accept_prob_key(m) for m in self.modalities]
 
     def _write(self, td, select, prob):
-        for i, m in enumerate(self.modalities):
-            td.set(select_key(m), select[..., i])
-            td.set(accept_prob_key(m), prob[..., i])
-        return td
+        unstack_keys(td, [select_key(m) for m in self.modalities], select)
+        return unstack_keys(td, [accept_prob_key(m) for m in self.modalities], prob)
 
 
 class SelectionPolicy(_SelectionBase):
@@ -284,11 +289,9 @@ class BayesianAggregation(Stage):
         u = stack_keys(td, [log_var_key(m) for m in self.modalities])
         z = stack_keys(td, [select_key(m) for m in self.modalities])[..., None]  # [B, A, M, 1]
         fused, fused_u, present = eq.inverse_variance_fusion(f, u, z, self.bound)
-        for i, m in enumerate(self.modalities):
-            td.set(fused_key(m, "feature"), fused[:, i])
-            td.set(fused_key(m, "log_var"), fused_u[:, i])
-            td.set(fused_key(m, "present"), present[:, i])
-        return td
+        unstack_keys(td, [fused_key(m, "feature") for m in self.modalities], fused, dim=1)
+        unstack_keys(td, [fused_key(m, "log_var") for m in self.modalities], fused_u, dim=1)
+        return unstack_keys(td, [fused_key(m, "present") for m in self.modalities], present, dim=1)
 
 
 class ConcatAggregation(Stage):
@@ -316,10 +319,8 @@ class ConcatAggregation(Stage):
         x = (z[..., None] * f).permute(0, 2, 1, 3).reshape(b, len(self.modalities), -1)  # [B, M, A*D]
         fused = torch.einsum("bmk,mkd->bmd", x, self.weight) + self.bias
         present = (z > 0).any(dim=1)
-        for i, m in enumerate(self.modalities):
-            td.set(fused_key(m, "feature"), fused[:, i])
-            td.set(fused_key(m, "present"), present[:, i])
-        return td
+        unstack_keys(td, [fused_key(m, "feature") for m in self.modalities], fused, dim=1)
+        return unstack_keys(td, [fused_key(m, "present") for m in self.modalities], present, dim=1)
 
 
 # --------------------------------------------------------- modality fusion and head
@@ -346,11 +347,11 @@ class ModalityFusion(Stage):
         self.out_keys = [FUSED_EMBEDDING]
 
     def forward(self, td):
-        f = torch.stack([td.get(fused_key(m, "feature")) for m in self.modalities], dim=1)  # [B, M, D]
+        f = stack_keys(td, [fused_key(m, "feature") for m in self.modalities], dim=1)  # [B, M, D]
         if self.ego_skip:
-            ego = torch.stack([td.get(feature_key(m))[:, 0] for m in self.modalities], dim=1)
+            ego = stack_keys(td, [feature_key(m) for m in self.modalities])[:, 0]  # [B, M, D]
             f = torch.cat([f, ego], dim=-1)
-        present = torch.stack([td.get(fused_key(m, "present")) for m in self.modalities], dim=1)
+        present = stack_keys(td, [fused_key(m, "present") for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
         proj = proj * present[..., None]
         td.set(FUSED_EMBEDDING, torch.cat([proj.flatten(1), present.float()], dim=1))
