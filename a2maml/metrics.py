@@ -13,6 +13,9 @@
   group is where collaboration can help, and ``share_*`` says how large each group is.
 * rho_<m>_clean / rho_<m>_corrupted - mean uncertainty token of clean and corrupted
   sensors (methods that compute rho): whether u tells broken sensors apart.
+* adr_onset, trail_detect, detect_lead - onset metrics (issue 16), see ``onset_metrics``:
+  frame-level ADR is dominated by frames deep inside a brake episode, where the ego's own
+  slowing says "braking"; these look at the start of each episode.
 """
 from __future__ import annotations
 
@@ -29,6 +32,52 @@ from torchmetrics.classification import (
 
 from . import contract as C
 from .data.stats import sees_hazard
+
+ONSET_FRAMES = 3  # stored frames that count as an episode's onset and as "in time"
+
+
+def onset_metrics(trail, frame, label, pred, k: int = ONSET_FRAMES) -> dict[str, float]:
+    """Open-loop onset metrics over frames of whole trails (1-D arrays of equal length).
+
+    Frames are ordered by (trail, frame); positions count stored frames (with
+    ``record_every`` = 4, one position is 0.4 s). A brake episode is a maximal run of
+    consecutive label-1 frames of a trail.
+
+    * adr_onset: recall on the first ``k`` frames of every brake episode;
+    * trail_detect: share of braking trails whose first predicted brake comes no later than
+      ``k`` frames after the expert's first brake (earlier counts: read it with the false
+      alarms, precision and EIR);
+    * detect_lead: mean over braking trails with a predicted brake of (expert's first brake -
+      model's first brake), in frames; positive = the model brakes first.
+    NaN where no trail brakes.
+    """
+    import numpy as np
+
+    trail, frame = np.asarray(trail), np.asarray(frame)
+    label, pred = np.asarray(label).astype(bool), np.asarray(pred).astype(bool)
+    order = np.lexsort((frame, trail))
+    trail, label, pred = trail[order], label[order], pred[order]
+    onset_hits, onset_n, detected, braking, leads = 0, 0, 0, 0, []
+    for t in np.unique(trail):  # trails, not agents or modalities
+        y, p = label[trail == t], pred[trail == t]
+        if not y.any():
+            continue
+        braking += 1
+        starts = np.flatnonzero(y & ~np.r_[False, y[:-1]])
+        for s0 in starts:
+            run = s0 + np.flatnonzero(~y[s0:])[0] if (~y[s0:]).any() else len(y)
+            window = slice(s0, min(s0 + k, run))
+            onset_hits += int(p[window].sum())
+            onset_n += window.stop - window.start
+        first_expert = int(starts[0])
+        fired = np.flatnonzero(p)
+        if len(fired):
+            detected += int(fired[0] <= first_expert + k)
+            leads.append(first_expert - int(fired[0]))
+    nan = float("nan")
+    return {"adr_onset": onset_hits / onset_n if onset_n else nan,
+            "trail_detect": detected / braking if braking else nan,
+            "detect_lead": float(np.mean(leads)) if leads else nan}
 
 
 VISIBILITY_GROUPS = ("ego_sees", "only_collaborators_see", "nobody_sees")
@@ -55,6 +104,7 @@ class EvalMetrics:
         self.frames = 0
         self.rho = {}  # (modality, clean|corrupted) -> [sum, count]
         self.by_visibility = {g: [0.0, 0.0] for g in VISIBILITY_GROUPS}  # [detected, brake frames]
+        self.sequence = {"trail": [], "frame": [], "label": [], "pred": []}  # for the onset metrics
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor | None = None,
@@ -74,6 +124,10 @@ class EvalMetrics:
         target = td.get(C.LABEL).long().cpu()
         for metric in self.scores.values():
             metric.update(prob, target)
+        if C.TRAIL_ID in td.keys() and C.FRAME_ID in td.keys():
+            for name, x in (("trail", td.get(C.TRAIL_ID)), ("frame", td.get(C.FRAME_ID)), ("label", target),
+                            ("pred", prob > self.threshold)):
+                self.sequence[name].append(x.cpu())
         self.bytes_sum += float(package_bytes.sum())
         self.links += float(links.sum())
         self.frames += prob.shape[0]
@@ -122,4 +176,6 @@ class EvalMetrics:
                 out[f"share_{name}"] = n / brakes
         for (m, name), (total, count) in self.rho.items():
             out[f"rho_{m}_{name}"] = total / count if count else float("nan")
+        if self.sequence["trail"]:
+            out.update(onset_metrics(*(torch.cat(self.sequence[k]).numpy() for k in ("trail", "frame", "label", "pred"))))
         return out

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -55,3 +56,27 @@ def test_no_visibility_flags_no_visibility_metrics():
     m = EvalMetrics(["rgb", "lidar"])
     m.update(td, torch.zeros(2, 2), links)
     assert not any(k.startswith("adr_") for k in m.compute())
+
+
+def test_onset_metrics_on_crafted_trails():
+    """Issue 16: adr_onset, trail_detect and detect_lead by hand (k = 3 stored frames)."""
+    from a2maml.metrics import onset_metrics
+
+    # trail 0: episode at frames 2-6, the model fires from frame 4 (onset frames 2, 3, 4: 1 hit)
+    # trail 1: two episodes (1-2, 5-7); the model fires at 0 only (a false alarm, 1 frame early)
+    # trail 2: no brake (ignored by all three); trail 3: episode at 8-9, the model never fires
+    # frames are given shuffled: order comes from (trail, frame)
+    rows = ([(0, f, int(2 <= f <= 6), int(f >= 4)) for f in range(10)]
+            + [(1, f, int(f in (1, 2, 5, 6, 7)), int(f == 0)) for f in range(10)]
+            + [(2, f, 0, int(f == 3)) for f in range(10)]
+            + [(3, f, int(f >= 8), 0) for f in range(10)])
+    rows = [rows[i] for i in torch.randperm(len(rows), generator=torch.Generator().manual_seed(0)).tolist()]
+    trail, frame, label, pred = (list(c) for c in zip(*rows))
+    got = onset_metrics(trail, frame, label, pred)
+    # onset frames: trail 0 {2,3,4} -> 1 hit; trail 1 {1,2} and {5,6,7} -> 0; trail 3 {8,9} -> 0: 1 of 10
+    assert got["adr_onset"] == pytest.approx(1 / 10)
+    # braking trails 0, 1, 3: trail 0 fires at 4 <= 2 + 3 (yes), trail 1 at 0 <= 1 + 3 (yes), trail 3 never
+    assert got["trail_detect"] == pytest.approx(2 / 3)
+    assert got["detect_lead"] == pytest.approx(((2 - 4) + (1 - 0)) / 2)
+    nan = onset_metrics([0, 0], [0, 1], [0, 0], [1, 1])
+    assert all(v != v for v in nan.values())  # no braking trail: NaN, not 0

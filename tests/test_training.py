@@ -26,7 +26,7 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
     run_dir = tmp_path / "run"
     metrics = json.loads((run_dir / "metrics.json").read_text())
     for key in ("adr", "eir", "package_size_kib", "ece", "precision", "f1", "auroc",
-                "accept_rate_clean", "accept_rate_corrupted"):
+                "accept_rate_clean", "accept_rate_corrupted", "adr_onset", "trail_detect", "detect_lead"):
         assert key in metrics
     assert 0.0 <= metrics["adr"] <= 1.0 and metrics["package_size_kib"] > 0
     # the validation split (TINY: 1 trail) is evaluated beside the test split, under its own corruption
