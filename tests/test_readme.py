@@ -48,6 +48,8 @@ def tiny_form(cmd: str, tmp: Path, state: dict) -> str | None:
         return f"{cmd} --train-trails 3 --test-trails 3 --meta-trails 12"
     if cmd.startswith("python -m trainers.report"):
         return f"python -m trainers.report {shlex.quote(state['sweep'])}"
+    if cmd.startswith("python -m trainers.drive"):
+        return cmd.replace("<run dir>", shlex.quote(state["run_dir"])) + " trails=2 frames=8"
     if cmd.startswith("python -m trainers.evaluate"):
         return cmd.replace("<run dir>", shlex.quote(state["run_dir"])) + f" {cache}"
     if not cmd.startswith(HYDRA_APPS):
@@ -104,3 +106,4 @@ def test_every_readme_command_runs_in_a_tiny_form_and_none_overwrites_another(tm
     assert ran >= 10
     assert (Path(state["sweep"]) / "results.md").is_file()  # the report of the experiment sweeps
     assert (Path(state["run_dir"]) / "controls.json").is_file()  # trainers.evaluate's output
+    assert (Path(state["run_dir"]) / "drive.json").is_file()  # trainers.drive's output

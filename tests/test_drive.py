@@ -1,0 +1,82 @@
+"""Closed-loop driving (issue 16): reference policies on real trails, a tiny model run end to
+end (deterministic), and clear errors."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from a2maml.data.generate import trail_seed
+from a2maml.sim import SimConfig
+from tests.conftest import TINY, compose_config
+from trainers.drive import drive, drive_run, summarize
+from trainers.train import run
+
+
+def _conflicting_seeds(scenario, n):
+    """Test-split seeds whose hazard is on a conflicting course (hazard_present)."""
+    from a2maml.sim import make_sim
+
+    sim, out, k = make_sim(scenario, SimConfig()), [], 0
+    while len(out) < n:
+        seed = trail_seed(0, "test", k)
+        sim.reset(seed)
+        if sim.trail.hazard_present:
+            out.append(seed)
+        k += 1
+    return out
+
+
+def test_never_brake_collides_where_the_expert_does_not_and_always_brake_never_finishes():
+    cfg = SimConfig(episode_length=100)
+    seeds = _conflicting_seeds("red_light", 3)
+    expert = drive("red_light", cfg, seeds, "expert")
+    never = drive("red_light", cfg, seeds, "never_brake")
+    always = drive("red_light", cfg, seeds, "always_brake")
+    assert not any(log.collided for log in expert)
+    assert sum(log.collided for log in never) >= 2  # a conflicting hazard hits a never-braking ego
+    assert summarize(expert, expert)["success_rate"] == 1.0 and summarize(expert, expert)["progress"] == 1.0
+    s_always = summarize(always, expert)
+    assert s_always["success_rate"] == 0.0 and s_always["goal_rate"] == 0.0 and s_always["collision_rate"] == 0.0
+    assert s_always["false_brake_rate"] == 1.0 and s_always["progress"] < 0.5
+    s_never = summarize(never, expert)
+    assert not s_never["false_brake_rate"] > 0  # 0, or NaN where the expert wanted to brake at every frame
+    assert s_never["collision_rate"] >= 2 / 3
+
+
+def test_a_tiny_run_drives_deterministically_and_writes_its_files(tmp_path, data_cache):
+    run_dir = tmp_path / "run"
+    run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "method=single_agent",
+                        "trainer.epochs=1"]))
+    first = drive_run(run_dir, "model", trails=2, frames=12)
+    again = drive_run(run_dir, "model", trails=2, frames=12, out=tmp_path / "again")
+    keys = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")
+    for k in keys:
+        assert f"model_{k}" in first
+        assert first[f"model_{k}"] == again[f"model_{k}"] or (first[f"model_{k}"] != first[f"model_{k}"])
+    for k in ("collision_rate", "success_rate", "goal_rate"):
+        assert 0.0 <= first[f"model_{k}"] <= 1.0
+    drive_run(run_dir, "expert", trails=2, frames=12)
+    stored = json.loads((run_dir / "drive.json").read_text())
+    assert "model_progress" in stored and stored["expert_collision_rate"] == 0.0  # policies add up in one file
+    rows = (run_dir / "drive_model.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("trail,seed,frames")
+
+
+def test_drive_errors_are_clear(tmp_path, data_cache):
+    from trainers.drive import main
+
+    with pytest.raises(SystemExit, match="run=<dir>"):
+        main(["policy=expert"])
+    with pytest.raises(SystemExit, match="unknown policy"):
+        main([f"run={tmp_path}", "policy=sometimes"])
+    with pytest.raises(SystemExit, match="no config.yaml"):
+        main([f"run={tmp_path}"])
+    run_dir = tmp_path / "run"
+    run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "method=blind",
+                        "trainer.epochs=1"]))
+    with pytest.raises(SystemExit, match="another config"):
+        main([f"run={run_dir}", "method.fusion_dim=32", "trails=1", "frames=4"])
+    (run_dir / "checkpoints" / "last.pt").unlink()
+    with pytest.raises(SystemExit, match="last.pt does not exist"):
+        main([f"run={run_dir}", "trails=1"])

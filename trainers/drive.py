@@ -1,0 +1,240 @@
+"""Closed-loop driving (issue 16): a trained model brakes the ego on the run's held-out test trails.
+
+    python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake]
+                             [trails=<n, default the run's data.test_trails>] [frames=100] [out=<dir, default the run dir>]
+
+The test trails of the run's scenario (the seeds of its test split) are replayed in the built-in
+simulator; at every frame the policy decides brake / go from what the ego's fleet observes, with
+the run's sensor corruption applied online and keyed by (trail, frame), so every method faces
+the identical faults. All trails run in lockstep and the model sees them as one batch.
+
+Writes ``drive.json`` (``<policy>_*`` metrics) and ``drive_<policy>.csv`` (one row per trail).
+Trails run ``frames`` steps (default 100, 10 s: long enough that every conflict happens inside
+the trail; the recorded trails hold 40 frames, and a trail's layout depends on its length, so
+these are the test seeds at driving length). Metrics, over trails: ``collision_rate``;
+``success_rate`` (no collision, and the ego drove at least 80 % of the expert's distance on the
+trail: stopping for good is not finishing); ``goal_rate`` (left the last commit zone without a
+collision); ``progress`` (metres driven /
+the expert's metres on the same trail, so "always brake" cannot win); ``false_brake_rate``
+(frames braked while the expert would not brake, over frames the expert would not brake);
+``brake_margin`` (frames by which the first brake precedes the expert's first brake, over
+trails where both brake). The reference rows ``expert``, ``never_brake``, ``always_brake`` need
+no model (docs/closed_loop.md).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from a2maml import contract as C
+from a2maml.data.generate import SCENARIO_IDS, trail_seed
+from a2maml.sim import SimConfig, make_sim
+from trainers.experiment import load_run, run_config, typed
+from trainers.trainer import TEST_STREAM, CheckpointError
+
+POLICIES = ("model", "expert", "never_brake", "always_brake")
+DRIVE_FRAMES = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
+SUCCESS_PROGRESS = 0.8  # a trail is finished when the ego drove 80 % of the expert's distance on it
+USAGE = ("usage: python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake] "
+         "[trails=<n>] [frames=<n>] [out=<dir>]")
+
+
+def frames_from_obs(observations, trail_ids, frames, scenario_id: int, episode_length: int) -> TensorDict:
+    """One contract frame per env, stacked [N] (the layout of a2maml.data.generate's frames)."""
+    def stack(path):
+        out = []
+        for obs in observations:
+            x = obs
+            for k in path:
+                x = x[k]
+            out.append(torch.as_tensor(np.asarray(x)))
+        return torch.stack(out)
+
+    agents = TensorDict({
+        "rgb": {"pixels": stack(("agents", "rgb", "pixels")).to(torch.uint8),
+                "available": stack(("agents", "rgb", "available")).bool()},
+        "lidar": {"points": stack(("agents", "lidar", "points")).float(),
+                  "mask": stack(("agents", "lidar", "mask")).bool(),
+                  "available": stack(("agents", "lidar", "available")).bool()},
+        "valid": stack(("agents", "valid")).bool(),
+        "in_range": stack(("agents", "in_range")).bool(),
+        "pose": stack(("agents", "pose")).float(),
+        "speed": stack(("agents", "speed")).float(),
+    }, batch_size=[len(observations), len(observations[0]["agents"]["valid"])])
+    trail = torch.as_tensor(trail_ids, dtype=torch.int64)
+    frame = torch.as_tensor(frames, dtype=torch.int64)
+    n = len(observations)
+    return TensorDict({
+        C.AGENTS: agents,
+        C.SCENARIO_ID: torch.full((n,), scenario_id, dtype=torch.int64),
+        C.TRAIL_ID: trail, C.FRAME_ID: frame,
+        C.INDEX: trail * episode_length + frame,  # the corruption key: one per (trail, frame)
+    }, batch_size=[n])
+
+
+@dataclass
+class TrailLog:
+    trail: int
+    seed: int
+    frames: int = 0
+    collided: bool = False
+    distance: float = 0.0  # metres the ego drove
+    brakes: int = 0
+    false_brakes: int = 0  # braked where the expert would not
+    expert_go_frames: int = 0  # frames where the expert would not brake
+    first_brake: int = -1
+    first_expert_brake: int = -1
+    reached_goal: bool = False  # the ego left its last commit zone (passed the conflict)
+
+
+def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None, corruption=None,
+          device: torch.device = torch.device("cpu")) -> list[TrailLog]:
+    """Drive every trail of ``seeds`` in lockstep with ``policy``; one TrailLog per trail."""
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
+    if policy == "model" and model is None:
+        raise ValueError("policy=model needs a trained model (run=<run dir>)")
+    sims = [make_sim(scenario, sim_cfg) for _ in seeds]
+    logs = [TrailLog(k, s) for k, s in enumerate(seeds)]
+    state = [sim.reset(s) for sim, s in zip(sims, seeds)]  # (obs, info) per trail
+    live = list(range(len(sims)))
+    if model is not None:
+        model.eval().to(device)
+    while live:
+        infos = [state[k][1] for k in live]
+        expert = np.array([int(i["expert_brake"]) for i in infos])
+        if policy == "expert":
+            act = expert
+        elif policy == "never_brake":
+            act = np.zeros(len(live), np.int64)
+        elif policy == "always_brake":
+            act = np.ones(len(live), np.int64)
+        else:
+            td = frames_from_obs([state[k][0] for k in live], live, [i["frame"] for i in infos],
+                                 SCENARIO_IDS[scenario], sim_cfg.episode_length)
+            if corruption is not None:
+                td = corruption(td, stream=TEST_STREAM)
+            with torch.no_grad():
+                logit = model(td.to(device)).get(C.LOGIT).float().cpu()
+            if not bool(torch.isfinite(logit).all()):
+                raise ValueError("the model predicted a non-finite logit while driving; refusing to score it")
+            act = (torch.sigmoid(logit) > 0.5).numpy().astype(np.int64)
+        still = []
+        for j, k in enumerate(live):
+            log, info, a = logs[k], infos[j], int(act[j])
+            if expert[j] and log.first_expert_brake < 0:
+                log.first_expert_brake = int(info["frame"])
+            if a:
+                log.brakes += 1
+                if log.first_brake < 0:
+                    log.first_brake = int(info["frame"])
+            if not expert[j]:
+                log.expert_go_frames += 1
+                log.false_brakes += a
+            s0 = float(sims[k].s[0])
+            obs, _, terminated, truncated, info = sims[k].step(a)
+            log.distance += float(sims[k].s[0]) - s0
+            log.frames += 1
+            if terminated and info.get("collision"):
+                log.collided = True
+            if terminated or truncated:
+                zones = sims[k].trail.zones
+                log.reached_goal = bool(not log.collided and zones and sims[k].s[0] >= zones[-1][1])
+                continue
+            state[k] = (obs, info)
+            still.append(k)
+        live = still
+    return logs
+
+
+def summarize(logs: list[TrailLog], expert_logs: list[TrailLog]) -> dict[str, float]:
+    """The closed-loop metrics of one policy over trails (module docstring)."""
+    n = len(logs)
+    ratio = [log.distance / max(ref.distance, 1e-6) for log, ref in zip(logs, expert_logs)]
+    success = [not log.collided and r >= SUCCESS_PROGRESS for log, r in zip(logs, ratio)]
+    go = sum(log.expert_go_frames for log in logs)
+    margins = [log.first_expert_brake - log.first_brake for log in logs
+               if log.first_brake >= 0 and log.first_expert_brake >= 0]
+    nan = float("nan")
+    return {
+        "trails": n,
+        "collision_rate": sum(log.collided for log in logs) / n,
+        "success_rate": sum(success) / n,
+        "goal_rate": sum(log.reached_goal for log in logs) / n,
+        "progress": float(np.mean(ratio)),
+        "false_brake_rate": sum(log.false_brakes for log in logs) / go if go else nan,
+        "brake_margin": float(np.mean(margins)) if margins else nan,
+    }
+
+
+def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,
+              overrides=(), frames: int = DRIVE_FRAMES) -> dict:
+    """Closed-loop evaluation of a run (or of a reference policy on its trails); writes drive.json."""
+    if run_dir is None:
+        raise SystemExit(f"a2maml-drive: name the run directory with run=<dir>\n{USAGE}")
+    run_dir = Path(run_dir)
+    if policy not in POLICIES:
+        raise SystemExit(f"a2maml-drive: unknown policy {policy!r}; choose from {list(POLICIES)}")
+    try:
+        if policy == "model":
+            run = load_run(run_dir, "last.pt", overrides)  # refuses another config's checkpoint
+            cfg, model, corruption = run.cfg, run.model, run.corruption
+        else:
+            cfg, model, corruption = run_config(run_dir, overrides), None, None
+    except (FileNotFoundError, CheckpointError) as err:
+        raise SystemExit(f"a2maml-drive: {err}") from err
+    if cfg.data.source != "sim":
+        raise SystemExit("a2maml-drive: closed-loop driving needs the built-in simulator (data.source=sim)")
+    sim_cfg = typed(cfg.scenario.sim, SimConfig)
+    sim_cfg.episode_length = int(frames)
+    sim_cfg.validate(cfg.scenario.name)
+    n = int(cfg.data.test_trails) if trails is None else int(trails)
+    if n < 1:
+        raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")
+    seeds = [trail_seed(int(cfg.data.seed), "test", k) for k in range(n)]
+    scenario = cfg.scenario.name
+    expert_logs = drive(scenario, sim_cfg, seeds, "expert")
+    logs = expert_logs if policy == "expert" else drive(scenario, sim_cfg, seeds, policy, model, corruption)
+    metrics = {f"{policy}_{k}": v for k, v in summarize(logs, expert_logs).items()}
+    out = run_dir if out is None else Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "drive.json"
+    result = json.loads(path.read_text()) if path.is_file() else {}
+    result.update(metrics)
+    result.update({"frames": int(frames), "scenario": scenario, "p": float(cfg.corruption.p), "seed": int(cfg.seed),
+                   "method": cfg.method.name, "trail_seeds": seeds[:3] + (["..."] if n > 3 else [])})
+    path.write_text(json.dumps(result, indent=2, sort_keys=True))
+    with open(out / f"drive_{policy}.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(TrailLog.__dataclass_fields__))
+        writer.writeheader()
+        for log in logs:
+            writer.writerow(log.__dict__)
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help") for a in args):
+        print(__doc__)
+        return
+    bad = [a for a in args if "=" not in a]
+    if bad:
+        raise SystemExit(f"a2maml-drive: expected key=value arguments, got {bad}\n{USAGE}")
+    own = ("run", "policy", "trails", "out", "frames")
+    kv = dict(a.split("=", 1) for a in args if a.split("=", 1)[0] in own)
+    overrides = [a for a in args if a.split("=", 1)[0] not in own]
+    result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
+                       int(kv["trails"]) if "trails" in kv else None, Path(kv["out"]) if "out" in kv else None,
+                       overrides, int(kv.get("frames", DRIVE_FRAMES)))
+    print(json.dumps({k: v for k, v in result.items() if isinstance(v, float)}, indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
