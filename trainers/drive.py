@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from a2maml import contract as C
 from a2maml.data.generate import SCENARIO_IDS, trail_seed
 from a2maml.sim import SimConfig, make_sim
-from trainers.experiment import load_run, run_config, typed
+from trainers.experiment import load_run, run_cli_args, run_config, typed
 from trainers.trainer import TEST_STREAM, CheckpointError
 
 POLICIES = ("model", "expert", "never_brake", "always_brake")
@@ -220,16 +220,12 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in args):
+    parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv), ("run", "policy", "trails", "out", "frames"),
+                          "a2maml-drive", USAGE)
+    if parsed is None:
         print(__doc__)
         return
-    bad = [a for a in args if "=" not in a]
-    if bad:
-        raise SystemExit(f"a2maml-drive: expected key=value arguments, got {bad}\n{USAGE}")
-    own = ("run", "policy", "trails", "out", "frames")
-    kv = dict(a.split("=", 1) for a in args if a.split("=", 1)[0] in own)
-    overrides = [a for a in args if a.split("=", 1)[0] not in own]
+    kv, overrides = parsed
     result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
                        int(kv["trails"]) if "trails" in kv else None, Path(kv["out"]) if "out" in kv else None,
                        overrides, int(kv.get("frames", DRIVE_FRAMES)))

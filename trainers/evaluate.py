@@ -28,7 +28,7 @@ import torch
 
 from a2maml.data.controls import check_controls
 from a2maml.data.sources import load_data
-from trainers.experiment import load_run
+from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
 from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_controls, resolve_device
 
@@ -79,20 +79,17 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in args):
+    parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv), ("run",), "a2maml-evaluate", USAGE)
+    if parsed is None:
         print(__doc__)
         return
-    runs = [a for a in args if a.startswith("run=")]
-    if len(runs) != 1:
+    kv, overrides = parsed
+    if "run" not in kv:
         raise SystemExit(f"a2maml-evaluate: name one run directory with run=<dir>\n{USAGE}")
-    bad = [a for a in args if "=" not in a]
-    if bad:
-        raise SystemExit(f"a2maml-evaluate: expected key=value arguments, got {bad}\n{USAGE}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    run_dir = Path(runs[0].partition("=")[2])
+    run_dir = Path(kv["run"])
     try:
-        result = evaluate_run(run_dir, [a for a in args if not a.startswith("run=")])
+        result = evaluate_run(run_dir, overrides)
     except (CheckpointError, FileNotFoundError) as err:
         raise SystemExit(f"a2maml-evaluate: {err}") from err
     stored_path = run_dir / "metrics.json"

@@ -77,6 +77,20 @@ class Run:
         return load_data(self.cfg)
 
 
+def run_cli_args(args: Sequence[str], own: Sequence[str], prog: str, usage: str) -> tuple[dict, list[str]] | None:
+    """The ``key=value`` arguments of a run-directory command (``a2maml-evaluate``, ``a2maml-drive``):
+    (the command's own keys, the config overrides), or None for --help. A bare word is an error."""
+    if any(a in ("-h", "--help") for a in args):
+        return None
+    bad = [a for a in args if "=" not in a]
+    if bad:
+        raise SystemExit(f"{prog}: expected key=value arguments, got {bad}\n{usage}")
+    pairs = [a.split("=", 1) for a in args]
+    if [k for k, _ in pairs].count("run") > 1:
+        raise SystemExit(f"{prog}: name one run directory with run=<dir>\n{usage}")
+    return {k: v for k, v in pairs if k in own}, [a for a, (k, _) in zip(args, pairs) if k not in own]
+
+
 def run_config(run_dir: Path, overrides: Sequence[str] = ()) -> DictConfig:
     """The run's resolved config.yaml with ``overrides``; runs older than the ``eval`` group get its defaults."""
     run_dir = Path(run_dir)
