@@ -34,6 +34,9 @@ HAZARD_PRESENT = "hazard_present"  # bool [B], a hazard actor causes the expert'
 # optional float32 [B]: metres of the ego's path past the start of its next commit zone (negative
 # before it; built-in simulator only). Kinematic balancing reads it (a2maml/data/balance.py).
 ZONE_DISTANCE = "zone_distance"
+# training only: a copy of the agents' sensor subtrees (batch [B, A], e.g. ("clean", "lidar",
+# "points")) taken before the corruption; the target of the feature_nll uncertainty objective
+CLEAN = "clean"
 
 
 # outputs of the stages (batch [B] or [B, A]; docs/data.md "Keys the stages write")
@@ -97,4 +100,4 @@ def corruption_type_key(modality: str) -> tuple[str, str, str]:
 
 # Keys a model must never read (tests check the method graphs against this).
 DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type")
-DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT, ZONE_DISTANCE)
+DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT, ZONE_DISTANCE, CLEAN)

@@ -13,6 +13,9 @@
   group is where collaboration can help, and ``share_*`` says how large each group is.
 * rho_<m>_clean / rho_<m>_corrupted - mean uncertainty token of clean and corrupted
   sensors (methods that compute rho): whether u tells broken sensors apart.
+* rho_auroc_<m> / rho_auroc_<m>_<type> - AUROC of rho for telling corrupted from clean
+  collaborator instances (linked, holding m), over all corruptions and per corruption type
+  (issue 15): 1 = every broken sensor gets a higher token than every clean one.
 * adr_onset, trail_detect, detect_lead - onset metrics (issue 16), see ``onset_metrics``:
   frame-level ADR is dominated by frames deep inside a brake episode, where the ego's own
   slowing says "braking"; these look at the start of each episode.
@@ -31,7 +34,10 @@ from torchmetrics.classification import (
 )
 
 from . import contract as C
+from .data.corruption import LIDAR_TYPES, RGB_TYPES
 from .data.stats import sees_hazard
+
+CORRUPTION_TYPES = {"rgb": RGB_TYPES, "lidar": LIDAR_TYPES}
 
 ONSET_FRAMES = 3  # stored frames that count as an episode's onset and as "in time"
 
@@ -103,6 +109,7 @@ class EvalMetrics:
         self.accept = {"clean": [0.0, 0.0], "corrupted": [0.0, 0.0]}  # [accepted, eligible]
         self.frames = 0
         self.rho = {}  # (modality, clean|corrupted) -> [sum, count]
+        self.rho_instances = {}  # modality -> lists of (rho, corruption type; -1 clean) of collaborator instances
         self.by_visibility = {g: [0.0, 0.0] for g in VISIBILITY_GROUPS}  # [detected, brake frames]
         self.sequence = {"trail": [], "frame": [], "label": [], "pred": []}  # for the onset metrics
 
@@ -150,6 +157,12 @@ class EvalMetrics:
                     acc = self.rho.setdefault((m, name), [0.0, 0.0])
                     acc[0] += float(rho[group].sum())
                     acc[1] += float(group.sum())
+                kind_key = C.corruption_type_key(m)
+                kind = td.get(kind_key).long() if kind_key in td.keys(include_nested=True) else \
+                    torch.where(corrupted, 0, -1)
+                rhos, kinds = self.rho_instances.setdefault(m, ([], []))
+                rhos.append(rho[eligible].detach().float().cpu())
+                kinds.append(kind[eligible].cpu())
 
     def _update_visibility(self, td, detected, brake, links) -> None:
         """The grouping of ``a2maml.data.stats.occlusion_stats``, restricted to the ego's links."""
@@ -176,6 +189,23 @@ class EvalMetrics:
                 out[f"share_{name}"] = n / brakes
         for (m, name), (total, count) in self.rho.items():
             out[f"rho_{m}_{name}"] = total / count if count else float("nan")
+        out.update(self._rho_auroc())
         if self.sequence["trail"]:
             out.update(onset_metrics(*(torch.cat(self.sequence[k]).numpy() for k in ("trail", "frame", "label", "pred"))))
+        return out
+
+    def _rho_auroc(self) -> dict[str, float]:
+        """rho_auroc_<m> (every corruption vs clean) and rho_auroc_<m>_<type> (that type vs clean);
+        NaN where a group is empty. Ties count one half (torchmetrics' rule)."""
+        from torchmetrics.functional.classification import binary_auroc
+
+        out = {}
+        for m, (rhos, kinds) in self.rho_instances.items():
+            rho, kind = torch.cat(rhos), torch.cat(kinds)
+            clean = kind < 0
+            groups = {"": ~clean, **{f"_{t}": kind == i for i, t in enumerate(CORRUPTION_TYPES[m])}}
+            for suffix, bad in groups.items():
+                use = clean | bad
+                ok = bool(clean.any()) and bool(bad.any()) and bool(torch.isfinite(rho[use]).all())
+                out[f"rho_auroc_{m}{suffix}"] = float(binary_auroc(rho[use], bad[use].long())) if ok else float("nan")
         return out

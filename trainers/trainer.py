@@ -153,6 +153,13 @@ def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, 
     return out
 
 
+def clean_sensor_copy(batch: TensorDictBase) -> TensorDictBase:
+    """The agents' sensor entries before corruption ([B, A] batch): the training target of
+    ``method.uncertainty_objective=feature_nll`` (a2maml/methods/a2maml.py); never a model input."""
+    agents = batch.get(C.AGENTS)
+    return agents.select(*[m for m in C.MODALITIES if m in agents.keys()]).clone()
+
+
 class TrainStep(torch.nn.Module):
     """forward(batch) -> (total loss, {loss_*}): plain tensors out, so DDP can track which
     parameters took part (it cannot look inside a TensorDict)."""
@@ -261,7 +268,11 @@ class Trainer:
         frames = 0
         for batch in iterate_batches(self.train_td, self.cfg.batch_size, shuffle=True, generator=gen,
                                      shard=(self.dist.rank, self.dist.world)):
-            batch = self.corruption(batch, stream=1 + self.epoch).to(self.device)
+            clean = clean_sensor_copy(batch) if getattr(self.method, "needs_clean_inputs", False) else None
+            batch = self.corruption(batch, stream=1 + self.epoch)
+            if clean is not None:  # the feature_nll objective's target: the encoders on the uncorrupted input
+                batch.set(C.CLEAN, clean)
+            batch = batch.to(self.device)
             batch = self._run_hooks("process_optim_batch", batch)
             with self._autocast():
                 _, losses = self.step(batch)

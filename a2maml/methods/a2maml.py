@@ -15,8 +15,9 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from .. import contract as C
+from ..models import equations as eq
 from ..models import stages as S
-from .base import EncoderConfig, Method, MethodConfig, build_encoders, register_method
+from .base import EncoderConfig, Method, MethodConfig, build_encoders, feature_layout, register_method
 
 
 @dataclass
@@ -41,6 +42,12 @@ class A2MAML(Method):
             raise ValueError(f"method.uncertainty_objective={cfg.uncertainty_objective!r}; "
                              f"choose from {UNCERTAINTY_OBJECTIVES}")
         mods = list(enc.modalities)
+        encoders = build_encoders(enc, sample=cfg.sample_features)
+        layout = feature_layout(encoders)
+        maps = [m for m, shape in layout.items() if len(shape) > 1]
+        if cfg.pose_embedding and maps:
+            raise ValueError(f"method.pose_embedding=true adds a pose code to vector features, but {maps} are "
+                             "maps on the ego-centred grid (encoder.lidar_backbone=bev), already placed by pose")
         # Common random numbers: the stages that differ between A2MAML, its ablations and the
         # single-agent reference draw their initial weights aside, so for one seed every variant
         # starts from the same encoders, fusion and head (and sees the same batches): a paired
@@ -53,17 +60,20 @@ class A2MAML(Method):
             else:
                 selector = S.AcceptAll(mods)
             aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
-                         else S.ConcatAggregation(mods, num_agents, enc.feature_dim))
+                         else S.ConcatAggregation(mods, num_agents, enc.feature_dim, layout))
             pose = [S.PoseEmbedding(mods, enc.feature_dim)] if cfg.pose_embedding else []
-        fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim, ego_skip=cfg.ego_skip)
-        stages = [*build_encoders(enc, sample=cfg.sample_features), *pose, S.UncertaintyToken(mods), selector,
+        fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim, ego_skip=cfg.ego_skip, layout=layout)
+        stages = [*encoders, *pose, S.UncertaintyToken(mods), selector,
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages)
+        self.encoders = encoders  # also the pipeline's first stages: the feature_nll target re-runs them
+        # the trainer then keeps a clean copy of the sensors (trainers.trainer.clean_sensor_copy)
+        self.needs_clean_inputs = cfg.uncertainty_objective == "feature_nll"
         self.uses_tokens = cfg.communicate and cfg.selection
         self.log_var_bound = enc.log_var_bound
         if cfg.uncertainty_objective == "evidence":
             # one linear read-out per modality: what a single source's feature says about the ego's brake
-            self.evidence_weight = nn.Parameter(torch.zeros(len(mods), enc.feature_dim))
+            self.evidence_weight = nn.ParameterList([nn.Parameter(torch.zeros(self.feature_sizes[m])) for m in mods])
             self.evidence_bias = nn.Parameter(torch.zeros(len(mods)))
 
     def losses(self, td: TensorDictBase):
@@ -85,23 +95,46 @@ class A2MAML(Method):
         (Eq. 3) and the weights exp(-u) (Eq. 6) assume (docs/method.md).
         """
         out = super().losses(td)
-        f = S.stack_keys(td, [S.feature_key(m) for m in self.modalities]).float()  # [B, A, M, D]
-        u = S.stack_keys(td, [S.log_var_key(m) for m in self.modalities]).float()
+        fs = [td.get(S.feature_key(m)).float() for m in self.modalities]  # [B, A, D_m] each
+        us = [td.get(S.log_var_key(m)).float() for m in self.modalities]
         avail = S.eligible_sources(td, self.modalities).float()  # [B, A, M]
         count = avail.sum().clamp_min(1.0)
-        if self.cfg.uncertainty_objective == "evidence":
-            per_source = 0.5 * (f.square() + torch.exp(u) - u - 1).mean(-1)
-            sample = f + torch.exp(0.5 * u) * torch.randn_like(f) if self.training else f
-            logit = torch.einsum("bamd,md->bam", sample, self.evidence_weight) + self.evidence_bias
+        objective = self.cfg.uncertainty_objective
+        if objective == "evidence":
+            per_source = torch.stack([0.5 * (f.square() + torch.exp(u) - u - 1).mean(-1) for f, u in zip(fs, us)], -1)
+            samples = [f + torch.exp(0.5 * u) * torch.randn_like(f) if self.training else f for f, u in zip(fs, us)]
+            logit = torch.stack([x @ w for x, w in zip(samples, self.evidence_weight)], -1) + self.evidence_bias
             target = td.get(C.LABEL).float()[:, None, None].expand_as(logit)
             bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
             out["loss_evidence"] = (bce * avail).sum() / count
+        elif objective == "feature_nll":
+            per_source = torch.stack([eq.feature_nll(u, f, f_clean) for f, u, f_clean in
+                                      zip(fs, us, self.clean_features(td))], -1)
         else:
-            per_source = (u + torch.exp(-u) - 1).mean(-1)
+            per_source = torch.stack([(u + torch.exp(-u) - 1).mean(-1) for u in us], -1)
         out["loss_uncertainty"] = self.cfg.uncertainty_weight * (per_source * avail).sum() / count
         if self.uses_tokens and self.cfg.comm_weight > 0:
             out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
         return out
+
+    def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
+        """f of every agent per modality on the uncorrupted input (``C.CLEAN``), without gradient.
+
+        Outside training there is no clean copy and no target: the error is then 0 (the term
+        reduces to mean(u)); while training a batch without the copy is refused."""
+        if C.CLEAN not in td.keys():
+            if self.training:
+                raise KeyError(f"method.uncertainty_objective=feature_nll trains on the batch's clean sensor copy "
+                               f"{C.CLEAN!r} (trainers.trainer.clean_sensor_copy), which this batch lacks")
+            return [td.get(S.feature_key(m)).detach() for m in self.modalities]
+        agents = td.get(C.AGENTS).copy()  # shallow: only the sensor subtrees are replaced
+        agents.update(td.get(C.CLEAN))
+        clean = td.exclude(C.CLEAN, C.AGENTS)
+        clean.set(C.AGENTS, agents)
+        with torch.no_grad():
+            for encoder in self.encoders:
+                clean = encoder(clean)
+        return [clean.get(S.feature_key(m)) for m in self.modalities]
 
     def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
         """E[KiB received per link] under the policy's accept probabilities (differentiable in theta).
@@ -113,11 +146,13 @@ class A2MAML(Method):
         link = self.links(td)
         eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
         prob = S.stack_keys(td, [S.accept_prob_key(m) for m in self.modalities])
-        kib = (prob * eligible).sum(-1) * self._bytes_per_modality() / 1024
+        kib = (prob * eligible * self._bytes_per_modality().to(prob.device)).sum(-1) / 1024
         return kib.sum() / link.sum().clamp_min(1)
 
-    def _bytes_per_modality(self) -> int:
-        return (2 if self.cfg.bayesian_fusion else 1) * self.feature_dim * self.cfg.bytes_per_value  # f (+ u)
+    def _bytes_per_modality(self) -> torch.Tensor:
+        """[M] bytes of one accepted modality: f (+ u with Bayesian fusion), D values or a C*h*w map."""
+        values = torch.tensor([float(self.feature_sizes[m]) for m in self.modalities])
+        return (2 if self.cfg.bayesian_fusion else 1) * values * self.cfg.bytes_per_value
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """Tokens (one scalar per modality, when the policy needs them) + f and u of each accepted modality."""
@@ -125,13 +160,13 @@ class A2MAML(Method):
         link = self.links(td).float()
         if not self.cfg.communicate:
             return torch.zeros_like(link)
-        accepted = S.stack_keys(td, [S.select_key(m) for m in self.modalities]).detach().sum(2)
-        per_modality = self._bytes_per_modality()
+        accepted = S.stack_keys(td, [S.select_key(m) for m in self.modalities]).detach()  # [B, A, M]
+        received = (accepted * self._bytes_per_modality().to(accepted.device)).sum(2)
         tokens = len(self.modalities) * bpv if self.uses_tokens else 0
-        return link * (tokens + accepted * per_modality)
+        return link * (tokens + received)
 
 
-UNCERTAINTY_OBJECTIVES = ("eq8", "evidence")
+UNCERTAINTY_OBJECTIVES = ("eq8", "evidence", "feature_nll")
 
 for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"):
     register_method(_name, A2MAMLConfig)(A2MAML)

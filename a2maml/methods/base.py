@@ -39,6 +39,12 @@ class EncoderConfig:
     log_var_bound: float
     point_scale: float
     lidar_ego_frame: bool  # encode LiDAR returns in the ego frame (via pose) rather than the sensor's
+    # the spatial LiDAR encoder (lidar_backbone=bev, issue 15): grid [x_min, x_max, y_min, y_max] in
+    # metres in the ego frame, cell size, CNN widths, and C of the f and u maps
+    lidar_bev_extent: list[float]
+    lidar_bev_cell: float
+    lidar_bev_widths: list[int]
+    lidar_bev_channels: int
 
 
 @dataclass
@@ -87,16 +93,27 @@ def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
               "lidar": (E.LIDAR_BACKBONES, enc.lidar_backbone,
                         dict(widths=enc.lidar_widths, points=enc.lidar_points, k=enc.lidar_k,
                              max_points=enc.lidar_max_points,
-                             ground_z=None if enc.lidar_ground_z is None else enc.lidar_ground_z / enc.point_scale))}
+                             ground_z=None if enc.lidar_ground_z is None else enc.lidar_ground_z / enc.point_scale,
+                             bev_extent=enc.lidar_bev_extent, bev_cell=enc.lidar_bev_cell,
+                             bev_widths=enc.lidar_bev_widths, scale=enc.point_scale))}
     stages = []
     for m in enc.modalities:
         table, name, kwargs = tables[m]
         if name not in table:
             raise ValueError(f"unknown {m} backbone {name!r}; choose from {sorted(table)}")
+        if m == "lidar" and len(enc.lidar_bev_extent) != 4:
+            raise ValueError(f"encoder.lidar_bev_extent must be [x_min, x_max, y_min, y_max], got "
+                             f"{list(enc.lidar_bev_extent)}")
         stages.append(S.GaussianEncoder(m, table[name](**kwargs), enc.feature_dim, enc.log_var_bound,
                                         sample=sample, point_scale=enc.point_scale,
-                                        ego_frame=enc.lidar_ego_frame and m == "lidar"))
+                                        ego_frame=enc.lidar_ego_frame and m == "lidar",
+                                        map_channels=enc.lidar_bev_channels))
     return stages
+
+
+def feature_layout(encoders: Sequence[S.GaussianEncoder]) -> dict[str, tuple]:
+    """Each modality's feature shape: (D,) for a vector, (C, h, w) for a map (stored flattened)."""
+    return {e.modality: e.map_shape or (e.feature_dim,) for e in encoders}
 
 
 def collaborator_links(td: TensorDictBase) -> torch.Tensor:
@@ -108,8 +125,9 @@ def collaborator_links(td: TensorDictBase) -> torch.Tensor:
 def agent_level_stages(cfg, enc: EncoderConfig, collaboration, head_in: int) -> list:
     """The agent-level baselines' pipeline: shared encoders (mean feature) -> AgentEmbedding ->
     the method's own collaboration stage (writes ("fused", "embedding")) -> the shared head."""
-    return [*build_encoders(enc, sample=False),
-            S.AgentEmbedding(list(enc.modalities), enc.feature_dim, cfg.fusion_dim),
+    encoders = build_encoders(enc, sample=False)
+    return [*encoders,
+            S.AgentEmbedding(list(enc.modalities), enc.feature_dim, cfg.fusion_dim, feature_layout(encoders)),
             collaboration,
             S.PredictionHead(head_in, cfg.head_hidden, cfg.head_dropout, in_key=(S.FUSED, "embedding"),
                              ego_speed=cfg.head_ego_speed)]
@@ -206,6 +224,9 @@ class Method(nn.Module):
         self.num_agents = num_agents
         self.feature_dim = enc.feature_dim
         self.pipeline = TensorDictSequential(*stages)
+        layout = feature_layout([s for s in stages if isinstance(s, S.GaussianEncoder)])
+        # values per modality's feature: D for a vector, C*h*w for a map (what a package carries)
+        self.feature_sizes = {m: int(torch.tensor(shape).prod()) for m, shape in layout.items()}
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """The pipeline, then the accounting as its last step, so the batch flows one way

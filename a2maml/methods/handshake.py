@@ -62,6 +62,6 @@ def handshake_package_bytes(method: Method, td: TensorDictBase) -> torch.Tensor:
     if LINK_USED not in td.keys(include_nested=True):
         raise KeyError(f"package_bytes needs {LINK_USED}: run the method's forward on the batch first")
     link = method.links(td).float()
-    message = len(method.modalities) * (method.feature_dim + 1)
+    message = sum(method.feature_sizes.values()) + len(method.modalities)
     used = td.get(LINK_USED).float() * link
     return (link * method.cfg.key_dim + used * message) * method.cfg.bytes_per_value

@@ -121,7 +121,7 @@ class V2VNet(Method):
         compressed embedding) plus its pose (x, y, yaw)."""
         if self.cfg.compression_ratio > 1:
             return self.graph.compressed_dim + 3
-        return len(self.modalities) * (self.feature_dim + 1) + 3
+        return sum(self.feature_sizes.values()) + len(self.modalities) + 3
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """Every collaborator in range sends one message; the K rounds run on the receiver."""

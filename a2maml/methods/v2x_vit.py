@@ -177,7 +177,7 @@ class V2XViT(Method):
 
     def message_values(self) -> int:
         """Features + availability flags (M x D + M), pose (3), speed (1) and a timestamp for the delay (1)."""
-        return len(self.modalities) * (self.feature_dim + 1) + 5
+        return sum(self.feature_sizes.values()) + len(self.modalities) + 5
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """No selection: every collaborator in range sends its full message."""

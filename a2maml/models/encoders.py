@@ -11,6 +11,10 @@ Two sizes per modality:
   point sampling, kNN grouping, vector attention; 2048 -> 512 -> 128 points,
   widths 32, 64, 128).
 
+* Spatial LiDAR (``encoder.lidar_backbone=bev``, issue 15): returns rasterised on one
+  ego-centred bird's-eye-view grid and a small CNN; f and u are then maps on that grid
+  (``GaussianMapHead``), flattened to [N, C*h*w] in the batch (``map_shape`` says how).
+
 Backbones register themselves in ``RGB_BACKBONES`` / ``LIDAR_BACKBONES``.
 """
 from __future__ import annotations
@@ -221,6 +225,82 @@ class PointTransformer(nn.Module):
         return torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
 
 
+def rasterise_bev(points: torch.Tensor, mask: torch.Tensor, extent: Sequence[float], cell: float,
+                  ground_z: float) -> torch.Tensor:
+    """LiDAR returns in the ego frame (metres) -> a bird's-eye-view raster [N, 3, H, W].
+
+    Rows run along the ego's x (forward) from ``extent[0]`` to ``extent[1]``, columns along
+    y from ``extent[2]`` to ``extent[3]``, ``cell`` metres each. Channels: log(1 + ground
+    returns) (what the sensor observed as free road), log(1 + obstacle returns) (z above
+    ``ground_z``), and the highest obstacle return above the ground (metres / 2). Returns
+    outside the grid are dropped. One scatter over all clouds at once, no loop.
+    """
+    x0, x1, y0, y1 = extent
+    h, w = int(round((x1 - x0) / cell)), int(round((y1 - y0) / cell))
+    n = points.shape[0]
+    ix = torch.floor((points[..., 0] - x0) / cell).long()
+    iy = torch.floor((points[..., 1] - y0) / cell).long()
+    inside = mask & (ix >= 0) & (ix < h) & (iy >= 0) & (iy < w)
+    flat = (torch.arange(n, device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1))
+    height = points[..., 2] - ground_z
+    obstacle = inside & (height > 0)
+    ground = inside & ~obstacle
+    flat = flat.flatten()
+    counts_ground = points.new_zeros(n * h * w).index_add_(0, flat, ground.flatten().to(points.dtype))
+    counts_obstacle = points.new_zeros(n * h * w).index_add_(0, flat, obstacle.flatten().to(points.dtype))
+    top = points.new_zeros(n * h * w).scatter_reduce_(
+        0, flat, torch.where(obstacle, height, torch.zeros_like(height)).flatten(), reduce="amax")
+    raster = torch.stack([torch.log1p(counts_ground), torch.log1p(counts_obstacle), top / 2.0], dim=0)
+    return raster.view(3, n, h, w).transpose(0, 1)
+
+
+@_register(LIDAR_BACKBONES)
+class BEVNet(nn.Module):
+    """Spatial LiDAR encoder on one ego-centred bird's-eye-view grid (issue 15).
+
+    Every agent's returns, already in the ego frame, are rasterised on the same grid
+    (``rasterise_bev``), and a small strided CNN turns the raster into a map of
+    ``out_channels`` x ``map_shape``. ``GaussianEncoder`` then gives f and u *maps* on that
+    grid, so Eq. 6-7 fuse the same place of the world from every agent, cell by cell.
+    Inputs: points [N, P, 3] in network units (metres / ``scale``), mask [N, P].
+    """
+
+    name = "bev"
+    is_map = True
+
+    def __init__(self, bev_extent: Sequence[float] = (-16.0, 112.0, -48.0, 48.0), bev_cell: float = 2.0,
+                 bev_widths: Sequence[int] = (16, 32, 32), ground_z: float | None = -0.026, scale: float = 50.0,
+                 **_):
+        super().__init__()
+        x0, x1, y0, y1 = (float(v) for v in bev_extent)
+        if not (x1 > x0 and y1 > y0 and bev_cell > 0):
+            raise ValueError(f"encoder.lidar_bev_extent={list(bev_extent)} with encoder.lidar_bev_cell={bev_cell}: "
+                             "need x_min < x_max, y_min < y_max and a positive cell size")
+        if not (x0 <= 0.0 < x1 and y0 <= 0.0 < y1):
+            raise ValueError(f"encoder.lidar_bev_extent={list(bev_extent)} does not cover the ego at (0, 0): the "
+                             "grid is ego-centred and must hold the ego's own position")
+        if (x1 - x0) / bev_cell < 4 or (y1 - y0) / bev_cell < 4:
+            raise ValueError(f"encoder.lidar_bev_extent / lidar_bev_cell give fewer than 4 cells a side")
+        self.extent, self.cell, self.scale = (x0, x1, y0, y1), float(bev_cell), float(scale)
+        self.ground_z = -1.3 if ground_z is None else float(ground_z) * self.scale  # metres, sensor height 0
+        layers, c_in = [], 3
+        for i, c_out in enumerate(bev_widths):
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=1 if i == 0 else 2, padding=1), nn.BatchNorm2d(c_out),
+                       nn.ReLU(inplace=True)]
+            c_in = c_out
+        self.net = nn.Sequential(*layers)
+        self.out_channels = c_in
+        h, w = int(round((x1 - x0) / bev_cell)), int(round((y1 - y0) / bev_cell))
+        with torch.no_grad():
+            self.map_shape = tuple(self.net.eval()(torch.zeros(1, 3, h, w)).shape[-2:])
+        self.net.train()
+        self.grid_shape = (h, w)
+
+    def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        raster = rasterise_bev(points.float() * self.scale, mask, self.extent, self.cell, self.ground_z)
+        return self.net(raster)
+
+
 class GaussianHead(nn.Module):
     """Hidden vector -> (f, u): feature and bounded log-variance (Eq. 2).
 
@@ -236,3 +316,21 @@ class GaussianHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.mean(h), self.bound * torch.tanh(self.log_var(h) / self.bound)
+
+
+class GaussianMapHead(nn.Module):
+    """Hidden map [N, K, h, w] -> (f, u) maps [N, C, h, w], flattened to [N, C*h*w]: Eq. 2 per
+    cell (1x1 convolutions), u bounded as in ``GaussianHead``. The paper's "predicted variance
+    map" u, whose global average pooling is the token rho."""
+
+    def __init__(self, in_channels: int, channels: int, map_shape: Sequence[int], bound: float):
+        super().__init__()
+        self.mean = nn.Conv2d(in_channels, channels, 1)
+        self.log_var = nn.Conv2d(in_channels, channels, 1)
+        self.bound = bound
+        self.shape = (channels, *map_shape)
+        self.out_features = channels * map_shape[0] * map_shape[1]
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        u = self.bound * torch.tanh(self.log_var(h) / self.bound)
+        return self.mean(h).flatten(1), u.flatten(1)

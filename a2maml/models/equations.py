@@ -38,7 +38,9 @@ def select(logits: torch.Tensor, tau: float, training: bool) -> torch.Tensor:
 def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, bound: float):
     """Eq. 6-7, elementwise over D: f_fused = sum_i z_i w_i f_i / sum_i z_i w_i with w = exp(-u).
 
-    f, u [B, A, M, D]; z [B, A, M, 1] (0/1 decisions, straight-through values allowed).
+    f, u [B, A, M, D]; z [B, A, M, 1] (0/1 decisions, straight-through values allowed), or
+    z [B, A, M, D] when modalities of different sizes are laid side by side along D (M = 1).
+    With f and u maps flattened to D, this is the per-cell fusion of issue 15.
     Returns (fused feature [B, M, D], fused log-variance -log sum_i z_i w_i [B, M, D], present
     [B, M]). The max of -u over the chosen agents is subtracted before exp (no overflow);
     where no agent is chosen the feature is 0, the log-variance ``bound`` and present False.
@@ -49,8 +51,22 @@ def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, b
     ref = torch.where(torch.isfinite(ref), ref, torch.zeros_like(ref))
     w = z * torch.exp(torch.where(chosen, -u - ref, torch.zeros_like(u)))  # 0 where not chosen
     denom = w.sum(dim=1)  # [B, M, D]
-    present = chosen.any(dim=1).squeeze(-1)  # [B, M]
+    any_chosen = chosen.any(dim=1)  # [B, M, 1], or [B, M, D] when z is given per element
     safe = denom.clamp_min(1e-30)
-    fused = torch.where(present[..., None], (w * f).sum(dim=1) / safe, torch.zeros_like(denom))
-    fused_u = torch.where(present[..., None], -(torch.log(safe) + ref.squeeze(1)), torch.full_like(denom, bound))
-    return fused, fused_u, present
+    fused = torch.where(any_chosen, (w * f).sum(dim=1) / safe, torch.zeros_like(denom))
+    fused_u = torch.where(any_chosen, -(torch.log(safe) + ref.squeeze(1)), torch.full_like(denom, bound))
+    return fused, fused_u, any_chosen.any(-1)
+
+
+def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor) -> torch.Tensor:
+    """The feature_nll uncertainty objective (issue 15; not in the paper), per source, mean over D:
+
+        mean_d [ stopgrad((f - f_clean)^2) * exp(-u) + u ]
+
+    the Gaussian negative log-likelihood (up to constants) of the feature the same encoder gives
+    the *uncorrupted* input, under the predicted log-variance u: minimised at
+    u = log((f - f_clean)^2), so u rises exactly where a corruption moves the feature. The error
+    is detached, so only u learns from this term (f is kept informative by the task loss and
+    cannot collapse onto f_clean). f, u, f_clean [..., D] -> [...]."""
+    err = (f - f_clean).detach().square()
+    return (err * torch.exp(-u) + u).mean(-1)

@@ -26,7 +26,7 @@ from torch import nn
 
 from .. import contract as C
 from . import equations as eq
-from .encoders import GaussianHead
+from .encoders import GaussianHead, GaussianMapHead
 
 # the keys the stages write are part of the data contract (a2maml/contract.py, docs/data.md)
 from ..contract import (AGENT_EMBEDDING, FUSED, FUSED_EMBEDDING, LOGIT, accept_prob_key, feature_key,  # noqa: E402,F401
@@ -80,16 +80,29 @@ class GaussianEncoder(Stage):
     as Coopernaut does before it aggregates shared points: a feature then
     describes the same place whichever agent saw it, which is what makes an
     elementwise average over agents (Eq. 6) meaningful (docs/method.md).
+
+    A map backbone (``bev``) gives f and u as maps [C, h, w] on the ego-centred grid,
+    stored flattened ([B, A, C*h*w], ``map_shape`` = (C, h, w)): then Eq. 6-7 fuse cell by
+    cell and rho is u's global average pool, as the paper describes u ("variance map").
     """
 
     def __init__(self, modality: str, backbone: nn.Module, feature_dim: int, bound: float,
-                 sample: bool = False, point_scale: float = 50.0, ego_frame: bool = False):
+                 sample: bool = False, point_scale: float = 50.0, ego_frame: bool = False, map_channels: int = 8):
         super().__init__()
         if modality not in C.MODALITIES:
             raise ValueError(f"unknown modality {modality!r}; the contract has {C.MODALITIES}")
         self.modality = modality
         self.backbone = backbone
-        self.head = GaussianHead(backbone.out_dim, feature_dim, bound)
+        if getattr(backbone, "is_map", False):
+            if not ego_frame:
+                raise ValueError(f"encoder.{modality}_backbone={backbone.name!r} builds maps on one ego-centred grid "
+                                 "and needs encoder.lidar_ego_frame=true")
+            self.head = GaussianMapHead(backbone.out_channels, map_channels, backbone.map_shape, bound)
+            self.map_shape = self.head.shape  # (C, h, w): f and u are maps, flattened to C*h*w
+            feature_dim = self.head.out_features
+        else:
+            self.head = GaussianHead(backbone.out_dim, feature_dim, bound)
+            self.map_shape = None
         self.bound = bound
         self.sample = sample
         self.point_scale = point_scale
@@ -285,42 +298,89 @@ class BayesianAggregation(Stage):
         self.out_keys = [fused_key(m, leaf) for m in self.modalities for leaf in ("feature", "log_var", "present")]
 
     def forward(self, td):
-        f = stack_keys(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
-        u = stack_keys(td, [log_var_key(m) for m in self.modalities])
-        z = stack_keys(td, [select_key(m) for m in self.modalities])[..., None]  # [B, A, M, 1]
-        fused, fused_u, present = eq.inverse_variance_fusion(f, u, z, self.bound)
-        unstack_keys(td, [fused_key(m, "feature") for m in self.modalities], fused, dim=1)
-        unstack_keys(td, [fused_key(m, "log_var") for m in self.modalities], fused_u, dim=1)
-        return unstack_keys(td, [fused_key(m, "present") for m in self.modalities], present, dim=1)
+        # modalities side by side along D (their sizes may differ: a vector and a map), so one
+        # elementwise call fuses every channel of every cell of every modality at once
+        fs = [td.get(feature_key(m)) for m in self.modalities]  # [B, A, D_m] each
+        sizes = [f.shape[-1] for f in fs]
+        f = torch.cat(fs, -1)[:, :, None]  # [B, A, 1, sum D_m]
+        u = torch.cat([td.get(log_var_key(m)) for m in self.modalities], -1)[:, :, None]
+        select = stack_keys(td, [select_key(m) for m in self.modalities])  # [B, A, M]
+        z = torch.repeat_interleave(select, torch.tensor(sizes, device=select.device), dim=-1)[:, :, None]
+        fused, fused_u, _ = eq.inverse_variance_fusion(f, u, z, self.bound)
+        present = (select.detach() > 0).any(dim=1)  # [B, M]
+        for m, fm, um, pm in zip(self.modalities, fused[:, 0].split(sizes, -1), fused_u[:, 0].split(sizes, -1),
+                                 present.unbind(1)):  # M <= a few key writes, no compute
+            td.set(fused_key(m, "feature"), fm)
+            td.set(fused_key(m, "log_var"), um)
+            td.set(fused_key(m, "present"), pm)
+        return td
 
 
 class ConcatAggregation(Stage):
     """Ablation 'w/o Bayesian fusion': per modality, Z-masked features of the A agent slots are
-    concatenated in slot order (ego first) and projected back to D. Needs a fixed A."""
+    concatenated in slot order (ego first) and projected back. A vector feature [D] is one
+    cell of D channels (projection A*D -> D); a map [C, h, w] is concatenated per cell, A*C ->
+    C (a 1x1 convolution over the agents' channels). Needs a fixed A."""
 
-    def __init__(self, modalities: Sequence[str], num_agents: int, feature_dim: int):
+    def __init__(self, modalities: Sequence[str], num_agents: int, feature_dim: int,
+                 layout: dict[str, tuple] | None = None):
         super().__init__()
         self.modalities = list(modalities)
         self.num_agents = num_agents
-        m = len(self.modalities)
-        self.weight = nn.Parameter(torch.randn(m, num_agents * feature_dim, feature_dim) / (num_agents * feature_dim) ** 0.5)
-        self.bias = nn.Parameter(torch.zeros(m, feature_dim))
+        layout = layout or {m: (feature_dim,) for m in self.modalities}
+        self.channels = [layout[m][0] for m in self.modalities]  # C per cell (D for a vector)
+        self.weight = nn.ParameterList(
+            [nn.Parameter(torch.randn(num_agents * c, c) / (num_agents * c) ** 0.5) for c in self.channels])
+        self.bias = nn.ParameterList([nn.Parameter(torch.zeros(c)) for c in self.channels])
         self.in_keys = [k for m_ in self.modalities for k in (feature_key(m_), select_key(m_))]
         self.out_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
 
     def forward(self, td):
-        f = stack_keys(td, [feature_key(m) for m in self.modalities])
-        z = stack_keys(td, [select_key(m) for m in self.modalities])
+        z = stack_keys(td, [select_key(m) for m in self.modalities])  # [B, A, M]
         b, a = z.shape[:2]
         if a != self.num_agents:
             raise ValueError(
                 f"ConcatAggregation was built for {self.num_agents} agent slots and got {a}: "
                 "concatenation fixes the number of collaborators (use Bayesian fusion for any number)")
-        x = (z[..., None] * f).permute(0, 2, 1, 3).reshape(b, len(self.modalities), -1)  # [B, M, A*D]
-        fused = torch.einsum("bmk,mkd->bmd", x, self.weight) + self.bias
-        present = (z > 0).any(dim=1)
-        unstack_keys(td, [fused_key(m, "feature") for m in self.modalities], fused, dim=1)
-        return unstack_keys(td, [fused_key(m, "present") for m in self.modalities], present, dim=1)
+        for i, m in enumerate(self.modalities):  # per modality: the projections differ in size
+            c = self.channels[i]
+            f = (z[:, :, i, None] * td.get(feature_key(m))).view(b, a, c, -1)  # [B, A, C, cells]
+            x = f.permute(0, 3, 1, 2).reshape(b, -1, a * c)  # [B, cells, A*C], slot order
+            fused = (x @ self.weight[i] + self.bias[i]).transpose(1, 2).reshape(b, -1)  # [B, C*cells]
+            td.set(fused_key(m, "feature"), fused)
+            td.set(fused_key(m, "present"), (z[:, :, i] > 0).any(dim=1))
+        return td
+
+
+class MapReadout(nn.Module):
+    """A feature of shape ``shape`` -> a vector of ``out_dim``: the identity for a vector of that
+    size; for a map [C, h, w] a strided 3x3 convolution then a linear layer over the flattened
+    cells, which keeps *where* something is (the grid is in the ego frame). Used after the
+    fusion (ModalityFusion) and per agent by the agent-level baselines (AgentEmbedding)."""
+
+    def __init__(self, shape: tuple, out_dim: int, width: int = 16):
+        super().__init__()
+        self.shape = tuple(shape)
+        if len(self.shape) == 1:
+            if self.shape[0] != out_dim:
+                raise ValueError(f"a vector feature of {self.shape[0]} cannot be read out as {out_dim}")
+            self.net = nn.Identity()
+            return
+        c, h, w = self.shape
+        conv = nn.Conv2d(c, width, 3, stride=2, padding=1)
+        cells = ((h + 1) // 2) * ((w + 1) // 2)
+        self.net = nn.Sequential(conv, nn.ReLU(inplace=True), nn.Flatten(), nn.Linear(width * cells, out_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if len(self.shape) == 1:
+            return x
+        lead = x.shape[:-1]
+        return self.net(x.reshape(-1, *self.shape)).view(*lead, -1)
+
+
+def read_out(readouts: nn.ModuleList, xs: Sequence[torch.Tensor], dim: int) -> torch.Tensor:
+    """Each modality's feature through its readout, stacked on ``dim`` (the modality axis)."""
+    return torch.stack([r(x) for r, x in zip(readouts, xs)], dim=dim)
 
 
 # --------------------------------------------------------- modality fusion and head
@@ -332,11 +392,15 @@ class ModalityFusion(Stage):
     average over agents; the fused-only form is the paper's.
     """
 
-    def __init__(self, modalities: Sequence[str], feature_dim: int, proj_dim: int, ego_skip: bool = False):
+    def __init__(self, modalities: Sequence[str], feature_dim: int, proj_dim: int, ego_skip: bool = False,
+                 layout: dict[str, tuple] | None = None):
         super().__init__()
         self.modalities = list(modalities)
         self.ego_skip = ego_skip
         m = len(self.modalities)
+        # a fused map is read out to a vector after the fusion, never pooled before it (issue 15)
+        layout = layout or {m_: (feature_dim,) for m_ in self.modalities}
+        self.readouts = nn.ModuleList([MapReadout(layout[m_], feature_dim) for m_ in self.modalities])
         width = feature_dim * (2 if ego_skip else 1)
         self.weight = nn.Parameter(torch.randn(m, width, proj_dim) / width ** 0.5)
         self.bias = nn.Parameter(torch.zeros(m, proj_dim))
@@ -347,9 +411,9 @@ class ModalityFusion(Stage):
         self.out_keys = [FUSED_EMBEDDING]
 
     def forward(self, td):
-        f = stack_keys(td, [fused_key(m, "feature") for m in self.modalities], dim=1)  # [B, M, D]
+        f = read_out(self.readouts, [td.get(fused_key(m, "feature")) for m in self.modalities], dim=1)  # [B, M, D]
         if self.ego_skip:
-            ego = stack_keys(td, [feature_key(m) for m in self.modalities])[:, 0]  # [B, M, D]
+            ego = read_out(self.readouts, [td.get(feature_key(m))[:, 0] for m in self.modalities], dim=1)
             f = torch.cat([f, ego], dim=-1)
         present = stack_keys(td, [fused_key(m, "present") for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
@@ -397,10 +461,13 @@ class AgentEmbedding(Stage):
     encoders already zero f there), as the paper adapts the baselines.
     """
 
-    def __init__(self, modalities: Sequence[str], feature_dim: int, embed_dim: int):
+    def __init__(self, modalities: Sequence[str], feature_dim: int, embed_dim: int,
+                 layout: dict[str, tuple] | None = None):
         super().__init__()
         self.modalities = list(modalities)
         m = len(self.modalities)
+        layout = layout or {m_: (feature_dim,) for m_ in self.modalities}
+        self.readouts = nn.ModuleList([MapReadout(layout[m_], feature_dim) for m_ in self.modalities])
         self.proj = nn.Sequential(nn.Linear(m * (feature_dim + 1), embed_dim), nn.ReLU(inplace=True),
                                   nn.Linear(embed_dim, embed_dim))
         self.embed_dim = embed_dim
@@ -408,7 +475,7 @@ class AgentEmbedding(Stage):
         self.out_keys = [AGENT_EMBEDDING]
 
     def forward(self, td):
-        f = stack_keys(td, [feature_key(m) for m in self.modalities])  # [B, A, M, D]
+        f = read_out(self.readouts, [td.get(feature_key(m)) for m in self.modalities], dim=2)  # [B, A, M, D]
         avail = stack_keys(td, [C.available_key(m) for m in self.modalities]).float()
         x = torch.cat([f * avail[..., None], avail[..., None]], dim=-1).flatten(2)
         td.set(AGENT_EMBEDDING, self.proj(x))

@@ -17,3 +17,10 @@ feature_dim: 512
 log_var_bound: 6.0
 point_scale: 50.0
 lidar_ego_frame: true      # LiDAR returns moved into the ego frame with the pose before encoding (docs/method.md)
+# spatial LiDAR encoder (lidar_backbone=bev, issue 15; docs/method.md "Spatial fusion"): one
+# ego-frame grid covering the three scenarios' hazard zones (hazards 18-96 m ahead, up to 44 m
+# to the side on brake frames), rasterised and encoded by a small CNN into f and u maps
+lidar_bev_extent: [-16.0, 112.0, -48.0, 48.0]   # x_min, x_max (forward), y_min, y_max (left), metres
+lidar_bev_cell: 2.0                              # metres per raster cell (64 x 48 cells)
+lidar_bev_widths: [16, 32, 32]                   # CNN widths; every layer after the first halves the grid
+lidar_bev_channels: 8                            # C of the f and u maps (8 x 16 x 12 values each)

@@ -1,0 +1,218 @@
+"""Spatial (BEV) fusion and the feature_nll uncertainty objective (issue 15)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.metrics import EvalMetrics
+from a2maml.models import equations as eq
+from a2maml.models import stages as S
+from a2maml.models.encoders import BEVNet, rasterise_bev
+from a2maml.testing import random_batch
+from tests.conftest import build
+
+BEV = ["encoder.lidar_backbone=bev"]
+EXTENT = (-16.0, 112.0, -48.0, 48.0)
+
+
+def test_rasterise_bev_by_hand():
+    # three returns of one cloud: two obstacle returns in one cell, one ground return, one outside
+    pts = torch.tensor([[[1.0, 1.0, 0.5], [1.5, 0.5, 1.5], [5.0, -3.0, -2.0], [500.0, 0.0, 1.0]]])
+    mask = torch.tensor([[True, True, True, True]])
+    r = rasterise_bev(pts, mask, extent=(0.0, 8.0, -4.0, 4.0), cell=2.0, ground_z=-1.3)
+    assert r.shape == (1, 3, 4, 4)
+    # rows along x: x=1, 1.5 -> row 0; y=1, 0.5 -> column 2 (from y_min=-4)
+    assert float(r[0, 1, 0, 2]) == pytest.approx(math.log(3.0))  # two obstacle returns
+    assert float(r[0, 2, 0, 2]) == pytest.approx((1.5 + 1.3) / 2)  # highest above the ground, /2
+    assert float(r[0, 0, 2, 0]) == pytest.approx(math.log(2.0))  # x=5 -> row 2, y=-3 -> column 0
+    assert float(r.sum()) == pytest.approx(math.log(3.0) + 1.4 + math.log(2.0))  # nothing else
+    # masked returns count nothing
+    assert float(rasterise_bev(pts, torch.zeros_like(mask), (0.0, 8.0, -4.0, 4.0), 2.0, -1.3).abs().sum()) == 0
+
+
+def test_bev_grid_must_cover_the_ego_and_be_well_formed():
+    with pytest.raises(ValueError, match="does not cover the ego"):
+        BEVNet(bev_extent=(10.0, 50.0, -10.0, 10.0))
+    with pytest.raises(ValueError, match="lidar_bev_extent"):
+        BEVNet(bev_extent=(10.0, -5.0, -10.0, 10.0))
+    with pytest.raises(ValueError, match="lidar_bev_extent"):
+        build("a2maml", 4, [*BEV, "encoder.lidar_bev_extent=[0.0,10.0]"])
+
+
+def test_map_encoder_needs_ego_frame_and_refuses_pose_embedding():
+    with pytest.raises(ValueError, match="lidar_ego_frame"):
+        build("a2maml", 4, [*BEV, "encoder.lidar_ego_frame=false"])
+    with pytest.raises(ValueError, match="pose_embedding"):
+        build("a2maml", 4, [*BEV, "method.pose_embedding=true"])
+    with pytest.raises(ValueError, match="uncertainty_objective"):
+        build("a2maml", 4, ["method.uncertainty_objective=nll"])
+
+
+def test_map_features_and_token_are_the_global_average_of_the_u_map():
+    model = build("a2maml", 4, BEV).eval()
+    enc = next(s for s in model.pipeline if isinstance(s, S.GaussianEncoder) and s.modality == "lidar")
+    c, h, w = enc.map_shape
+    assert (c, h, w) == (8, 16, 12)
+    with torch.no_grad():
+        out = model(random_batch(3, 4))
+    u = out.get(C.log_var_key("lidar"))
+    assert u.shape == (3, 4, c * h * w)
+    torch.testing.assert_close(out.get(C.rho_key("lidar")), u.view(3, 4, c, h, w).mean((-1, -2, -3)))
+    # a missing LiDAR: f = 0 and u = +bound over the whole map
+    missing = ~out.get(C.available_key("lidar"))
+    if missing.any():
+        assert float(out.get(C.feature_key("lidar"))[missing].abs().max()) == 0.0
+        assert bool((u[missing] == enc.bound).all())
+
+
+def _aggregate(f_map, u_map, z):
+    """BayesianAggregation over one map modality next to a vector modality."""
+    b, a, d = f_map.shape
+    td = random_batch(b, a)
+    td.set(C.feature_key("lidar"), f_map)
+    td.set(C.log_var_key("lidar"), u_map)
+    td.set(C.feature_key("rgb"), torch.randn(b, a, 5))
+    td.set(C.log_var_key("rgb"), torch.randn(b, a, 5))
+    td.set(C.select_key("lidar"), z)
+    td.set(C.select_key("rgb"), torch.ones(b, a))
+    return S.BayesianAggregation(["rgb", "lidar"], bound=6.0)(td)
+
+
+def test_per_cell_aggregation_equals_the_closed_form_on_random_maps():
+    g = torch.Generator().manual_seed(3)
+    b, a, d = 4, 3, 2 * 5 * 4
+    f, u = torch.randn(b, a, d, generator=g), torch.randn(b, a, d, generator=g) * 2
+    z = (torch.rand(b, a, generator=g) > 0.4).float()
+    z[:, 0] = 1
+    out = _aggregate(f, u, z)
+    w = z[..., None] * torch.exp(-u)
+    torch.testing.assert_close(out.get(C.fused_key("lidar", "feature")), (w * f).sum(1) / w.sum(1))
+    torch.testing.assert_close(out.get(C.fused_key("lidar", "log_var")), -torch.log(w.sum(1)))
+    assert out.get(C.fused_key("rgb", "feature")).shape == (b, 5)  # the vector modality beside it
+
+
+def test_a_cell_only_a_collaborator_sees_takes_the_collaborators_feature():
+    b, a, d = 1, 2, 6
+    f = torch.stack([torch.full((d,), -1.0), torch.arange(d, dtype=torch.float32)])[None]
+    u = torch.zeros(b, a, d)
+    u[0, 0, 2:4] = 6.0  # the ego cannot see cells 2 and 3 (u at the bound) ...
+    u[0, 1, [0, 1, 4, 5]] = 6.0  # ... the collaborator sees only them
+    fused = _aggregate(f, u, torch.ones(b, a)).get(C.fused_key("lidar", "feature"))[0]
+    assert fused[2:4].tolist() == pytest.approx([2.0, 3.0], abs=0.02)
+    assert fused[[0, 1, 4, 5]].tolist() == pytest.approx([-1.0] * 4, abs=0.02)
+
+
+@pytest.mark.parametrize("method", ["a2maml", "a2maml_wo_selection", "v2x_vit", "when2com"])
+def test_permuting_collaborators_leaves_the_output_unchanged(method):
+    torch.manual_seed(0)
+    model = build(method, 4, BEV).eval()
+    td = random_batch(4, 4, p_missing=0.0, seed=5)
+    perm = torch.tensor([0, 3, 1, 2])
+    shuffled = td.clone()
+    shuffled.set(C.AGENTS, td.get(C.AGENTS)[:, perm])
+    with torch.no_grad():
+        a, b = model(td.clone()).get(C.LOGIT), model(shuffled).get(C.LOGIT)
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+METHODS = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both", "single_agent", "v2vnet",
+           "who2com", "when2com", "v2x_vit"]
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("agents", [1, 2, 4])
+def test_every_method_runs_on_the_map_encoder(method, agents):
+    if method in ("a2maml_wo_bayesian", "a2maml_wo_both") and agents != 4:
+        pytest.skip("concatenation fixes the number of agent slots")
+    model = build(method, agents, BEV)
+    td = random_batch(3, agents, p_missing=0.5, seed=agents)
+    out = model.train()(td.clone())
+    loss = sum(model.losses(out).values())
+    loss.backward()
+    assert torch.isfinite(loss)
+    with torch.no_grad():
+        logit = model.eval()(td.clone()).get(C.LOGIT)
+    assert logit.shape == (3,) and bool(torch.isfinite(logit).all())
+
+
+def test_lidar_only_map_model():
+    model = build("a2maml", 4, [*BEV, "encoder.modalities=[lidar]"]).eval()
+    with torch.no_grad():
+        out = model(random_batch(2, 4, modalities=("lidar",)))
+    assert bool(torch.isfinite(out.get(C.LOGIT)).all())
+
+
+def test_package_size_counts_the_map():
+    model = build("a2maml_wo_selection", 4, BEV).eval()
+    td = random_batch(2, 4, p_missing=0.0)
+    with torch.no_grad():
+        out = model(td)
+    # every linked collaborator sends f and u of both modalities: rgb 64 values, lidar 8 x 16 x 12
+    per_link = 2 * (64 + 8 * 16 * 12) * model.cfg.bytes_per_value
+    link = out.get(C.LINK)
+    assert out.get(C.PACKAGE_BYTES)[link].unique().tolist() == [float(per_link)]
+
+
+def test_feature_nll_value_and_gradient_by_hand():
+    f = torch.tensor([[1.0, 2.0]], requires_grad=True)
+    f_clean = torch.tensor([[1.0, 0.0]])
+    u = torch.tensor([[0.0, math.log(4.0)]], requires_grad=True)
+    loss = eq.feature_nll(u, f, f_clean)  # mean(0 * 1 + 0, 4 * 1/4 + ln 4)
+    assert float(loss.detach()) == pytest.approx((1 + math.log(4.0)) / 2)
+    loss.sum().backward()
+    # d/du (e exp(-u) + u) / 2 = (1 - e exp(-u)) / 2: 1/2 where the error is 0, 0 at u = ln e
+    assert u.grad[0].tolist() == pytest.approx([0.5, 0.0])
+    assert f.grad is None or float(f.grad.abs().sum()) == 0.0  # the error is detached: f learns nothing here
+
+
+def test_feature_nll_needs_the_clean_copy_while_training():
+    model = build("a2maml", 4, [*BEV, "method.uncertainty_objective=feature_nll"]).train()
+    out = model(random_batch(2, 4))
+    with pytest.raises(KeyError, match="clean"):
+        model.losses(out)
+
+
+def test_feature_nll_target_is_the_encoder_on_the_clean_input():
+    from trainers.trainer import clean_sensor_copy
+
+    model = build("a2maml", 4, [*BEV, "method.uncertainty_objective=feature_nll"]).eval()
+    td = random_batch(3, 4, p_missing=0.0)
+    clean = clean_sensor_copy(td)
+    with torch.no_grad():
+        reference = model(td.clone()).get(C.feature_key("lidar"))
+        broken = td.clone()
+        broken.set((C.AGENTS, "lidar", "mask"), torch.zeros_like(td.get(C.LIDAR_MASK)))  # every LiDAR blacked out
+        broken.set(C.CLEAN, clean)
+        out = model(broken)
+        targets = dict(zip(model.modalities, model.clean_features(out)))
+    torch.testing.assert_close(targets["lidar"], reference)
+    assert not torch.allclose(out.get(C.feature_key("lidar")), reference)
+
+
+def test_rho_auroc_by_hand():
+    td = random_batch(2, 3, p_missing=0.0)
+    out = build("a2maml", 3).eval()(td)
+    link = out.get(C.LINK)
+    link[:] = torch.tensor([[False, True, True], [False, True, True]])
+    out.set(C.LINK, link)
+    # collaborator tokens 1, 5 | 2, 4; corrupted (ray_drop, blackout) are the 5 and the 4 -> AUROC 1
+    out.set(C.rho_key("lidar"), torch.tensor([[0.0, 1.0, 5.0], [0.0, 2.0, 4.0]]))
+    out.set(C.corrupted_key("lidar"), torch.tensor([[False, False, True], [False, False, True]]))
+    out.set(C.corruption_type_key("lidar"), torch.tensor([[-1, -1, 0], [-1, -1, 1]], dtype=torch.int8))
+    out.set(C.rho_key("rgb"), torch.tensor([[0.0, 3.0, 1.0], [0.0, 2.0, 4.0]]))
+    out.set(C.corrupted_key("rgb"), torch.tensor([[False, True, False], [False, False, True]]))
+    out.set(C.corruption_type_key("rgb"), torch.tensor([[-1, 2, -1], [-1, -1, 2]], dtype=torch.int8))
+    m = EvalMetrics(["rgb", "lidar"])
+    m.update(out)
+    res = m.compute()
+    assert res["rho_auroc_lidar"] == 1.0 and res["rho_auroc_lidar_ray_drop"] == 1.0
+    assert res["rho_auroc_lidar_blackout"] == 1.0
+    # rgb: corrupted 3, 4 against clean 1, 2 -> 1.0; noise and blur never drawn -> NaN
+    assert res["rho_auroc_rgb"] == 1.0 and math.isnan(res["rho_auroc_rgb_gaussian_noise"])
+    out.set(C.rho_key("rgb"), torch.tensor([[0.0, 1.0, 3.0], [0.0, 2.0, 4.0]]))  # corrupted 1, 4 vs 3, 2
+    m = EvalMetrics(["rgb", "lidar"])
+    m.update(out)
+    assert m.compute()["rho_auroc_rgb"] == 0.5
