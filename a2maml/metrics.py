@@ -6,7 +6,8 @@
 * package_size_kib - KiB the ego receives per in-range collaborator per frame
   (everything the receiver needs: tokens, handshakes, features, variances).
 * accept_rate_clean / accept_rate_corrupted - how often an eligible collaborator
-  modality was selected when clean / corrupted (ground-truth flags, diagnostics only).
+  modality was selected when clean / corrupted (ground-truth flags, diagnostics only);
+  accept_rate_<m>_clean / accept_rate_<m>_corrupted the same per modality.
 * adr_ego_sees / adr_only_collaborators_see / adr_nobody_sees - ADR on the brake
   frames where the ego's sensors hit the hazard, where only a linked collaborator's
   do, and where nobody's do (ground-truth visibility, diagnostics only): the middle
@@ -151,6 +152,9 @@ class EvalMetrics:
             for name, group in (("clean", eligible & ~corrupted), ("corrupted", eligible & corrupted)):
                 self.accept[name][0] += float((selected & group).sum())
                 self.accept[name][1] += float(group.sum())
+                acc = self.accept.setdefault(f"{m}_{name}", [0.0, 0.0])
+                acc[0] += float((selected & group).sum())
+                acc[1] += float(group.sum())
             if rho is not None:  # does the uncertainty token tell corrupted sensors apart? (all agents)
                 have = td.get(C.available_key(m)) & td.get(C.VALID)
                 for name, group in (("clean", have & ~corrupted), ("corrupted", have & corrupted)):

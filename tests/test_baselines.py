@@ -342,7 +342,7 @@ def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part()
     kl = (0.5 * (f ** 2 + u.exp() - u - 1)).mean(-1).mean()
     torch.testing.assert_close(losses["loss_uncertainty"], model.cfg.uncertainty_weight * kl)
     sum(losses.values()).backward()
-    assert model.evidence_weight.grad.abs().sum() > 0
+    assert all(w.grad.abs().sum() > 0 for w in model.evidence_weight)
     log_var_grads = [p.grad for n, p in model.named_parameters() if ".head.log_var." in n]
     assert log_var_grads and all(g is not None and g.abs().sum() > 0 for g in log_var_grads)
     for m in model.modalities:  # at the prior the bottleneck costs nothing

@@ -216,3 +216,43 @@ def test_rho_auroc_by_hand():
     m = EvalMetrics(["rgb", "lidar"])
     m.update(out)
     assert m.compute()["rho_auroc_rgb"] == 0.5
+
+
+def test_oracle_selection_accepts_exactly_the_clean_eligible_sensors():
+    from a2maml.methods import ORACLE_METHODS
+
+    assert "a2maml_oracle" in ORACLE_METHODS
+    model = build("a2maml_oracle", 4).eval()
+    td = random_batch(6, 4, seed=2)
+    g = torch.Generator().manual_seed(1)
+    for m in C.MODALITIES:
+        td.set(C.corrupted_key(m), torch.rand(6, 4, generator=g) > 0.5)
+    with torch.no_grad():
+        out = model(td.clone())
+    elig = S.eligible(out, list(C.MODALITIES))
+    for i, m in enumerate(C.MODALITIES):
+        z = out.get(C.select_key(m)) > 0
+        want = elig[..., i] & ~td.get(C.corrupted_key(m))
+        assert z[:, 1:].tolist() == want[:, 1:].tolist()
+        assert z[:, 0].tolist() == td.get(C.available_key(m))[:, 0].tolist()  # the ego keeps its own
+    assert not model.uses_tokens  # it needs no tokens, so none are sent
+    metrics = EvalMetrics(list(C.MODALITIES))
+    metrics.update(out)
+    res = metrics.compute()
+    for m in C.MODALITIES:  # per modality, from the ground-truth flags
+        assert res[f"accept_rate_{m}_clean"] == 1.0 and res[f"accept_rate_{m}_corrupted"] == 0.0
+    assert res["accept_rate_clean"] == 1.0 and res["accept_rate_corrupted"] == 0.0
+
+
+def test_feature_nll_error_is_relative_to_the_clean_spread():
+    from a2maml.methods.a2maml import clean_spread
+
+    f_clean = torch.tensor([[[0.0, 2.0], [2.0, 0.0], [4.0, 4.0]]])  # [B=1, A=3, D=2]
+    have = torch.tensor([[True, True, False]])
+    assert float(clean_spread(f_clean, have)) == pytest.approx(2.0)  # var of (0, 2) and (2, 0) = 2, 2
+    assert float(clean_spread(f_clean, torch.tensor([[True, False, False]]))) == 1.0  # one source: no spread
+    # scaling the features by 10 leaves the optimal u unchanged: the error is relative
+    u = torch.zeros(1, 2)
+    small = eq.feature_nll(u, torch.tensor([[1.0, 1.0]]), torch.zeros(1, 2), scale=2.0)
+    large = eq.feature_nll(u, torch.tensor([[10.0, 10.0]]), torch.zeros(1, 2), scale=200.0)
+    torch.testing.assert_close(small, large)

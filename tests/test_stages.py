@@ -154,9 +154,11 @@ def test_non_finite_sensor_is_maximally_uncertain_not_nan():
 
 
 def test_models_never_read_diagnostic_keys():
-    from a2maml.methods import METHODS
+    from a2maml.methods import METHODS, ORACLE_METHODS
 
     for name in METHODS:
+        if name in ORACLE_METHODS:  # reads the corruption flags by design (tests/test_spatial.py)
+            continue
         try:
             model = build(name)
         except Exception as err:  # a method whose yaml is missing fails its own tests

@@ -37,9 +37,15 @@ PAPER_TABLE1 = [m for m in TABLE1 if m not in CONTROL_METHODS]
 # The sensor-blind controls' metrics (a2maml/data/controls.py): <prefix>_<metric>
 CONTROL_METRICS = [f"{prefix}_{metric}" for prefix in CONTROL_PREFIX.values() for metric in ("auroc", "adr")]
 TABLE2 = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"]
+# Diagnostics that read ground truth (a2maml.methods.ORACLE_METHODS): shown as upper bounds, never ranked
+ORACLES = ["a2maml_oracle"]
+# the uncertainty token's separation of corrupted from clean collaborator sensors (a2maml/metrics.py)
+RHO_METRICS = ["rho_auroc_rgb", "rho_auroc_rgb_gaussian_noise", "rho_auroc_rgb_motion_blur", "rho_auroc_rgb_blackout",
+               "rho_auroc_lidar", "rho_auroc_lidar_ray_drop", "rho_auroc_lidar_blackout"]
 TITLES = {"single_agent": "Single-Agent", "v2vnet": "V2VNet", "who2com": "Who2com", "when2com": "When2com",
           "v2x_vit": "V2X-ViT", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
-          "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both", "blind": "Sensor-blind"}
+          "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both", "blind": "Sensor-blind",
+          "a2maml_oracle": "Oracle selection (diagnostic: reads the corruption flags)"}
 
 # The paper's numbers (%, mean over 4 seeds), Tables 1 and 2: (ADR, EIR) per scenario, and PS (KB).
 PAPER = {
@@ -153,7 +159,8 @@ def aggregate(runs: list[dict]) -> dict:
         stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
-                       "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS):
+                       "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS,
+                       *RHO_METRICS):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -305,6 +312,77 @@ def controls_table(agg, methods, p) -> list[str]:
     return out
 
 
+def uncertainty_table(agg) -> list[str]:
+    """rho_auroc_* per method, scenario and p, for the runs that compute a token."""
+    rows = [(k, st) for k, st in sorted(agg.items()) if st.get("rho_auroc_rgb") or st.get("rho_auroc_lidar")]
+    if not rows:
+        return []
+    names = [m.removeprefix("rho_auroc_") for m in RHO_METRICS]
+    out = ["| method | scenario | p | seeds | " + " | ".join(names) + " |", "|---|---|---|---|" + "---|" * len(names)]
+    for (m, s, p), st in rows:
+        out.append(f"| {m} | {s} | {p} | {st['n']} | " + " | ".join(_pm(st[k], 1, 3, st["n"]) if st[k] else "–"
+                                                              for k in RHO_METRICS) + " |")
+    return out
+
+
+def paired_wins(runs: list[dict], method: str, ref: str, scenario: str, p: float, metric: str) -> tuple[int, int]:
+    """(seeds where ``method``'s metric beats ``ref``'s, seeds both have), same seed = same init and data."""
+    def by_seed(m):
+        return {int(r["seed"]): float(r[metric]) for r in runs if r["method"] == m and r["scenario"] == scenario
+                and round(float(r["p"]), 3) == p and metric in r and not math.isnan(float(r[metric]))}
+
+    mine, theirs = by_seed(method), by_seed(ref)
+    both = sorted(set(mine) & set(theirs))
+    return sum(mine[k] > theirs[k] for k in both), len(both)
+
+
+def uncertainty_checks(runs: list[dict], agg, method: str = "a2maml", p: float = 0.3) -> list[str]:
+    """Issue 15's checks: does rho see broken sensors, does the policy act on it, does the gain
+    come from what the collaborators sense, and does selection pay at high corruption."""
+    def verdict(ok):
+        return "**holds**" if ok else "**does not hold**"
+
+    def mean(m, s, key, q=p):
+        st = agg.get((m, s, q), {}).get(key)
+        return st[0] if st else None
+
+    lines = []
+    for s in SCENARIOS:
+        if (method, s, p) not in agg:
+            continue
+        parts = []
+        rho = {k: mean(method, s, k) for k in RHO_METRICS}
+        if rho["rho_auroc_rgb"] is not None and rho["rho_auroc_lidar"] is not None:
+            per_type = {k.removeprefix("rho_auroc_"): v for k, v in rho.items() if v is not None
+                        and k not in ("rho_auroc_rgb", "rho_auroc_lidar")}
+            ok = min(rho["rho_auroc_rgb"], rho["rho_auroc_lidar"]) >= 0.9 and min(per_type.values(), default=0) >= 0.8
+            parts.append(f"rho AUROC >= 0.9 per modality and >= 0.8 per type: {verdict(ok)} (rgb "
+                         f"{rho['rho_auroc_rgb']:.3f}, lidar {rho['rho_auroc_lidar']:.3f}; lowest type "
+                         + (f"{min(per_type, key=per_type.get)} {min(per_type.values()):.3f})" if per_type else "n/a)"))
+        clean, bad = mean(method, s, "accept_rate_clean"), mean(method, s, "accept_rate_corrupted")
+        if clean is not None and bad is not None:
+            parts.append(f"accepts corrupted at most half as often as clean: {verdict(bad <= 0.5 * clean and clean > 0)} "
+                         f"({bad:.3f} vs {clean:.3f})")
+        for ref in ("single_agent", "blind"):
+            if (ref, s, p) in agg:
+                wins = [paired_wins(runs, method, ref, s, p, k) for k in ("auroc", "adr")]
+                ok = all(n and w >= math.ceil(0.75 * n) for w, n in wins)
+                parts.append(f"AUROC and ADR above {TITLES.get(ref, ref)} on >= 3 of 4 paired seeds: {verdict(ok)} "
+                             f"(AUROC {wins[0][0]}/{wins[0][1]}, ADR {wins[1][0]}/{wins[1][1]})")
+        mine, ego = mean(method, s, "auroc"), mean(method, s, "sensors_ego_auroc")
+        if mine is not None and ego is not None:
+            parts.append(f"blacking out the collaborators' sensors lowers its AUROC: {verdict(ego < mine - 0.01)} "
+                         f"({mine:.3f} -> {ego:.3f})")
+        hi = 0.7
+        full, wo, oracle = (mean(m, s, "auroc", hi) for m in (method, "a2maml_wo_selection", "a2maml_oracle"))
+        if full is not None and wo is not None:
+            parts.append(f"at p = {hi}, AUROC above w/o selection: {verdict(full > wo)} ({full:.3f} vs {wo:.3f})"
+                         + (f"; oracle selection {oracle:.3f} (gap {oracle - full:+.3f})" if oracle is not None else ""))
+        if parts:
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: " + "; ".join(parts))
+    return lines
+
+
 def check_claims(agg) -> list[str]:
     """The paper's claims (issue 5's must-shows), each computed from these runs: holds / does not hold."""
     lines = []
@@ -423,6 +501,10 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     claims = check_claims(agg)
     if claims:
         lines += ["## The paper's claims, checked on these runs", "", *claims, ""]
+    spatial = uncertainty_checks(runs, agg)
+    if spatial:
+        lines += ["## Does the uncertainty measure sensor reliability, and does collaboration pay? (issue 15's "
+                  "checks, test split)", "", *spatial, ""]
     notes = out / "NOTES.md"  # hand-written reading of the runs (why a claim does or does not hold)
     if notes.is_file():
         lines += ["## Notes by the people who ran this sweep (from NOTES.md)", "", notes.read_text().strip(), ""]
@@ -435,7 +517,7 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
         if t2 and any(m != "a2maml" and (m, s, p) in agg for m in TABLE2 for s in SCENARIOS):
             lines += [f"## Table 2 layout (ablations), p = {p}", "", t2, ""]
     for p in ps_all:
-        rows = [m for m in TABLE1 + TABLE2[1:] if has_runs(agg, m, p)]
+        rows = [m for m in TABLE1 + TABLE2[1:] + ORACLES if has_runs(agg, m, p)]
         if rows:
             lines += [f"## AUROC (threshold-free), p = {p}", "",
                       "ADR and EIR threshold the brake probability at 0.5, so a model that is a little more or "
@@ -448,7 +530,7 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                 lines.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
             lines.append("")
     for p in ps_all:
-        ctrl = controls_table(agg, TABLE1 + TABLE2[1:], p)
+        ctrl = controls_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
         if ctrl:
             lines += [f"## Sensor-blind controls, p = {p}", "",
                       "The test metrics again with the sensors taken away at test time, on top of the same test "
@@ -475,6 +557,12 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
         diag.append(f"| {m} | {s} | {p} | {n} | {_pm(st['accept_rate_clean'], 1, 3, n)} | "
                     f"{_pm(st['accept_rate_corrupted'], 1, 3, n)} | {_pm(st['wall_seconds'], 1, 0, n)} |")
     lines += ["## Selection diagnostics (ground-truth corruption flags; no model reads them)", "", *diag, ""]
+    rho = uncertainty_table(agg)
+    if rho:
+        lines += ["## Does the uncertainty token see broken sensors? (issue 15)", "",
+                  "AUROC of rho for telling corrupted from clean collaborator sensors on the test split, over every "
+                  "corruption and per type (1 = every broken sensor has a higher token than every clean one, "
+                  "0.5 = chance).", "", *rho, ""]
     vis = visibility_table(agg)
     if vis:
         lines += ["## Where collaboration can help (ground-truth hazard visibility; no model reads it)", "",

@@ -262,6 +262,8 @@ class Trainer:
 
     def train_epoch(self, bar) -> dict:
         self.method.train()
+        if hasattr(self.method, "set_epoch"):  # e.g. A2MAML's policy warm-up
+            self.method.set_epoch(self.epoch)
         gen = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
         sums, steps = defaultdict(float), 0
         start = time.perf_counter()

@@ -7,4 +7,7 @@ from . import when2com  # noqa: F401
 from . import v2x_vit  # noqa: F401
 from . import blind  # noqa: F401  (the sensor-blind control)
 
-__all__ = ["METHODS", "EncoderConfig", "Method", "MethodConfig", "build_method", "register_method"]
+# methods that read ground truth by design (diagnostics, upper bounds): never competitors
+ORACLE_METHODS = ("a2maml_oracle",)
+
+__all__ = ["METHODS", "ORACLE_METHODS", "EncoderConfig", "Method", "MethodConfig", "build_method", "register_method"]

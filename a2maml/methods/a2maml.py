@@ -34,6 +34,8 @@ class A2MAMLConfig(MethodConfig):
     comm_weight: float  # lambda_c: cost per expected KiB received per link (not in the paper)
     ego_skip: bool  # also give the head the ego's own features (not in the paper)
     pose_embedding: bool  # add a learned embedding of each agent's pose to its features (not in the paper)
+    selection_oracle: bool  # diagnostic: select by the ground-truth corruption flags (a2maml_oracle, issue 15)
+    policy_warmup_epochs: int  # training epochs that accept every eligible modality before pi_theta decides
 
 
 class A2MAML(Method):
@@ -55,6 +57,8 @@ class A2MAML(Method):
         with torch.random.fork_rng(devices=[]):
             if not cfg.communicate:
                 selector = S.EgoOnly(mods)
+            elif cfg.selection_oracle:
+                selector = S.OracleSelection(mods)
             elif cfg.selection:
                 selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality)
             else:
@@ -69,12 +73,21 @@ class A2MAML(Method):
         self.encoders = encoders  # also the pipeline's first stages: the feature_nll target re-runs them
         # the trainer then keeps a clean copy of the sensors (trainers.trainer.clean_sensor_copy)
         self.needs_clean_inputs = cfg.uncertainty_objective == "feature_nll"
-        self.uses_tokens = cfg.communicate and cfg.selection
+        self.uses_tokens = cfg.communicate and cfg.selection and not cfg.selection_oracle
         self.log_var_bound = enc.log_var_bound
         if cfg.uncertainty_objective == "evidence":
             # one linear read-out per modality: what a single source's feature says about the ego's brake
             self.evidence_weight = nn.ParameterList([nn.Parameter(torch.zeros(self.feature_sizes[m])) for m in mods])
             self.evidence_bias = nn.Parameter(torch.zeros(len(mods)))
+
+    def set_epoch(self, epoch: int) -> None:
+        """Called by the trainer before each training epoch: during the first
+        ``policy_warmup_epochs`` the policy accepts every eligible modality (and pays no
+        bandwidth), so the fusion learns to use collaborators before pi_theta judges them;
+        without it a policy that rejects early never sees what a source is worth (docs/method.md)."""
+        selector = next((s for s in self.pipeline if isinstance(s, S.SelectionPolicy)), None)
+        if selector is not None:
+            selector.accept_all_while_training = epoch < self.cfg.policy_warmup_epochs
 
     def losses(self, td: TensorDictBase):
         """Eq. 8 plus, with selection, the bandwidth term; the uncertainty term has two forms.
@@ -108,12 +121,14 @@ class A2MAML(Method):
             bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
             out["loss_evidence"] = (bce * avail).sum() / count
         elif objective == "feature_nll":
-            per_source = torch.stack([eq.feature_nll(u, f, f_clean) for f, u, f_clean in
-                                      zip(fs, us, self.clean_features(td))], -1)
+            have = [avail[..., i] > 0 for i in range(len(fs))]
+            per_source = torch.stack([eq.feature_nll(u, f, f_clean, clean_spread(f_clean, h)) for f, u, f_clean, h in
+                                      zip(fs, us, self.clean_features(td), have)], -1)
         else:
             per_source = torch.stack([(u + torch.exp(-u) - 1).mean(-1) for u in us], -1)
         out["loss_uncertainty"] = self.cfg.uncertainty_weight * (per_source * avail).sum() / count
-        if self.uses_tokens and self.cfg.comm_weight > 0:
+        warming_up = any(getattr(s, "accept_all_while_training", False) for s in self.pipeline)
+        if self.uses_tokens and self.cfg.comm_weight > 0 and not warming_up:
             out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
         return out
 
@@ -166,7 +181,17 @@ class A2MAML(Method):
         return link * (tokens + received)
 
 
+def clean_spread(f_clean: torch.Tensor, have: torch.Tensor) -> torch.Tensor:
+    """The feature_nll scale: the variance of the clean features over the batch's sources holding
+    the modality (mean over channels), detached; 1 when fewer than two sources hold it."""
+    x = f_clean[have]
+    if x.shape[0] < 2:
+        return torch.ones((), device=f_clean.device)
+    return x.var(0).mean().detach().clamp_min(1e-8)
+
+
 UNCERTAINTY_OBJECTIVES = ("eq8", "evidence", "feature_nll")
 
-for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"):
+for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both",
+              "a2maml_oracle"):
     register_method(_name, A2MAMLConfig)(A2MAML)

@@ -45,6 +45,7 @@ class EncoderConfig:
     lidar_bev_cell: float
     lidar_bev_widths: list[int]
     lidar_bev_channels: int
+    norm: str  # the CNN encoders' normalisation: batch | group (per instance; a2maml.models.encoders.conv_norm)
 
 
 @dataclass
@@ -89,13 +90,14 @@ def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
     unknown = [m for m in enc.modalities if m not in C.MODALITIES]
     if unknown or not enc.modalities:
         raise ValueError(f"encoder.modalities must be a non-empty subset of {list(C.MODALITIES)}, got {enc.modalities}")
-    tables = {"rgb": (E.RGB_BACKBONES, enc.rgb_backbone, dict(widths=enc.rgb_widths, weights_path=enc.rgb_weights_path)),
+    tables = {"rgb": (E.RGB_BACKBONES, enc.rgb_backbone, dict(widths=enc.rgb_widths, weights_path=enc.rgb_weights_path,
+                                                                   norm=enc.norm)),
               "lidar": (E.LIDAR_BACKBONES, enc.lidar_backbone,
                         dict(widths=enc.lidar_widths, points=enc.lidar_points, k=enc.lidar_k,
                              max_points=enc.lidar_max_points,
                              ground_z=None if enc.lidar_ground_z is None else enc.lidar_ground_z / enc.point_scale,
                              bev_extent=enc.lidar_bev_extent, bev_cell=enc.lidar_bev_cell,
-                             bev_widths=enc.lidar_bev_widths, scale=enc.point_scale))}
+                             bev_widths=enc.lidar_bev_widths, scale=enc.point_scale, norm=enc.norm))}
     stages = []
     for m in enc.modalities:
         table, name, kwargs = tables[m]

@@ -25,6 +25,18 @@ import torch
 from torch import nn
 
 RGB_BACKBONES: dict[str, Callable[..., nn.Module]] = {}
+NORMS = ("batch", "group")
+
+
+def conv_norm(channels: int, norm: str) -> nn.Module:
+    """``batch``: BatchNorm (statistics of the batch while training); ``group``: GroupNorm, which
+    normalises each instance on its own, so a sensor's feature does not depend on what else is
+    in the batch (the feature_nll objective compares a clean and a corrupted pass, issue 15)."""
+    if norm == "batch":
+        return nn.BatchNorm2d(channels)
+    if norm == "group":
+        return nn.GroupNorm(min(4, channels), channels)
+    raise ValueError(f"encoder.norm={norm!r}; choose from {NORMS}")
 LIDAR_BACKBONES: dict[str, Callable[..., nn.Module]] = {}
 
 
@@ -43,11 +55,11 @@ class SmallCNN(nn.Module):
 
     name = "small_cnn"
 
-    def __init__(self, widths: Sequence[int] = (16, 32, 64), **_):
+    def __init__(self, widths: Sequence[int] = (16, 32, 64), norm: str = "batch", **_):
         super().__init__()
         layers, c_in = [], 3
         for c_out in widths:
-            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), conv_norm(c_out, norm), nn.ReLU(inplace=True)]
             c_in = c_out
         self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
         self.out_dim = c_in
@@ -270,7 +282,7 @@ class BEVNet(nn.Module):
 
     def __init__(self, bev_extent: Sequence[float] = (-16.0, 112.0, -48.0, 48.0), bev_cell: float = 2.0,
                  bev_widths: Sequence[int] = (16, 32, 32), ground_z: float | None = -0.026, scale: float = 50.0,
-                 **_):
+                 norm: str = "batch", **_):
         super().__init__()
         x0, x1, y0, y1 = (float(v) for v in bev_extent)
         if not (x1 > x0 and y1 > y0 and bev_cell > 0):
@@ -285,7 +297,7 @@ class BEVNet(nn.Module):
         self.ground_z = -1.3 if ground_z is None else float(ground_z) * self.scale  # metres, sensor height 0
         layers, c_in = [], 3
         for i, c_out in enumerate(bev_widths):
-            layers += [nn.Conv2d(c_in, c_out, 3, stride=1 if i == 0 else 2, padding=1), nn.BatchNorm2d(c_out),
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=1 if i == 0 else 2, padding=1), conv_norm(c_out, norm),
                        nn.ReLU(inplace=True)]
             c_in = c_out
         self.net = nn.Sequential(*layers)
@@ -327,10 +339,16 @@ class GaussianMapHead(nn.Module):
         super().__init__()
         self.mean = nn.Conv2d(in_channels, channels, 1)
         self.log_var = nn.Conv2d(in_channels, channels, 1)
+        # u also reads the whole map (mean and max over cells): a cell with no returns looks the
+        # same in a clean scan (nothing there) and a blacked-out one, so only the scan as a whole
+        # can tell that the sensor, not the world, is empty
+        self.log_var_global = nn.Linear(2 * in_channels, channels)
         self.bound = bound
         self.shape = (channels, *map_shape)
         self.out_features = channels * map_shape[0] * map_shape[1]
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        u = self.bound * torch.tanh(self.log_var(h) / self.bound)
+        pooled = torch.cat([h.mean((-1, -2)), h.amax((-1, -2))], dim=1)
+        raw = self.log_var(h) + self.log_var_global(pooled)[..., None, None]
+        u = self.bound * torch.tanh(raw / self.bound)
         return self.mean(h).flatten(1), u.flatten(1)

@@ -58,15 +58,18 @@ def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, b
     return fused, fused_u, any_chosen.any(-1)
 
 
-def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor) -> torch.Tensor:
+def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: torch.Tensor | float = 1.0) -> torch.Tensor:
     """The feature_nll uncertainty objective (issue 15; not in the paper), per source, mean over D:
 
-        mean_d [ stopgrad((f - f_clean)^2) * exp(-u) + u ]
+        mean_d [ stopgrad((f - f_clean)^2 / scale) * exp(-u) + u ]
 
     the Gaussian negative log-likelihood (up to constants) of the feature the same encoder gives
     the *uncorrupted* input, under the predicted log-variance u: minimised at
-    u = log((f - f_clean)^2), so u rises exactly where a corruption moves the feature. The error
-    is detached, so only u learns from this term (f is kept informative by the task loss and
-    cannot collapse onto f_clean). f, u, f_clean [..., D] -> [...]."""
-    err = (f - f_clean).detach().square()
+    u = log((f - f_clean)^2 / scale), so u rises exactly where a corruption moves the feature.
+    ``scale`` (the spread of the clean features, detached) makes the error relative: features
+    have no fixed scale, and an absolute error of small features would put every u at its lower
+    bound, clean or not. The error is detached, so only u learns from this term (f is kept
+    informative by the task loss and cannot collapse onto f_clean).
+    f, u, f_clean [..., D] -> [...]."""
+    err = ((f - f_clean).square() / scale).detach()
     return (err * torch.exp(-u) + u).mean(-1)

@@ -242,6 +242,7 @@ class SelectionPolicy(_SelectionBase):
         self.w2 = nn.Parameter(torch.randn(groups, hidden, 2) * (1 / hidden ** 0.5))
         # start by accepting: the accept logit gets a +1 bias so collaboration is explored
         self.b2 = nn.Parameter(torch.tensor([[0.0, 1.0]]).repeat(groups, 1))
+        self.accept_all_while_training = False  # set by A2MAML.set_epoch during the warm-up epochs
 
     def logits(self, rho: torch.Tensor) -> torch.Tensor:
         """rho [B, A, M] -> logits [B, A, M, 2] (k=0 reject, k=1 accept)."""
@@ -252,7 +253,10 @@ class SelectionPolicy(_SelectionBase):
         rho = stack_keys(td, [rho_key(m) for m in self.modalities])
         logits = self.logits(rho)
         prob = logits.softmax(-1)[..., 1]
-        z = eq.select(logits, self.tau, self.training) * eligible(td, self.modalities)
+        if self.training and self.accept_all_while_training:  # warm-up (A2MAML.set_epoch)
+            z = eligible(td, self.modalities).to(prob.dtype)
+        else:
+            z = eq.select(logits, self.tau, self.training) * eligible(td, self.modalities)
         return self._write(td, _with_ego(z, td, self.modalities), prob)
 
 
@@ -272,7 +276,26 @@ class EgoOnly(_SelectionBase):
         return self._write(td, _with_ego(z, td, self.modalities), z)
 
 
-SELECTORS = {"policy": SelectionPolicy, "all": AcceptAll, "ego_only": EgoOnly}
+class OracleSelection(_SelectionBase):
+    """Diagnostic only, never a competitor: accept exactly the eligible collaborator modalities
+    whose ground-truth corruption flag is False. The upper bound of what selection can give
+    (``method=a2maml_oracle``, issue 15); it reads a diagnostic key by design. Frames without
+    flags (no corruption applied) count as clean."""
+
+    def __init__(self, modalities: Sequence[str]):
+        super().__init__(modalities)
+        self.in_keys = self.in_keys + [C.corrupted_key(m) for m in self.modalities]
+
+    def forward(self, td):
+        keys = td.keys(include_nested=True)
+        eligible_now = eligible(td, self.modalities)
+        broken = torch.stack([td.get(C.corrupted_key(m)) if C.corrupted_key(m) in keys
+                              else torch.zeros_like(eligible_now[..., 0]) for m in self.modalities], dim=2)
+        z = (eligible_now & ~broken).float()
+        return self._write(td, _with_ego(z, td, self.modalities), z)
+
+
+SELECTORS = {"policy": SelectionPolicy, "all": AcceptAll, "ego_only": EgoOnly, "oracle": OracleSelection}
 
 
 # ------------------------------------------------------------ Eq. 6-7: aggregation

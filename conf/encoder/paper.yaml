@@ -24,3 +24,4 @@ lidar_bev_extent: [-16.0, 112.0, -48.0, 48.0]   # x_min, x_max (forward), y_min,
 lidar_bev_cell: 2.0                              # metres per raster cell (64 x 48 cells)
 lidar_bev_widths: [16, 32, 32]                   # CNN widths; every layer after the first halves the grid
 lidar_bev_channels: 8                            # C of the f and u maps (8 x 16 x 12 values each)
+norm: batch    # small_cnn and bev: batch (BatchNorm) | group (GroupNorm: per instance, docs/method.md)

@@ -17,4 +17,6 @@ uncertainty_objective: eq8  # eq8: u + exp(-u) - 1; evidence: per-source informa
 comm_weight: 0.01          # bandwidth term: lambda_c x expected KiB received per link (selection only; docs/method.md)
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
 pose_embedding: false      # add a learned embedding of each agent's pose to its features before fusion (not in the paper; docs/method.md)
+policy_warmup_epochs: 0    # training epochs that accept everything before pi_theta decides (docs/method.md)
+selection_oracle: false    # diagnostic only: select by the ground-truth corruption flags (method=a2maml_oracle)
 fusion_dim: 64             # per-modality projection before concatenation into F
