@@ -187,19 +187,9 @@ def test_feature_nll_target_is_the_encoder_on_the_clean_input():
         broken.set((C.AGENTS, "lidar", "mask"), torch.zeros_like(td.get(C.LIDAR_MASK)))  # every LiDAR blacked out
         broken.set(C.CLEAN, clean)
         out = model(broken)
-        pairs = dict(zip(model.modalities, model.clean_features(out)))
-    given, target = pairs["lidar"]
-    torch.testing.assert_close(target, reference)
-    torch.testing.assert_close(given, out.get(C.feature_key("lidar")))
-    assert not torch.allclose(given, reference)
-    # in training mode too the pair comes from the encoders in evaluation mode (fixed statistics):
-    # a clean sensor's error is exactly 0, however the corruption changed the rest of the batch
-    model.train()
-    with torch.no_grad():
-        out = model(broken.clone())
-        given_rgb, target_rgb = model.clean_features(out)[model.modalities.index("rgb")]
-    torch.testing.assert_close(given_rgb, target_rgb)  # the RGB was not corrupted
-    assert all(e.training for e in model.encoders)  # modes restored
+        targets = dict(zip(model.modalities, model.clean_features(out)))
+    torch.testing.assert_close(targets["lidar"], reference)
+    assert not torch.allclose(out.get(C.feature_key("lidar")), reference)
 
 
 def test_rho_auroc_by_hand():

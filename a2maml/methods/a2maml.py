@@ -122,8 +122,8 @@ class A2MAML(Method):
             out["loss_evidence"] = (bce * avail).sum() / count
         elif objective == "feature_nll":
             have = [avail[..., i] > 0 for i in range(len(fs))]
-            per_source = torch.stack([eq.feature_nll(u, f_given, f_clean, clean_spread(f_clean, h))
-                                      for u, (f_given, f_clean), h in zip(us, self.clean_features(td), have)], -1)
+            per_source = torch.stack([eq.feature_nll(u, f, f_clean, clean_spread(f_clean, h)) for f, u, f_clean, h in
+                                      zip(fs, us, self.clean_features(td), have)], -1)
         else:
             per_source = torch.stack([(u + torch.exp(-u) - 1).mean(-1) for u in us], -1)
         out["loss_uncertainty"] = self.cfg.uncertainty_weight * (per_source * avail).sum() / count
@@ -132,32 +132,24 @@ class A2MAML(Method):
             out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
         return out
 
-    def clean_features(self, td: TensorDictBase) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per modality, (f of the input as given, f of the uncorrupted input ``C.CLEAN``), both from
-        the encoders in evaluation mode and without gradient: the error a corruption causes, measured
-        with fixed normalisation statistics. (In training mode BatchNorm normalises by the batch,
-        whose make-up the corruption changes, so even a clean sensor's feature would move.)
+    def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
+        """f of every agent per modality on the uncorrupted input (``C.CLEAN``), without gradient.
 
-        Outside training there is no clean copy: both are the input's features (error 0, the term
+        Outside training there is no clean copy and no target: the error is then 0 (the term
         reduces to mean(u)); while training a batch without the copy is refused."""
         if C.CLEAN not in td.keys():
             if self.training:
                 raise KeyError(f"method.uncertainty_objective=feature_nll trains on the batch's clean sensor copy "
                                f"{C.CLEAN!r} (trainers.trainer.clean_sensor_copy), which this batch lacks")
-            return [(td.get(S.feature_key(m)).detach(),) * 2 for m in self.modalities]
+            return [td.get(S.feature_key(m)).detach() for m in self.modalities]
         agents = td.get(C.AGENTS).copy()  # shallow: only the sensor subtrees are replaced
         agents.update(td.get(C.CLEAN))
         clean = td.exclude(C.CLEAN, C.AGENTS)
         clean.set(C.AGENTS, agents)
-        given = td.exclude(C.CLEAN).copy()
-        modes = [e.training for e in self.encoders]
         with torch.no_grad():
             for encoder in self.encoders:
-                encoder.eval()
-                clean, given = encoder(clean), encoder(given)
-        for encoder, mode in zip(self.encoders, modes):
-            encoder.train(mode)
-        return [(given.get(S.feature_key(m)), clean.get(S.feature_key(m))) for m in self.modalities]
+                clean = encoder(clean)
+        return [clean.get(S.feature_key(m)) for m in self.modalities]
 
     def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
         """E[KiB received per link] under the policy's accept probabilities (differentiable in theta).
