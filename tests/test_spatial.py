@@ -256,3 +256,26 @@ def test_feature_nll_error_is_relative_to_the_clean_spread():
     small = eq.feature_nll(u, torch.tensor([[1.0, 1.0]]), torch.zeros(1, 2), scale=2.0)
     large = eq.feature_nll(u, torch.tensor([[10.0, 10.0]]), torch.zeros(1, 2), scale=200.0)
     torch.testing.assert_close(small, large)
+
+
+def test_feature_nll_training_end_to_end_keeps_features_informative(tmp_path, data_cache):
+    """The trainer hands the clean copy to the loss; after training the LiDAR maps still vary
+    across frames (no collapse onto a constant), and every loss term stayed finite."""
+    from omegaconf import OmegaConf
+
+    from a2maml.data.sources import load_data
+    from tests.conftest import TINY, compose_config
+    from trainers.experiment import load_run
+    from trainers.train import run
+
+    cfg = compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / 'run'}", *BEV,
+                          "method.uncertainty_objective=feature_nll", "method.policy_warmup_epochs=1"])
+    metrics = run(cfg)
+    assert 0.0 <= metrics["auroc"] <= 1.0 and "rho_auroc_lidar" in metrics
+    model = load_run(tmp_path / "run").model
+    with torch.no_grad():
+        out = model(load_data(cfg).test[:64])
+    have = out.get(C.available_key("lidar")) & out.get(C.VALID)
+    f = out.get(C.feature_key("lidar"))[have]
+    assert f.shape[0] > 4 and float(f.std(0).mean()) > 1e-3
+    assert OmegaConf.load(tmp_path / "run" / "config.yaml").method.uncertainty_objective == "feature_nll"

@@ -1,4 +1,4 @@
-# CPU default encoders: small CNN (RGB) and PointNet (LiDAR).
+# CPU default encoders: small CNN (RGB) and the spatial BEV encoder (LiDAR; issue 15, docs/method.md).
 defaults:
   - encoder_schema
   - _self_
@@ -7,7 +7,7 @@ modalities: [rgb, lidar]
 rgb_backbone: small_cnn
 rgb_widths: [16, 32, 64]
 rgb_weights_path: null
-lidar_backbone: pointnet
+lidar_backbone: bev          # f and u maps on one ego-centred grid (chosen on validation, docs/method.md); pointnet: the earlier vector encoder
 lidar_widths: [32, 64, 128]
 lidar_points: [512, 128]   # only used by point_transformer
 lidar_k: 16
