@@ -8,8 +8,11 @@ from . import contract as C
 
 
 def random_batch(batch: int = 4, agents: int = 4, height: int = 32, width: int = 32, points: int = 256,
-                 modalities=C.MODALITIES, seed: int = 0, p_missing: float = 0.25) -> TensorDict:
-    """Random frames [batch] with ``agents`` slots; ego (slot 0) always valid with all modalities."""
+                 modalities=C.MODALITIES, seed: int = 0, p_missing: float = 0.25, clean_copy: bool = True) -> TensorDict:
+    """Random frames [batch] with ``agents`` slots; ego (slot 0) always valid with all modalities.
+
+    ``clean_copy`` adds ``C.CLEAN``, the uncorrupted sensors (here: the same data), as the trainer
+    does before corrupting a training batch, so the batch trains every uncertainty objective."""
     g = torch.Generator().manual_seed(seed)
     valid = torch.rand(batch, agents, generator=g) < 0.85
     valid[:, 0] = True
@@ -29,9 +32,12 @@ def random_batch(batch: int = 4, agents: int = 4, height: int = 32, width: int =
             pts = torch.randn(batch, agents, points, 3, generator=g) * 20
             mask = (torch.rand(batch, agents, points, generator=g) > 0.3) & avail[..., None]
             group["lidar"] = {"points": pts * mask[..., None], "mask": mask, "available": avail}
+    agents_td = TensorDict(group, batch_size=[batch, agents])
+    extra = {C.CLEAN: agents_td.select(*modalities).clone()} if clean_copy else {}
     return TensorDict(
         {
-            C.AGENTS: TensorDict(group, batch_size=[batch, agents]),
+            **extra,
+            C.AGENTS: agents_td,
             C.LABEL: (torch.rand(batch, generator=g) > 0.5).float(),
             C.INDEX: torch.arange(batch),
             C.SCENARIO_ID: torch.zeros(batch, dtype=torch.int64),

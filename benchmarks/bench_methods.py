@@ -25,6 +25,8 @@ import torch
 from a2maml.methods import METHODS
 from a2maml.testing import random_batch
 from trainers.experiment import build_model, compose
+from trainers.trainer import clean_sensor_copy
+from a2maml import contract as C
 
 BATCH, AGENTS, HEIGHT, WIDTH, POINTS = 32, 4, 48, 48, 1024
 
@@ -42,7 +44,10 @@ class TrainStep:
 
     def __call__(self, td) -> None:
         self.model.train()
-        out = self.model(td.clone())
+        td = td.clone()
+        if getattr(self.model, "needs_clean_inputs", False):  # feature_nll: the trainer's clean copy
+            td.set(C.CLEAN, clean_sensor_copy(td))
+        out = self.model(td)
         loss = sum(self.model.losses(out).values())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -23,6 +23,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from a2maml.testing import random_batch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from trainers.experiment import build_model, compose  # noqa: E402  (the one config -> model assembly)
+from trainers.trainer import clean_sensor_copy  # noqa: E402
+from a2maml import contract as C  # noqa: E402
 
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
 
@@ -40,6 +42,8 @@ def bench(preset, steps, method="a2maml", overrides=()):
     model = build_model(compose([f"preset={preset}", f"method={method}", *overrides]), 4)
     size = SIZES[preset]
     batch = random_batch(32, 4, size["height"], size["width"], size["points"], seed=0)
+    if getattr(model, "needs_clean_inputs", False):  # feature_nll: the trainer's clean copy (no corruption here)
+        batch.set(C.CLEAN, clean_sensor_copy(batch))
     opt = torch.optim.Adam(model.parameters(), 1e-3)
 
     def step():

@@ -23,6 +23,9 @@ from a2maml.models import stages as S
 from a2maml.testing import random_batch
 
 TRAINED_AGENTS = 4
+# the vector LiDAR encoder, for the tests whose hand computations assume D values per modality
+# (the map encoder, the default, is covered for every method in tests/test_spatial.py)
+VECTOR = "encoder.lidar_backbone=pointnet"
 FUSED = (S.FUSED, "embedding")
 SIZES = dict(height=16, width=16, points=64)  # random_batch image/point sizes (small_cnn pools globally)
 SIZES_RGB = (3, 3, SIZES["height"], SIZES["width"])  # [frames, C, H, W] of one agent slot
@@ -32,7 +35,7 @@ SIZES_RGB = (3, 3, SIZES["height"], SIZES["width"])  # [frames, C, H, W] of one 
 FIXED_SLOTS = {"a2maml_wo_bayesian", "a2maml_wo_both"}
 # Parameters that get no gradient by design, per method (name substring -> why).
 NO_GRADIENT_BY_DESIGN = {
-    name: {".head.log_var.": "agent-level baselines use the encoders' mean feature only; u is never read"}
+    name: {".head.log_var": "agent-level baselines use the encoders' mean feature only; u is never read"}
     for name in ("v2vnet", "who2com", "when2com", "v2x_vit")
 }
 
@@ -188,10 +191,10 @@ def test_package_bytes_follow_the_documented_convention():
     # blind: pose (3) + speed (1) + one availability flag per modality (2), no sensor data
     expected = {"v2vnet": message + 3, "v2x_vit": message + 5, "blind": 3 + 1 + 2}
     for name, values in expected.items():
-        model = build(name)
+        model = build(name, TRAINED_AGENTS, VECTOR)
         torch.testing.assert_close(model.package_bytes(run(model, td, False)), links * values * 4)
     for name in ("who2com", "when2com"):
-        model = build(name)
+        model = build(name, TRAINED_AGENTS, VECTOR)
         for train in (True, False):
             out = run(model, td, train)
             used = out.get((C.AGENTS, "link_used")).float()
@@ -232,7 +235,7 @@ class _FirstDims(nn.Module):
 
 def _crafted(name: str, scores: list[float]):
     """The method's fusion stage rigged so score_j = embedding_j[0], and a frame with those scores."""
-    model = build(name)
+    model = build(name, TRAINED_AGENTS, VECTOR)
     stage = model.fusion.eval()
     handshake, key_dim = stage.handshake, stage.handshake.w_general.shape[0]
     query = torch.zeros(handshake.w_general.shape[1])
@@ -332,7 +335,7 @@ def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part()
     0.5 (f^2 + e^u - u - 1) (zero at the prior f = 0, u = 0), plus a per-source BCE whose
     gradient reaches its read-out and the encoders' u (docs/method.md)."""
     td = batch(frames=6, seed=4)
-    model = build("a2maml", TRAINED_AGENTS, "method.uncertainty_objective=evidence")
+    model = build("a2maml", TRAINED_AGENTS, "method.uncertainty_objective=evidence", VECTOR)
     out = run(model, td, True)
     losses = model.losses(out)
     assert set(losses.keys()) >= {"loss_task", "loss_evidence", "loss_uncertainty"}

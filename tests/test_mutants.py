@@ -60,13 +60,25 @@ def test_the_task_loss_alone_trains_the_policy_through_the_straight_through_esti
     assert policy.w2.grad is not None and float(policy.w2.grad.abs().sum()) > 0
 
 
-def test_the_default_uncertainty_loss_is_eq8_made_well_posed():  # M10
-    model = build("a2maml").train()
+def test_the_eq8_uncertainty_loss_is_eq8_made_well_posed():  # M10
+    model = build("a2maml", overrides=["method.uncertainty_objective=eq8", "encoder.lidar_backbone=pointnet"]).train()
     td = random_batch(batch=4, height=24, width=24, points=128)
     out = model(td)
     f = S.stack_keys(out, [S.log_var_key(m) for m in model.modalities])
     avail = S.eligible_sources(out, model.modalities).float()
     want = model.cfg.uncertainty_weight * ((f + torch.exp(-f) - 1).mean(-1) * avail).sum() / avail.sum()
+    torch.testing.assert_close(model.losses(out)["loss_uncertainty"], want)
+
+
+def test_the_default_feature_nll_loss_on_an_uncorrupted_batch_is_the_mean_log_variance():
+    """Its clean copy equal to the input, every feature error is 0 and feature_nll reduces to
+    lambda x mean(u) over the available sources (a sign flip or a dropped term changes that)."""
+    model = build("a2maml").train()
+    assert model.cfg.uncertainty_objective == "feature_nll"
+    out = model(random_batch(batch=4, height=24, width=24, points=128))
+    avail = S.eligible_sources(out, model.modalities).float()
+    mean_u = torch.stack([out.get(S.log_var_key(m)).mean(-1) for m in model.modalities], -1)
+    want = model.cfg.uncertainty_weight * (mean_u * avail).sum() / avail.sum()
     torch.testing.assert_close(model.losses(out)["loss_uncertainty"], want)
 
 

@@ -170,7 +170,7 @@ def test_feature_nll_value_and_gradient_by_hand():
 
 def test_feature_nll_needs_the_clean_copy_while_training():
     model = build("a2maml", 4, [*BEV, "method.uncertainty_objective=feature_nll"]).train()
-    out = model(random_batch(2, 4))
+    out = model(random_batch(2, 4, clean_copy=False))
     with pytest.raises(KeyError, match="clean"):
         model.losses(out)
 
@@ -179,7 +179,7 @@ def test_feature_nll_target_is_the_encoder_on_the_clean_input():
     from trainers.trainer import clean_sensor_copy
 
     model = build("a2maml", 4, [*BEV, "method.uncertainty_objective=feature_nll"]).eval()
-    td = random_batch(3, 4, p_missing=0.0)
+    td = random_batch(3, 4, p_missing=0.0, clean_copy=False)
     clean = clean_sensor_copy(td)
     with torch.no_grad():
         reference = model(td.clone()).get(C.feature_key("lidar"))

@@ -182,7 +182,7 @@ def test_bad_batches_get_clear_errors():
 
 
 def test_package_bytes_counts_tokens_features_and_variances():
-    model = build("a2maml").eval()
+    model = build("a2maml", overrides=["encoder.lidar_backbone=pointnet"]).eval()  # D values per modality
     td = random_batch(8, 4, 48, 48, 256, seed=9)
     with torch.no_grad():
         out = model(td)
