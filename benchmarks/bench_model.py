@@ -20,8 +20,8 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from a2maml.testing import random_batch
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's package, not an installed one
+from a2maml.testing import random_batch  # noqa: E402
 from trainers.experiment import build_model, compose  # noqa: E402  (the one config -> model assembly)
 from trainers.trainer import clean_sensor_copy  # noqa: E402
 from a2maml import contract as C  # noqa: E402

@@ -103,3 +103,34 @@ def test_a_single_valued_override_narrows_the_expected_grid(tmp_path):
                                      "corruption": {"p": 0.3}, "seed": 0}), d / "config.yaml")
     grid = {(g["method"], g["seed"]) for g in expected_grid(tmp_path)}
     assert grid == {("single_agent", 0), ("a2maml", 0)}
+
+
+def test_uncertainty_checks_are_computed_from_the_runs():
+    """Issue 15's checks: rho AUROC thresholds, acceptance ratio, paired wins, the collaborators'
+    control and the p = 0.7 comparison, each read off crafted runs."""
+    from trainers.report import aggregate, uncertainty_checks, uncertainty_table
+
+    rho = {"rho_auroc_rgb": 0.95, "rho_auroc_lidar": 0.99, "rho_auroc_rgb_motion_blur": 0.7,
+           "rho_auroc_lidar_blackout": 1.0}
+
+    def r(method, seed, auroc, adr, p=0.3, **extra):
+        return {"method": method, "scenario": "overtaking", "p": p, "seed": seed, "auroc": auroc, "adr": adr,
+                **extra}
+
+    runs = [r("a2maml", s, 0.80 + 0.01 * s, 0.7, accept_rate_clean=0.9, accept_rate_corrupted=0.4,
+              sensors_ego_auroc=0.70, **rho) for s in range(4)]
+    runs += [r("single_agent", s, 0.70, 0.7 - 0.1 * (s == 3)) for s in range(4)]  # ADR ties on seeds 0-2
+    runs += [r("blind", s, 0.60, 0.5) for s in range(4)]
+    runs += [r("a2maml", 0, 0.75, 0.6, p=0.7), r("a2maml_wo_selection", 0, 0.70, 0.6, p=0.7),
+             r("a2maml_oracle", 0, 0.78, 0.6, p=0.7)]
+    agg = aggregate(runs)
+    text = "\n".join(uncertainty_checks(runs, agg))
+    assert "rho AUROC >= 0.9 per modality and >= 0.8 per type: **does not hold**" in text  # blur 0.7
+    assert "lowest type rgb_motion_blur 0.700" in text
+    assert "accepts corrupted at most half as often as clean: **holds** (0.400 vs 0.900)" in text
+    assert "above Single-Agent on >= 3 of 4 paired seeds: **does not hold** (AUROC 4/4, ADR 1/4)" in text
+    assert "above Sensor-blind on >= 3 of 4 paired seeds: **holds** (AUROC 4/4, ADR 4/4)" in text
+    assert "lowers its AUROC: **holds** (0.815 -> 0.700)" in text
+    assert "at p = 0.7, AUROC above w/o selection: **holds** (0.750 vs 0.700); oracle selection 0.780 (gap +0.030)" in text
+    table = "\n".join(uncertainty_table(agg))
+    assert "| a2maml | overtaking | 0.3 | 4 | 0.950±0.000 |" in table
