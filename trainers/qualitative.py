@@ -74,3 +74,62 @@ def selection_figure(run_dir: Path, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def uncertainty_figure(run_dir: Path, path: Path) -> Path | None:
+    """Issue 15's pictures from a trained run: the distribution of rho for clean sensors and each
+    corruption type (per modality), and for one frame the ego's, one collaborator's and the fused
+    LiDAR u maps (mean over channels) on the ego-centred grid. None if the run has no LiDAR map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg, model, test, corruption = load_run(run_dir)
+    encoder = next((s for s in model.pipeline if getattr(s, "modality", None) == "lidar"), None)
+    if encoder is None or encoder.map_shape is None or C.rho_key("lidar") is None:
+        return None
+    outs = []
+    with torch.no_grad():
+        for batch in iterate_batches(test, 512, shuffle=False):
+            outs.append(model(corruption(batch, stream=0)))
+    out = torch.cat(outs)
+    fig, axes = plt.subplots(1, 5, figsize=(19, 3.6))
+    names = {"rgb": RGB_TYPES, "lidar": LIDAR_TYPES}
+    for ax, m in zip(axes[:2], C.MODALITIES):
+        if C.rho_key(m) not in out.keys(include_nested=True):
+            ax.set_axis_off()
+            continue
+        have = out[C.available_key(m)] & out[C.VALID]
+        rho, kind = out[C.rho_key(m)][have], out[C.corruption_type_key(m)][have].long()
+        for k, label in [(-1, "clean"), *enumerate(names[m])]:
+            values = rho[kind == k]
+            if len(values):
+                ax.hist(values.numpy(), bins=40, alpha=0.5, density=True, label=f"{label} ({len(values)})")
+        ax.set_title(f"{m}: rho by corruption type (test)")
+        ax.set_xlabel("rho = mean of u")
+        ax.legend(fontsize=7)
+    # a frame where a linked collaborator has a clean LiDAR and the ego's is corrupted or absent if any
+    lid = out[C.available_key("lidar")] & out[C.VALID]
+    collab_ok = (lid & ~out[C.corrupted_key("lidar")] & out[C.IN_RANGE])[:, 1:]
+    score = collab_ok.any(1).float() * 2 + (out[C.corrupted_key("lidar")][:, 0] | ~lid[:, 0]).float()
+    i = int(score.argmax())
+    j = 1 + int(collab_ok[i].float().argmax())
+    c, h, w = encoder.map_shape
+    maps = [("ego (agent 0)", out[C.log_var_key("lidar")][i, 0]), (f"collaborator {j}", out[C.log_var_key("lidar")][i, j]),
+            ("fused (Eq. 7)", out[C.fused_key("lidar", "log_var")][i])]
+    x0, x1, y0, y1 = encoder.backbone.extent
+    for ax, (title, u) in zip(axes[2:], maps):
+        image = u.view(c, h, w).mean(0).numpy()
+        # rows run forward (x), columns left (y): show forward up, left to the left
+        shown = ax.imshow(image[::-1, ::-1], extent=(y1, y0, x0, x1), cmap="magma", vmin=-encoder.bound,
+                          vmax=encoder.bound, aspect="auto")
+        ax.set_title(f"frame {i}: u map, {title}", fontsize=9)
+        ax.set_xlabel("y (m, left +)")
+        ax.set_ylabel("x (m, forward)")
+        ax.plot([0], [0], "c^")
+    fig.colorbar(shown, ax=axes[2:], fraction=0.02)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return path

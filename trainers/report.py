@@ -582,6 +582,17 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                 lines += ["## Qualitative example of active selection", "", "![selection](fig_selection.png)", ""]
             except Exception as err:  # the tables matter more than the picture
                 lines += [f"(qualitative figure failed: {err})", ""]
+            try:
+                from trainers.qualitative import uncertainty_figure
+
+                if uncertainty_figure(Path(a2[0]["_dir"]), out / "fig_uncertainty.png"):
+                    lines += ["## The uncertainty token and the u maps (issue 15)", "",
+                              "Left: rho of clean and corrupted sensors by corruption type on the test split. Right: "
+                              "for one test frame, the LiDAR u map of the ego, of a collaborator and after the "
+                              "per-cell fusion, on the ego-centred grid (the ego at the triangle, forward up).", "",
+                              "![uncertainty](fig_uncertainty.png)", ""]
+            except Exception as err:
+                lines += [f"(uncertainty figure failed: {err})", ""]
     if grid is None:
         lines += ["No multirun.yaml found: the expected grid is unknown, so missing runs cannot be listed.", ""]
     elif missing:
