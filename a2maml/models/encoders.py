@@ -292,7 +292,7 @@ class BEVNet(nn.Module):
             raise ValueError(f"encoder.lidar_bev_extent={list(bev_extent)} does not cover the ego at (0, 0): the "
                              "grid is ego-centred and must hold the ego's own position")
         if (x1 - x0) / bev_cell < 4 or (y1 - y0) / bev_cell < 4:
-            raise ValueError(f"encoder.lidar_bev_extent / lidar_bev_cell give fewer than 4 cells a side")
+            raise ValueError("encoder.lidar_bev_extent / lidar_bev_cell give fewer than 4 cells a side")
         self.extent, self.cell, self.scale = (x0, x1, y0, y1), float(bev_cell), float(scale)
         self.ground_z = -1.3 if ground_z is None else float(ground_z) * self.scale  # metres, sensor height 0
         layers, c_in = [], 3
