@@ -87,7 +87,7 @@ def uncertainty_figure(run_dir: Path, path: Path) -> Path | None:
 
     cfg, model, test, corruption = load_run(run_dir)
     encoder = next((s for s in model.pipeline if getattr(s, "modality", None) == "lidar"), None)
-    if encoder is None or encoder.map_shape is None or C.rho_key("lidar") is None:
+    if encoder is None or encoder.map_shape is None:
         return None
     outs = []
     with torch.no_grad():

@@ -80,14 +80,19 @@ class A2MAML(Method):
             self.evidence_weight = nn.ParameterList([nn.Parameter(torch.zeros(self.feature_sizes[m])) for m in mods])
             self.evidence_bias = nn.Parameter(torch.zeros(len(mods)))
 
+    @property
+    def policy(self) -> S.SelectionPolicy | None:
+        """The learned selection stage, if this variant has one (derived from the pipeline, not stored:
+        a second attribute would register the module twice in the state dict)."""
+        return next((s for s in self.pipeline if isinstance(s, S.SelectionPolicy)), None)
+
     def set_epoch(self, epoch: int) -> None:
         """Called by the trainer before each training epoch: during the first
         ``policy_warmup_epochs`` the policy accepts every eligible modality (and pays no
         bandwidth), so the fusion learns to use collaborators before pi_theta judges them;
         without it a policy that rejects early never sees what a source is worth (docs/method.md)."""
-        selector = next((s for s in self.pipeline if isinstance(s, S.SelectionPolicy)), None)
-        if selector is not None:
-            selector.accept_all_while_training = epoch < self.cfg.policy_warmup_epochs
+        if self.policy is not None:
+            self.policy.accept_all_while_training = epoch < self.cfg.policy_warmup_epochs
 
     def losses(self, td: TensorDictBase):
         """Eq. 8 plus, with selection, the bandwidth term; the uncertainty term has two forms.
@@ -127,7 +132,8 @@ class A2MAML(Method):
         else:
             per_source = torch.stack([(u + torch.exp(-u) - 1).mean(-1) for u in us], -1)
         out["loss_uncertainty"] = self.cfg.uncertainty_weight * (per_source * avail).sum() / count
-        warming_up = any(getattr(s, "accept_all_while_training", False) for s in self.pipeline)
+        policy = self.policy
+        warming_up = policy is not None and policy.accept_all_while_training
         if self.uses_tokens and self.cfg.comm_weight > 0 and not warming_up:
             out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
         return out
