@@ -110,6 +110,10 @@ def register_configs() -> None:
 
     if not OmegaConf.has_resolver("a2maml.dirname"):
         OmegaConf.register_new_resolver("a2maml.dirname", short_dirname)
+    if not OmegaConf.has_resolver("a2maml.world_size"):  # torchrun's WORLD_SIZE or a SLURM step's tasks
+        from a2maml.distributed import world_size
+
+        OmegaConf.register_new_resolver("a2maml.world_size", lambda: world_size())
     cs = ConfigStore.instance()
     for group, node in SCHEMAS.items():
         cs.store(group=group, name=f"{group}_schema", node=node)

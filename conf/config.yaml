@@ -24,11 +24,11 @@ hydra:
     # examples (main job, ablation, paper preset, ...) never share a run directory (issue 13);
     # a run directory holding another config's finished run is refused (trainers/train.py)
     # (cut to 120 characters plus a hash of the whole, and ddp<N> for a DDP run: a2maml.config.short_dirname)
-    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${oc.env:WORLD_SIZE,1}}
+    dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${a2maml.world_size:}}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     # as run.dir: two jobs of one sweep that differ in any other key never share a directory
-    subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${oc.env:WORLD_SIZE,1}}
+    subdir: ${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${a2maml.world_size:}}
   job:
     chdir: false
     config:

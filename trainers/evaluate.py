@@ -28,6 +28,7 @@ import torch
 
 from a2maml.data.controls import check_controls
 from a2maml.data.sources import load_data
+from a2maml.distributed import cpu_threads
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
 from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_controls, resolve_device
@@ -43,8 +44,9 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     cfg, ckpt, ckpt_path, model = run.cfg, run.checkpoint, run_dir / "checkpoints" / "last.pt", run.model
     check_controls(cfg.eval.controls)
     config_fingerprint = fingerprint(cfg)
-    if cfg.trainer.num_threads > 0:
-        torch.set_num_threads(cfg.trainer.num_threads)
+    threads = cpu_threads(cfg.trainer.num_threads)
+    if threads > 0:
+        torch.set_num_threads(threads)
     data = load_data(cfg)
     stored_path = run_dir / "metrics.json"
     stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}

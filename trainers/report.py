@@ -481,6 +481,41 @@ def benchmark_checks(agg, p: float = 0.3) -> list[str]:
     return lines
 
 
+def _grid_key(point: dict) -> tuple:
+    return (str(point["method"]), str(point["scenario"]), round(float(point["p"]), 3), int(point["seed"]))
+
+
+def unfinished_jobs(root: Path) -> dict:
+    """The run directories under ``root`` whose job started (``job.json``, trainers/cluster.py) but
+    wrote no ``metrics.json``, keyed like the expected grid; the newest record wins."""
+    jobs = {}
+    for path in sorted(root.rglob("job.json"), key=lambda p: p.stat().st_mtime):
+        if (path.parent / "metrics.json").is_file():
+            continue
+        try:
+            job = json.loads(path.read_text())
+            jobs[_grid_key(job)] = {**job, "_dir": str(path.parent)}
+        except (ValueError, KeyError, TypeError):  # a torn or foreign job.json: not a record of ours
+            continue
+    return jobs
+
+
+def describe_job(job: dict | None) -> str:
+    """One line on why a run of the grid has no metrics: never started, failed (with its error
+    and logs), or started and never finished (killed: time limit, memory, pre-emption)."""
+    if job is None:
+        return "never started (no run directory with a job.json)"
+    logs = [job.get("log")] + [job.get("scheduler_log", {}).get(k) for k in ("stdout", "stderr")]
+    where = "; log: " + ", ".join(f"`{p}`" for p in logs if p)
+    if job.get("status") == "failed":
+        return f"**failed** ({job.get('error', 'unknown error')}){where}"
+    if job.get("status") == "done":
+        return f"finished, but its metrics.json is gone (deleted or moved from `{job.get('_dir')}`)"
+    slurm = f", SLURM job {job['slurm_job_id']}" if job.get("slurm_job_id") else ""
+    return (f"**unfinished**: started {job.get('started', '?')} on {job.get('host', '?')}{slurm} and wrote no "
+            f"metrics.json (killed, timed out or still running; `skip_done=true` reruns it){where}")
+
+
 def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Path:
     out = out or root
     out.mkdir(parents=True, exist_ok=True)
@@ -596,8 +631,10 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     if grid is None:
         lines += ["No multirun.yaml found: the expected grid is unknown, so missing runs cannot be listed.", ""]
     elif missing:
+        jobs = unfinished_jobs(root)
         lines += [f"## Missing or failed runs ({len(missing)})", ""]
-        lines += [f"- {g['method']} / {g['scenario']} / p={g['p']} / seed={g['seed']}" for g in missing] + [""]
+        lines += [f"- {g['method']} / {g['scenario']} / p={g['p']} / seed={g['seed']}: "
+                  + describe_job(jobs.get(_grid_key(g))) for g in missing] + [""]
     else:
         lines += ["All runs of the sweep finished.", ""]
     (out / "results.md").write_text("\n".join(lines))

@@ -29,6 +29,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls
+from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
+from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
 from trainers.trainer import VAL_STREAM, Trainer, class_balance_weight
@@ -56,7 +58,7 @@ def fingerprint(cfg: DictConfig) -> str:
             c.get(node, {}).pop(rest[0], None)
         else:
             c.pop(node, None)
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    world = world_size()
     if world > 1:  # DDP trains on other batches: not the one-process run's result (single runs keep their hash)
         c["world_size"] = world
     return hashlib.sha256(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -199,10 +201,34 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
     """Everything the Hydra app does, callable from tests with a composed config."""
     if run_dir is None:
         run_dir = Path(cfg.run_dir) if cfg.get("run_dir") else Path(HydraConfig.get().runtime.output_dir)
-    check_run_config(cfg)
+    # `srun -n N python -m trainers.train`: each SLURM task one DDP rank, as under torchrun
+    adopt_slurm_ddp()
     run_dir.mkdir(parents=True, exist_ok=True)
     with run_dir_lock(run_dir):
-        return _run(cfg, run_dir, trainer_hooks)
+        main_rank = int(os.environ.get("RANK", "0")) == 0
+        # job.json: which run this is and where its logs are, so the report can list a failed
+        # job with its log (trainers/cluster.py); rewritten when the job ends.
+        record = {**_identity(cfg), **job_record(run_dir), "status": "running"}
+        if main_rank:
+            write_atomic(run_dir / "job.json", json.dumps(record, indent=2))
+        try:
+            check_run_config(cfg)
+            result = _run(cfg, run_dir, trainer_hooks)
+        except Exception as err:
+            log.error("run failed: %s: %s (run directory %s)", type(err).__name__, err, run_dir)
+            if main_rank:
+                write_atomic(run_dir / "job.json", json.dumps(failure_record(record, err), indent=2))
+            raise
+        if main_rank:
+            write_atomic(run_dir / "job.json", json.dumps({**record, "status": "done"}, indent=2))
+        return result
+
+
+def _identity(cfg: DictConfig) -> dict:
+    """The sweep coordinates of a run, read without resolving anything that could fail."""
+    select = lambda key: OmegaConf.select(cfg, key, default=None, throw_on_resolution_failure=False)
+    return {"method": select("method.name"), "scenario": select("scenario.name"), "p": select("corruption.p"),
+            "seed": select("seed")}
 
 
 def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
@@ -216,13 +242,16 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         if (run_dir / "checkpoints" / "last.pt").is_file() and not (run_dir / "metrics.json").is_file():
             log.warning("%s holds an unfinished run (checkpoints/last.pt, no metrics.json); training from scratch. "
                         "Pass resume=true to continue it instead (issue 12, T3)", run_dir)
-        if (run_dir / "logs").is_dir():  # a fresh start: its log rows must not be appended to the old run's
+        # a fresh start: its log rows must not be appended to the old run's. Only the main rank
+        # writes logs, so only it moves them (a DDP rank 1 once moved rank 0's new logs away)
+        if int(os.environ.get("RANK", "0")) == 0 and (run_dir / "logs").is_dir():
             k = 1 + sum(1 for _ in run_dir.glob("logs.previous-*"))
             os.replace(run_dir / "logs", run_dir / f"logs.previous-{k}")
             log.warning("moved the previous run's logs of %s to logs.previous-%d", run_dir, k)
     controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
-    if cfg.trainer.num_threads > 0:
-        torch.set_num_threads(cfg.trainer.num_threads)
+    threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
+    if threads > 0:
+        torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
 
     data = load_data(cfg)
@@ -230,7 +259,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     weight = class_balance_weight(data.train) if cfg.trainer.class_balance else None
     model = build_model(cfg, num_agents, brake_weight=weight)
     corruption = build_corruption(cfg)
-    logger = make_logger(cfg, run_dir)
+    logger = make_logger(cfg, run_dir) if int(os.environ.get("RANK", "0")) == 0 else None
     trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,
                       fingerprint(cfg), logger=logger, val=data.val)
     for hook, fns in (trainer_hooks or {}).items():

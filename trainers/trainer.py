@@ -36,6 +36,7 @@ from a2maml import contract as C
 from a2maml.data.controls import CONTROL_PREFIX, check_controls, make_control
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
+from a2maml.distributed import adopt_slurm_ddp
 from a2maml.metrics import EvalMetrics
 
 HOOKS = ("pre_epoch", "process_optim_batch", "post_loss", "post_optim", "post_steps", "post_epoch")
@@ -61,7 +62,9 @@ class DistInfo:
 
 
 def init_distributed(device: torch.device) -> DistInfo:
-    """Join the process group torchrun describes in the environment (no-op for one process)."""
+    """Join the process group torchrun (or a multi-task SLURM step) describes in the environment
+    (no-op for one process)."""
+    adopt_slurm_ddp()
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistInfo()
