@@ -36,8 +36,10 @@ install_packages() {
   command -v apt-get >/dev/null || die "slurm-wlm and munge are not installed and this is not a Debian/Ubuntu \
 system (no apt-get); install them with your package manager"
   say "installing slurm-wlm and munge (apt-get)"
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -q slurm-wlm munge >"$STATE/apt.log" 2>&1 \
-    || die "apt-get install slurm-wlm munge failed; see $STATE/apt.log"
+  # bounded: a machine without a reachable package mirror fails in minutes, not hangs
+  DEBIAN_FRONTEND=noninteractive timeout 600 apt-get install -y -q -o Acquire::http::Timeout=30 \
+    -o Acquire::Retries=1 slurm-wlm munge >"$STATE/apt.log" 2>&1 \
+    || die "apt-get install slurm-wlm munge failed (no package mirror reachable?); see $STATE/apt.log"
 }
 
 write_config() {
