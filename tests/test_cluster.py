@@ -151,7 +151,10 @@ def local_slurm():
         pytest.skip("a local SLURM needs root (benchmarks/cluster/slurm_local.sh writes /etc/slurm and starts daemons)")
     was_up = subprocess.run(["bash", str(SLURM_SCRIPT), "status"], capture_output=True, text=True).returncode == 0
     if not was_up:
-        start = subprocess.run(["bash", str(SLURM_SCRIPT), "start"], capture_output=True, text=True, timeout=720)
+        try:  # the script bounds its package install to about 13 min
+            start = subprocess.run(["bash", str(SLURM_SCRIPT), "start"], capture_output=True, text=True, timeout=900)
+        except subprocess.TimeoutExpired:
+            pytest.skip("a local SLURM did not start within 15 min (package install or daemons)")
         if start.returncode != 0:
             pytest.skip(f"a local SLURM cannot be started here: {(start.stderr or start.stdout).strip()[-500:]}")
     yield

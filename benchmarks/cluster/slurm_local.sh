@@ -38,9 +38,9 @@ system (no apt-get); install them with your package manager"
   say "installing slurm-wlm and munge (apt-get)"
   # bounded: a machine without a reachable package mirror fails in minutes, not hangs
   local apt_opts=(-q -o Acquire::http::Timeout=30 -o Acquire::Retries=1)
-  DEBIAN_FRONTEND=noninteractive timeout 600 apt-get install -y "${apt_opts[@]}" slurm-wlm munge >"$STATE/apt.log" 2>&1 \
-    || { timeout 300 apt-get update "${apt_opts[@]}" >>"$STATE/apt.log" 2>&1 &&  # stale package lists
-         DEBIAN_FRONTEND=noninteractive timeout 600 apt-get install -y "${apt_opts[@]}" slurm-wlm munge \
+  DEBIAN_FRONTEND=noninteractive timeout 300 apt-get install -y "${apt_opts[@]}" slurm-wlm munge >"$STATE/apt.log" 2>&1 \
+    || { timeout 180 apt-get update "${apt_opts[@]}" >>"$STATE/apt.log" 2>&1 &&  # stale package lists
+         DEBIAN_FRONTEND=noninteractive timeout 300 apt-get install -y "${apt_opts[@]}" slurm-wlm munge \
            >>"$STATE/apt.log" 2>&1; } \
     || die "apt-get install slurm-wlm munge failed (no package mirror reachable?); see $STATE/apt.log"
 }
