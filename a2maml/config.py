@@ -72,6 +72,11 @@ class EvalConfig:
 
     controls: list[str] = field(default_factory=lambda: list(CONTROLS))  # subset of none | ego | shuffle_meta
     shuffle_seed: int = 0  # seed of shuffle_meta's donor frames (the same for every run and method)
+    # closed-loop driving after training (trainers/drive.py, docs/closed_loop.md): the run's model
+    # brakes the ego on drive_trails test trails of drive_frames steps; writes drive.json
+    drive: bool = False
+    drive_trails: int = 48
+    drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
 
 
 SCHEMAS = {

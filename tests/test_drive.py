@@ -80,3 +80,60 @@ def test_drive_errors_are_clear(tmp_path, data_cache):
     (run_dir / "checkpoints" / "last.pt").unlink()
     with pytest.raises(SystemExit, match="last.pt does not exist"):
         main([f"run={run_dir}", "trails=1"])
+
+
+def test_reference_passes_are_driven_once_and_cached(tmp_path, monkeypatch):
+    """A model-free pass is the same for every run of a scenario: the second call reads the cache
+    (driving would fail here), a torn cache file is driven again, another config has its own file."""
+    import trainers.drive as D
+
+    cfg = SimConfig(episode_length=12)
+    seeds = [trail_seed(0, "test", k) for k in range(2)]
+    first = D.reference_logs("red_light", cfg, seeds, "never_brake", tmp_path)
+    files = list((tmp_path / "drive").glob("red_light-never_brake-*.json"))
+    assert len(files) == 1
+    monkeypatch.setattr(D, "drive", lambda *a, **k: (_ for _ in ()).throw(AssertionError("drove again")))
+    assert D.reference_logs("red_light", cfg, seeds, "never_brake", tmp_path) == first
+    monkeypatch.undo()
+    files[0].write_text('[{"trail": 0')  # torn
+    assert D.reference_logs("red_light", cfg, seeds, "never_brake", tmp_path) == first
+    D.reference_logs("red_light", SimConfig(episode_length=13), seeds, "never_brake", tmp_path)
+    assert len(list((tmp_path / "drive").glob("red_light-never_brake-*.json"))) == 2
+
+
+def test_eval_drive_after_training_and_on_a_skip_done_hit(tmp_path, data_cache, monkeypatch):
+    import trainers.drive as D
+
+    run_dir = tmp_path / "run"
+    args = [*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "method=single_agent", "trainer.epochs=1",
+            "eval.drive=true", "eval.drive_trails=2", "eval.drive_frames=12", "eval.controls=[]"]
+    metrics = run(compose_config(args))
+    drive = json.loads((run_dir / "drive.json").read_text())
+    assert drive["fingerprint"] == metrics["fingerprint"] and drive["model_trails"] == 2 and drive["frames"] == 12
+    assert {"model_collision_rate", "expert_collision_rate", "expert_success_rate"} <= set(drive)
+    assert drive["expert_success_rate"] == 1.0 and drive["expert_progress"] == 1.0
+    # skip_done with the same drive settings: nothing is driven again
+    monkeypatch.setattr(D, "drive_run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("drove again")))
+    run(compose_config([*args, "skip_done=true"]))
+    monkeypatch.undo()
+    # other drive settings on a finished run: driven (and the checkpoint fingerprint still matches)
+    run(compose_config([*args, "skip_done=true", "eval.drive_trails=3"]))
+    assert json.loads((run_dir / "drive.json").read_text())["model_trails"] == 3
+
+
+@pytest.mark.parametrize("override, message", [
+    ("eval.drive_trails=0", "eval.drive_trails must be an integer >= 1"),
+    ("eval.drive_frames=0", "eval.drive_frames must be an integer >= 1"),
+])
+def test_eval_drive_settings_are_checked_before_training(tmp_path, data_cache, override, message):
+    with pytest.raises(ValueError, match=message):
+        run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / 'r'}", "eval.drive=true",
+                            override]))
+
+
+def test_eval_drive_refuses_recorded_data():
+    from trainers.train import check_run_config
+
+    cfg = compose_config(["data=autocast", "data.path=/nonexistent", "eval.drive=true"])
+    with pytest.raises(ValueError, match="eval.drive=true needs the built-in simulator"):
+        check_run_config(cfg)

@@ -1,6 +1,7 @@
 """A tiny multirun (2 methods x 2 seeds) and the report on it, end to end."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -134,3 +135,31 @@ def test_uncertainty_checks_are_computed_from_the_runs():
     assert "at p = 0.7, AUROC above w/o selection: **holds** (0.750 vs 0.700); oracle selection 0.780 (gap +0.030)" in text
     table = "\n".join(uncertainty_table(agg))
     assert "| a2maml | overtaking | 0.3 | 4 | 0.950±0.000 |" in table
+
+
+def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
+    """drive.json's model rows count only for the model that drove (same fingerprint); the
+    reference rows always; the claims read the means."""
+    from trainers.report import aggregate, closed_loop_checks, closed_loop_table, drive_metrics
+
+    (tmp_path / "drive.json").write_text(json.dumps({"fingerprint": "abc", "model_collision_rate": 0.25,
+                                                     "expert_collision_rate": 0.0, "frames": 100}))
+    assert drive_metrics(tmp_path, "abc") == {"model_collision_rate": 0.25, "expert_collision_rate": 0.0}
+    assert drive_metrics(tmp_path, "other") == {"expert_collision_rate": 0.0}  # a retrained run: no stale row
+
+    def r(method, seed, coll, succ):
+        return {"method": method, "scenario": "left_turn", "p": 0.3, "seed": seed, "adr": 0.5,
+                "model_collision_rate": coll, "model_success_rate": succ, "model_progress": 0.9,
+                "expert_collision_rate": 0.0, "expert_success_rate": 1.0, "expert_progress": 1.0}
+
+    runs = [r("a2maml", 0, 0.10, 0.90), r("a2maml", 1, 0.20, 0.80), r("single_agent", 0, 0.40, 0.50),
+            r("single_agent", 1, 0.40, 0.40), r("v2x_vit", 0, 0.05, 0.70)]
+    agg = aggregate(runs)
+    table = "\n".join(closed_loop_table(agg, ["single_agent", "v2x_vit", "a2maml"], 0.3))
+    assert "| *expert (no model)* | – | – | – | 0 | 100 | 1.00 |" in table
+    assert "| A2MAML | – | – | – | 15±7 | 85±7 | 0.90±0.00 |" in table
+    assert "*Coopernaut (CARLA)*" in table
+    text = "\n".join(closed_loop_checks(agg))
+    assert ("Left Turn, p = 0.3: A2MAML has the lowest collision rate of 3 methods: **does not hold** "
+            "(A2MAML 15.0 %, lowest V2X-ViT 5.0 %)") in text
+    assert "at least 35 points above the single agent's: holds (85.0 vs 45.0 %)" in text

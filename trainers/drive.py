@@ -24,7 +24,10 @@ no model (docs/closed_loop.md).
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import json
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,13 +37,15 @@ import torch
 from tensordict import TensorDict
 
 from a2maml import contract as C
-from a2maml.data.generate import SCENARIO_IDS, trail_seed
+from a2maml.config import EvalConfig
+from a2maml.data.generate import SCENARIO_IDS, simulator_code_hash, trail_seed
+from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from trainers.experiment import load_run, run_cli_args, run_config, typed
 from trainers.trainer import TEST_STREAM, CheckpointError
 
 POLICIES = ("model", "expert", "never_brake", "always_brake")
-DRIVE_FRAMES = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
+DRIVE_FRAMES = EvalConfig.drive_frames  # 10 s: every conflict of a trail falls inside it
 SUCCESS_PROGRESS = 0.8  # a trail is finished when the ego drove 80 % of the expert's distance on it
 USAGE = ("usage: python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake] "
          "[trails=<n>] [frames=<n>] [out=<dir>]")
@@ -154,6 +159,34 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
     return logs
 
 
+def reference_logs(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str,
+                   cache_dir: str | Path | None) -> list[TrailLog]:
+    """A model-free pass (expert, never_brake, always_brake) over ``seeds``: the same for every run
+    of a scenario's trails, so it is driven once and kept in ``<cache_dir>/drive/`` as JSON, keyed
+    by the policy, scenario, simulator config, seeds and the code of the simulator and of this
+    module (a code change drives again). Without a cache directory it is driven every time."""
+    if cache_dir is None:
+        return drive(scenario, sim_cfg, seeds, policy)
+    key = config_hash({"kind": "drive_reference", "policy": policy, "scenario": scenario,
+                       "sim": dataclasses.asdict(sim_cfg), "seeds": [int(x) for x in seeds],
+                       "code": simulator_code_hash(), "drive": hashlib.sha256(Path(__file__).read_bytes()).hexdigest()})
+    path = Path(cache_dir) / "drive" / f"{scenario}-{policy}-{key}.json"
+    fields = set(TrailLog.__dataclass_fields__)
+    if path.is_file():
+        try:
+            rows = json.loads(path.read_text())
+            if isinstance(rows, list) and len(rows) == len(seeds) and all(set(r) == fields for r in rows):
+                return [TrailLog(**r) for r in rows]
+        except (ValueError, TypeError):
+            pass  # a torn or foreign file: drive again and replace it
+    logs = drive(scenario, sim_cfg, seeds, policy)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps([dataclasses.asdict(log) for log in logs]))
+    os.replace(tmp, path)  # atomic: two runs sharing the cache never read half a file
+    return logs
+
+
 def summarize(logs: list[TrailLog], expert_logs: list[TrailLog]) -> dict[str, float]:
     """The closed-loop metrics of one policy over trails (module docstring)."""
     n = len(logs)
@@ -200,14 +233,25 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")
     seeds = [trail_seed(int(cfg.data.seed), "test", k) for k in range(n)]
     scenario = cfg.scenario.name
-    expert_logs = drive(scenario, sim_cfg, seeds, "expert")
-    logs = expert_logs if policy == "expert" else drive(scenario, sim_cfg, seeds, policy, model, corruption)
+    cache = cfg.data.get("cache_dir")
+    expert_logs = reference_logs(scenario, sim_cfg, seeds, "expert", cache)
+    if policy == "model":
+        logs = drive(scenario, sim_cfg, seeds, policy, model, corruption)
+    else:
+        logs = reference_logs(scenario, sim_cfg, seeds, policy, cache)
     metrics = {f"{policy}_{k}": v for k, v in summarize(logs, expert_logs).items()}
+    # the expert's row comes with every pass (it is the progress reference), so every drive.json
+    # carries the reference the report shows beside the model rows
+    metrics.update({f"expert_{k}": v for k, v in summarize(expert_logs, expert_logs).items()})
     out = run_dir if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "drive.json"
     result = json.loads(path.read_text()) if path.is_file() else {}
     result.update(metrics)
+    if policy == "model":  # which trained model drove: a retrained run invalidates the model rows
+        from trainers.train import fingerprint
+
+        result["fingerprint"] = fingerprint(cfg)
     result.update({"frames": int(frames), "scenario": scenario, "p": float(cfg.corruption.p), "seed": int(cfg.seed),
                    "method": cfg.method.name, "trail_seeds": seeds[:3] + (["..."] if n > 3 else [])})
     path.write_text(json.dumps(result, indent=2, sort_keys=True))

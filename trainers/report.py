@@ -42,6 +42,17 @@ ORACLES = ["a2maml_oracle"]
 # the uncertainty token's separation of corrupted from clean collaborator sensors (a2maml/metrics.py)
 RHO_METRICS = ["rho_auroc_rgb", "rho_auroc_rgb_gaussian_noise", "rho_auroc_rgb_motion_blur", "rho_auroc_rgb_blackout",
                "rho_auroc_lidar", "rho_auroc_lidar_ray_drop", "rho_auroc_lidar_blackout"]
+# Closed loop (trainers/drive.py, docs/closed_loop.md): drive.json's <policy>_<metric>
+DRIVE_POLICIES = ("model", "expert", "never_brake", "always_brake")
+DRIVE_REFERENCES = ("expert", "never_brake", "always_brake")  # need no model: one row per scenario
+DRIVE_METRICS = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")
+DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
+ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
+# Coopernaut (Cui et al., CVPR 2022, project page), CARLA closed loop, success / collision %:
+# their world, not ours: a reference for the size of a collaboration gain, never a comparison
+COOPERNAUT = {"Coopernaut's no-V2V": {"overtaking": (45, 36), "left_turn": (40, 56), "red_light": (47, 51)},
+              "Coopernaut's voxel-GNN V2VNet": {"overtaking": (70, 16), "left_turn": (54, 33), "red_light": (64, 35)},
+              "Coopernaut": {"overtaking": (91, 4.5), "left_turn": (81, 18), "red_light": (81, 18)}}
 TITLES = {"single_agent": "Single-Agent", "v2vnet": "V2VNet", "who2com": "Who2com", "when2com": "When2com",
           "v2x_vit": "V2X-ViT", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
           "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both", "blind": "Sensor-blind",
@@ -79,9 +90,26 @@ def gather(root: Path) -> list[dict]:
             if controls.get("fingerprint") == m.get("fingerprint"):
                 prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values())
                 m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
+        m.update(drive_metrics(path.parent, m.get("fingerprint")))
         m["_dir"] = str(path.parent)
         runs.append(m)
     return runs
+
+
+def drive_metrics(run_dir: Path, fingerprint: str | None) -> dict:
+    """The closed-loop rows of a run's drive.json (trainers/drive.py): the model's only when the
+    model that drove is the run's (same fingerprint), the model-free references always."""
+    path = run_dir / "drive.json"
+    if not path.is_file():
+        return {}
+    try:
+        drive = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return {}
+    keep = [k for k in DRIVE_KEYS if k in drive and isinstance(drive[k], (int, float))]
+    if drive.get("fingerprint") != fingerprint:
+        keep = [k for k in keep if not k.startswith("model_")]
+    return {k: float(drive[k]) for k in keep}
 
 
 def _sweeper_params(hydra_cfg) -> dict:
@@ -160,7 +188,7 @@ def aggregate(runs: list[dict]) -> dict:
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
                        "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS,
-                       *RHO_METRICS):
+                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -445,6 +473,96 @@ def check_claims(agg) -> list[str]:
     return lines
 
 
+def closed_loop_table(agg, methods, p) -> list[str]:
+    """Closed-loop rows (every method that drove, mean +- std over seeds) under the model-free
+    reference rows of each scenario, then Coopernaut's CARLA figures as a reference."""
+    drove = [m for m in methods if any(agg.get((m, s, p), {}).get("model_collision_rate") is not None
+                                       for s in SCENARIOS)]
+    if not drove:
+        return []
+    head = ("| policy | " + " | ".join(f"{SCENARIO_TITLES[s]} collision ↓ | success ↑ | progress" for s in SCENARIOS)
+            + " |")
+    lines = [head, "|---|" + "---|" * 3 * len(SCENARIOS)]
+
+    def cells(stats_of):
+        out = []
+        for s in SCENARIOS:
+            st = stats_of(s)
+            if st is None:
+                out += ["–"] * 3
+                continue
+            n, pol = st["n"], st["_pol"]
+            out += [_pm(st.get(f"{pol}_collision_rate"), 100, 0, n), _pm(st.get(f"{pol}_success_rate"), 100, 0, n),
+                    _pm(st.get(f"{pol}_progress"), 1, 2, n)]
+        return out
+
+    for ref in DRIVE_REFERENCES:  # the same on every run of a scenario (same trails): the first run's value
+        def ref_stats(s, ref=ref):
+            for m in methods:
+                st = agg.get((m, s, p))
+                if st and st.get(f"{ref}_collision_rate") is not None:
+                    return {**st, "_pol": ref, "n": 1}
+            return None
+        row = cells(ref_stats)
+        if any(c != "–" for c in row):
+            lines.append(f"| *{ref} (no model)* | " + " | ".join(row) + " |")
+    for m in drove:
+        def model_stats(s, m=m):
+            st = agg.get((m, s, p))
+            return {**st, "_pol": "model"} if st and st.get("model_collision_rate") is not None else None
+        label = TITLES.get(m, m) + (" (oracle)" if m in ORACLES else "")
+        lines.append(f"| {label} | " + " | ".join(cells(model_stats)) + " |")
+    for name, by_scenario in COOPERNAUT.items():
+        row = []
+        for s in SCENARIOS:
+            success, collision = by_scenario[s]
+            row += [f"*{collision:g}*", f"*{success:g}*", "*–*"]
+        lines.append(f"| *{name} (CARLA)* | " + " | ".join(row) + " |")
+    return lines
+
+
+def closed_loop_checks(agg, p: float = 0.3) -> list[str]:
+    """Issue 16's claims: A2MAML has the lowest collision rate of the paper's methods; its success
+    is at least 35 points above the single agent's (Coopernaut's gain over no V2V)."""
+    def verdict(ok):
+        return "holds" if ok else "**does not hold**"
+
+    lines = []
+    for s in SCENARIOS:
+        coll = {m: agg[(m, s, p)]["model_collision_rate"][0] for m in PAPER_TABLE1
+                if (m, s, p) in agg and agg[(m, s, p)].get("model_collision_rate") is not None}
+        if "a2maml" in coll and len(coll) > 1:
+            low = min(coll, key=coll.get)
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML has the lowest collision rate of {len(coll)} "
+                         f"methods: {verdict(coll['a2maml'] <= coll[low])} (A2MAML {coll['a2maml'] * 100:.1f} %, "
+                         f"lowest {TITLES.get(low, low)} {coll[low] * 100:.1f} %)")
+        succ = {m: agg[(m, s, p)]["model_success_rate"][0] for m in ("a2maml", "single_agent")
+                if (m, s, p) in agg and agg[(m, s, p)].get("model_success_rate") is not None}
+        if len(succ) == 2:
+            gain = succ["a2maml"] - succ["single_agent"]
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML's closed-loop success is at least 35 points above "
+                         f"the single agent's: {verdict(gain >= 0.35)} ({succ['a2maml'] * 100:.1f} vs "
+                         f"{succ['single_agent'] * 100:.1f} %)")
+    return lines
+
+
+def onset_table(agg, methods, p) -> list[str]:
+    """Open-loop onset metrics (a2maml/metrics.py onset_metrics) beside ADR."""
+    rows = [(m, s) for m in methods for s in SCENARIOS
+            if (m, s, p) in agg and agg[(m, s, p)].get("adr_onset") is not None]
+    if not rows:
+        return []
+    lines = ["| method | scenario | seeds | ADR | ADR onset | trail detect | detect lead (frames) |",
+             "|---|---|---|---|---|---|---|"]
+    for m, s in rows:
+        st = agg[(m, s, p)]
+        n = st["n"]
+        lines.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[s]} | {n} | {_pm(st['adr'], 100, 1, n)} | "
+                     f"{_pm(st['adr_onset'], 100, 1, n)} | {_pm(st['trail_detect'], 100, 1, n)} | "
+                     f"{_pm(st['detect_lead'], 1, 1, n)} |")
+    return lines
+
+
 def benchmark_checks(agg, p: float = 0.3) -> list[str]:
     """Issue 11's validity checks of the benchmark itself, on mean test AUROC over seeds: the
     sensor-blind control at most 0.70; the single agent at least 0.05 above it; some
@@ -577,6 +695,26 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                       "A result says something about the sensors only where blind is clearly below it and "
                       "*none* falls; – = the runs predate the controls (`python -m trainers.evaluate run=<dir>` "
                       "adds them).", "", *ctrl, ""]
+    for p in ps_all:
+        loop = closed_loop_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
+        if loop:
+            lines += [f"## Closed loop, p = {p} (eval.drive; docs/closed_loop.md)", "",
+                      "The run's model brakes the ego on held-out test trails of 100 frames, with the run's sensor "
+                      "corruption applied online; collision and success in % of trails (success = no collision "
+                      "and at least 80 % of the expert's distance), progress = distance / the expert's. The rows "
+                      "in italics need no model; Coopernaut's rows are its CARLA closed-loop figures "
+                      "(success / collision % from its project page), another world than ours: a reference for "
+                      "the size of a collaboration gain, not a comparison.", "", *loop, ""]
+            checks = closed_loop_checks(agg, p)
+            if checks:
+                lines += ["Claims, closed loop:", "", *checks, ""]
+        onset = onset_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
+        if onset:
+            lines += [f"## Brake onset, open loop, p = {p}", "",
+                      "ADR onset = recall on the first 3 frames of every brake episode (before the ego's speed "
+                      "says it brakes); trail detect = share of braking trails where the model fires within 3 "
+                      "frames of the expert's first brake or earlier; detect lead = frames by which the "
+                      "model's first brake precedes the expert's (negative: later).", "", *onset, ""]
     val_rows = [(k, st) for k, st in sorted(agg.items()) if st["val_adr"] is not None]
     if val_rows:
         lines += ["## Validation split (where choices between variants are made; not a result)", "",

@@ -124,10 +124,15 @@ def check_run_config(cfg: DictConfig) -> None:
              ("trainer.num_threads", t.num_threads >= 0, ">= 0 (0 = torch's default)"),
              ("data.train_trails", d.train_trails >= 1, "an integer >= 1"),
              ("data.test_trails", d.test_trails >= 1, "an integer >= 1"),
-             ("data.val_trails", d.val_trails >= 0, ">= 0 (0 = no validation split)")]
+             ("data.val_trails", d.val_trails >= 0, ">= 0 (0 = no validation split)"),
+             ("eval.drive_trails", cfg.eval.drive_trails >= 1, "an integer >= 1"),
+             ("eval.drive_frames", cfg.eval.drive_frames >= 1, "an integer >= 1")]
     for name, ok, need in rules:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
+    if cfg.eval.drive and d.source != "sim":
+        raise ValueError(f"eval.drive=true needs the built-in simulator (data.source=sim), got data.source="
+                         f"{d.source!r}: recorded data cannot be driven in closed loop")
     if t.compile:
         backends = torch.compiler.list_backends(exclude_tags=())
         if t.compile_backend not in backends:
@@ -236,6 +241,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     done = finished_run(run_dir, fingerprint(cfg)) if cfg.get("skip_done") else None
     if done is not None:
         log.info("skip_done: %s already holds the metrics of this exact config", run_dir)
+        closed_loop(cfg, run_dir)  # eval.drive=true on a finished run drives it if it has not yet
         return done
     if not cfg.get("resume"):  # resume checks the checkpoint's own fingerprint
         refuse_foreign_run(run_dir, fingerprint(cfg))
@@ -304,6 +310,33 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
                                    f"seed={cfg.seed} -> {run_dir}"))
         if control_metrics:
             print(format_controls(result, "sensor-blind controls (test split)"))
+    closed_loop(cfg, run_dir)
+    return result
+
+
+def closed_loop(cfg: DictConfig, run_dir: Path) -> dict | None:
+    """With ``eval.drive=true``: the finished run's model drives ``eval.drive_trails`` test trails
+    (trainers/drive.py) and drive.json gets its ``model_*`` and ``expert_*`` rows; a drive.json of
+    the same run, trails and frames is kept. Main rank only; None when off."""
+    if not cfg.eval.drive or int(os.environ.get("RANK", "0")) != 0:
+        return None
+    from trainers.drive import drive_run
+
+    path = run_dir / "drive.json"
+    trails, frames = int(cfg.eval.drive_trails), int(cfg.eval.drive_frames)
+    if path.is_file():
+        try:
+            stored = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            stored = {}
+        if (stored.get("fingerprint") == fingerprint(cfg) and stored.get("model_trails") == trails
+                and stored.get("frames") == frames):
+            return stored
+    started = time.perf_counter()
+    result = drive_run(run_dir, "model", trails=trails, frames=frames)
+    log.info("closed loop (%d trails x %d frames, %.1f s): collision %.3f, success %.3f, progress %.2f -> %s",
+             trails, frames, time.perf_counter() - started, result["model_collision_rate"],
+             result["model_success_rate"], result["model_progress"], path)
     return result
 
 
