@@ -409,3 +409,21 @@ def test_later_starts_put_the_onset_inside_the_trail(name):
     near = roll(name, SimConfig(), range(16))
     assert far["label"][far["frame"] == 0].sum() <= 1
     assert near["label"][near["frame"] == 0].sum() >= far["label"][far["frame"] == 0].sum()
+
+
+def test_the_docs_pictures_show_the_current_simulator():
+    """docs/images/manifest.json hashes the data each picture draws (trainers/render.py); a
+    simulator change that moves what they show fails here until they are regenerated with the
+    command the manifest names."""
+    import json
+    from pathlib import Path
+
+    from trainers.render import MANIFEST, scene, scene_digest
+
+    manifest = json.loads((Path(__file__).resolve().parents[1] / "docs" / "images" / MANIFEST).read_text())
+    stale = [name for name, digest in manifest["scenes"].items()
+             if scene_digest(*scene(name, manifest["frame"], manifest["seed"])) != digest]
+    assert not stale, f"docs/images is stale for {stale}: run `{manifest['command']}`"
+    from a2maml.sim import SCENARIOS
+
+    assert set(manifest["scenes"]) == set(SCENARIOS)
