@@ -74,6 +74,11 @@ class EvalConfig:
     shuffle_seed: int = 0  # seed of shuffle_meta's donor frames (the same for every run and method)
     # closed-loop driving after training (trainers/drive.py, docs/closed_loop.md): the run's model
     # brakes the ego on drive_trails test trails of drive_frames steps; writes drive.json
+    # a binding bandwidth budget (issue 15): the test metrics again with at most K collaborators
+    # per modality and frame, ranked by each of budget_ranks (models.stages.BUDGET_RANKS), written
+    # as budget<K>_<rank>_<metric>; methods without a selection stage are skipped
+    budgets: list[int] = field(default_factory=list)
+    budget_ranks: list[str] = field(default_factory=lambda: ["policy", "rho", "random", "oracle"])
     drive: bool = False
     drive_trails: int = 48
     drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)

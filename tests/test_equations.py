@@ -52,3 +52,17 @@ def test_inverse_variance_fusion_by_hand():
     fused, _, _ = eq.inverse_variance_fusion(f, torch.tensor([-1e4, -1e4 + math.log(3.0)]).view(1, 2, 1, 1),
                                              torch.ones(1, 2, 1, 1), bound=5.0)
     assert float(fused) == pytest.approx(1.5, abs=1e-4)  # float32 holds 1e4 - ln 3 to about 5e-4
+
+
+def test_budget_keeps_the_best_scored_accepted_collaborators_per_modality():
+    # one frame, ego + 3 collaborators, 2 modalities
+    select = torch.tensor([[[1., 1.], [1., 0.], [1., 1.], [0., 1.]]])
+    score = torch.tensor([[[9., 9.], [0.2, 5.0], [0.7, 0.1], [0.9, 0.3]]])
+    out = eq.budget_top_k(select, score, 1)
+    # modality 0: accepted are agents 1, 2 -> keep agent 2 (0.7; agent 3 was rejected, its 0.9 does not count)
+    # modality 1: accepted are agents 2, 3 -> keep agent 3 (0.3 > 0.1; agent 1's 5.0 was rejected)
+    assert out.tolist() == [[[1., 1.], [0., 0.], [1., 0.], [0., 1.]]]
+    assert eq.budget_top_k(select, score, 2).tolist() == select.tolist()  # no more than accepted: unchanged
+    assert eq.budget_top_k(select, score, 0)[:, 1:].sum() == 0 and eq.budget_top_k(select, score, 0)[:, 0].sum() == 2
+    ties = eq.budget_top_k(torch.ones(1, 4, 1), torch.zeros(1, 4, 1), 2)
+    assert ties[0, :, 0].tolist() == [1., 1., 1., 0.]  # ties go to the lower slot

@@ -279,3 +279,46 @@ def test_feature_nll_training_end_to_end_keeps_features_informative(tmp_path, da
     f = out.get(C.feature_key("lidar"))[have]
     assert f.shape[0] > 4 and float(f.std(0).mean()) > 1e-3
     assert OmegaConf.load(tmp_path / "run" / "config.yaml").method.uncertainty_objective == "feature_nll"
+
+
+@pytest.mark.parametrize("rank", ["policy", "rho", "random", "oracle"])
+def test_a_budget_caps_the_collaborators_each_ranking_keeps(rank):
+    """methods.base.selection_budget: at most K collaborators per modality reach the fusion, the
+    package shrinks to match, the ranking decides which, and leaving the context restores it."""
+    from a2maml.methods.base import selection_budget
+    from a2maml.models.stages import select_key
+
+    model = build("a2maml_wo_selection", 4).eval()
+    td = random_batch(batch=6, agents=4, p_missing=0.0, clean_copy=False)
+    td.set(C.IN_RANGE, td.get(C.VALID))
+    for m in C.MODALITIES:  # agent 1 corrupted in every frame: the oracle must skip it
+        flag = torch.zeros(6, 4, dtype=torch.bool)
+        flag[:, 1] = True
+        td.set(C.corrupted_key(m), flag)
+    full = model(td.clone())
+    with selection_budget(model, 1, rank):
+        capped = model(td.clone())
+    again = model(td.clone())
+    for m in C.MODALITIES:
+        z_full, z_cap = full.get(select_key(m)), capped.get(select_key(m))
+        assert bool((z_cap[:, 1:].sum(1) <= 1).all()) and bool((z_cap <= z_full).all())
+        assert torch.equal(z_cap[:, 0], z_full[:, 0])  # the ego keeps its own
+        if rank == "oracle":
+            assert not bool(z_cap[:, 1].any())
+        assert torch.equal(again.get(select_key(m)), z_full)  # restored
+    assert capped.get(C.PACKAGE_BYTES).sum() < full.get(C.PACKAGE_BYTES).sum()
+
+
+def test_budgets_are_checked_and_only_put_on_methods_that_select():
+    from a2maml.methods.base import selection_budget
+    from trainers.trainer import check_budgets, evaluate_budgets
+
+    with pytest.raises(ValueError, match="unknown eval.budget_ranks \\['best'\\]"):
+        check_budgets([1], ["best"])
+    with pytest.raises(ValueError, match="eval.budgets must be numbers of collaborator modalities >= 0"):
+        check_budgets([-1], ["rho"])
+    v2x = build("v2x_vit", 4)
+    with pytest.raises(ValueError, match="has no selection stage"):
+        with selection_budget(v2x, 1):
+            pass
+    assert evaluate_budgets(v2x, None, None, torch.device("cpu"), [1], ["rho"]) == {}

@@ -31,7 +31,7 @@ from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
-from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_controls, resolve_device
+from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, resolve_device
 
 log = logging.getLogger("a2maml")
 USAGE = "usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] [key=value ...]"
@@ -57,6 +57,8 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     model.to(device)
     metrics = evaluate_controls(model, data.test, run.corruption, device, list(cfg.eval.controls),
                                 int(cfg.eval.shuffle_seed), stream=TEST_STREAM, amp=bool(cfg.trainer.amp))
+    metrics.update(evaluate_budgets(model, data.test, run.corruption, device, list(cfg.eval.budgets),
+                                    list(cfg.eval.budget_ranks), stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     out_path = run_dir / "controls.json"
     result = json.loads(out_path.read_text()) if out_path.is_file() else {}
     if result.get("fingerprint") != config_fingerprint:
@@ -64,6 +66,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     result.update(metrics)
     result.update({
         "controls": sorted(set(result.get("controls", [])) | set(cfg.eval.controls)),
+        "budgets": sorted(set(result.get("budgets", [])) | {int(b) for b in cfg.eval.budgets}),
         "shuffle_seed": int(cfg.eval.shuffle_seed),
         "method": cfg.method.name,
         "scenario": cfg.scenario.name,

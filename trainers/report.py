@@ -22,6 +22,7 @@ import argparse
 import itertools
 import json
 import math
+import re
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -48,6 +49,9 @@ DRIVE_REFERENCES = ("expert", "never_brake", "always_brake")  # need no model: o
 DRIVE_METRICS = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")
 DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
 ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
+# eval.budgets (trainers/trainer.py evaluate_budgets): budget<K>_<rank>_<metric>
+BUDGET_KEY = re.compile(r"budget(\d+)_(policy|rho|random|oracle)_(auroc|adr|package_size_kib)")
+BUDGET_RANKS = ("policy", "rho", "random", "oracle")
 # Coopernaut (Cui et al., CVPR 2022, project page), CARLA closed loop, success / collision %:
 # their world, not ours: a reference for the size of a collaboration gain, never a comparison
 COOPERNAUT = {"Coopernaut's no-V2V": {"overtaking": (45, 36), "left_turn": (40, 56), "red_light": (47, 51)},
@@ -88,7 +92,7 @@ def gather(root: Path) -> list[dict]:
             except json.JSONDecodeError:
                 controls = {}
             if controls.get("fingerprint") == m.get("fingerprint"):
-                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values())
+                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget",)
                 m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
         m.update(drive_metrics(path.parent, m.get("fingerprint")))
         m["_dir"] = str(path.parent)
@@ -192,6 +196,11 @@ def aggregate(runs: list[dict]) -> dict:
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
+    budget_keys = sorted({k for r in runs for k in r if BUDGET_KEY.fullmatch(k)})
+    for key, rs in groups.items():
+        for metric in budget_keys:
+            vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
+            out[key][metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
     for (m, s, p), stats in out.items():  # seed-by-seed against the single agent (same seeds, same init)
         if m != "single_agent" and ("single_agent", s, p) in out:
             mine = {r["seed"]: r["adr"] for r in groups[(m, s, p)]}
@@ -546,6 +555,41 @@ def closed_loop_checks(agg, p: float = 0.3) -> list[str]:
     return lines
 
 
+def budget_table(agg, runs, methods, p) -> list[str]:
+    """Issue 15: test AUROC with at most K collaborators per modality and frame, by ranking, beside
+    the method without a budget; the paired count says on how many (scenario, seed) runs ranking by
+    the uncertainty token beats a random choice of the same size."""
+    budgets = sorted({int(BUDGET_KEY.fullmatch(k).group(1)) for st in agg.values() for k in st
+                      if BUDGET_KEY.fullmatch(k) and st[k] is not None})
+    lines = []
+    for k in budgets:
+        rows = [(m, s) for m in methods for s in SCENARIOS
+                if agg.get((m, s, p), {}).get(f"budget{k}_rho_auroc") is not None]
+        if not rows:
+            continue
+        lines += [f"Budget K = {k} collaborator(s) per modality and frame (test AUROC; KiB = received per link):", "",
+                  "| method | scenario | seeds | no budget | " + " | ".join(BUDGET_RANKS) + " | KiB no budget | KiB at K |",
+                  "|---|---|---|---|" + "---|" * len(BUDGET_RANKS) + "---|---|"]
+        for m, s in rows:
+            st = agg[(m, s, p)]
+            n = st["n"]
+            cells = [_pm(st.get(f"budget{k}_{r}_auroc"), 1, 3, n) for r in BUDGET_RANKS]
+            lines.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[s]} | {n} | {_pm(st['auroc'], 1, 3, n)} | "
+                         + " | ".join(cells) + f" | {_pm(st['package_size_kib'], 1, 2, n)} | "
+                         f"{_pm(st.get(f'budget{k}_rho_package_size_kib'), 1, 2, n)} |")
+        for m in methods:
+            pairs = [(r[f"budget{k}_rho_auroc"], r[f"budget{k}_random_auroc"]) for r in runs
+                     if r["method"] == m and round(float(r["p"]), 3) == p and f"budget{k}_rho_auroc" in r
+                     and f"budget{k}_random_auroc" in r]
+            if pairs:
+                wins = sum(a > b for a, b in pairs)
+                gain = statistics.mean(a - b for a, b in pairs)
+                lines.append(f"- {TITLES.get(m, m)}, K = {k}: ranking by rho beats a random choice on {wins} of "
+                             f"{len(pairs)} runs (mean AUROC gain {gain:+.3f})")
+        lines.append("")
+    return lines
+
+
 def onset_table(agg, methods, p) -> list[str]:
     """Open-loop onset metrics (a2maml/metrics.py onset_metrics) beside ADR."""
     rows = [(m, s) for m in methods for s in SCENARIOS
@@ -708,6 +752,16 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
             checks = closed_loop_checks(agg, p)
             if checks:
                 lines += ["Claims, closed loop:", "", *checks, ""]
+        budget = budget_table(agg, runs, TABLE1 + TABLE2[1:] + ORACLES, p)
+        if budget:
+            lines += [f"## Selection under a bandwidth budget, p = {p} (eval.budgets; issue 15)", "",
+                      "The same models evaluated with at most K collaborators per modality and frame reaching the "
+                      "fusion, chosen among those the selection accepted by: *policy* = the policy's accept "
+                      "probability, *rho* = lowest uncertainty token first, *random* = a fixed random order (the "
+                      "control), *oracle* = clean before corrupted by the ground-truth flags (a diagnostic that "
+                      "reads them). Every ranking spends the same bytes. Without a budget the fusion's "
+                      "inverse-variance weights already discount a broken source, so rejecting it buys little; "
+                      "under a binding budget the choice itself decides what the ego sees.", "", *budget]
         onset = onset_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
         if onset:
             lines += [f"## Brake onset, open loop, p = {p}", "",

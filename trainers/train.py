@@ -33,7 +33,7 @@ from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
-from trainers.trainer import VAL_STREAM, Trainer, class_balance_weight
+from trainers.trainer import VAL_STREAM, Trainer, check_budgets, class_balance_weight
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -255,6 +255,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
             os.replace(run_dir / "logs", run_dir / f"logs.previous-{k}")
             log.warning("moved the previous run's logs of %s to logs.previous-%d", run_dir, k)
     controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
+    check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
     threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
     if threads > 0:
         torch.set_num_threads(threads)
@@ -282,6 +283,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     # The sensor-blind controls: the same test metrics with the sensors (or the metadata) taken
     # away; a result counts only where they are clearly below it (docs/results/README.md).
     control_metrics = trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed))
+    control_metrics.update(trainer.evaluate_budgets(cfg.eval.budgets, cfg.eval.budget_ranks))
     result = {
         **metrics,
         **val,

@@ -156,6 +156,39 @@ def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, 
     return out
 
 
+def check_budgets(budgets, ranks) -> tuple[list[int], list[str]]:
+    """``eval.budgets`` and ``eval.budget_ranks`` checked before anything is trained."""
+    from a2maml.models.stages import BUDGET_RANKS
+
+    budgets, ranks = [int(b) for b in budgets], [str(r) for r in ranks]
+    if any(b < 0 for b in budgets):
+        raise ValueError(f"eval.budgets must be numbers of collaborator modalities >= 0, got {budgets}")
+    unknown = [r for r in ranks if r not in BUDGET_RANKS]
+    if unknown:
+        raise ValueError(f"unknown eval.budget_ranks {unknown}; choose from {list(BUDGET_RANKS)}")
+    return budgets, ranks
+
+
+def evaluate_budgets(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
+                     budgets, ranks, stream: int = TEST_STREAM, amp: bool = False) -> dict:
+    """The metrics of ``evaluate_method`` with at most K collaborators per modality and frame, for
+    each K of ``budgets`` and each ranking of ``ranks``, keyed ``budget<K>_<rank>_<metric>``
+    ({} for a method without a selection stage: nothing to budget)."""
+    from a2maml.methods.base import has_selection_stage, selection_budget
+
+    budgets, ranks = check_budgets(budgets, ranks)
+    inner = method.module if hasattr(method, "module") else method
+    if not budgets or not has_selection_stage(inner):
+        return {}
+    out = {}
+    for k in budgets:
+        for rank in ranks:
+            with selection_budget(inner, k, rank):
+                metrics = evaluate_method(method, td, corruption, device, stream, amp=amp)
+            out.update({f"budget{k}_{rank}_{name}": v for name, v in metrics.items()})
+    return out
+
+
 def clean_sensor_copy(batch: TensorDictBase) -> TensorDictBase:
     """The agents' sensor entries before corruption ([B, A] batch): the training target of
     ``method.uncertainty_objective=feature_nll`` (a2maml/methods/a2maml.py); never a model input."""
@@ -312,6 +345,11 @@ class Trainer:
         """The test metrics under each sensor-blind control (``<prefix>_<metric>``)."""
         return evaluate_controls(self.method, self.test_td, self.corruption, self.device, controls, shuffle_seed,
                                  amp=self.cfg.amp)
+
+    def evaluate_budgets(self, budgets, ranks) -> dict:
+        """The test metrics under each bandwidth budget and ranking (``budget<K>_<rank>_<metric>``)."""
+        return evaluate_budgets(self.method, self.test_td, self.corruption, self.device, budgets, ranks,
+                                amp=self.cfg.amp)
 
     def steps_per_epoch(self) -> int:
         n = self.train_td.batch_size[0] // self.dist.world

@@ -7,6 +7,7 @@ dataclass (``<name>_schema``). Adding a baseline = one module file calling
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -214,6 +215,33 @@ def drop_broken_messages(td: TensorDictBase) -> TensorDictBase:
         td.set(k, torch.where(bad, torch.zeros_like(v), v))
     td.set(C.IN_RANGE, td.get(C.IN_RANGE) & ok)
     return td
+
+
+@contextlib.contextmanager
+def selection_budget(method: nn.Module, budget: int, rank: str = "policy"):
+    """Evaluate ``method`` with at most ``budget`` collaborators per modality and frame, kept in the
+    order ``rank`` gives (stages.BUDGET_RANKS; eq.budget_top_k): a binding bandwidth budget, under
+    which choosing the right sources matters even where the fusion down-weights broken ones
+    (issue 15). Only methods with a selection stage can be budgeted (ValueError otherwise)."""
+    if rank not in S.BUDGET_RANKS:
+        raise ValueError(f"unknown budget rank {rank!r}; choose from {list(S.BUDGET_RANKS)}")
+    if int(budget) < 0:
+        raise ValueError(f"a budget is a number of collaborator modalities >= 0, got {budget}")
+    stages = [m for m in method.modules() if isinstance(m, S._SelectionBase)]
+    if not stages:
+        raise ValueError(f"{type(method).__name__} has no selection stage to put a budget on")
+    saved = [(st.budget, st.budget_rank) for st in stages]
+    try:
+        for st in stages:
+            st.budget, st.budget_rank = int(budget), rank
+        yield method
+    finally:
+        for st, (b, r) in zip(stages, saved):
+            st.budget, st.budget_rank = b, r
+
+
+def has_selection_stage(method: nn.Module) -> bool:
+    return any(isinstance(m, S._SelectionBase) for m in method.modules())
 
 
 class Method(nn.Module):

@@ -35,6 +35,22 @@ def select(logits: torch.Tensor, tau: float, training: bool) -> torch.Tensor:
     return (logits[..., 1] > logits[..., 0]).to(logits.dtype)
 
 
+def budget_top_k(select: torch.Tensor, score: torch.Tensor, k: int) -> torch.Tensor:
+    """A bandwidth budget on a selection (issue 15, evaluation only): per frame and modality, of
+    the collaborators Z accepts (agents 1.., [B, A, M]) keep the ``k`` with the highest ``score``;
+    the ego's row is its own data and is kept as it is. Per modality, so every ranking spends the
+    same bytes (a LiDAR map weighs far more than a camera vector) and scores are only compared
+    within a modality (an image's u and a point cloud's u have different scales). Ties go to the
+    lower agent slot."""
+    collab, score = select[:, 1:], score[:, 1:]
+    if collab.shape[1] <= k:
+        return select
+    ranked = torch.where(collab > 0, score.float(), torch.full_like(score.float(), -torch.inf))
+    order = torch.argsort(ranked, dim=1, descending=True, stable=True)
+    keep = torch.zeros_like(ranked, dtype=torch.bool).scatter_(1, order[:, :k], True)
+    return torch.cat([select[:, :1], collab * keep.to(collab.dtype)], dim=1)
+
+
 def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, bound: float):
     """Eq. 6-7, elementwise over D: f_fused = sum_i z_i w_i f_i / sum_i z_i w_i with w = exp(-u).
 

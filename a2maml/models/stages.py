@@ -208,6 +208,13 @@ def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str
     return torch.cat([ego_avail, select[:, 1:]], dim=1)
 
 
+# How a bandwidth budget ranks the collaborator modalities a selection accepted (evaluation only,
+# ``eval.budgets``; issue 15): the policy's accept probability, the lowest uncertainty token, a
+# random order (a fixed hash of frame, agent and modality: the control), or clean first by the
+# ground-truth corruption flags (the oracle: a diagnostic that reads them, never a result)
+BUDGET_RANKS = ("policy", "rho", "random", "oracle")
+
+
 class _SelectionBase(Stage):
     def __init__(self, modalities: Sequence[str]):
         super().__init__()
@@ -215,10 +222,34 @@ class _SelectionBase(Stage):
         self.in_keys = [rho_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities] + [
             C.VALID, C.IN_RANGE]
         self.out_keys = [select_key(m) for m in self.modalities] + [accept_prob_key(m) for m in self.modalities]
+        self.budget: int | None = None  # set by methods.base.selection_budget for one evaluation
+        self.budget_rank = "policy"
 
     def _write(self, td, select, prob):
+        if self.budget is not None and not self.training:
+            select = eq.budget_top_k(select, self._budget_score(td, prob), self.budget)
         unstack_keys(td, [select_key(m) for m in self.modalities], select)
         return unstack_keys(td, [accept_prob_key(m) for m in self.modalities], prob)
+
+    def _budget_score(self, td, prob):
+        if self.budget_rank == "policy":
+            return prob
+        if self.budget_rank == "rho":
+            return -stack_keys(td, [rho_key(m) for m in self.modalities])
+        b, a, m = prob.shape
+        if self.budget_rank == "random":
+            from ..data.corruption import hashed_uniform
+
+            index = td.get(C.INDEX) if C.INDEX in td.keys() else torch.arange(b)
+            return hashed_uniform(index[:, None, None], torch.arange(a)[None, :, None],
+                                  torch.arange(m)[None, None, :], 0xB0D9).to(prob.device)
+        if self.budget_rank == "oracle":  # clean before corrupted, then the policy's order
+            keys = td.keys(include_nested=True)
+            broken = torch.stack([td.get(C.corrupted_key(x)) if C.corrupted_key(x) in keys
+                                  else torch.zeros(b, a, dtype=torch.bool, device=prob.device)
+                                  for x in self.modalities], dim=2)
+            return prob - 2.0 * broken.to(prob.dtype)
+        raise ValueError(f"unknown budget rank {self.budget_rank!r}; choose from {list(BUDGET_RANKS)}")
 
 
 class SelectionPolicy(_SelectionBase):
