@@ -82,6 +82,9 @@ class EvalConfig:
     drive: bool = False
     drive_trails: int = 48
     drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
+    # brake when the model's brake probability exceeds this: a probability ("0.5" = the head's
+    # literal decision) or "val_rate" (the expert's brake rate on the validation split; trainers/drive.py)
+    drive_threshold: str = "0.5"
 
 
 SCHEMAS = {

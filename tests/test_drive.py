@@ -137,3 +137,40 @@ def test_eval_drive_refuses_recorded_data():
     cfg = compose_config(["data=autocast", "data.path=/nonexistent", "eval.drive=true"])
     with pytest.raises(ValueError, match="eval.drive=true needs the built-in simulator"):
         check_run_config(cfg)
+
+
+def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_path, data_cache):
+    import torch
+
+    from a2maml import contract as C
+    from a2maml.data.sources import load_data
+    from a2maml.data.storage import iterate_batches
+    from trainers.drive import brake_threshold
+    from trainers.experiment import load_run
+    from trainers.trainer import VAL_STREAM
+
+    run_dir = tmp_path / "run"
+    run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "method=single_agent",
+                        "trainer.epochs=1", "eval.controls=[]"]))
+    r = load_run(run_dir)
+    assert brake_threshold("0.7", r.cfg, r.model, r.corruption) == 0.7
+    for bad in ("1.5", "0", "median"):
+        with pytest.raises(ValueError, match="eval.drive_threshold must be a probability in \\(0, 1\\) or one of"):
+            brake_threshold(bad, r.cfg, r.model, r.corruption)
+    cut = brake_threshold("val_rate", r.cfg, r.model, r.corruption)
+    # at the threshold the model brakes on the validation frames as often as the expert does
+    val = load_data(r.cfg).val
+    probs, labels = [], []
+    with torch.no_grad():
+        for batch in iterate_batches(val, 256, shuffle=False):
+            batch = r.corruption(batch, stream=VAL_STREAM)
+            probs.append(torch.sigmoid(r.model.eval()(batch).get(C.LOGIT)))
+            labels.append(batch.get(C.LABEL))
+    probs, labels = torch.cat(probs), torch.cat(labels)
+    assert abs(float((probs > cut).float().mean()) - float(labels.mean())) <= 1.5 / len(labels)
+    driven = drive_run(run_dir, "model", trails=2, frames=12, threshold="val_rate")
+    assert driven["model_threshold"] == pytest.approx(cut) and driven["model_threshold_rule"] == "val_rate"
+    val_drive = drive_run(run_dir, "model", trails=2, frames=12, split="val")
+    assert (run_dir / "drive_val.json").is_file() and val_drive["model_threshold"] == 0.5
+    with pytest.raises(SystemExit, match="split must be one of"):
+        drive_run(run_dir, "model", trails=2, frames=12, split="train")

@@ -48,7 +48,7 @@ POLICIES = ("model", "expert", "never_brake", "always_brake")
 DRIVE_FRAMES = EvalConfig.drive_frames  # 10 s: every conflict of a trail falls inside it
 SUCCESS_PROGRESS = 0.8  # a trail is finished when the ego drove 80 % of the expert's distance on it
 USAGE = ("usage: python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake] "
-         "[trails=<n>] [frames=<n>] [out=<dir>]")
+         "[trails=<n>] [frames=<n>] [out=<dir>] [threshold=val_rate|<probability>] [split=test|val]")
 
 
 def frames_from_obs(observations, trail_ids, frames, scenario_id: int, episode_length: int) -> TensorDict:
@@ -100,7 +100,7 @@ class TrailLog:
 
 
 def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None, corruption=None,
-          device: torch.device = torch.device("cpu")) -> list[TrailLog]:
+          device: torch.device = torch.device("cpu"), threshold: float = 0.5) -> list[TrailLog]:
     """Drive every trail of ``seeds`` in lockstep with ``policy``; one TrailLog per trail."""
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
@@ -130,7 +130,7 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
                 logit = model(td.to(device)).get(C.LOGIT).float().cpu()
             if not bool(torch.isfinite(logit).all()):
                 raise ValueError("the model predicted a non-finite logit while driving; refusing to score it")
-            act = (torch.sigmoid(logit) > 0.5).numpy().astype(np.int64)
+            act = (torch.sigmoid(logit) > threshold).numpy().astype(np.int64)
         still = []
         for j, k in enumerate(live):
             log, info, a = logs[k], infos[j], int(act[j])
@@ -207,9 +207,56 @@ def summarize(logs: list[TrailLog], expert_logs: list[TrailLog]) -> dict[str, fl
     }
 
 
+THRESHOLD_RULES = ("val_rate",)  # or a probability in (0, 1), e.g. "0.5"
+SPLITS = ("test", "val")
+
+
+def brake_threshold(rule: str, cfg, model, corruption) -> float:
+    """The brake probability above which the model brakes while driving (``eval.drive_threshold``).
+
+    A number in (0, 1) is used as it is ("0.5": the head's literal decision). ``val_rate``: the
+    threshold at which the model brakes on the validation split's frames (under their own
+    corruption draws) exactly as often as the expert does there, i.e. the (1 - brake rate)
+    quantile of its brake probabilities. The class-balanced loss moves the 0.5 boundary towards
+    braking; matching the expert's rate undoes that shift without looking at the test split."""
+    try:
+        value = float(rule)
+    except (TypeError, ValueError):
+        value = None
+    if value is not None:
+        if not 0.0 < value < 1.0:
+            raise ValueError(f"eval.drive_threshold must be a probability in (0, 1) or one of {list(THRESHOLD_RULES)}, "
+                             f"got {rule!r}")
+        return value
+    if rule not in THRESHOLD_RULES:
+        raise ValueError(f"eval.drive_threshold must be a probability in (0, 1) or one of {list(THRESHOLD_RULES)}, "
+                         f"got {rule!r}")
+    from a2maml.data.sources import load_data
+    from a2maml.data.storage import iterate_batches
+    from trainers.trainer import VAL_STREAM
+
+    val = load_data(cfg).val
+    if val is None:
+        raise ValueError("eval.drive_threshold=val_rate needs a validation split (data.val_trails > 0)")
+    probs, labels = [], []
+    model.eval()
+    with torch.no_grad():
+        for batch in iterate_batches(val, 256, shuffle=False):
+            batch = corruption(batch, stream=VAL_STREAM) if corruption is not None else batch
+            probs.append(torch.sigmoid(model(batch).get(C.LOGIT).float()))
+            labels.append(batch.get(C.LABEL).float())
+    probs, labels = torch.cat(probs), torch.cat(labels)
+    rate = float(labels.mean())
+    if rate <= 0.0 or rate >= 1.0:
+        raise ValueError(f"eval.drive_threshold=val_rate: the validation split's brake rate is {rate:.3f}; "
+                         "it needs frames of both kinds (more data.val_trails, or a fixed threshold)")
+    return float(torch.quantile(probs.double(), 1.0 - rate))
+
+
 def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,
-              overrides=(), frames: int = DRIVE_FRAMES) -> dict:
-    """Closed-loop evaluation of a run (or of a reference policy on its trails); writes drive.json."""
+              overrides=(), frames: int = DRIVE_FRAMES, threshold: str | None = None, split: str = "test") -> dict:
+    """Closed-loop evaluation of a run (or of a reference policy on its trails); writes drive.json
+    (``split=val``: on the validation trails, to choose between variants, written as drive_val.json)."""
     if run_dir is None:
         raise SystemExit(f"a2maml-drive: name the run directory with run=<dir>\n{USAGE}")
     run_dir = Path(run_dir)
@@ -231,21 +278,31 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     n = int(cfg.data.test_trails) if trails is None else int(trails)
     if n < 1:
         raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")
-    seeds = [trail_seed(int(cfg.data.seed), "test", k) for k in range(n)]
+    if split not in SPLITS:
+        raise SystemExit(f"a2maml-drive: split must be one of {list(SPLITS)}, got {split!r}")
+    seeds = [trail_seed(int(cfg.data.seed), split, k) for k in range(n)]
     scenario = cfg.scenario.name
     cache = cfg.data.get("cache_dir")
     expert_logs = reference_logs(scenario, sim_cfg, seeds, "expert", cache)
+    extra = {}
     if policy == "model":
-        logs = drive(scenario, sim_cfg, seeds, policy, model, corruption)
+        rule = str(cfg.eval.drive_threshold if threshold is None else threshold)
+        try:
+            cut = brake_threshold(rule, cfg, model, corruption)
+        except ValueError as err:
+            raise SystemExit(f"a2maml-drive: {err}") from err
+        logs = drive(scenario, sim_cfg, seeds, policy, model, corruption, threshold=cut)
+        extra = {"model_threshold": cut, "model_threshold_rule": rule}
     else:
         logs = reference_logs(scenario, sim_cfg, seeds, policy, cache)
     metrics = {f"{policy}_{k}": v for k, v in summarize(logs, expert_logs).items()}
+    metrics.update(extra)
     # the expert's row comes with every pass (it is the progress reference), so every drive.json
     # carries the reference the report shows beside the model rows
     metrics.update({f"expert_{k}": v for k, v in summarize(expert_logs, expert_logs).items()})
     out = run_dir if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "drive.json"
+    path = out / ("drive.json" if split == "test" else f"drive_{split}.json")
     result = json.loads(path.read_text()) if path.is_file() else {}
     result.update(metrics)
     if policy == "model":  # which trained model drove: a retrained run invalidates the model rows
@@ -255,7 +312,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     result.update({"frames": int(frames), "scenario": scenario, "p": float(cfg.corruption.p), "seed": int(cfg.seed),
                    "method": cfg.method.name, "trail_seeds": seeds[:3] + (["..."] if n > 3 else [])})
     path.write_text(json.dumps(result, indent=2, sort_keys=True))
-    with open(out / f"drive_{policy}.csv", "w", newline="") as fh:
+    with open(out / (f"drive_{policy}.csv" if split == "test" else f"drive_{split}_{policy}.csv"), "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(TrailLog.__dataclass_fields__))
         writer.writeheader()
         for log in logs:
@@ -264,15 +321,15 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
 
 
 def main(argv: list[str] | None = None) -> None:
-    parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv), ("run", "policy", "trails", "out", "frames"),
-                          "a2maml-drive", USAGE)
+    parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv),
+                          ("run", "policy", "trails", "out", "frames", "threshold", "split"), "a2maml-drive", USAGE)
     if parsed is None:
         print(__doc__)
         return
     kv, overrides = parsed
     result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
                        int(kv["trails"]) if "trails" in kv else None, Path(kv["out"]) if "out" in kv else None,
-                       overrides, int(kv.get("frames", DRIVE_FRAMES)))
+                       overrides, int(kv.get("frames", DRIVE_FRAMES)), kv.get("threshold"), kv.get("split", "test"))
     print(json.dumps({k: v for k, v in result.items() if isinstance(v, float)}, indent=2, sort_keys=True))
 
 

@@ -332,10 +332,10 @@ def closed_loop(cfg: DictConfig, run_dir: Path) -> dict | None:
         except json.JSONDecodeError:
             stored = {}
         if (stored.get("fingerprint") == fingerprint(cfg) and stored.get("model_trails") == trails
-                and stored.get("frames") == frames):
+                and stored.get("frames") == frames and stored.get("model_threshold_rule") == str(cfg.eval.drive_threshold)):
             return stored
     started = time.perf_counter()
-    result = drive_run(run_dir, "model", trails=trails, frames=frames)
+    result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=str(cfg.eval.drive_threshold))
     log.info("closed loop (%d trails x %d frames, %.1f s): collision %.3f, success %.3f, progress %.2f -> %s",
              trails, frames, time.perf_counter() - started, result["model_collision_rate"],
              result["model_success_rate"], result["model_progress"], path)
