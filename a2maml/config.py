@@ -83,8 +83,9 @@ class EvalConfig:
     drive_trails: int = 48
     drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
     # brake when the model's brake probability exceeds this: a probability ("0.5" = the head's
-    # literal decision) or "val_rate" (the expert's brake rate on the validation split; trainers/drive.py)
-    drive_threshold: str = "0.5"
+    # literal decision) or "val_rate" (the expert's brake rate on the validation split; trainers/drive.py),
+    # chosen on the validation trails (docs/closed_loop.md: higher success in all 6 runs compared)
+    drive_threshold: str = "val_rate"
 
 
 SCHEMAS = {

@@ -170,7 +170,7 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
     assert abs(float((probs > cut).float().mean()) - float(labels.mean())) <= 1.5 / len(labels)
     driven = drive_run(run_dir, "model", trails=2, frames=12, threshold="val_rate")
     assert driven["model_threshold"] == pytest.approx(cut) and driven["model_threshold_rule"] == "val_rate"
-    val_drive = drive_run(run_dir, "model", trails=2, frames=12, split="val")
+    val_drive = drive_run(run_dir, "model", trails=2, frames=12, split="val", threshold="0.5")
     assert (run_dir / "drive_val.json").is_file() and val_drive["model_threshold"] == 0.5
     with pytest.raises(SystemExit, match="split must be one of"):
         drive_run(run_dir, "model", trails=2, frames=12, split="train")
