@@ -28,6 +28,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from a2maml.data.controls import CONTROL_PREFIX
+from a2maml.models.stages import BUDGET_RANKS
 
 SCENARIOS = ["overtaking", "left_turn", "red_light"]
 SCENARIO_TITLES = {"overtaking": "Overtaking", "left_turn": "Left Turn", "red_light": "Red Light Violation"}
@@ -50,8 +51,7 @@ DRIVE_METRICS = ("collision_rate", "success_rate", "goal_rate", "progress", "fal
 DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
 ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
 # eval.budgets (trainers/trainer.py evaluate_budgets): budget<K>_<rank>_<metric>
-BUDGET_KEY = re.compile(r"budget(\d+)_(policy|rho|random|oracle)_(auroc|adr|package_size_kib)")
-BUDGET_RANKS = ("policy", "rho", "random", "oracle")
+BUDGET_KEY = re.compile(rf"budget(\d+)_({'|'.join(BUDGET_RANKS)})_(auroc|adr|package_size_kib)")
 # Coopernaut (Cui et al., CVPR 2022, project page), CARLA closed loop, success / collision %:
 # their world, not ours: a reference for the size of a collaboration gain, never a comparison
 COOPERNAUT = {"Coopernaut's no-V2V": {"overtaking": (45, 36), "left_turn": (40, 56), "red_light": (47, 51)},
@@ -186,21 +186,17 @@ def aggregate(runs: list[dict]) -> dict:
     groups = defaultdict(list)
     for r in runs:
         groups[(r["method"], r["scenario"], round(float(r["p"]), 3))].append(r)
+    budget_keys = sorted({k for r in runs for k in r if BUDGET_KEY.fullmatch(k)})  # eval.budgets' metrics
     out = {}
     for key, rs in groups.items():
         stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
                        "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS,
-                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS):
+                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS, *budget_keys):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
-    budget_keys = sorted({k for r in runs for k in r if BUDGET_KEY.fullmatch(k)})
-    for key, rs in groups.items():
-        for metric in budget_keys:
-            vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
-            out[key][metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
     for (m, s, p), stats in out.items():  # seed-by-seed against the single agent (same seeds, same init)
         if m != "single_agent" and ("single_agent", s, p) in out:
             mine = {r["seed"]: r["adr"] for r in groups[(m, s, p)]}
