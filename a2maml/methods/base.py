@@ -41,10 +41,11 @@ class EncoderConfig:
     point_scale: float
     lidar_ego_frame: bool  # encode LiDAR returns in the ego frame (via pose) rather than the sensor's
     # the spatial LiDAR encoder (lidar_backbone=bev, issue 15): grid [x_min, x_max, y_min, y_max] in
-    # metres in the ego frame, cell size, CNN widths, and C of the f and u maps
+    # metres in the ego frame, cell size, CNN widths and strides, and C of the f and u maps
     lidar_bev_extent: list[float]
     lidar_bev_cell: float
     lidar_bev_widths: list[int]
+    lidar_bev_strides: list[int]
     lidar_bev_channels: int
     norm: str  # the CNN encoders' normalisation: batch | group (per instance; a2maml.models.encoders.conv_norm)
 
@@ -98,7 +99,8 @@ def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
                              max_points=enc.lidar_max_points,
                              ground_z=None if enc.lidar_ground_z is None else enc.lidar_ground_z / enc.point_scale,
                              bev_extent=enc.lidar_bev_extent, bev_cell=enc.lidar_bev_cell,
-                             bev_widths=enc.lidar_bev_widths, scale=enc.point_scale, norm=enc.norm))}
+                             bev_widths=enc.lidar_bev_widths, bev_strides=enc.lidar_bev_strides,
+                             scale=enc.point_scale, norm=enc.norm))}
     stages = []
     for m in enc.modalities:
         table, name, kwargs = tables[m]

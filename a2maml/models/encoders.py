@@ -61,11 +61,11 @@ class SmallCNN(nn.Module):
         for c_out in widths:
             layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), conv_norm(c_out, norm), nn.ReLU(inplace=True)]
             c_in = c_out
-        self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+        self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten()).to(memory_format=torch.channels_last)
         self.out_dim = c_in
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        return self.net(pixels)
+        return self.net(pixels.contiguous(memory_format=torch.channels_last))
 
 
 @_register(RGB_BACKBONES)
@@ -275,14 +275,16 @@ class BEVNet(nn.Module):
     ``out_channels`` x ``map_shape``. ``GaussianEncoder`` then gives f and u *maps* on that
     grid, so Eq. 6-7 fuse the same place of the world from every agent, cell by cell.
     Inputs: points [N, P, 3] in network units (metres / ``scale``), mask [N, P].
+    ``bev_strides``: the stride of each CNN layer; their product sets how many raster cells one
+    map cell covers (default 1, 2, 2: 4 x 4 cells of 2 m, a 16 x 12 map).
     """
 
     name = "bev"
     is_map = True
 
     def __init__(self, bev_extent: Sequence[float] = (-16.0, 112.0, -48.0, 48.0), bev_cell: float = 2.0,
-                 bev_widths: Sequence[int] = (16, 32, 32), ground_z: float | None = -0.026, scale: float = 50.0,
-                 norm: str = "batch", **_):
+                 bev_widths: Sequence[int] = (16, 32, 32), bev_strides: Sequence[int] = (1, 2, 2),
+                 ground_z: float | None = -0.026, scale: float = 50.0, norm: str = "batch", **_):
         super().__init__()
         x0, x1, y0, y1 = (float(v) for v in bev_extent)
         if not (x1 > x0 and y1 > y0 and bev_cell > 0):
@@ -295,12 +297,17 @@ class BEVNet(nn.Module):
             raise ValueError("encoder.lidar_bev_extent / lidar_bev_cell give fewer than 4 cells a side")
         self.extent, self.cell, self.scale = (x0, x1, y0, y1), float(bev_cell), float(scale)
         self.ground_z = -1.3 if ground_z is None else float(ground_z) * self.scale  # metres, sensor height 0
+        if len(bev_strides) != len(bev_widths) or any(int(s) not in (1, 2) for s in bev_strides):
+            raise ValueError(f"encoder.lidar_bev_strides={list(bev_strides)}: need one stride, 1 or 2, per layer of "
+                             f"encoder.lidar_bev_widths={list(bev_widths)}")
         layers, c_in = [], 3
-        for i, c_out in enumerate(bev_widths):
-            layers += [nn.Conv2d(c_in, c_out, 3, stride=1 if i == 0 else 2, padding=1), conv_norm(c_out, norm),
+        for c_out, stride in zip(bev_widths, bev_strides):
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=int(stride), padding=1), conv_norm(c_out, norm),
                        nn.ReLU(inplace=True)]
             c_in = c_out
-        self.net = nn.Sequential(*layers)
+        # channels-last: oneDNN's convolutions and BatchNorm run about 1.5x faster on CPU in this
+        # layout (docs/benchmarks.md); values equal the default layout's up to float rounding
+        self.net = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         self.out_channels = c_in
         h, w = int(round((x1 - x0) / bev_cell)), int(round((y1 - y0) / bev_cell))
         with torch.no_grad():
@@ -310,7 +317,7 @@ class BEVNet(nn.Module):
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         raster = rasterise_bev(points.float() * self.scale, mask, self.extent, self.cell, self.ground_z)
-        return self.net(raster)
+        return self.net(raster.contiguous(memory_format=torch.channels_last))
 
 
 class GaussianHead(nn.Module):

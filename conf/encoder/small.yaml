@@ -22,6 +22,7 @@ lidar_ego_frame: true      # LiDAR returns moved into the ego frame with the pos
 # to the side on brake frames), rasterised and encoded by a small CNN into f and u maps
 lidar_bev_extent: [-16.0, 112.0, -48.0, 48.0]   # x_min, x_max (forward), y_min, y_max (left), metres
 lidar_bev_cell: 2.0                              # metres per raster cell (64 x 48 cells)
-lidar_bev_widths: [16, 32, 32]                   # CNN widths; every layer after the first halves the grid
+lidar_bev_widths: [16, 32, 32]                   # CNN widths
+lidar_bev_strides: [1, 2, 2]                     # stride per layer: 16 x 12 map cells of 8 m
 lidar_bev_channels: 8                            # C of the f and u maps (8 x 16 x 12 values each)
 norm: batch    # small_cnn and bev: batch (BatchNorm) | group (GroupNorm: per instance, docs/method.md)
