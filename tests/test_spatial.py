@@ -42,6 +42,36 @@ def test_bev_grid_must_cover_the_ego_and_be_well_formed():
         build("a2maml", 4, [*BEV, "encoder.lidar_bev_extent=[0.0,10.0]"])
 
 
+def test_bev_strides_set_the_map_and_are_checked():
+    assert BEVNet(bev_strides=(2, 2, 1)).map_shape == (16, 12)
+    assert BEVNet(bev_strides=(2, 2, 2)).map_shape == (8, 6)
+    with pytest.raises(ValueError, match="lidar_bev_strides"):
+        BEVNet(bev_strides=(1, 2))
+    with pytest.raises(ValueError, match="lidar_bev_strides"):
+        build("a2maml", 4, [*BEV, "encoder.lidar_bev_strides=[1,3,2]"])
+
+
+def test_channels_last_encoders_equal_the_default_layout():
+    """The CNNs run channels-last for speed (docs/benchmarks.md); the values must be those of the
+    same weights in the default layout, in training (batch statistics) and in evaluation."""
+    from a2maml.models.encoders import SmallCNN
+    torch.manual_seed(0)
+    pixels = torch.randn(6, 3, 48, 48)
+    pts, mask = torch.randn(6, 300, 3) * 0.6, torch.rand(6, 300) > 0.2
+    for net, run in ((SmallCNN(), lambda n, fmt: n(pixels.contiguous(memory_format=fmt))),
+                     (BEVNet(), lambda n, fmt: n.net(rasterise_bev(pts * 50, mask, EXTENT, 2.0, -1.3)
+                                                     .contiguous(memory_format=fmt)))):
+        for training in (True, False):
+            net.train(training)
+            layer = net.net
+            assert next(layer.parameters()).is_contiguous(memory_format=torch.channels_last)
+            fast = run(net, torch.channels_last)
+            layer.to(memory_format=torch.contiguous_format)
+            plain = run(net, torch.contiguous_format)
+            layer.to(memory_format=torch.channels_last)
+            assert torch.allclose(fast, plain, rtol=1e-4, atol=1e-4 * float(plain.abs().max()))
+
+
 def test_map_encoder_needs_ego_frame_and_refuses_pose_embedding():
     with pytest.raises(ValueError, match="lidar_ego_frame"):
         build("a2maml", 4, [*BEV, "encoder.lidar_ego_frame=false"])
