@@ -11,6 +11,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 
 from a2maml.sim import SCENARIOS, CameraConfig, LidarConfig, SimConfig, make_sim  # noqa: E402
 from a2maml.sim.raycast import GROUND_ID, Boxes, SensorRig  # noqa: E402
+from a2maml.sim.scenarios import check_config  # noqa: E402
 
 NAMES = ["overtaking", "left_turn", "red_light"]
 SMALL = dict(episode_length=8, camera=CameraConfig(16, 16), lidar=LidarConfig(8, 32))
@@ -131,7 +132,7 @@ def test_value_errors():
             with pytest.raises(ValueError, match=field.replace(".", r"\.")):
                 make_sim(name, SimConfig(**kw))
     with pytest.raises(ValueError, match="at most 4"):
-        SimConfig(max_collaborators=5).validate("overtaking")
+        check_config("overtaking", SimConfig(max_collaborators=5))
     with pytest.raises(ValueError, match="unknown field"):
         SimConfig.from_dict({"num_collaborators": 3})
 

@@ -41,6 +41,7 @@ from a2maml.config import EvalConfig
 from a2maml.data.generate import SCENARIO_IDS, simulator_code_hash, trail_seed
 from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
+from a2maml.sim.scenarios import check_config
 from trainers.experiment import load_run, run_cli_args, run_config, typed
 from trainers.trainer import TEST_STREAM, CheckpointError
 
@@ -274,7 +275,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         raise SystemExit("a2maml-drive: closed-loop driving needs the built-in simulator (data.source=sim)")
     sim_cfg = typed(cfg.scenario.sim, SimConfig)
     sim_cfg.episode_length = int(frames)
-    sim_cfg.validate(cfg.scenario.name)
+    check_config(cfg.scenario.name, sim_cfg)
     n = int(cfg.data.test_trails) if trails is None else int(trails)
     if n < 1:
         raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")

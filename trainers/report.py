@@ -29,9 +29,10 @@ from pathlib import Path
 
 from a2maml.data.controls import CONTROL_PREFIX
 from a2maml.models.stages import BUDGET_RANKS
+from a2maml.sim.scenarios import SCENARIOS as SCENARIO_CLASSES
 
-SCENARIOS = ["overtaking", "left_turn", "red_light"]
-SCENARIO_TITLES = {"overtaking": "Overtaking", "left_turn": "Left Turn", "red_light": "Red Light Violation"}
+SCENARIOS = list(SCENARIO_CLASSES)  # the tables' column order: the registry's
+SCENARIO_TITLES = {name: cls.title for name, cls in SCENARIO_CLASSES.items()}
 TABLE1 = ["single_agent", "v2vnet", "who2com", "when2com", "v2x_vit", "a2maml", "blind"]
 # Controls, not competitors: in the tables, never in the paper's claims (which compare the paper's methods).
 CONTROL_METHODS = ("blind",)

@@ -58,10 +58,10 @@ import torch
 from tensordict import TensorDict
 
 from .. import contract as C
-from .storage import DatasetDir, DatasetError, SplitWriter, config_hash, read_meta
+from ..sim.scenarios import SCENARIOS
+from .storage import SPLIT_IDS as SPLIT_CODES, DatasetDir, DatasetError, SplitWriter, config_hash, read_meta
 
-SCENARIO_IDS = {"overtaking": 0, "left_turn": 1, "red_light": 2}  # as a2maml.data.generate
-SPLIT_CODES = {"train": 0, "test": 1, "val": 2}
+SCENARIO_IDS = {name: cls.id for name, cls in SCENARIOS.items()}  # the ids the built-in simulator stores
 SKIP_REASONS = ("bad_episode", "missing_measurement", "bad_measurement", "missing_sensor_file",
                 "bad_lidar", "nonfinite_lidar", "bad_rgb")
 FORMAT_NOTE = ("expected <root>/<split folder>/<trace_id>/episode_<trace_id:05d>/measurements/<frame>.json "

@@ -25,10 +25,10 @@ from tqdm.auto import tqdm
 from .. import contract as C
 from ..sim import SimConfig
 from ..sim.behaviour import BehaviourPolicy
-from .storage import DatasetDir, SplitWriter, config_hash, open_dataset
+from ..sim.scenarios import SCENARIOS, check_config
+from .storage import SPLIT_IDS, DatasetDir, SplitWriter, config_hash, open_dataset
 
-SCENARIO_IDS = {"overtaking": 0, "left_turn": 1, "red_light": 2}
-SPLIT_IDS = {"train": 0, "test": 1, "val": 2}
+SCENARIO_IDS = {name: cls.id for name, cls in SCENARIOS.items()}  # stored with every frame (C.SCENARIO)
 INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "zone_distance")
 
 
@@ -44,7 +44,8 @@ def simulator_code_hash() -> str:
     from .. import sim as sim_pkg
 
     digest = hashlib.sha256()
-    for path in sorted(Path(sim_pkg.__file__).parent.glob("*.py")) + [Path(__file__)]:
+    root = Path(sim_pkg.__file__).parent
+    for path in sorted(root.rglob("*.py"), key=lambda p: p.relative_to(root).as_posix()) + [Path(__file__)]:
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
 
@@ -187,7 +188,7 @@ def generate_dataset(
     progress: bool = True,
 ) -> Path:
     """Roll out the expert for every trail of every split and write the dataset at ``path``."""
-    sim.validate(scenario)
+    check_config(scenario, sim)
     gen_cfg = generation_config(scenario, sim, trails, seed)
     target = DatasetDir(path)
     staging = target.begin()
@@ -254,7 +255,7 @@ def ensure_dataset(
         raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(SCENARIO_IDS)}")
     if any(n <= 0 for n in trails.values()):
         raise ValueError(f"every split needs at least one trail, got {trails}")
-    sim.validate(scenario)
+    check_config(scenario, sim)
     path = dataset_dir(cache_dir, scenario, sim, trails, seed)
     expected = config_hash(generation_config(scenario, sim, trails, seed))
     if not path.exists():

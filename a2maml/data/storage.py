@@ -28,6 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from .. import contract as C
 
 FORMAT_VERSION = 1
+SPLIT_IDS = {"train": 0, "test": 1, "val": 2}  # a split's code in seeds: trail seeds, AutoCast noise streams
 
 
 class DatasetError(RuntimeError):

@@ -7,20 +7,9 @@ LiDARs on the ego and its collaborators, and a privileged braking expert.
 from __future__ import annotations
 
 from .config import CameraConfig, LidarConfig, SimConfig
+from .env import DrivingEnv, register_envs
 from .scenarios import SCENARIOS, Scenario
-from .simulator import MIN_LIDAR_RETURNS, MIN_PIXELS, Simulator
-
-
-def make_sim(name: str, cfg: SimConfig | dict | None = None) -> Simulator:
-    """Simulator for scenario ``name`` (one of ``SCENARIOS``)."""
-    if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; valid names: {sorted(SCENARIOS)}")
-    if cfg is None or isinstance(cfg, dict):
-        cfg = SimConfig.from_dict(cfg)
-    return Simulator(SCENARIOS[name](), cfg)
-
-
-from .env import DrivingEnv, register_envs  # noqa: E402  (env imports make_sim)
+from .simulator import MIN_LIDAR_RETURNS, MIN_PIXELS, Simulator, make_sim
 
 __all__ = ["SCENARIOS", "Scenario", "Simulator", "make_sim", "SimConfig", "CameraConfig", "LidarConfig",
            "DrivingEnv", "register_envs", "MIN_LIDAR_RETURNS", "MIN_PIXELS"]

@@ -1,11 +1,11 @@
 """Configuration dataclasses for the built-in driving simulator.
 
-All fields have CPU-friendly defaults; ``SimConfig.paper()`` gives the
-paper-scale preset (224x224 camera, 30 background vehicles).
+All fields have CPU-friendly defaults; the paper-scale settings (224x224 camera, 30 background
+vehicles) are the Hydra preset conf/preset/paper.yaml.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from .behaviour import BehaviourConfig
@@ -100,23 +100,9 @@ class SimConfig:
             cfg.lidar = lid if isinstance(lid, LidarConfig) else LidarConfig(**dict(lid))
         return cfg
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def paper(cls, **overrides: Any) -> "SimConfig":
-        """Paper-scale preset: 224x224 camera and 30 background vehicles."""
-        cfg = cls(num_background=30, camera=CameraConfig(224, 224, 90.0))
-        for k, v in overrides.items():
-            setattr(cfg, k, v)
-        return cfg
-
-    def validate(self, scenario: str | None = None) -> "SimConfig":
-        """Raise ``ValueError`` naming the offending field for impossible settings.
-
-        ``scenario`` (a name from ``SCENARIOS``) additionally checks that the
-        requested collaborators fit the scenario's placement capacity.
-        """
+    def validate(self) -> "SimConfig":
+        """Raise ``ValueError`` naming the offending field for impossible settings (what depends on
+        the scenario, its capacity for collaborators, is ``a2maml.sim.scenarios.check_config``)."""
 
         def bad(name: str, msg: str) -> None:
             raise ValueError(f"SimConfig.{name}: {msg}")
@@ -163,13 +149,4 @@ class SimConfig:
         if not -90.0 < l.fov_down_deg <= l.fov_up_deg < 90.0:
             bad("lidar.fov_down_deg", f"need -90 < fov_down_deg <= fov_up_deg < 90, got "
                 f"({l.fov_down_deg}, {l.fov_up_deg})")
-        if scenario is not None:
-            from .scenarios import SCENARIOS  # local import: scenarios import this module
-
-            if scenario not in SCENARIOS:
-                raise ValueError(f"unknown scenario {scenario!r}; valid: {sorted(SCENARIOS)}")
-            cap = SCENARIOS[scenario].capacity
-            if self.max_collaborators > cap:
-                bad("max_collaborators", f"({self.max_collaborators}) exceeds the capacity of scenario "
-                    f"{scenario!r}, which can place at most {cap} collaborators")
         return self

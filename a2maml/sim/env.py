@@ -6,12 +6,10 @@ import numpy as np
 from gymnasium import spaces
 
 from .config import SimConfig
+from .scenarios import SCENARIOS
+from .simulator import make_sim
 
-ENV_IDS = {
-    "a2maml/Overtaking-v0": "overtaking",
-    "a2maml/LeftTurn-v0": "left_turn",
-    "a2maml/RedLightViolation-v0": "red_light",
-}
+ENV_IDS = {cls.env_id: name for name, cls in SCENARIOS.items()}  # Gymnasium id -> scenario
 
 
 def _flag(shape) -> spaces.Box:
@@ -46,8 +44,6 @@ class DrivingEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, scenario: str, config: SimConfig | dict | None = None, render_mode=None):
-        from . import make_sim
-
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
         cfg = config if isinstance(config, SimConfig) else SimConfig.from_dict(config)

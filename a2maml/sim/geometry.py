@@ -4,10 +4,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def wrap_angle(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 class Path:
     """A planar polyline parameterised by arc length ``s`` (metres).
 

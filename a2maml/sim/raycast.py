@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CameraConfig, LidarConfig
+from .ground import GroundMap
 
 SKY_ID = -2  # hit id of a ray that hits nothing
 GROUND_ID = -1  # hit id of a ground return
@@ -24,26 +25,6 @@ CAMERA_FAR = 120.0  # metres; beyond this the camera sees fog
 SKY_TOP = np.array([110.0, 150.0, 215.0], np.float32)
 SKY_HORIZON = np.array([190.0, 205.0, 225.0], np.float32)
 FOG = np.array([185.0, 195.0, 210.0], np.float32)
-
-
-@dataclass
-class GroundMap:
-    """Top-down ground texture (road, off-road, markings) sampled by hit points."""
-
-    image: np.ndarray  # uint8 [Ny, Nx, 3]; row 0 is y = y0
-    x0: float
-    y0: float
-    res: float  # metres per texel
-    offroad: np.ndarray  # colour outside the map
-
-    def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        ny, nx = self.image.shape[:2]
-        ix = np.floor((x - self.x0) / self.res).astype(np.int64)
-        iy = np.floor((y - self.y0) / self.res).astype(np.int64)
-        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        out = self.image[np.clip(iy, 0, ny - 1), np.clip(ix, 0, nx - 1)].astype(np.float32)
-        out[~inside] = self.offroad
-        return out
 
 
 @dataclass

@@ -8,7 +8,7 @@ from .actors import (ACCEL, BRAKE_DECEL, BUILDING, CAMERA_HEIGHT, COLLABORATOR, 
 from .config import SimConfig
 from .geometry import PathTable, box_corners, boxes_overlap
 from .raycast import Boxes, SensorRig
-from .scenarios import EXTRA_COMMIT, Scenario, Trail
+from .scenarios import EXTRA_COMMIT, Scenario, Trail, check_config, scenario_class
 
 # a sensor "sees" the hazard when at least this many rays hit it
 MIN_LIDAR_RETURNS = 3
@@ -25,7 +25,7 @@ class Simulator:
     """One scenario, one trail at a time. See docs/simulator.md for the API."""
 
     def __init__(self, scenario: Scenario, cfg: SimConfig | None = None) -> None:
-        self.cfg = (cfg or SimConfig()).validate(scenario.name)
+        self.cfg = check_config(scenario.name, cfg or SimConfig())
         self.scenario = scenario
         self.rig = SensorRig(self.cfg.camera, self.cfg.lidar)
         self.ground = scenario.ground()
@@ -251,3 +251,11 @@ class Simulator:
             poly = [px(cx_, cy_) for cx_, cy_ in corners[i]]
             dr.polygon(poly, fill=ROLE_COLOURS[role] + (255,), outline=(0, 0, 0, 255))
         return np.asarray(im, dtype=np.uint8)
+
+
+def make_sim(name: str, cfg: SimConfig | dict | None = None) -> Simulator:
+    """Simulator for scenario ``name`` (one of ``SCENARIOS``)."""
+    scenario = scenario_class(name)
+    if cfg is None or isinstance(cfg, dict):
+        cfg = SimConfig.from_dict(cfg)
+    return Simulator(scenario(), cfg)
