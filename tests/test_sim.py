@@ -428,3 +428,26 @@ def test_the_docs_pictures_show_the_current_simulator():
     from a2maml.sim import SCENARIOS
 
     assert set(manifest["scenes"]) == set(SCENARIOS)
+
+
+def test_the_scenario_registry_is_the_one_source_of_names_ids_titles_and_env_ids():
+    from a2maml.data.generate import SCENARIO_IDS
+    from a2maml.sim.env import ENV_IDS
+    from a2maml.sim.scenarios import Scenario, register_scenario, scenario_class
+    from trainers.report import SCENARIO_TITLES
+
+    assert list(SCENARIOS) == ["overtaking", "left_turn", "red_light"]  # the tables' column order
+    assert SCENARIO_IDS == {"overtaking": 0, "left_turn": 1, "red_light": 2}  # ids stored in every dataset
+    assert {ENV_IDS[cls.env_id] for cls in SCENARIOS.values()} == set(SCENARIOS)
+    assert SCENARIO_TITLES["red_light"] == "Red Light Violation"
+    assert all(cls.name == name and cls.start[0] < cls.start[1] for name, cls in SCENARIOS.items())
+    with pytest.raises(ValueError, match="unknown scenario 'roundabout'.*left_turn"):
+        scenario_class("roundabout")
+    with pytest.raises(ValueError, match="unknown scenario"):
+        make_sim("roundabout")
+
+    class Clash(Scenario):
+        name, id = "clash", 1
+    with pytest.raises(ValueError, match="id 1 already belongs to 'left_turn'"):
+        register_scenario(Clash)
+    assert "clash" not in SCENARIOS
