@@ -458,3 +458,10 @@ def test_the_converter_requires_out_and_root(recordings, tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="out: is required"):
         AC.convert(cfg)
     assert not (tmp_path / "???").exists()
+
+
+def test_skip_reasons_are_the_documented_list():
+    """Every reason the converter counts is in SKIP_REASONS (the skip report's keys); another is refused."""
+    assert AC.AutocastError("x", "bad_rgb").reason == "bad_rgb"
+    with pytest.raises(ValueError, match="not one of"):
+        AC.AutocastError("x", "bad_weather")
