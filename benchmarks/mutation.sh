@@ -6,6 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 children=${1:-2}
+# one OpenMP thread: mutmut forks a child per mutant from a process that has imported torch, and a
+# child forked while torch's thread pool exists can hang (session 9: a "timed out" mutant sat asleep at 0 % CPU)
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 start=$(date +%s)
 mutmut run --max-children "$children" || true   # exits non-zero when mutants survive
 echo "mutmut run: $(( $(date +%s) - start )) s"

@@ -332,6 +332,31 @@ def test_label_stats_cli_prints_one_row_per_scenario(capsys):
     assert all(len(r.split("|")) == len(COLUMNS) + 3 for r in rows)
 
 
+def test_hazard_pose_features_are_the_hazard_in_the_ego_frame():
+    """The ceiling column of labelstats reads the hazard's pose relative to the ego: rotation
+    and translation by hand against the world poses; zeros (but the ego's speed) without one."""
+    from a2maml.sim.labelstats import hazard_pose_features
+
+    sim, seen = make_sim("overtaking"), set()
+    for seed in range(12):
+        sim.reset(seed)
+        f = hazard_pose_features(sim)
+        assert f[5] == pytest.approx(sim.v[0] / 10.0) and f[6] == pytest.approx(sim.zone_distance() / 50.0)
+        h = sim.trail.hazard
+        if h < 0:
+            assert not f[:5].any()
+            seen.add("none")
+            continue
+        x, y, yaw = sim.poses()
+        assert f[0] == 1.0
+        assert np.hypot(f[1], f[2]) * 50 == pytest.approx(np.hypot(x[h] - x[0], y[h] - y[0]), rel=1e-5)
+        ahead = np.cos(yaw[0]) * (x[h] - x[0]) + np.sin(yaw[0]) * (y[h] - y[0])
+        assert f[1] * 50 == pytest.approx(ahead, rel=1e-5, abs=1e-4)
+        assert f[3] == pytest.approx(np.cos(yaw[h] - yaw[0]), abs=1e-6)  # oncoming: about -1
+        seen.add("hazard")
+    assert seen == {"none", "hazard"}
+
+
 # --- issue 11: a benchmark that needs the sensors --------------------------------------
 def _collaborators(trail):
     return [(a.kind, a.s0, a.speed, a.length, a.has_rgb, a.has_lidar, a.path.pose(np.array([a.s0]))[0][0])

@@ -16,6 +16,12 @@ the expert labels every frame) and prints one markdown row per scenario:
   ``hazard_present``: whether the collaborators' placement gives the hazard away;
 * ``meta -> label AUROC``: the same classifier on every non-sensor input a model gets (the
   collaborators' metadata and the ego's speed) for the label: the sensor-blind floor;
+* ceilings of one frame: the same classifier on what a perfect perception of the frame would
+  report (whether there is a hazard, its position and heading in the ego frame; the ego's speed
+  and distance to its commit zone; not the hazard's speed), given always (``pose ceiling``), only when some
+  connected sensor sees the hazard in this frame (``fleet ceiling``), only when an ego sensor
+  does (``ego ceiling``). Fleet minus ego is what collaboration can win at best; a model far
+  below the fleet ceiling is limited by its perception, not by what the frame holds;
 * braking from the first frame (trails without an onset), collisions of the behaviour policy
   and of the expert where it drove.
 
@@ -39,7 +45,7 @@ def roll(name: str, cfg: SimConfig, seeds) -> dict[str, np.ndarray]:
     """Every frame of trails ``seeds`` driven by the behaviour policy, as arrays per frame."""
     sim = make_sim(name, cfg)
     out: dict[str, list] = {k: [] for k in ("label", "hazard", "ego_sees", "collab_sees", "speed", "meta",
-                                             "trail", "frame")}
+                                             "hazard_pose", "trail", "frame")}
     onset, braking_trails, collisions, expert_collisions = 0, 0, 0, 0
     for seed in seeds:
         obs, info = sim.reset(seed)
@@ -53,6 +59,7 @@ def roll(name: str, cfg: SimConfig, seeds) -> dict[str, np.ndarray]:
             out["hazard"].append(bool(info["hazard_present"]))
             out["speed"].append(float(ag["speed"][0]))
             out["meta"].append(metadata_features(ag, with_ego_speed=False))
+            out["hazard_pose"].append(hazard_pose_features(sim))
             out["trail"].append(seed)
             out["frame"].append(info["frame"])
             if sim.done:
@@ -69,6 +76,34 @@ def roll(name: str, cfg: SimConfig, seeds) -> dict[str, np.ndarray]:
     arrays = {k: np.asarray(v) for k, v in out.items()}
     arrays["counts"] = np.array([onset, braking_trails, collisions, expert_collisions])
     return arrays
+
+
+def hazard_pose_features(sim) -> np.ndarray:
+    """[exists, x / 50, y / 50, cos, sin of the relative heading, ego speed / 10, zone distance / 50]:
+    the trail's hazard in the ego's frame (zeros without one), as a perfect one-frame perception
+    would report it, and where the ego is: its speed and its distance to the commit zone (the
+    scenery its own sensors see, the road and the buildings, tells it)."""
+    x, y, yaw = sim.poses()
+    h = sim.trail.hazard
+    zone = sim.zone_distance()
+    ego = [float(sim.v[0]) / 10.0, zone / 50.0 if np.isfinite(zone) else 0.0]
+    if h < 0:
+        return np.array([0.0, 0.0, 0.0, 0.0, 0.0, *ego], np.float32)
+    c, s = np.cos(yaw[0]), np.sin(yaw[0])
+    dx, dy = x[h] - x[0], y[h] - y[0]
+    rel = yaw[h] - yaw[0]
+    return np.array([1.0, (c * dx + s * dy) / 50.0, (-s * dx + c * dy) / 50.0, np.cos(rel), np.sin(rel), *ego],
+                    np.float32)
+
+
+def seen_pose(r: dict[str, np.ndarray], who: str) -> np.ndarray:
+    """``hazard_pose_features`` per frame, the hazard blanked (the ego's own columns kept) where
+    ``who`` does not see it: ``pose`` always keeps it, ``fleet`` where the ego or a collaborator
+    sees it in this frame, ``ego`` where an ego sensor does."""
+    seen = {"pose": np.ones(len(r["label"]), bool), "fleet": r["ego_sees"] | r["collab_sees"], "ego": r["ego_sees"]}[who]
+    x = r["hazard_pose"].copy()
+    x[~seen, :5] = 0.0
+    return x
 
 
 def metadata_features(agents: dict, with_ego_speed: bool) -> np.ndarray:
@@ -154,6 +189,8 @@ def benchmark_stats(name: str, cfg: SimConfig, train_seeds, test_seeds, meta_tra
         "speed_auroc": auroc(te["speed"], te["label"], direction_free=True),
         "meta_hazard_auroc": metadata_hazard_auroc(name, cfg, meta_trails, meta_trails),
         "meta_label_auroc": classifier_auroc(blind_tr, tr["label"], blind_te, te["label"]),
+        **{f"{who}_ceiling": classifier_auroc(seen_pose(tr, who), tr["label"], seen_pose(te, who), te["label"])
+           for who in ("pose", "fleet", "ego")},
         "braking_from_first_frame": onset / braking if braking else float("nan"),
         "collisions": int(collisions),
         "expert_collisions": int(expert_collisions),
@@ -161,7 +198,8 @@ def benchmark_stats(name: str, cfg: SimConfig, train_seeds, test_seeds, meta_tra
 
 
 COLUMNS = ["trails_with_hazard", "brake_fraction", "collaborator_only", "ego_sees", "nobody_sees", "speed_auroc",
-           "meta_hazard_auroc", "meta_label_auroc", "braking_from_first_frame", "collisions", "expert_collisions"]
+           "meta_hazard_auroc", "meta_label_auroc", "pose_ceiling", "fleet_ceiling", "ego_ceiling",
+           "braking_from_first_frame", "collisions", "expert_collisions"]
 
 
 def main(argv=None) -> None:
