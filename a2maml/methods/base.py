@@ -8,6 +8,7 @@ dataclass (``<name>_schema``). Adding a baseline = one module file calling
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -60,6 +61,9 @@ class MethodConfig:
     head_dropout: float
     head_ego_speed: bool  # the ego's speed as an extra head input (Coopernaut's control head has it)
     bytes_per_value: int
+    # auxiliary loss (not in the paper, off by default): each source's feature predicts whether its
+    # own sensor hits the hazard (the hazard_visible diagnostic), supervising perception (docs/method.md)
+    hazard_weight: float
 
 
 @dataclass
@@ -259,6 +263,14 @@ class Method(nn.Module):
         layout = feature_layout([s for s in stages if isinstance(s, S.GaussianEncoder)])
         # values per modality's feature: D for a vector, C*h*w for a map (what a package carries)
         self.feature_sizes = {m: int(torch.tensor(shape).prod()) for m, shape in layout.items()}
+        hazard_weight = float(getattr(cfg, "hazard_weight", 0.0))
+        if not (hazard_weight >= 0.0 and math.isfinite(hazard_weight)):
+            raise ValueError(f"method.hazard_weight must be a finite number >= 0, got {hazard_weight!r}")
+        self.hazard_weight = hazard_weight
+        # built after the pipeline, and only when on: the pipeline's initial weights stay those of
+        # a model without it (same seed, same weights)
+        self.hazard_probe = (nn.ModuleDict({m: nn.Linear(d, 1) for m, d in self.feature_sizes.items()})
+                             if hazard_weight > 0 and self.feature_sizes else None)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """The pipeline, then the accounting as its last step, so the batch flows one way
@@ -278,7 +290,30 @@ class Method(nn.Module):
         logit = td.get(C.LOGIT).float()
         w = None if self.brake_weight is None else self.brake_weight.to(logit.device)
         task = F.binary_cross_entropy_with_logits(logit, td.get(C.LABEL).float(), pos_weight=w)
-        return TensorDict({"loss_task": task}, batch_size=[])
+        out = TensorDict({"loss_task": task}, batch_size=[])
+        if self.hazard_probe is not None:
+            out["loss_hazard"] = self.hazard_weight * self.hazard_loss(td)
+        return out
+
+    def hazard_loss(self, td: TensorDictBase) -> torch.Tensor:
+        """Mean BCE of a linear probe per modality, over the sources that hold the modality and are
+        not corrupted: does this source's feature f_{i,m} say that its sensor hits the hazard?
+        (target: the ``hazard_visible`` diagnostic; a corrupted sensor's flag describes the clean
+        scan, so those sources are left out). Read only by the loss, never by the forward pass."""
+        total, count = 0.0, 0.0
+        for m, probe in self.hazard_probe.items():
+            key = C.hazard_visible_key(m)
+            if key not in td.keys(include_nested=True):
+                raise KeyError(f"method.hazard_weight > 0 trains on {key!r}, which this batch lacks (the simulator "
+                               "writes it; recorded data without it cannot use the auxiliary loss)")
+            use = (td.get(C.available_key(m)) & td.get(C.VALID)).float()
+            if C.corrupted_key(m) in td.keys(include_nested=True):
+                use = use * (~td.get(C.corrupted_key(m))).float()
+            logit = probe(td.get(S.feature_key(m)).float()).squeeze(-1)  # [B, A]
+            bce = F.binary_cross_entropy_with_logits(logit, td.get(key).float(), reduction="none")
+            total = total + (bce * use).sum()
+            count = count + use.sum()
+        return total / max(float(count), 1.0)
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """Bytes the ego receives from each agent slot in each frame, [B, A] (slot 0 = 0)."""
