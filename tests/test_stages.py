@@ -233,3 +233,40 @@ def test_pose_embedding_adds_a_linear_code_of_each_agents_pose():
     for i, m in enumerate(MODS):
         torch.testing.assert_close(out[S.feature_key(m)][:, 1] - td[S.feature_key(m)][:, 1],
                                    (code @ stage.weight[i]).expand(2, 5))
+
+
+def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
+    """method.hazard_weight: the auxiliary loss equals a hand BCE of each modality's probe over the
+    available, uncorrupted sources; with the weight at 0 the model has no probe, the same initial
+    weights and the same losses as before; a batch without the diagnostic is refused by name."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    off = build("a2maml", 4)
+    torch.manual_seed(0)
+    on = build("a2maml", 4, ["method.hazard_weight=0.5"])
+    assert off.hazard_probe is None and set(on.hazard_probe) == {"rgb", "lidar"}
+    on_state = on.state_dict()
+    assert all(torch.equal(v, on_state[k]) for k, v in off.state_dict().items())
+    td = random_batch(3, 4, seed=1)
+    seen = {m: torch.rand(3, 4, generator=torch.Generator().manual_seed(i)) > 0.5 for i, m in enumerate(C.MODALITIES)}
+    for m in C.MODALITIES:
+        td.set(C.hazard_visible_key(m), seen[m])
+    td.set(C.corrupted_key("lidar"), torch.tensor([[False, True, False, False]] * 3))
+    on.eval()
+    out = on(td.clone())
+    got = on.losses(out)["loss_hazard"]
+    total, count = 0.0, 0.0
+    for m in C.MODALITIES:
+        use = (out.get(C.available_key(m)) & out.get(C.VALID)).float()
+        if m == "lidar":
+            use[:, 1] = 0.0
+        logit = on.hazard_probe[m](out.get(S.feature_key(m))).squeeze(-1)
+        total += (F.binary_cross_entropy_with_logits(logit, seen[m].float(), reduction="none") * use).sum()
+        count += use.sum()
+    assert float(got) == pytest.approx(0.5 * float(total / count), rel=1e-5)
+    assert "loss_hazard" not in off.eval().losses(off(td.clone())).keys()
+    with pytest.raises(KeyError, match="hazard_visible"):
+        on.losses(on(random_batch(3, 4, seed=1)))
+    with pytest.raises(ValueError, match="hazard_weight"):
+        build("a2maml", 4, ["method.hazard_weight=-1"])
