@@ -66,3 +66,38 @@ def test_budget_keeps_the_best_scored_accepted_collaborators_per_modality():
     assert eq.budget_top_k(select, score, 0)[:, 1:].sum() == 0 and eq.budget_top_k(select, score, 0)[:, 0].sum() == 2
     ties = eq.budget_top_k(torch.ones(1, 4, 1), torch.zeros(1, 4, 1), 2)
     assert ties[0, :, 0].tolist() == [1., 1., 1., 0.]  # ties go to the lower slot
+
+
+def test_pairwise_logits_bias_of_the_hidden_layer():
+    # as test_pairwise_logits_by_hand with b1 = -1: collaborator 1 gives relu(3 - 1 - 1) = 1 -> 2.5
+    w1 = torch.tensor([[[1.0], [-1.0]]])
+    b1, w2, b2 = torch.full((1, 1), -1.0), torch.tensor([[[0.0, 2.0]]]), torch.tensor([[0.0, 0.5]])
+    logits = eq.pairwise_logits(torch.tensor([[[3.0], [1.0], [5.0]]]), w1, b1, w2, b2)
+    assert logits[0, :, 0, 1].tolist() == [0.5, 2.5, 0.5]
+
+
+def test_select_at_evaluation_is_a_float_decision_and_a_tie_rejects():
+    logits = torch.tensor([[[[0.4, 0.4]], [[0.0, 1.0]]]], dtype=torch.float64)
+    z = eq.select(logits, 1.0, training=False)
+    assert z.dtype == torch.float64 and z.flatten().tolist() == [0.0, 1.0]  # accept only if l_1 > l_0
+
+
+def test_select_training_gradient_is_that_of_the_tempered_softmax():
+    """Eq. 4 with temperature tau: the straight-through gradient is the Jacobian of
+    softmax((l + g) / tau), with g the Gumbel noise F.gumbel_softmax draws for the seed."""
+    base = torch.tensor([[[[0.5, -0.3]], [[0.2, 0.9]], [[-1.0, 0.4]]]])
+    for tau in (0.5, 2.0):
+        logits = base.clone().requires_grad_(True)
+        torch.manual_seed(7)
+        eq.select(logits, tau, training=True).sum().backward()
+        ref = base.clone().requires_grad_(True)
+        torch.manual_seed(7)
+        g = -torch.empty_like(ref).exponential_().log()  # as torch.nn.functional.gumbel_softmax
+        torch.softmax((ref + g) / tau, dim=-1)[..., 1].sum().backward()
+        assert torch.allclose(logits.grad, ref.grad, atol=1e-6), tau
+
+
+def test_budget_ties_go_to_the_lower_slot_in_a_large_fleet():
+    # 40 accepted collaborators with equal scores: the budget keeps slots 1..k, whatever the sort
+    out = eq.budget_top_k(torch.ones(2, 41, 1), torch.zeros(2, 41, 1), 5)
+    assert out[:, 1:, 0].nonzero()[:, 1].tolist() == [0, 1, 2, 3, 4] * 2 and out[:, 0].sum() == 2
