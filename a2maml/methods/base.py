@@ -291,7 +291,7 @@ class Method(nn.Module):
         w = None if self.brake_weight is None else self.brake_weight.to(logit.device)
         task = F.binary_cross_entropy_with_logits(logit, td.get(C.LABEL).float(), pos_weight=w)
         out = TensorDict({"loss_task": task}, batch_size=[])
-        if self.hazard_probe is not None:
+        if getattr(self, "hazard_probe", None) is not None:  # (a Method built without stages has none)
             out["loss_hazard"] = self.hazard_weight * self.hazard_loss(td)
         return out
 
