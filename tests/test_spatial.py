@@ -152,11 +152,12 @@ METHODS = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_bot
            "who2com", "when2com", "v2x_vit"]
 
 
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("agents", [1, 2, 4])
+# the concatenation ablations fix the number of agent slots when built: only their own count
+CASES = [(m, a) for m in METHODS for a in (1, 2, 4) if a == 4 or m not in ("a2maml_wo_bayesian", "a2maml_wo_both")]
+
+
+@pytest.mark.parametrize("method,agents", CASES)
 def test_every_method_runs_on_the_map_encoder(method, agents):
-    if method in ("a2maml_wo_bayesian", "a2maml_wo_both") and agents != 4:
-        pytest.skip("concatenation fixes the number of agent slots")
     model = build(method, agents, BEV)
     td = random_batch(3, agents, p_missing=0.5, seed=agents)
     out = model.train()(td.clone())
