@@ -301,7 +301,7 @@ class Method(nn.Module):
         (target: the ``hazard_visible`` diagnostic; a corrupted sensor's flag describes the clean
         scan, so those sources are left out). Read only by the loss, never by the forward pass."""
         total, count = 0.0, 0.0
-        for m, probe in self.hazard_probe.items():
+        for m, probe in self.hazard_probe.items():  # M <= 2, and the feature sizes differ (a vector, a map)
             key = C.hazard_visible_key(m)
             if key not in td.keys(include_nested=True):
                 raise KeyError(f"method.hazard_weight > 0 trains on {key!r}, which this batch lacks (the simulator "
