@@ -74,8 +74,15 @@ def accept_prob_key(modality: str) -> tuple[str, str, str]:
     return (AGENTS, modality, "accept_prob")
 
 
+# the leaves of an aggregation's output per modality (Eq. 6-7): f_m [B, D], its log-variance [B, D]
+# (Bayesian fusion only) and whether any selected agent provided the modality [B] bool
+FUSED_FEATURE, FUSED_LOG_VAR, FUSED_PRESENT = "feature", "log_var", "present"
+
+
 def fused_key(modality: str, leaf: str) -> tuple[str, str, str]:
-    """The aggregation's output of one modality: leaf "feature" | "log_var" | "present" (Eq. 6-7)."""
+    """The aggregation's output of one modality: leaf FUSED_FEATURE | FUSED_LOG_VAR | FUSED_PRESENT."""
+    if leaf not in (FUSED_FEATURE, FUSED_LOG_VAR, FUSED_PRESENT):
+        raise KeyError(f"fused outputs have the leaves {FUSED_FEATURE!r}, {FUSED_LOG_VAR!r}, {FUSED_PRESENT!r}; got {leaf!r}")
     return (FUSED, modality, leaf)
 
 

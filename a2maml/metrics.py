@@ -35,10 +35,9 @@ from torchmetrics.classification import (
 )
 
 from . import contract as C
-from .data.corruption import LIDAR_TYPES, RGB_TYPES
+from .data.corruption import CORRUPTION_TYPES
 from .data.stats import sees_hazard
 
-CORRUPTION_TYPES = {"rgb": RGB_TYPES, "lidar": LIDAR_TYPES}
 
 ONSET_FRAMES = 3  # stored frames that count as an episode's onset and as "in time"
 

@@ -5,6 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from . import contract as C
+from .modalities import modality
 
 
 def random_batch(batch: int = 4, agents: int = 4, height: int = 32, width: int = 32, points: int = 256,
@@ -17,21 +18,15 @@ def random_batch(batch: int = 4, agents: int = 4, height: int = 32, width: int =
     valid = torch.rand(batch, agents, generator=g) < 0.85
     valid[:, 0] = True
     group = {
-        "valid": valid,
-        "in_range": valid.clone(),
-        "pose": torch.randn(batch, agents, 3, generator=g) * 20,
-        "speed": torch.rand(batch, agents, generator=g) * 10,
+        C.VALID[1]: valid,
+        C.IN_RANGE[1]: valid.clone(),
+        C.POSE[1]: torch.randn(batch, agents, 3, generator=g) * 20,
+        C.SPEED[1]: torch.rand(batch, agents, generator=g) * 10,
     }
-    for m in modalities:
+    for m in modalities:  # each modality's unit draws its own raw entries
         avail = valid & (torch.rand(batch, agents, generator=g) > p_missing)
         avail[:, 0] = True
-        if m == "rgb":
-            pix = torch.randint(0, 256, (batch, agents, 3, height, width), generator=g, dtype=torch.uint8)
-            group["rgb"] = {"pixels": pix * avail[..., None, None, None], "available": avail}
-        else:
-            pts = torch.randn(batch, agents, points, 3, generator=g) * 20
-            mask = (torch.rand(batch, agents, points, generator=g) > 0.3) & avail[..., None]
-            group["lidar"] = {"points": pts * mask[..., None], "mask": mask, "available": avail}
+        group[m] = modality(m).random(g, avail, height, width, points)
     agents_td = TensorDict(group, batch_size=[batch, agents])
     extra = {C.CLEAN: agents_td.select(*modalities).clone()} if clean_copy else {}
     return TensorDict(

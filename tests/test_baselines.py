@@ -25,7 +25,7 @@ from a2maml.testing import random_batch
 TRAINED_AGENTS = 4
 # the vector LiDAR encoder, for the tests whose hand computations assume D values per modality
 # (the map encoder, the default, is covered for every method in tests/test_spatial.py)
-VECTOR = "encoder.lidar_backbone=pointnet"
+VECTOR = "encoder/lidar=pointnet"
 FUSED = (S.FUSED, "embedding")
 SIZES = dict(height=16, width=16, points=64)  # random_batch image/point sizes (small_cnn pools globally)
 SIZES_RGB = (3, 3, SIZES["height"], SIZES["width"])  # [frames, C, H, W] of one agent slot
@@ -345,7 +345,7 @@ def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part()
     kl = (0.5 * (f ** 2 + u.exp() - u - 1)).mean(-1).mean()
     torch.testing.assert_close(losses["loss_uncertainty"], model.cfg.uncertainty_weight * kl)
     sum(losses.values()).backward()
-    assert all(w.grad.abs().sum() > 0 for w in model.evidence_weight)
+    assert all(w.grad.abs().sum() > 0 for w in model.objective.terms["uncertainty"].readout)
     log_var_grads = [p.grad for n, p in model.named_parameters() if ".head.log_var." in n]
     assert log_var_grads and all(g is not None and g.abs().sum() > 0 for g in log_var_grads)
     for m in model.modalities:  # at the prior the bottleneck costs nothing

@@ -7,6 +7,7 @@ import pytest
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
+from a2maml import contract as C
 from tests.conftest import CONF_DIR, compose_config
 
 # shared/: fragments merged into group configs by their defaults lists, not a group of its own
@@ -57,7 +58,7 @@ def test_unknown_method_is_refused():
 
 def test_paper_preset_sets_paper_sizes():
     cfg = compose_config(["preset=paper"])
-    assert cfg.encoder.rgb_backbone == "resnet18" and cfg.encoder.feature_dim == 512
+    assert cfg.encoder.rgb.backbone == "resnet18" and cfg.encoder.feature_dim == 512
     assert cfg.scenario.sim.camera.height == 224 and cfg.trainer.epochs == 200 and cfg.trainer.batch_size == 32
 
 
@@ -106,3 +107,44 @@ def test_config_facts_are_written_once():
         assert not set(head) & set(own), f"{f.name} repeats {sorted(set(head) & set(own))}"
     for f in sorted((conf / "scenario").glob("*.yaml")):
         assert "sim" not in OmegaConf.load(f), f"{f.name} repeats SimConfig's defaults"
+
+
+def test_each_modality_backbone_registry_is_mirrored_by_its_config_group():
+    """conf/encoder/<modality>/ holds one yaml per backbone of that modality's unit, named after it."""
+    from a2maml.modalities import MODALITY_UNITS
+
+    assert sorted(MODALITY_UNITS) == sorted(C.MODALITIES)
+    for m, unit in MODALITY_UNITS.items():
+        assert _options(f"encoder/{m}") == sorted(unit.backbones), m
+
+
+@pytest.mark.parametrize("modality,option", [(m, o) for m in C.MODALITIES for o in _options(f"encoder/{m}")])
+def test_every_backbone_config_composes_into_its_modality_schema_and_builds(modality, option):
+    from a2maml.modalities import MODALITY_UNITS
+
+    cfg = compose_config([f"encoder/{modality}={option}"])
+    enc = OmegaConf.to_object(cfg.encoder)
+    settings = enc.settings(modality)
+    assert isinstance(settings, MODALITY_UNITS[modality].config_cls) and settings.backbone == option
+    assert MODALITY_UNITS[modality].build_backbone(settings, enc.norm).name == option
+    with pytest.raises(Exception, match="widht"):  # a misspelt setting is refused with its name
+        compose_config([f"encoder/{modality}={option}", f"encoder.{modality}.widht=3"])
+
+
+def test_a_run_directory_of_the_flat_encoder_keys_builds_the_same_model():
+    """Runs written before the per-modality groups stored flat keys (``lidar_bev_widths``, ...):
+    trainers.experiment.legacy_encoder turns them into today's node with the same values."""
+    from trainers.experiment import legacy_encoder, typed
+    from a2maml.methods import EncoderConfig
+
+    flat = OmegaConf.create({
+        "modalities": ["rgb", "lidar"], "rgb_backbone": "small_cnn", "rgb_widths": [16, 32, 64],
+        "rgb_weights_path": None, "lidar_backbone": "bev", "lidar_widths": [32, 64, 128],
+        "lidar_points": [512, 128], "lidar_k": 16, "lidar_max_points": 256, "lidar_ground_z": -1.3,
+        "feature_dim": 64, "log_var_bound": 6.0, "point_scale": 50.0, "lidar_ego_frame": True,
+        "lidar_bev_extent": [-16.0, 112.0, -48.0, 48.0], "lidar_bev_cell": 2.0, "lidar_bev_widths": [16, 32, 32],
+        "lidar_bev_strides": [1, 2, 2], "lidar_bev_channels": 8, "norm": "batch"})
+    assert typed(legacy_encoder(flat), EncoderConfig) == typed(compose_config([]).encoder, EncoderConfig)
+    flat.lidar_backbone = "pointnet"
+    assert typed(legacy_encoder(flat), EncoderConfig) == typed(
+        compose_config(["encoder/lidar=pointnet"]).encoder, EncoderConfig)

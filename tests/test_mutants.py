@@ -61,7 +61,7 @@ def test_the_task_loss_alone_trains_the_policy_through_the_straight_through_esti
 
 
 def test_the_eq8_uncertainty_loss_is_eq8_made_well_posed():  # M10
-    model = build("a2maml", overrides=["method.uncertainty_objective=eq8", "encoder.lidar_backbone=pointnet"]).train()
+    model = build("a2maml", overrides=["method.uncertainty_objective=eq8", "encoder/lidar=pointnet"]).train()
     td = random_batch(batch=4, height=24, width=24, points=128)
     out = model(td)
     f = S.stack_keys(out, [S.log_var_key(m) for m in model.modalities])

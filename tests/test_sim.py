@@ -298,7 +298,7 @@ def test_sim_lidar_in_sensor_frame_and_render():
 
 def test_pose_moves_lidar_returns_into_the_ego_frame():
     """("agents", "pose") and the sensor-frame returns agree: the encoder's ego-frame
-    alignment (stages.to_ego_frame) lands a collaborator's returns where the world has them."""
+    alignment (modalities.lidar.to_ego_frame) lands a collaborator's returns where the world has them."""
     import torch
 
     from a2maml.models.stages import to_ego_frame

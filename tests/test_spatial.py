@@ -14,7 +14,7 @@ from a2maml.models.encoders import BEVNet, rasterise_bev
 from a2maml.testing import random_batch
 from tests.conftest import build
 
-BEV = ["encoder.lidar_backbone=bev"]
+BEV = ["encoder/lidar=bev"]
 EXTENT = (-16.0, 112.0, -48.0, 48.0)
 
 
@@ -36,19 +36,19 @@ def test_rasterise_bev_by_hand():
 def test_bev_grid_must_cover_the_ego_and_be_well_formed():
     with pytest.raises(ValueError, match="does not cover the ego"):
         BEVNet(bev_extent=(10.0, 50.0, -10.0, 10.0))
-    with pytest.raises(ValueError, match="lidar_bev_extent"):
+    with pytest.raises(ValueError, match="encoder.lidar.extent"):
         BEVNet(bev_extent=(10.0, -5.0, -10.0, 10.0))
-    with pytest.raises(ValueError, match="lidar_bev_extent"):
-        build("a2maml", 4, [*BEV, "encoder.lidar_bev_extent=[0.0,10.0]"])
+    with pytest.raises(ValueError, match="encoder.lidar.extent"):
+        build("a2maml", 4, [*BEV, "encoder.lidar.extent=[0.0,10.0]"])
 
 
 def test_bev_strides_set_the_map_and_are_checked():
     assert BEVNet(bev_strides=(2, 2, 1)).map_shape == (16, 12)
     assert BEVNet(bev_strides=(2, 2, 2)).map_shape == (8, 6)
-    with pytest.raises(ValueError, match="lidar_bev_strides"):
+    with pytest.raises(ValueError, match="encoder.lidar.strides"):
         BEVNet(bev_strides=(1, 2))
-    with pytest.raises(ValueError, match="lidar_bev_strides"):
-        build("a2maml", 4, [*BEV, "encoder.lidar_bev_strides=[1,3,2]"])
+    with pytest.raises(ValueError, match="encoder.lidar.strides"):
+        build("a2maml", 4, [*BEV, "encoder.lidar.strides=[1,3,2]"])
 
 
 def test_channels_last_encoders_equal_the_default_layout():
@@ -73,8 +73,8 @@ def test_channels_last_encoders_equal_the_default_layout():
 
 
 def test_map_encoder_needs_ego_frame_and_refuses_pose_embedding():
-    with pytest.raises(ValueError, match="lidar_ego_frame"):
-        build("a2maml", 4, [*BEV, "encoder.lidar_ego_frame=false"])
+    with pytest.raises(ValueError, match="encoder.lidar.ego_frame"):
+        build("a2maml", 4, [*BEV, "encoder.lidar.ego_frame=false"])
     with pytest.raises(ValueError, match="pose_embedding"):
         build("a2maml", 4, [*BEV, "method.pose_embedding=true"])
     with pytest.raises(ValueError, match="uncertainty_objective"):
@@ -218,7 +218,7 @@ def test_feature_nll_target_is_the_encoder_on_the_clean_input():
         broken.set((C.AGENTS, "lidar", "mask"), torch.zeros_like(td.get(C.LIDAR_MASK)))  # every LiDAR blacked out
         broken.set(C.CLEAN, clean)
         out = model(broken)
-        targets = dict(zip(model.modalities, model.clean_features(out)))
+        targets = dict(zip(model.modalities, model.objective.terms["uncertainty"].clean_features(out)))
     torch.testing.assert_close(targets["lidar"], reference)
     assert not torch.allclose(out.get(C.feature_key("lidar")), reference)
 
@@ -276,7 +276,7 @@ def test_oracle_selection_accepts_exactly_the_clean_eligible_sensors():
 
 
 def test_feature_nll_error_is_relative_to_the_clean_spread():
-    from a2maml.methods.a2maml import clean_spread
+    from a2maml.objectives import clean_spread
 
     f_clean = torch.tensor([[[0.0, 2.0], [2.0, 0.0], [4.0, 4.0]]])  # [B=1, A=3, D=2]
     have = torch.tensor([[True, True, False]])

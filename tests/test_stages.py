@@ -182,7 +182,7 @@ def test_bad_batches_get_clear_errors():
 
 
 def test_package_bytes_counts_tokens_features_and_variances():
-    model = build("a2maml", overrides=["encoder.lidar_backbone=pointnet"]).eval()  # D values per modality
+    model = build("a2maml", overrides=["encoder/lidar=pointnet"]).eval()  # D values per modality
     td = random_batch(8, 4, 48, 48, 256, seed=9)
     with torch.no_grad():
         out = model(td)
@@ -245,7 +245,7 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
     off = build("a2maml", 4)
     torch.manual_seed(0)
     on = build("a2maml", 4, ["method.hazard_weight=0.5"])
-    assert off.hazard_probe is None and set(on.hazard_probe) == {"rgb", "lidar"}
+    assert "hazard" not in off.objective.terms and set(on.objective.terms["hazard"].probe) == {"rgb", "lidar"}
     on_state = on.state_dict()
     assert all(torch.equal(v, on_state[k]) for k, v in off.state_dict().items())
     td = random_batch(3, 4, seed=1)
@@ -261,7 +261,7 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
         use = (out.get(C.available_key(m)) & out.get(C.VALID)).float()
         if m == "lidar":
             use[:, 1] = 0.0
-        logit = on.hazard_probe[m](out.get(S.feature_key(m))).squeeze(-1)
+        logit = on.objective.terms["hazard"].probe[m](out.get(S.feature_key(m))).squeeze(-1)
         total += (F.binary_cross_entropy_with_logits(logit, seen[m].float(), reduction="none") * use).sum()
         count += use.sum()
     assert float(got) == pytest.approx(0.5 * float(total / count), rel=1e-5)

@@ -164,7 +164,8 @@ def test_class_balance_weights_brake_frames_by_the_label_ratio():
     from tensordict import TensorDict
 
     from a2maml import contract as C
-    from a2maml.methods.base import Method
+    from tests.conftest import compose_config
+    from trainers.experiment import build_model
     from trainers.trainer import class_balance_weight
 
     train = TensorDict({C.LABEL: torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])}, batch_size=[6])
@@ -172,14 +173,16 @@ def test_class_balance_weights_brake_frames_by_the_label_ratio():
     assert float(w) == pytest.approx(2.0)  # 4 no-brake / 2 brake frames
     logit, label = torch.tensor([0.3, -1.2, 2.0]), torch.tensor([1.0, 0.0, 1.0])
     td = TensorDict({"logit": logit, C.LABEL: label}, batch_size=[3])
-    m = Method.__new__(Method)  # losses() needs no stages
-    torch.nn.Module.__init__(m)
-    plain = float(m.losses(td)["loss_task"])
-    m.brake_weight = w
+    from a2maml.objectives import TaskLoss
+
+    plain = float(TaskLoss()(td)["loss_task"])
     by_hand = -(2.0 * label * torch.nn.functional.logsigmoid(logit)
                 + (1 - label) * torch.nn.functional.logsigmoid(-logit)).mean()
-    assert float(m.losses(td)["loss_task"]) == pytest.approx(float(by_hand), rel=1e-6)
-    assert float(m.losses(td)["loss_task"]) > plain
+    assert float(TaskLoss(w)(td)["loss_task"]) == pytest.approx(float(by_hand), rel=1e-6)
+    assert float(TaskLoss(w)(td)["loss_task"]) > plain
+    model = build_model(compose_config(["method=single_agent"]), 4, brake_weight=w)  # fixed when built
+    assert float(model.objective.terms["task"](td)["loss_task"]) == pytest.approx(float(by_hand), rel=1e-6)
+    assert "brake_weight" not in str(list(model.state_dict()))  # never saved: the fingerprint covers it
     with pytest.warns(UserWarning, match="nothing to balance"):
         assert float(class_balance_weight(TensorDict({C.LABEL: torch.zeros(4)}, batch_size=[4]))) == 1.0
 

@@ -46,14 +46,38 @@ def num_agents_of(cfg: DictConfig) -> int:
 def build_model(cfg: DictConfig, num_agents: int | None = None, brake_weight=None) -> Method:
     """The method of ``cfg.method`` with ``cfg.encoder``, for ``num_agents`` agent slots.
     ``brake_weight``: the task BCE's weight of brake frames (``trainer.class_balance``;
-    trainers.trainer.class_balance_weight of the training split), fixed here, never by the trainer."""
+    trainers.trainer.class_balance_weight of the training split), fixed in the task loss at
+    construction (a2maml/objectives.py), never by the trainer."""
     if cfg.method.name not in METHODS:
         raise ValueError(f"unknown method {cfg.method.name!r}; registered: {sorted(METHODS)}")
     method_cfg = typed(cfg.method, METHODS[cfg.method.name].config_cls)
-    model = build_method(method_cfg, typed(cfg.encoder, EncoderConfig),
-                         num_agents_of(cfg) if num_agents is None else int(num_agents))
-    model.brake_weight = brake_weight
-    return model
+    return build_method(method_cfg, typed(legacy_encoder(cfg.encoder), EncoderConfig),
+                        num_agents_of(cfg) if num_agents is None else int(num_agents), brake_weight=brake_weight)
+
+
+# the flat encoder keys of runs made before the per-modality groups (session 10) -> encoder.<modality>
+_LEGACY_RGB = {"rgb_backbone": "backbone", "rgb_widths": "widths", "rgb_weights_path": "weights_path"}
+_LEGACY_LIDAR = {"lidar_backbone": "backbone", "lidar_ego_frame": "ego_frame", "point_scale": "point_scale",
+                 "lidar_max_points": "max_points", "lidar_ground_z": "ground_z", "lidar_points": "points",
+                 "lidar_k": "k", "lidar_bev_extent": "extent", "lidar_bev_cell": "cell",
+                 "lidar_bev_strides": "strides", "lidar_bev_channels": "channels"}
+
+
+def legacy_encoder(node):
+    """A stored run's encoder node in today's form: an older config.yaml had every modality's
+    settings as flat keys (``rgb_backbone``, ``lidar_bev_widths``, ...). The stored file and its
+    fingerprint stay as they are; only the model is built from the converted node."""
+    if "rgb_backbone" not in node and "lidar_backbone" not in node:
+        return node
+    old = OmegaConf.to_container(node, resolve=True)
+    new = {k: old[k] for k in ("modalities", "feature_dim", "log_var_bound", "norm") if k in old}
+    new["rgb"] = {v: old[k] for k, v in _LEGACY_RGB.items() if k in old}
+    new["lidar"] = {v: old[k] for k, v in _LEGACY_LIDAR.items() if k in old}
+    bev = old.get("lidar_backbone") == "bev"  # one ``widths`` per backbone now
+    new["lidar"]["widths"] = old.get("lidar_bev_widths" if bev else "lidar_widths")
+    if new["rgb"].get("backbone") == "resnet18":
+        new["rgb"].pop("widths", None)
+    return OmegaConf.create(new)
 
 
 def build_corruption(cfg: DictConfig) -> SensorCorruption:

@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 
 from a2maml import contract as C
-from a2maml.data.corruption import RGB_TYPES, LIDAR_TYPES
+from a2maml.data.corruption import CORRUPTION_TYPES
 from a2maml.data.storage import iterate_batches
 from trainers import experiment
 
@@ -44,7 +44,7 @@ def selection_figure(run_dir: Path, path: Path) -> Path:
     frame = out[i]
     agents = int(frame[C.VALID].sum())
     fig, axes = plt.subplots(2, agents, figsize=(3.0 * agents, 6.2), squeeze=False)
-    names = {"rgb": RGB_TYPES, "lidar": LIDAR_TYPES}
+    names = CORRUPTION_TYPES
     for a in range(agents):
         info = []
         for m in C.MODALITIES:
@@ -86,8 +86,8 @@ def uncertainty_figure(run_dir: Path, path: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     cfg, model, test, corruption = load_run(run_dir)
-    encoder = next((s for s in model.pipeline if getattr(s, "modality", None) == "lidar"), None)
-    if encoder is None or encoder.map_shape is None:
+    encoder = next((s for s in model.pipeline if getattr(s, "map_shape", None) is not None), None)  # the map encoder
+    if encoder is None:
         return None
     outs = []
     with torch.no_grad():
@@ -95,7 +95,7 @@ def uncertainty_figure(run_dir: Path, path: Path) -> Path | None:
             outs.append(model(corruption(batch, stream=0)))
     out = torch.cat(outs)
     fig, axes = plt.subplots(1, 5, figsize=(19, 3.6))
-    names = {"rgb": RGB_TYPES, "lidar": LIDAR_TYPES}
+    names = CORRUPTION_TYPES
     for ax, m in zip(axes[:2], C.MODALITIES):
         if C.rho_key(m) not in out.keys(include_nested=True):
             ax.set_axis_off()
@@ -109,15 +109,16 @@ def uncertainty_figure(run_dir: Path, path: Path) -> Path | None:
         ax.set_title(f"{m}: rho by corruption type (test)")
         ax.set_xlabel("rho = mean of u")
         ax.legend(fontsize=7)
+    m = encoder.modality  # the map modality (LiDAR)
     # a frame where a linked collaborator has a clean LiDAR and the ego's is corrupted or absent if any
-    lid = out[C.available_key("lidar")] & out[C.VALID]
-    collab_ok = (lid & ~out[C.corrupted_key("lidar")] & out[C.IN_RANGE])[:, 1:]
-    score = collab_ok.any(1).float() * 2 + (out[C.corrupted_key("lidar")][:, 0] | ~lid[:, 0]).float()
+    lid = out[C.available_key(m)] & out[C.VALID]
+    collab_ok = (lid & ~out[C.corrupted_key(m)] & out[C.IN_RANGE])[:, 1:]
+    score = collab_ok.any(1).float() * 2 + (out[C.corrupted_key(m)][:, 0] | ~lid[:, 0]).float()
     i = int(score.argmax())
     j = 1 + int(collab_ok[i].float().argmax())
     c, h, w = encoder.map_shape
-    maps = [("ego (agent 0)", out[C.log_var_key("lidar")][i, 0]), (f"collaborator {j}", out[C.log_var_key("lidar")][i, j]),
-            ("fused (Eq. 7)", out[C.fused_key("lidar", "log_var")][i])]
+    maps = [("ego (agent 0)", out[C.log_var_key(m)][i, 0]), (f"collaborator {j}", out[C.log_var_key(m)][i, j]),
+            ("fused (Eq. 7)", out[C.fused_key(encoder.modality, C.FUSED_LOG_VAR)][i])]
     x0, x1, y0, y1 = encoder.backbone.extent
     for ax, (title, u) in zip(axes[2:], maps):
         image = u.view(c, h, w).mean(0).numpy()

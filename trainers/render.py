@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from a2maml import contract as C
 from a2maml.data.corruption import CorruptionConfig, SensorCorruption
 from a2maml.sim import SCENARIOS, SimConfig, make_sim
 from a2maml.sim.viz import plot_frame
@@ -38,7 +39,7 @@ def corrupt_obs(obs: dict, seed: int) -> tuple[dict, dict]:
     new = {**obs, "agents": {**ag, "rgb": {**ag["rgb"], "pixels": out["agents", "rgb", "pixels"].numpy()},
                              "lidar": {**ag["lidar"], "points": out["agents", "lidar", "points"].numpy(),
                                        "mask": out["agents", "lidar", "mask"].numpy().astype(np.int8)}}}
-    kinds = {m: out["agents", m, "corruption_type"].tolist() for m in ("rgb", "lidar")}
+    kinds = {m: out["agents", m, "corruption_type"].tolist() for m in C.MODALITIES}
     return new, kinds
 
 

@@ -27,6 +27,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from a2maml import contract as C
 from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls
 from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
@@ -262,7 +263,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     torch.manual_seed(cfg.seed)
 
     data = load_data(cfg)
-    num_agents = data.train.get("agents").batch_size[1]
+    num_agents = data.train.get(C.AGENTS).batch_size[1]
     weight = class_balance_weight(data.train) if cfg.trainer.class_balance else None
     model = build_model(cfg, num_agents, brake_weight=weight)
     corruption = build_corruption(cfg)

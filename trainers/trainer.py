@@ -228,7 +228,7 @@ class Trainer:
         self.device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
         self.dist = init_distributed(self.device)
         self.method = model.to(self.device)  # unwrapped: evaluation, state_dict
-        if cfg.class_balance and self.method.brake_weight is None:  # fixed when the model is built, not here
+        if cfg.class_balance and self.method.objective.terms["task"].brake_weight is None:  # fixed when the model is built, not here
             raise ValueError("trainer.class_balance=true needs a model built with its brake weight: "
                              "build_model(cfg, num_agents, brake_weight=class_balance_weight(train))")
         self.step = TrainStep(self.method)
@@ -306,7 +306,7 @@ class Trainer:
         frames = 0
         for batch in iterate_batches(self.train_td, self.cfg.batch_size, shuffle=True, generator=gen,
                                      shard=(self.dist.rank, self.dist.world)):
-            clean = clean_sensor_copy(batch) if getattr(self.method, "needs_clean_inputs", False) else None
+            clean = clean_sensor_copy(batch) if self.method.needs_clean_inputs else None
             batch = self.corruption(batch, stream=1 + self.epoch)
             if clean is not None:  # the feature_nll objective's target: the encoders on the uncorrupted input
                 batch.set(C.CLEAN, clean)

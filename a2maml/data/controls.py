@@ -30,12 +30,12 @@ import torch
 from tensordict import TensorDictBase
 
 from .. import contract as C
-from .corruption import LIDAR_TYPES, RGB_TYPES, blackout
+from .corruption import CORRUPTION_TYPES, blackout
 
 CONTROLS = ("none", "ego", "shuffle_meta")
 # the metrics.json prefix of each control: ``<prefix>_<metric>``
 CONTROL_PREFIX = {"none": "sensors_none", "ego": "sensors_ego", "shuffle_meta": "shuffle_meta"}
-_BLACKOUT_TYPE = {"rgb": RGB_TYPES.index("blackout"), "lidar": LIDAR_TYPES.index("blackout")}
+_BLACKOUT_TYPE = {m: types.index("blackout") for m, types in CORRUPTION_TYPES.items()}  # every unit has one
 
 
 def check_controls(names) -> list[str]:
@@ -55,13 +55,13 @@ def blackout_agents(td: TensorDictBase, agents: torch.Tensor) -> TensorDictBase:
     corruption stage flags its own blackouts.
     """
     group = td.get(C.AGENTS)
-    valid = group.get("valid")
+    valid = group.get(C.VALID[1:])
     which = agents.to(valid.device).expand_as(valid)
     for m in C.MODALITIES:
         if m not in group.keys():
             continue
         blackout(group, m, which)
-        hit = which & valid & group.get((m, "available"))
+        hit = which & valid & group.get(C.available_key(m)[1:])
         flag, kind = C.corrupted_key(m)[1:], C.corruption_type_key(m)[1:]
         before = group.get(flag) if flag in group.keys(include_nested=True) else torch.zeros_like(hit)
         kinds = group.get(kind) if kind in group.keys(include_nested=True) else torch.full(

@@ -10,12 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
-from torch import nn
 
-from .. import contract as C
-from ..models import equations as eq
+from .. import objectives as O
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, build_encoders, feature_layout, register_method
 
@@ -39,17 +36,17 @@ class A2MAMLConfig(MethodConfig):
 
 
 class A2MAML(Method):
-    def __init__(self, cfg: A2MAMLConfig, enc: EncoderConfig, num_agents: int):
-        if cfg.uncertainty_objective not in UNCERTAINTY_OBJECTIVES:
+    def __init__(self, cfg: A2MAMLConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
+        if cfg.uncertainty_objective not in O.UNCERTAINTY_OBJECTIVES:
             raise ValueError(f"method.uncertainty_objective={cfg.uncertainty_objective!r}; "
-                             f"choose from {UNCERTAINTY_OBJECTIVES}")
+                             f"choose from {list(O.UNCERTAINTY_OBJECTIVES)}")
         mods = list(enc.modalities)
         encoders = build_encoders(enc, sample=cfg.sample_features)
         layout = feature_layout(encoders)
         maps = [m for m, shape in layout.items() if len(shape) > 1]
         if cfg.pose_embedding and maps:
             raise ValueError(f"method.pose_embedding=true adds a pose code to vector features, but {maps} are "
-                             "maps on the ego-centred grid (encoder.lidar_backbone=bev), already placed by pose")
+                             "maps on the ego-centred grid (encoder/lidar=bev), already placed by pose")
         # Common random numbers: the stages that differ between A2MAML, its ablations and the
         # single-agent reference draw their initial weights aside, so for one seed every variant
         # starts from the same encoders, fusion and head (and sees the same batches): a paired
@@ -69,16 +66,19 @@ class A2MAML(Method):
         fusion = S.ModalityFusion(mods, enc.feature_dim, cfg.fusion_dim, ego_skip=cfg.ego_skip, layout=layout)
         stages = [*encoders, *pose, S.UncertaintyToken(mods), selector,
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
-        super().__init__(cfg, enc, num_agents, stages)
+        super().__init__(cfg, enc, num_agents, stages, brake_weight=brake_weight)
         self.encoders = encoders  # also the pipeline's first stages: the feature_nll target re-runs them
-        # the trainer then keeps a clean copy of the sensors (trainers.trainer.clean_sensor_copy)
-        self.needs_clean_inputs = cfg.uncertainty_objective == "feature_nll"
         self.uses_tokens = cfg.communicate and cfg.selection and not cfg.selection_oracle
         self.log_var_bound = enc.log_var_bound
-        if cfg.uncertainty_objective == "evidence":
-            # one linear read-out per modality: what a single source's feature says about the ego's brake
-            self.evidence_weight = nn.ParameterList([nn.Parameter(torch.zeros(self.feature_sizes[m])) for m in mods])
-            self.evidence_bias = nn.Parameter(torch.zeros(len(mods)))
+        # the objective's A2MAML terms (a2maml/objectives.py): the uncertainty term of
+        # ``uncertainty_objective`` and, with a learned policy, the bandwidth price
+        weight = O.check_weight("method.uncertainty_weight", cfg.uncertainty_weight)
+        extra = {"eq8": {}, "evidence": {"feature_sizes": self.feature_sizes}, "feature_nll": {"encoders": encoders}}
+        term = O.UNCERTAINTY_OBJECTIVES[cfg.uncertainty_objective]
+        self.objective.add("uncertainty", term(mods, weight, **extra[cfg.uncertainty_objective]))
+        comm_weight = O.check_weight("method.comm_weight", cfg.comm_weight)
+        if self.uses_tokens and comm_weight > 0:
+            self.objective.add("communication", O.CommunicationLoss(mods, comm_weight, self._bytes_per_modality()))
 
     @property
     def policy(self) -> S.SelectionPolicy | None:
@@ -92,83 +92,10 @@ class A2MAML(Method):
         bandwidth), so the fusion learns to use collaborators before pi_theta judges them;
         without it a policy that rejects early never sees what a source is worth (docs/method.md)."""
         if self.policy is not None:
-            self.policy.accept_all_while_training = epoch < self.cfg.policy_warmup_epochs
-
-    def losses(self, td: TensorDictBase):
-        """Eq. 8 plus, with selection, the bandwidth term; the uncertainty term has two forms.
-
-        ``eq8``: BCE + lambda * mean(u + exp(-u) - 1) over available (agent, modality).
-        The paper's sum of u alone is unbounded below; adding the precision exp(-u)
-        gives a regulariser with its minimum at u = 0 that still grows like u for
-        large u (docs/method.md).
-
-        ``evidence``: BCE + loss_evidence + lambda * KL. Each available source
-        (agent, modality) predicts the ego's brake on its own from a sample
-        f + exp(u/2) eps through a linear read-out, and pays
-        KL(N(f, e^u) || N(0, 1)) = 0.5 (f^2 + e^u - u - 1): a variational
-        information bottleneck per source. A source whose input carries nothing
-        about the decision (a blacked-out camera) costs least at the prior,
-        u = 0; an informative one buys a lower u. That makes rho = mean(u) an
-        estimate of how much a source can be trusted, which is what the policy
-        (Eq. 3) and the weights exp(-u) (Eq. 6) assume (docs/method.md).
-        """
-        out = super().losses(td)
-        fs = [td.get(S.feature_key(m)).float() for m in self.modalities]  # [B, A, D_m] each
-        us = [td.get(S.log_var_key(m)).float() for m in self.modalities]
-        avail = S.eligible_sources(td, self.modalities).float()  # [B, A, M]
-        count = avail.sum().clamp_min(1.0)
-        objective = self.cfg.uncertainty_objective
-        if objective == "evidence":
-            per_source = torch.stack([0.5 * (f.square() + torch.exp(u) - u - 1).mean(-1) for f, u in zip(fs, us)], -1)
-            samples = [f + torch.exp(0.5 * u) * torch.randn_like(f) if self.training else f for f, u in zip(fs, us)]
-            logit = torch.stack([x @ w for x, w in zip(samples, self.evidence_weight)], -1) + self.evidence_bias
-            target = td.get(C.LABEL).float()[:, None, None].expand_as(logit)
-            bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
-            out["loss_evidence"] = (bce * avail).sum() / count
-        elif objective == "feature_nll":
-            have = [avail[..., i] > 0 for i in range(len(fs))]
-            per_source = torch.stack([eq.feature_nll(u, f, f_clean, clean_spread(f_clean, h)) for f, u, f_clean, h in
-                                      zip(fs, us, self.clean_features(td), have)], -1)
-        else:
-            per_source = torch.stack([(u + torch.exp(-u) - 1).mean(-1) for u in us], -1)
-        out["loss_uncertainty"] = self.cfg.uncertainty_weight * (per_source * avail).sum() / count
-        policy = self.policy
-        warming_up = policy is not None and policy.accept_all_while_training
-        if self.uses_tokens and self.cfg.comm_weight > 0 and not warming_up:
-            out["loss_communication"] = self.cfg.comm_weight * self.expected_kib_per_link(td)
-        return out
-
-    def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
-        """f of every agent per modality on the uncorrupted input (``C.CLEAN``), without gradient.
-
-        Outside training there is no clean copy and no target: the error is then 0 (the term
-        reduces to mean(u)); while training a batch without the copy is refused."""
-        if C.CLEAN not in td.keys():
-            if self.training:
-                raise KeyError(f"method.uncertainty_objective=feature_nll trains on the batch's clean sensor copy "
-                               f"{C.CLEAN!r} (trainers.trainer.clean_sensor_copy), which this batch lacks")
-            return [td.get(S.feature_key(m)).detach() for m in self.modalities]
-        agents = td.get(C.AGENTS).copy()  # shallow: only the sensor subtrees are replaced
-        agents.update(td.get(C.CLEAN))
-        clean = td.exclude(C.CLEAN, C.AGENTS)
-        clean.set(C.AGENTS, agents)
-        with torch.no_grad():
-            for encoder in self.encoders:
-                clean = encoder(clean)
-        return [clean.get(S.feature_key(m)) for m in self.modalities]
-
-    def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
-        """E[KiB received per link] under the policy's accept probabilities (differentiable in theta).
-
-        The paper's Eq. 8 has no bandwidth term, and without one nothing asks
-        the policy to reject: trained policies accepted every modality
-        (docs/method.md). This prices each accepted modality at its bytes.
-        """
-        link = self.links(td)
-        eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
-        prob = S.stack_keys(td, [S.accept_prob_key(m) for m in self.modalities])
-        kib = (prob * eligible * self._bytes_per_modality().to(prob.device)).sum(-1) / 1024
-        return kib.sum() / link.sum().clamp_min(1)
+            warming_up = epoch < self.cfg.policy_warmup_epochs
+            self.policy.accept_all_while_training = warming_up
+            if "communication" in self.objective.terms:
+                self.objective.terms["communication"].active = not warming_up
 
     def _bytes_per_modality(self) -> torch.Tensor:
         """[M] bytes of one accepted modality: f (+ u with Bayesian fusion), D values or a C*h*w map."""
@@ -186,17 +113,6 @@ class A2MAML(Method):
         tokens = len(self.modalities) * bpv if self.uses_tokens else 0
         return link * (tokens + received)
 
-
-def clean_spread(f_clean: torch.Tensor, have: torch.Tensor) -> torch.Tensor:
-    """The feature_nll scale: the variance of the clean features over the batch's sources holding
-    the modality (mean over channels), detached; 1 when fewer than two sources hold it."""
-    x = f_clean[have]
-    if x.shape[0] < 2:
-        return torch.ones((), device=f_clean.device)
-    return x.var(0).mean().detach().clamp_min(1e-8)
-
-
-UNCERTAINTY_OBJECTIVES = ("eq8", "evidence", "feature_nll")
 
 for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both",
               "a2maml_oracle"):

@@ -8,47 +8,42 @@ dataclass (``<name>_schema``). Adding a baseline = one module file calling
 from __future__ import annotations
 
 import contextlib
-import math
-from dataclasses import dataclass
-from typing import Callable, Sequence
+from dataclasses import dataclass, field, make_dataclass
+from typing import Callable, Optional, Sequence
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
 
 from .. import contract as C
-from ..models import encoders as E
+from .. import objectives as O
+from ..modalities import MODALITY_UNITS, modality
 from ..models import stages as S
 
 
 @dataclass
-class EncoderConfig:
-    """Schema of the ``encoder/`` group (defaults in conf/encoder/*.yaml)."""
+class EncoderBase:
+    """What every modality's encoder shares (conf/encoder/{small,paper}.yaml)."""
 
     modalities: list[str]
-    rgb_backbone: str
-    rgb_widths: list[int]
-    rgb_weights_path: str | None
-    lidar_backbone: str
-    lidar_widths: list[int]
-    lidar_points: list[int]
-    lidar_k: int
-    lidar_max_points: int
-    lidar_ground_z: float | None
-    feature_dim: int
-    log_var_bound: float
-    point_scale: float
-    lidar_ego_frame: bool  # encode LiDAR returns in the ego frame (via pose) rather than the sensor's
-    # the spatial LiDAR encoder (lidar_backbone=bev, issue 15): grid [x_min, x_max, y_min, y_max] in
-    # metres in the ego frame, cell size, CNN widths and strides, and C of the f and u maps
-    lidar_bev_extent: list[float]
-    lidar_bev_cell: float
-    lidar_bev_widths: list[int]
-    lidar_bev_strides: list[int]
-    lidar_bev_channels: int
+    feature_dim: int  # D of a vector f and u (a map backbone sets its own C x h x w)
+    log_var_bound: float  # u in [-bound, bound] (docs/method.md)
     norm: str  # the CNN encoders' normalisation: batch | group (per instance; a2maml.models.encoders.conv_norm)
+
+    def settings(self, modality: str):
+        """``encoder.<modality>``: that modality's backbone and settings (its unit's ``config_cls``)."""
+        node = getattr(self, modality, None)
+        if node is None:
+            raise ValueError(f"encoder.modalities names {modality!r} but the encoder has no {modality} settings; "
+                             f"choose a backbone with encoder/{modality}=<name> (conf/encoder/{modality}/)")
+        return node
+
+
+# Schema of the ``encoder`` group: the shared fields plus one optional node per registered modality,
+# typed by the modality unit's own schema (a2maml/modalities), so a new modality adds no field here
+EncoderConfig = make_dataclass("EncoderConfig", [(name, Optional[unit.config_cls], field(default=None))
+                                                 for name, unit in MODALITY_UNITS.items()], bases=(EncoderBase,))
 
 
 @dataclass
@@ -85,38 +80,25 @@ def register_method(name: str, config_cls: type):
     return deco
 
 
-def build_method(cfg, enc: EncoderConfig, num_agents: int) -> "Method":
+def build_method(cfg, enc: EncoderConfig, num_agents: int, brake_weight=None) -> "Method":
+    """The registered method ``cfg.name``; ``brake_weight`` goes to its task loss (None = 1)."""
     if cfg.name not in METHODS:
         raise ValueError(f"unknown method {cfg.name!r}; registered: {sorted(METHODS)}")
-    return METHODS[cfg.name].build(cfg, enc, num_agents)
+    return METHODS[cfg.name].build(cfg, enc, num_agents, brake_weight=brake_weight)
 
 
-def build_encoders(enc: EncoderConfig, sample: bool) -> list[S.GaussianEncoder]:
-    """One GaussianEncoder stage per configured modality (Eq. 2)."""
+def build_encoders(enc: EncoderBase, sample: bool) -> list[S.GaussianEncoder]:
+    """One GaussianEncoder stage per configured modality (Eq. 2), its backbone from the modality's unit."""
     unknown = [m for m in enc.modalities if m not in C.MODALITIES]
     if unknown or not enc.modalities:
         raise ValueError(f"encoder.modalities must be a non-empty subset of {list(C.MODALITIES)}, got {enc.modalities}")
-    tables = {"rgb": (E.RGB_BACKBONES, enc.rgb_backbone, dict(widths=enc.rgb_widths, weights_path=enc.rgb_weights_path,
-                                                                   norm=enc.norm)),
-              "lidar": (E.LIDAR_BACKBONES, enc.lidar_backbone,
-                        dict(widths=enc.lidar_widths, points=enc.lidar_points, k=enc.lidar_k,
-                             max_points=enc.lidar_max_points,
-                             ground_z=None if enc.lidar_ground_z is None else enc.lidar_ground_z / enc.point_scale,
-                             bev_extent=enc.lidar_bev_extent, bev_cell=enc.lidar_bev_cell,
-                             bev_widths=enc.lidar_bev_widths, bev_strides=enc.lidar_bev_strides,
-                             scale=enc.point_scale, norm=enc.norm))}
     stages = []
     for m in enc.modalities:
-        table, name, kwargs = tables[m]
-        if name not in table:
-            raise ValueError(f"unknown {m} backbone {name!r}; choose from {sorted(table)}")
-        if m == "lidar" and len(enc.lidar_bev_extent) != 4:
-            raise ValueError(f"encoder.lidar_bev_extent must be [x_min, x_max, y_min, y_max], got "
-                             f"{list(enc.lidar_bev_extent)}")
-        stages.append(S.GaussianEncoder(m, table[name](**kwargs), enc.feature_dim, enc.log_var_bound,
-                                        sample=sample, point_scale=enc.point_scale,
-                                        ego_frame=enc.lidar_ego_frame and m == "lidar",
-                                        map_channels=enc.lidar_bev_channels))
+        unit, settings = modality(m), enc.settings(m)
+        backbone = unit.build_backbone(settings, enc.norm)
+        stages.append(S.GaussianEncoder(m, backbone, enc.feature_dim, enc.log_var_bound, sample=sample,
+                                        settings=settings, ego_frame=unit.ego_frame(settings),
+                                        map_channels=getattr(settings, "channels", 8)))
     return stages
 
 
@@ -164,10 +146,8 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
     # named rather than deep inside a convolution (issue 12, M9)
     expect = {C.VALID: (torch.bool, 2), C.IN_RANGE: (torch.bool, 2), C.POSE: ("float", 3), C.SPEED: ("float", 2),
               **{C.available_key(m): (torch.bool, 2) for m in modalities}}
-    if "rgb" in modalities:
-        expect[C.RGB_PIXELS] = (torch.uint8, 5)
-    if "lidar" in modalities:
-        expect[C.LIDAR_POINTS], expect[C.LIDAR_MASK] = ("float", 4), (torch.bool, 3)
+    for m in modalities:  # each modality's raw entries, as its unit declares them
+        expect.update({key: (r.dtype or "float", r.dims) for key, r in zip(modality(m).raw_keys(), modality(m).raw)})
     for key, (dtype, dims) in expect.items():
         if key not in td.keys(include_nested=True):
             raise ValueError(f"batch lacks {key}; see docs/data.md")
@@ -177,16 +157,10 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
             want = "a floating dtype" if dtype == "float" else str(dtype)
             raise ValueError(f"{key}: expected {want} with {dims} dims [B={b}, A={a}, ...], got {v.dtype} "
                              f"{tuple(v.shape)}; see docs/data.md")
-    if C.POSE in expect and td.get(C.POSE).shape[-1] != 3:
+    if td.get(C.POSE).shape[-1] != 3:
         raise ValueError(f"{C.POSE}: the last dimension must be (x, y, yaw), got {tuple(td.get(C.POSE).shape)}")
-    if "rgb" in modalities and td.get(C.RGB_PIXELS).shape[2] != 3:
-        raise ValueError(f"{C.RGB_PIXELS}: expected 3 colour channels [B, A, 3, H, W], got "
-                         f"{tuple(td.get(C.RGB_PIXELS).shape)}")
-    if "lidar" in modalities:
-        pts, mask = td.get(C.LIDAR_POINTS), td.get(C.LIDAR_MASK)
-        if pts.shape[-1] != 3 or pts.shape[:3] != mask.shape:
-            raise ValueError(f"{C.LIDAR_POINTS} {tuple(pts.shape)} and {C.LIDAR_MASK} {tuple(mask.shape)} must be "
-                             "[B, A, P, 3] and [B, A, P]")
+    for m in modalities:
+        modality(m).check(td)
     if b == 0:
         raise ValueError("the batch holds no frame")
     if not bool(td.get(C.VALID)[:, 0].all()):
@@ -251,9 +225,12 @@ def has_selection_stage(method: nn.Module) -> bool:
 
 
 class Method(nn.Module):
-    """A collaboration method: stages in a TensorDictSequential, its loss and its package size."""
+    """A collaboration method: stages in a TensorDictSequential, its objective and its package size.
 
-    def __init__(self, cfg, enc: EncoderConfig, num_agents: int, stages: list):
+    ``brake_weight`` (None = 1): the task BCE's weight of brake frames (``trainer.class_balance``),
+    fixed with the objective when the model is built (trainers.experiment.build_model)."""
+
+    def __init__(self, cfg, enc: EncoderConfig, num_agents: int, stages: list, brake_weight=None):
         super().__init__()
         self.cfg = cfg
         self.modalities = list(enc.modalities)
@@ -263,57 +240,31 @@ class Method(nn.Module):
         layout = feature_layout([s for s in stages if isinstance(s, S.GaussianEncoder)])
         # values per modality's feature: D for a vector, C*h*w for a map (what a package carries)
         self.feature_sizes = {m: int(torch.tensor(shape).prod()) for m, shape in layout.items()}
-        hazard_weight = float(getattr(cfg, "hazard_weight", 0.0))
-        if not (hazard_weight >= 0.0 and math.isfinite(hazard_weight)):
-            raise ValueError(f"method.hazard_weight must be a finite number >= 0, got {hazard_weight!r}")
-        self.hazard_weight = hazard_weight
-        # built after the pipeline, and only when on: the pipeline's initial weights stay those of
-        # a model without it (same seed, same weights)
-        self.hazard_probe = (nn.ModuleDict({m: nn.Linear(d, 1) for m, d in self.feature_sizes.items()})
-                             if hazard_weight > 0 and self.feature_sizes else None)
+        hazard_weight = O.check_weight("method.hazard_weight", getattr(cfg, "hazard_weight", 0.0))
+        # built after the pipeline, and a probe only when on: the pipeline's initial weights stay
+        # those of a model without it (same seed, same weights)
+        self.objective = O.Objective({"task": O.TaskLoss(brake_weight)})
+        if hazard_weight > 0 and self.feature_sizes:
+            self.objective.add("hazard", O.HazardProbeLoss(self.feature_sizes, hazard_weight))
+        self._register_load_state_dict_pre_hook(_rename_pre_objective_keys)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """The pipeline, then the accounting as its last step, so the batch flows one way
-        (storage -> corruption -> forward -> loss and metrics; issue 14)."""
+        (storage -> corruption -> forward -> objective and metrics; issue 14)."""
         validate_batch(td, self.modalities)
         td = self.pipeline(drop_broken_messages(td))
         td.set(C.PACKAGE_BYTES, self.package_bytes(td).float())
         td.set(C.LINK, self.links(td))
         return td
 
-    # weight of brake frames in the task BCE (None = 1): fixed when the model is assembled
-    # (trainers.experiment.build_model, trainer.class_balance), never saved (the fingerprint covers it)
-    brake_weight: torch.Tensor | None = None
-
     def losses(self, td: TensorDictBase) -> TensorDict:
-        """``loss_*`` entries (TorchRL convention); the trainer sums them."""
-        logit = td.get(C.LOGIT).float()
-        w = None if self.brake_weight is None else self.brake_weight.to(logit.device)
-        task = F.binary_cross_entropy_with_logits(logit, td.get(C.LABEL).float(), pos_weight=w)
-        out = TensorDict({"loss_task": task}, batch_size=[])
-        if getattr(self, "hazard_probe", None) is not None:  # (a Method built without stages has none)
-            out["loss_hazard"] = self.hazard_weight * self.hazard_loss(td)
-        return out
+        """``loss_*`` entries of the objective's terms (TorchRL convention); the trainer sums them."""
+        return self.objective(td)
 
-    def hazard_loss(self, td: TensorDictBase) -> torch.Tensor:
-        """Mean BCE of a linear probe per modality, over the sources that hold the modality and are
-        not corrupted: does this source's feature f_{i,m} say that its sensor hits the hazard?
-        (target: the ``hazard_visible`` diagnostic; a corrupted sensor's flag describes the clean
-        scan, so those sources are left out). Read only by the loss, never by the forward pass."""
-        total, count = 0.0, 0.0
-        for m, probe in self.hazard_probe.items():  # M <= 2, and the feature sizes differ (a vector, a map)
-            key = C.hazard_visible_key(m)
-            if key not in td.keys(include_nested=True):
-                raise KeyError(f"method.hazard_weight > 0 trains on {key!r}, which this batch lacks (the simulator "
-                               "writes it; recorded data without it cannot use the auxiliary loss)")
-            use = (td.get(C.available_key(m)) & td.get(C.VALID)).float()
-            if C.corrupted_key(m) in td.keys(include_nested=True):
-                use = use * (~td.get(C.corrupted_key(m))).float()
-            logit = probe(td.get(S.feature_key(m)).float()).squeeze(-1)  # [B, A]
-            bce = F.binary_cross_entropy_with_logits(logit, td.get(key).float(), reduction="none")
-            total = total + (bce * use).sum()
-            count = count + use.sum()
-        return total / max(float(count), 1.0)
+    @property
+    def needs_clean_inputs(self) -> bool:
+        """Whether training batches must carry the clean sensor copy ``C.CLEAN`` (feature_nll)."""
+        return self.objective.needs_clean_inputs
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """Bytes the ego receives from each agent slot in each frame, [B, A] (slot 0 = 0)."""
@@ -322,3 +273,18 @@ class Method(nn.Module):
     def links(self, td: TensorDictBase) -> torch.Tensor:
         """[B, A] collaborators the ego can talk to (valid, in range, not the ego)."""
         return collaborator_links(td)
+
+
+# checkpoints written before the objective was a module (session 10) kept these parameters on the method
+_OLD_OBJECTIVE_KEYS = {"hazard_probe.": "objective.terms.hazard.probe.",
+                       "evidence_weight.": "objective.terms.uncertainty.readout.",
+                       "evidence_bias": "objective.terms.uncertainty.bias"}
+
+
+def _rename_pre_objective_keys(state_dict, prefix, *args):
+    for key in [k for k in state_dict if k.startswith(prefix)]:
+        rest = key[len(prefix):]
+        for old, new in _OLD_OBJECTIVE_KEYS.items():
+            if rest.startswith(old):
+                state_dict[prefix + new + rest[len(old):]] = state_dict.pop(key)
+                break

@@ -84,12 +84,12 @@ class MetadataAttention(S.Stage):
 
 
 class Blind(Method):
-    def __init__(self, cfg: BlindConfig, enc: EncoderConfig, num_agents: int):
+    def __init__(self, cfg: BlindConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
         stages = [MetadataTokens(enc.modalities, cfg.fusion_dim, cfg.pose_scale, cfg.speed_scale),
                   MetadataAttention(cfg.fusion_dim, cfg.layers, cfg.heads, cfg.ffn_dim, cfg.dropout),
                   S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=S.FUSED_EMBEDDING,
                                    ego_speed=cfg.head_ego_speed)]
-        super().__init__(cfg, enc, num_agents, stages)
+        super().__init__(cfg, enc, num_agents, stages, brake_weight=brake_weight)
 
     def message_values(self) -> int:
         """What a linked collaborator sends: pose (3), speed (1) and one availability flag per modality (M).

@@ -111,9 +111,9 @@ class V2VGraphFusion(S.Stage):
 
 
 class V2VNet(Method):
-    def __init__(self, cfg: V2VNetConfig, enc: EncoderConfig, num_agents: int):
+    def __init__(self, cfg: V2VNetConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
         graph = V2VGraphFusion(cfg.fusion_dim, cfg.rounds, cfg.aggregation, cfg.compression_ratio, cfg.pose_scale)
-        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, graph, cfg.fusion_dim))
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, graph, cfg.fusion_dim), brake_weight=brake_weight)
         self.graph = graph
 
     def message_values(self) -> int:

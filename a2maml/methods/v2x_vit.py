@@ -170,10 +170,10 @@ class V2XViTFusion(S.Stage):
 
 
 class V2XViT(Method):
-    def __init__(self, cfg: V2XViTConfig, enc: EncoderConfig, num_agents: int):
+    def __init__(self, cfg: V2XViTConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
         fusion = V2XViTFusion(cfg.fusion_dim, cfg.layers, cfg.heads, cfg.ffn_dim, cfg.dropout, cfg.pose_scale,
                               cfg.speed_scale, cfg.delay_scale)
-        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, cfg.fusion_dim))
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, cfg.fusion_dim), brake_weight=brake_weight)
 
     def message_values(self) -> int:
         """Features + availability flags (M x D + M), pose (3), speed (1) and a timestamp for the delay (1)."""

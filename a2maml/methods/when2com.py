@@ -78,10 +78,10 @@ class When2comFusion(S.Stage):
 
 
 class When2com(Method):
-    def __init__(self, cfg: When2comConfig, enc: EncoderConfig, num_agents: int):
+    def __init__(self, cfg: When2comConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
         fusion = When2comFusion(list(enc.modalities), cfg.fusion_dim, cfg.query_dim, cfg.key_dim,
                                 cfg.handshake_hidden, cfg.threshold, cfg.ego_bias)
-        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, fusion.out_dim))
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, fusion.out_dim), brake_weight=brake_weight)
         self.fusion = fusion
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:

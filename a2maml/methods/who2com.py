@@ -74,9 +74,9 @@ class Who2comFusion(S.Stage):
 
 
 class Who2com(Method):
-    def __init__(self, cfg: Who2comConfig, enc: EncoderConfig, num_agents: int):
+    def __init__(self, cfg: Who2comConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
         fusion = Who2comFusion(list(enc.modalities), cfg.fusion_dim, cfg.query_dim, cfg.key_dim, cfg.handshake_hidden)
-        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, fusion.out_dim))
+        super().__init__(cfg, enc, num_agents, agent_level_stages(cfg, enc, fusion, fusion.out_dim), brake_weight=brake_weight)
         self.fusion = fusion
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:

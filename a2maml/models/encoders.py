@@ -11,11 +11,12 @@ Two sizes per modality:
   point sampling, kNN grouping, vector attention; 2048 -> 512 -> 128 points,
   widths 32, 64, 128).
 
-* Spatial LiDAR (``encoder.lidar_backbone=bev``, issue 15): returns rasterised on one
+* Spatial LiDAR (``encoder/lidar=bev``, issue 15): returns rasterised on one
   ego-centred bird's-eye-view grid and a small CNN; f and u are then maps on that grid
   (``GaussianMapHead``), flattened to [N, C*h*w] in the batch (``map_shape`` says how).
 
-Backbones register themselves in ``RGB_BACKBONES`` / ``LIDAR_BACKBONES``.
+Backbones register themselves in ``RGB_BACKBONES`` / ``LIDAR_BACKBONES``, the registries of the
+camera and LiDAR units (a2maml/modalities); each has a yaml in conf/encoder/<modality>/.
 """
 from __future__ import annotations
 
@@ -115,7 +116,7 @@ class PointNet(nn.Module):
     """Shared per-point MLP and a masked max-pool; points [N, P, 3], mask [N, P].
 
     ``max_points`` bounds the cost on CPU (see ``prioritised_subsample``);
-    ``ground_z`` is in the network's units (metres / encoder.point_scale).
+    ``ground_z`` is in the network's units (metres / encoder.lidar.point_scale).
     """
 
     name = "pointnet"
@@ -288,18 +289,18 @@ class BEVNet(nn.Module):
         super().__init__()
         x0, x1, y0, y1 = (float(v) for v in bev_extent)
         if not (x1 > x0 and y1 > y0 and bev_cell > 0):
-            raise ValueError(f"encoder.lidar_bev_extent={list(bev_extent)} with encoder.lidar_bev_cell={bev_cell}: "
+            raise ValueError(f"encoder.lidar.extent={list(bev_extent)} with encoder.lidar.cell={bev_cell}: "
                              "need x_min < x_max, y_min < y_max and a positive cell size")
         if not (x0 <= 0.0 < x1 and y0 <= 0.0 < y1):
-            raise ValueError(f"encoder.lidar_bev_extent={list(bev_extent)} does not cover the ego at (0, 0): the "
+            raise ValueError(f"encoder.lidar.extent={list(bev_extent)} does not cover the ego at (0, 0): the "
                              "grid is ego-centred and must hold the ego's own position")
         if (x1 - x0) / bev_cell < 4 or (y1 - y0) / bev_cell < 4:
-            raise ValueError("encoder.lidar_bev_extent / lidar_bev_cell give fewer than 4 cells a side")
+            raise ValueError("encoder.lidar.extent / encoder.lidar.cell give fewer than 4 cells a side")
         self.extent, self.cell, self.scale = (x0, x1, y0, y1), float(bev_cell), float(scale)
         self.ground_z = -1.3 if ground_z is None else float(ground_z) * self.scale  # metres, sensor height 0
         if len(bev_strides) != len(bev_widths) or any(int(s) not in (1, 2) for s in bev_strides):
-            raise ValueError(f"encoder.lidar_bev_strides={list(bev_strides)}: need one stride, 1 or 2, per layer of "
-                             f"encoder.lidar_bev_widths={list(bev_widths)}")
+            raise ValueError(f"encoder.lidar.strides={list(bev_strides)}: need one stride, 1 or 2, per layer of "
+                             f"encoder.lidar.widths={list(bev_widths)}")
         layers, c_in = [], 3
         for c_out, stride in zip(bev_widths, bev_strides):
             layers += [nn.Conv2d(c_in, c_out, 3, stride=int(stride), padding=1), conv_norm(c_out, norm),

@@ -25,6 +25,9 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from .. import contract as C
+from .. import modalities as M
+from ..hashing import hashed_uniform
+from ..modalities.lidar import to_ego_frame  # noqa: F401  (re-exported: the stages' geometry)
 from . import equations as eq
 from .encoders import GaussianHead, GaussianMapHead
 
@@ -54,16 +57,6 @@ class Stage(TensorDictModuleBase):
 
 
 # ------------------------------------------------------------------ Eq. 2: encoding
-def to_ego_frame(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """points [N, P, 3] in each agent's frame, pose [N, 3] (x, y, yaw in the ego frame) -> ego frame.
-
-    A planar rigid transform: z (height above the sensor) is kept.
-    """
-    c, s = torch.cos(pose[:, 2])[:, None], torch.sin(pose[:, 2])[:, None]
-    x, y = points[..., 0], points[..., 1]
-    return torch.stack([c * x - s * y + pose[:, :1], s * x + c * y + pose[:, 1:2], points[..., 2]], dim=-1)
-
-
 class GaussianEncoder(Stage):
     """Stochastic local encoding, Eq. 2: (f_{i,m}, u_{i,m}) = E_m(x_{i,m}) for every agent at once.
 
@@ -87,16 +80,18 @@ class GaussianEncoder(Stage):
     """
 
     def __init__(self, modality: str, backbone: nn.Module, feature_dim: int, bound: float,
-                 sample: bool = False, point_scale: float = 50.0, ego_frame: bool = False, map_channels: int = 8):
+                 sample: bool = False, settings=None, ego_frame: bool = False, map_channels: int = 8):
         super().__init__()
-        if modality not in C.MODALITIES:
-            raise ValueError(f"unknown modality {modality!r}; the contract has {C.MODALITIES}")
+        self.unit = M.modality(modality)  # the modality's raw keys and input preparation
         self.modality = modality
+        # the modality's encoder settings (encoder.<modality>); tests may leave them at the defaults
+        self.settings = settings if settings is not None else self.unit.config_cls(
+            backbone=getattr(backbone, "name", type(backbone).__name__))
         self.backbone = backbone
         if getattr(backbone, "is_map", False):
             if not ego_frame:
-                raise ValueError(f"encoder.{modality}_backbone={backbone.name!r} builds maps on one ego-centred grid "
-                                 "and needs encoder.lidar_ego_frame=true")
+                raise ValueError(f"encoder.{modality}.backbone={backbone.name!r} builds maps on one ego-centred grid "
+                                 f"and needs encoder.{modality}.ego_frame=true")
             self.head = GaussianMapHead(backbone.out_channels, map_channels, backbone.map_shape, bound)
             self.map_shape = self.head.shape  # (C, h, w): f and u are maps, flattened to C*h*w
             feature_dim = self.head.out_features
@@ -105,31 +100,17 @@ class GaussianEncoder(Stage):
             self.map_shape = None
         self.bound = bound
         self.sample = sample
-        self.point_scale = point_scale
         self.feature_dim = feature_dim
-        if ego_frame and modality != "lidar":
-            raise ValueError("ego_frame alignment applies to LiDAR points only (an image cannot be re-projected)")
+        if ego_frame and not self.unit.reprojectable:
+            raise ValueError(f"ego_frame alignment applies to LiDAR points only ({modality} cannot be re-projected)")
         self.ego_frame = ego_frame
-        raw = [(C.AGENTS, "rgb", "pixels")] if modality == "rgb" else [C.LIDAR_POINTS, C.LIDAR_MASK]
-        raw += [C.POSE] if ego_frame else []
+        raw = self.unit.raw_keys() + ([C.POSE] if ego_frame else [])
         self.in_keys = raw + [C.available_key(modality), C.VALID]
         self.out_keys = [feature_key(modality), log_var_key(modality)]
 
     def _prepare(self, td: TensorDictBase):
-        """Flattened inputs [B*A, ...] and a per-instance 'finite' flag."""
-        if self.modality == "rgb":
-            x = td.get((C.AGENTS, "rgb", "pixels")).flatten(0, 1)
-            finite = torch.isfinite(x.float()).flatten(1).all(1) if x.is_floating_point() else torch.ones(
-                x.shape[0], dtype=torch.bool, device=x.device)
-            x = torch.nan_to_num(x.float(), 0.0, 0.0, 0.0)
-            return (x / 255.0 - 0.5) / 0.25, None, finite
-        pts = td.get(C.LIDAR_POINTS).flatten(0, 1)
-        mask = td.get(C.LIDAR_MASK).flatten(0, 1)
-        finite = torch.isfinite(pts).flatten(1).all(1)
-        pts = torch.nan_to_num(pts, 0.0, 0.0, 0.0)
-        if self.ego_frame:
-            pts = to_ego_frame(pts, td.get(C.POSE).flatten(0, 1))
-        return pts / self.point_scale, mask, finite
+        """Flattened inputs [B*A, ...], a mask or None, and a per-instance 'finite' flag."""
+        return self.unit.prepare(td, self.settings, self.ego_frame)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         b, a = td.get(C.VALID).shape
@@ -238,8 +219,6 @@ class _SelectionBase(Stage):
             return -stack_keys(td, [rho_key(m) for m in self.modalities])
         b, a, m = prob.shape
         if self.budget_rank == "random":
-            from ..data.corruption import hashed_uniform
-
             index = td.get(C.INDEX) if C.INDEX in td.keys() else torch.arange(b)
             return hashed_uniform(index[:, None, None], torch.arange(a)[None, :, None],
                                   torch.arange(m)[None, None, :], 0xB0D9).to(prob.device)
@@ -349,7 +328,7 @@ class BayesianAggregation(Stage):
         self.modalities = list(modalities)
         self.bound = bound
         self.in_keys = [k for m in self.modalities for k in (feature_key(m), log_var_key(m), select_key(m))]
-        self.out_keys = [fused_key(m, leaf) for m in self.modalities for leaf in ("feature", "log_var", "present")]
+        self.out_keys = [fused_key(m, leaf) for m in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_LOG_VAR, C.FUSED_PRESENT)]
 
     def forward(self, td):
         # modalities side by side along D (their sizes may differ: a vector and a map), so one
@@ -364,9 +343,9 @@ class BayesianAggregation(Stage):
         present = (select.detach() > 0).any(dim=1)  # [B, M]
         for m, fm, um, pm in zip(self.modalities, fused[:, 0].split(sizes, -1), fused_u[:, 0].split(sizes, -1),
                                  present.unbind(1)):  # M <= a few key writes, no compute
-            td.set(fused_key(m, "feature"), fm)
-            td.set(fused_key(m, "log_var"), um)
-            td.set(fused_key(m, "present"), pm)
+            td.set(fused_key(m, C.FUSED_FEATURE), fm)
+            td.set(fused_key(m, C.FUSED_LOG_VAR), um)
+            td.set(fused_key(m, C.FUSED_PRESENT), pm)
         return td
 
 
@@ -387,7 +366,7 @@ class ConcatAggregation(Stage):
             [nn.Parameter(torch.randn(num_agents * c, c) / (num_agents * c) ** 0.5) for c in self.channels])
         self.bias = nn.ParameterList([nn.Parameter(torch.zeros(c)) for c in self.channels])
         self.in_keys = [k for m_ in self.modalities for k in (feature_key(m_), select_key(m_))]
-        self.out_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
+        self.out_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_PRESENT)]
 
     def forward(self, td):
         z = stack_keys(td, [select_key(m) for m in self.modalities])  # [B, A, M]
@@ -401,8 +380,8 @@ class ConcatAggregation(Stage):
             f = (z[:, :, i, None] * td.get(feature_key(m))).view(b, a, c, -1)  # [B, A, C, cells]
             x = f.permute(0, 3, 1, 2).reshape(b, -1, a * c)  # [B, cells, A*C], slot order
             fused = (x @ self.weight[i] + self.bias[i]).transpose(1, 2).reshape(b, -1)  # [B, C*cells]
-            td.set(fused_key(m, "feature"), fused)
-            td.set(fused_key(m, "present"), (z[:, :, i] > 0).any(dim=1))
+            td.set(fused_key(m, C.FUSED_FEATURE), fused)
+            td.set(fused_key(m, C.FUSED_PRESENT), (z[:, :, i] > 0).any(dim=1))
         return td
 
 
@@ -459,17 +438,17 @@ class ModalityFusion(Stage):
         self.weight = nn.Parameter(torch.randn(m, width, proj_dim) / width ** 0.5)
         self.bias = nn.Parameter(torch.zeros(m, proj_dim))
         self.out_dim = m * (proj_dim + 1)
-        self.in_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in ("feature", "present")]
+        self.in_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_PRESENT)]
         if ego_skip:
             self.in_keys += [feature_key(m_) for m_ in self.modalities]
         self.out_keys = [FUSED_EMBEDDING]
 
     def forward(self, td):
-        f = read_out(self.readouts, [td.get(fused_key(m, "feature")) for m in self.modalities], dim=1)  # [B, M, D]
+        f = read_out(self.readouts, [td.get(fused_key(m, C.FUSED_FEATURE)) for m in self.modalities], dim=1)  # [B, M, D]
         if self.ego_skip:
             ego = read_out(self.readouts, [td.get(feature_key(m))[:, 0] for m in self.modalities], dim=1)
             f = torch.cat([f, ego], dim=-1)
-        present = stack_keys(td, [fused_key(m, "present") for m in self.modalities], dim=1)
+        present = stack_keys(td, [fused_key(m, C.FUSED_PRESENT) for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
         proj = proj * present[..., None]
         td.set(FUSED_EMBEDDING, torch.cat([proj.flatten(1), present.float()], dim=1))

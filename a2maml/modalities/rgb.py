@@ -1,0 +1,90 @@
+"""The camera: uint8 images [B, A, 3, H, W]; corrupted by Gaussian noise, motion blur or blackout."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from .. import contract as C
+from ..models import encoders as E
+from .base import Modality, Raw, register_modality
+
+PIXELS = C.RGB_PIXELS[1:]  # the key inside the agents group
+NOISE_BANK_SIZE = 61  # Gaussian noise images; an instance picks one and rolls it
+
+
+@dataclass
+class CameraEncoderConfig:
+    """Schema of ``encoder/rgb/*.yaml`` (``encoder.rgb``)."""
+
+    backbone: str
+    widths: list[int] = field(default_factory=lambda: [16, 32, 64])  # small_cnn's conv widths
+    weights_path: str | None = None  # resnet18: a local torchvision state_dict file (ImageNet weights)
+
+
+@register_modality
+class Camera(Modality):
+    name = "rgb"
+    raw = (Raw(PIXELS[-1], torch.uint8, 5),)
+    corruption_types = ("gaussian_noise", "motion_blur", "blackout")
+    config_cls = CameraEncoderConfig
+    backbones = E.RGB_BACKBONES
+
+    def check(self, td):
+        pixels = td.get(C.RGB_PIXELS)
+        if pixels.shape[2] != 3:
+            raise ValueError(f"{C.RGB_PIXELS}: expected 3 colour channels [B, A, 3, H, W], got {tuple(pixels.shape)}")
+
+    def backbone_kwargs(self, cfg, norm):
+        return dict(widths=cfg.widths, weights_path=cfg.weights_path, norm=norm)
+
+    def prepare(self, td, cfg, ego_frame):
+        x = td.get(C.RGB_PIXELS).flatten(0, 1)
+        finite = torch.isfinite(x.float()).flatten(1).all(1) if x.is_floating_point() else torch.ones(
+            x.shape[0], dtype=torch.bool, device=x.device)
+        x = torch.nan_to_num(x.float(), 0.0, 0.0, 0.0)
+        return (x / 255.0 - 0.5) / 0.25, None, finite
+
+    def blackout(self, agents, which):
+        pixels = agents[PIXELS]
+        agents[PIXELS] = pixels.masked_fill(which.view(*which.shape, 1, 1, 1), 0)
+        return agents
+
+    def corrupt(self, corruption, agents, kind, u_strength, u_aux, index, stream):
+        """Only the selected instances are touched (gathered, corrupted, written back)."""
+        pixels = agents[PIXELS]
+        if not (kind >= 0).any():
+            return
+        cfg = corruption.config
+        types = self.corruption_types
+        shape = pixels.shape
+        img = pixels.flatten(0, 1).float()  # [B*A, 3, H, W]
+        kind, u_strength, u_aux = kind.flatten(), u_strength.flatten(), u_aux.flatten()
+        # Gaussian noise: a bank image picked per instance, scaled per instance.
+        sel = (kind == types.index("gaussian_noise")).nonzero().squeeze(1)
+        if sel.numel():
+            bank = corruption.noise_bank(img.shape[-3:], img.device, NOISE_BANK_SIZE)
+            pick = (u_aux[sel] * NOISE_BANK_SIZE).long().clamp_max(NOISE_BANK_SIZE - 1)
+            std = (cfg.noise_std[0] + (cfg.noise_std[1] - cfg.noise_std[0]) * u_strength[sel]) * 255.0
+            img[sel] = img[sel] + bank[pick] * std[:, None, None, None]
+        # Motion blur: horizontal box filter of per-instance length, via a cumulative sum.
+        sel = (kind == types.index("motion_blur")).nonzero().squeeze(1)
+        if sel.numel():
+            lo, hi = cfg.blur_length
+            half = ((lo + (hi - lo) * u_strength[sel]) / 2).long().clamp_min(1)[:, None]  # [n, 1]
+            w = img.shape[-1]
+            padded = F.pad(img[sel], (w, w, 0, 0), mode="replicate")
+            cs = F.pad(padded.cumsum(-1), (1, 0))
+            x = torch.arange(w, device=img.device)[None] + w
+            right = (x + half + 1).clamp_max(cs.shape[-1] - 1)
+            left = (x - half).clamp_min(0)
+            gather = lambda idx: cs.gather(-1, idx[:, None, None, :].expand(*cs.shape[:-1], w))
+            img[sel] = (gather(right) - gather(left)) / (2 * half + 1)[:, None, None, :].float()
+        agents[PIXELS] = img.round_().clamp_(0, 255).to(torch.uint8).view(shape)
+        self.blackout(agents, kind.view(shape[:2]) == types.index("blackout"))
+
+    def random(self, g, avail, height, width, points):
+        b, a = avail.shape
+        pix = torch.randint(0, 256, (b, a, 3, height, width), generator=g, dtype=torch.uint8)
+        return {PIXELS[-1]: pix * avail[..., None, None, None], C.available_key(self.name)[-1]: avail}

@@ -1,0 +1,264 @@
+"""The training objective as modules (issue 14): each term reads named keys of the batch after a
+method's pipeline and writes its ``loss_*`` entries (TorchRL's LossModule convention; the trainer
+sums them). A method builds its terms once, with every weight fixed at construction, so the batch
+flows one way: storage -> corruption -> pipeline -> objective and metrics.
+
+    TaskLoss                      the brake BCE (paper Eq. 8, first term), class weight fixed here
+    HazardProbeLoss               auxiliary perception loss (not in the paper; method.hazard_weight)
+    Eq8Uncertainty                Eq. 8's uncertainty term, made well-posed: u + exp(-u) - 1
+    EvidenceUncertainty           a per-source information bottleneck (uncertainty_objective=evidence)
+    FeatureNLLUncertainty         u predicts how far corruption moved f (the default, issue 15)
+    CommunicationLoss             the bandwidth price of what the policy accepts (not in the paper)
+
+docs/method.md derives each; the uncertainty terms are chosen by ``method.uncertainty_objective``
+from ``UNCERTAINTY_OBJECTIVES``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from . import contract as C
+from .models import equations as eq
+from .models import stages as S
+
+
+class LossTerm(TensorDictModuleBase):
+    """One term of the objective: ``forward(td)`` returns a TensorDict of its ``out_keys`` (scalars)."""
+
+    in_keys: list
+    out_keys: list
+
+
+class TaskLoss(LossTerm):
+    """BCE of the brake logit against the expert's label; ``brake_weight`` (None = 1) weighs brake
+    frames (``trainer.class_balance``). A buffer that is never saved: the run's fingerprint covers
+    it, and a rebuilt model for evaluation needs none."""
+
+    def __init__(self, brake_weight: torch.Tensor | float | None = None):
+        super().__init__()
+        self.register_buffer("brake_weight", None if brake_weight is None else torch.as_tensor(
+            brake_weight, dtype=torch.float32), persistent=False)
+        self.in_keys = [C.LOGIT, C.LABEL]
+        self.out_keys = ["loss_task"]
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        logit = td.get(C.LOGIT).float()
+        task = F.binary_cross_entropy_with_logits(logit, td.get(C.LABEL).float(), pos_weight=self.brake_weight)
+        return TensorDict({"loss_task": task}, batch_size=[])
+
+
+class HazardProbeLoss(LossTerm):
+    """weight x mean BCE of a linear probe per modality over the sources that hold the modality and
+    are not corrupted: does this source's feature f_{i,m} say that its own sensor hits the hazard?
+    (target: the ``hazard_visible`` diagnostic; a corrupted sensor's flag describes the clean scan,
+    so those sources are left out). Read only by the objective, never by the forward pass."""
+
+    def __init__(self, feature_sizes: dict[str, int], weight: float):
+        super().__init__()
+        self.weight = weight
+        self.probe = nn.ModuleDict({m: nn.Linear(d, 1) for m, d in feature_sizes.items()})
+        mods = list(feature_sizes)
+        self.in_keys = [k for m in mods for k in (S.feature_key(m), C.available_key(m), C.hazard_visible_key(m))]
+        self.in_keys += [C.VALID]
+        self.out_keys = ["loss_hazard"]
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        total, count = 0.0, 0.0
+        for m, probe in self.probe.items():  # M <= 2, and the feature sizes differ (a vector, a map)
+            key = C.hazard_visible_key(m)
+            if key not in td.keys(include_nested=True):
+                raise KeyError(f"method.hazard_weight > 0 trains on {key!r}, which this batch lacks (the simulator "
+                               "writes it; recorded data without it cannot use the auxiliary loss)")
+            use = (td.get(C.available_key(m)) & td.get(C.VALID)).float()
+            if C.corrupted_key(m) in td.keys(include_nested=True):
+                use = use * (~td.get(C.corrupted_key(m))).float()
+            logit = probe(td.get(S.feature_key(m)).float()).squeeze(-1)  # [B, A]
+            bce = F.binary_cross_entropy_with_logits(logit, td.get(key).float(), reduction="none")
+            total = total + (bce * use).sum()
+            count = count + use.sum()
+        return TensorDict({"loss_hazard": self.weight * (total / max(float(count), 1.0))}, batch_size=[])
+
+
+class _Uncertainty(LossTerm):
+    """An uncertainty term: lambda x the mean over available (agent, modality) sources of a
+    per-source value of f and u (``per_source`` -> [B, A, M])."""
+
+    def __init__(self, modalities: Sequence[str], weight: float):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.weight = weight
+        self.in_keys = [k for m in self.modalities for k in (S.feature_key(m), S.log_var_key(m), C.available_key(m))]
+        self.in_keys += [C.VALID]
+        self.out_keys = ["loss_uncertainty"]
+
+    def features(self, td):
+        return ([td.get(S.feature_key(m)).float() for m in self.modalities],  # [B, A, D_m] each
+                [td.get(S.log_var_key(m)).float() for m in self.modalities])
+
+    def per_source(self, td, fs, us, avail) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        fs, us = self.features(td)
+        avail = S.eligible_sources(td, self.modalities).float()  # [B, A, M]
+        count = avail.sum().clamp_min(1.0)
+        out = TensorDict({}, batch_size=[])
+        per_source = self.per_source(td, fs, us, avail, out)
+        out["loss_uncertainty"] = self.weight * (per_source * avail).sum() / count
+        return out
+
+
+class Eq8Uncertainty(_Uncertainty):
+    """``eq8``: lambda x mean(u + exp(-u) - 1). The paper's sum of u alone is unbounded below;
+    adding the precision exp(-u) gives a regulariser with its minimum at u = 0 that still grows
+    like u for large u (docs/method.md)."""
+
+    def per_source(self, td, fs, us, avail, out):
+        return torch.stack([(u + torch.exp(-u) - 1).mean(-1) for u in us], -1)
+
+
+class EvidenceUncertainty(_Uncertainty):
+    """``evidence``: loss_evidence + lambda x KL. Each available source (agent, modality) predicts
+    the ego's brake on its own from a sample f + exp(u/2) eps through a linear read-out, and pays
+    KL(N(f, e^u) || N(0, 1)) = 0.5 (f^2 + e^u - u - 1): a variational information bottleneck per
+    source. A source whose input carries nothing about the decision (a blacked-out camera) costs
+    least at the prior, u = 0; an informative one buys a lower u (docs/method.md)."""
+
+    def __init__(self, modalities: Sequence[str], weight: float, feature_sizes: dict[str, int]):
+        super().__init__(modalities, weight)
+        # one linear read-out per modality: what a single source's feature says about the ego's brake
+        self.readout = nn.ParameterList([nn.Parameter(torch.zeros(feature_sizes[m])) for m in self.modalities])
+        self.bias = nn.Parameter(torch.zeros(len(self.modalities)))
+        self.in_keys = self.in_keys + [C.LABEL]
+        self.out_keys = ["loss_evidence", "loss_uncertainty"]
+
+    def per_source(self, td, fs, us, avail, out):
+        samples = [f + torch.exp(0.5 * u) * torch.randn_like(f) if self.training else f for f, u in zip(fs, us)]
+        logit = torch.stack([x @ w for x, w in zip(samples, self.readout)], -1) + self.bias
+        target = td.get(C.LABEL).float()[:, None, None].expand_as(logit)
+        bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+        out["loss_evidence"] = (bce * avail).sum() / avail.sum().clamp_min(1.0)
+        return torch.stack([0.5 * (f.square() + torch.exp(u) - u - 1).mean(-1) for f, u in zip(fs, us)], -1)
+
+
+class FeatureNLLUncertainty(_Uncertainty):
+    """``feature_nll`` (the default; issue 15): lambda x mean of eq.feature_nll, the Gaussian NLL
+    under u of the feature the same encoders give the uncorrupted input (``C.CLEAN``, the trainer's
+    copy taken before the corruption), relative to the clean features' spread (``clean_spread``).
+    The encoders are the method's own (held by reference, not registered twice); their clean pass
+    runs without gradient. Outside training, without a clean copy, the error is 0 (the term reduces
+    to mean(u)); a training batch without the copy is refused."""
+
+    def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module]):
+        super().__init__(modalities, weight)
+        self._encoders = tuple(encoders)  # a tuple: not submodules (they live in the pipeline)
+        self.in_keys = self.in_keys + [C.CLEAN] + [k for e in self._encoders for k in e.in_keys]
+        self.needs_clean_inputs = True
+
+    def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
+        """f of every agent per modality on the uncorrupted input, without gradient."""
+        if C.CLEAN not in td.keys():
+            if self.training:
+                raise KeyError(f"method.uncertainty_objective=feature_nll trains on the batch's clean sensor copy "
+                               f"{C.CLEAN!r} (trainers.trainer.clean_sensor_copy), which this batch lacks")
+            return [td.get(S.feature_key(m)).detach() for m in self.modalities]
+        agents = td.get(C.AGENTS).copy()  # shallow: only the sensor subtrees are replaced
+        agents.update(td.get(C.CLEAN))
+        clean = td.exclude(C.CLEAN, C.AGENTS)
+        clean.set(C.AGENTS, agents)
+        with torch.no_grad():
+            for encoder in self._encoders:
+                clean = encoder(clean)
+        return [clean.get(S.feature_key(m)) for m in self.modalities]
+
+    def per_source(self, td, fs, us, avail, out):
+        have = [avail[..., i] > 0 for i in range(len(fs))]
+        return torch.stack([eq.feature_nll(u, f, f_clean, clean_spread(f_clean, h))
+                            for f, u, f_clean, h in zip(fs, us, self.clean_features(td), have)], -1)
+
+
+def clean_spread(f_clean: torch.Tensor, have: torch.Tensor) -> torch.Tensor:
+    """The feature_nll scale: the variance of the clean features over the batch's sources holding
+    the modality (mean over channels), detached; 1 when fewer than two sources hold it."""
+    x = f_clean[have]
+    if x.shape[0] < 2:
+        return torch.ones((), device=f_clean.device)
+    return x.var(0).mean().detach().clamp_min(1e-8)
+
+
+UNCERTAINTY_OBJECTIVES = {"eq8": Eq8Uncertainty, "evidence": EvidenceUncertainty,
+                          "feature_nll": FeatureNLLUncertainty}
+
+
+class CommunicationLoss(LossTerm):
+    """weight x E[KiB received per link] under the policy's accept probabilities (differentiable in
+    theta). The paper's Eq. 8 has no bandwidth term, and without one nothing asks the policy to
+    reject: trained policies accepted every modality (docs/method.md). Each accepted modality is
+    priced at its bytes (``bytes_per_modality`` [M]). ``active`` is False while the policy warms up
+    (it then accepts everything and pays nothing; A2MAML.set_epoch)."""
+
+    def __init__(self, modalities: Sequence[str], weight: float, bytes_per_modality: torch.Tensor):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.weight = weight
+        self.register_buffer("bytes_per_modality", bytes_per_modality.float(), persistent=False)
+        self.active = True
+        self.in_keys = [S.accept_prob_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities]
+        self.in_keys += [C.VALID, C.IN_RANGE]
+        self.out_keys = ["loss_communication"]
+
+    def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
+        from .methods.base import collaborator_links
+
+        link = collaborator_links(td)
+        eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
+        prob = S.stack_keys(td, [S.accept_prob_key(m) for m in self.modalities])
+        kib = (prob * eligible * self.bytes_per_modality.to(prob.device)).sum(-1) / 1024
+        return kib.sum() / link.sum().clamp_min(1)
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        if not self.active:
+            return TensorDict({}, batch_size=[])
+        return TensorDict({"loss_communication": self.weight * self.expected_kib_per_link(td)}, batch_size=[])
+
+
+class Objective(nn.Module):
+    """A method's loss terms by name; ``forward(td)`` -> TensorDict of every term's ``loss_*``."""
+
+    def __init__(self, terms: dict[str, LossTerm]):
+        super().__init__()
+        self.terms = nn.ModuleDict(terms)
+
+    def add(self, name: str, term: LossTerm) -> None:
+        if name in self.terms:
+            raise ValueError(f"loss term {name!r} added twice")
+        self.terms[name] = term
+
+    @property
+    def in_keys(self) -> list:
+        return list(dict.fromkeys(k for t in self.terms.values() for k in t.in_keys))
+
+    @property
+    def needs_clean_inputs(self) -> bool:
+        return any(getattr(t, "needs_clean_inputs", False) for t in self.terms.values())
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        out = TensorDict({}, batch_size=[])
+        for term in self.terms.values():  # a handful of terms, each batched
+            out.update(term(td))
+        return out
+
+
+def check_weight(name: str, value) -> float:
+    """A loss weight: a finite number >= 0, or a clear error naming the config key."""
+    value = float(value)
+    if not (value >= 0.0 and math.isfinite(value)):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return value

@@ -1,0 +1,81 @@
+"""The objective as modules (a2maml/objectives.py, issue 14): each loss term reads only the keys it
+declares, the weights are fixed at construction, and checkpoints written before the objective was a
+module still load."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.methods import METHODS
+from a2maml.objectives import UNCERTAINTY_OBJECTIVES
+from a2maml.testing import random_batch
+from tests.conftest import build
+
+CASES = [(m, []) for m in sorted(METHODS)] + [
+    ("a2maml", [f"method.uncertainty_objective={o}"]) for o in UNCERTAINTY_OBJECTIVES] + [
+    ("a2maml", ["method.hazard_weight=0.5"]), ("v2x_vit", ["method.hazard_weight=0.5"])]
+
+
+def _batch():
+    td = random_batch(4, 4, height=24, width=24, points=96, seed=3)
+    for i, m in enumerate(C.MODALITIES):  # the diagnostic the hazard probe trains on
+        td.set(C.hazard_visible_key(m), torch.rand(4, 4, generator=torch.Generator().manual_seed(i)) > 0.5)
+    return td
+
+
+@pytest.mark.parametrize("method,overrides", CASES, ids=[" ".join([m, *o]) for m, o in CASES])
+def test_every_loss_term_reads_only_the_keys_it_declares(method, overrides):
+    """The losses on the whole batch equal those on ``td.select(*objective.in_keys)``: a term that
+    read an undeclared key would fail or change here."""
+    torch.manual_seed(0)
+    model = build(method, 4, overrides).train()
+    torch.manual_seed(1)
+    out = model(_batch())
+    torch.manual_seed(2)
+    full = model.losses(out)
+    torch.manual_seed(2)
+    declared = model.losses(out.select(*model.objective.in_keys, strict=False))
+    assert set(full.keys()) == set(declared.keys()) and "loss_task" in full.keys()
+    for k in full.keys():
+        assert torch.equal(full[k], declared[k]), k
+    outputs = {k for t in model.objective.terms.values() for k in t.out_keys}
+    assert set(full.keys()) <= outputs  # what a term writes is what it declares
+
+
+def test_loss_weights_are_checked_when_the_model_is_built():
+    for key in ("uncertainty_weight", "comm_weight", "hazard_weight"):
+        with pytest.raises(ValueError, match=key):
+            build("a2maml", 4, [f"method.{key}=-0.1"])
+
+
+def test_the_bandwidth_term_is_off_while_the_policy_warms_up():
+    model = build("a2maml", 4, ["method.policy_warmup_epochs=1"]).train()
+    out = model(_batch())
+    model.set_epoch(0)  # warm-up: the policy accepts everything and pays nothing
+    assert "loss_communication" not in model.losses(out).keys()
+    model.set_epoch(1)
+    assert "loss_communication" in model.losses(out).keys()
+
+
+@pytest.mark.parametrize("objective", ["evidence", "feature_nll"])
+def test_a_checkpoint_written_before_the_objective_was_a_module_still_loads(objective):
+    """Before session 10 the hazard probe and the evidence read-out were the method's own
+    parameters (``hazard_probe.*``, ``evidence_weight.*``, ``evidence_bias``)."""
+    overrides = [f"method.uncertainty_objective={objective}", "method.hazard_weight=0.3"]
+    torch.manual_seed(0)
+    trained = build("a2maml", 4, overrides)
+    with torch.no_grad():
+        for p in trained.objective.parameters():
+            p.add_(torch.randn_like(p))
+    old = {}
+    for k, v in trained.state_dict().items():
+        k = k.replace("objective.terms.hazard.probe.", "hazard_probe.")
+        k = k.replace("objective.terms.uncertainty.readout.", "evidence_weight.")
+        old[k.replace("objective.terms.uncertainty.bias", "evidence_bias")] = v
+    assert any(k.startswith("hazard_probe.") for k in old)
+    torch.manual_seed(5)
+    fresh = build("a2maml", 4, overrides)
+    fresh.load_state_dict(old)  # strict: every key found under its new name
+    for k, v in trained.state_dict().items():
+        assert torch.equal(fresh.state_dict()[k], v), k
