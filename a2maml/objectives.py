@@ -215,9 +215,7 @@ class CommunicationLoss(LossTerm):
         self.out_keys = ["loss_communication"]
 
     def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
-        from .methods.base import collaborator_links
-
-        link = collaborator_links(td)
+        link = S.collaborator_links(td)
         eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
         prob = S.stack_keys(td, [S.accept_prob_key(m) for m in self.modalities])
         kib = (prob * eligible * self.bytes_per_modality.to(prob.device)).sum(-1) / 1024

@@ -98,10 +98,14 @@ def test_explicit_data_path_made_with_another_config_is_refused(tmp_path):
     from tests.conftest import TINY, compose_config
 
     cfg = compose_config([*TINY, f"data.cache_dir={tmp_path}"])
-    data = load_data(cfg)
+    data = load_data(cfg.data, cfg.scenario)
     other = compose_config([*TINY, f"data.path={data.path}", "scenario.sim.num_background=1"])
     with pytest.raises(DatasetError, match="another config"):
-        load_data(other)
+        load_data(other.data, other.scenario)
+    with pytest.raises(TypeError, match=r"load_data\(cfg.data, cfg.scenario\)"):
+        load_data(cfg)  # the root config: the loader takes its own sections (issue 14)
+    with pytest.raises(ValueError, match="scenario section"):
+        load_data(cfg.data)
 
 
 @pytest.mark.parametrize("bad,match", [

@@ -159,7 +159,7 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
             brake_threshold(bad, r.cfg, r.model, r.corruption)
     cut = brake_threshold("val_rate", r.cfg, r.model, r.corruption)
     # at the threshold the model brakes on the validation frames as often as the expert does
-    val = load_data(r.cfg).val
+    val = load_data(r.cfg.data, r.cfg.scenario).val
     probs, labels = [], []
     with torch.no_grad():
         for batch in iterate_batches(val, 256, shuffle=False):

@@ -305,7 +305,7 @@ def test_feature_nll_training_end_to_end_keeps_features_informative(tmp_path, da
     assert 0.0 <= metrics["auroc"] <= 1.0 and "rho_auroc_lidar" in metrics
     model = load_run(tmp_path / "run").model
     with torch.no_grad():
-        out = model(load_data(cfg).test[:64])
+        out = model(load_data(cfg.data, cfg.scenario).test[:64])
     have = out.get(C.available_key("lidar")) & out.get(C.VALID)
     f = out.get(C.feature_key("lidar"))[have]
     assert f.shape[0] > 4 and float(f.std(0).mean()) > 1e-3

@@ -96,7 +96,7 @@ def test_u_stays_off_its_bound(tmp_path, data_cache):
     model = build_method(OmegaConf.to_object(cfg.method), OmegaConf.to_object(cfg.encoder), 4)
     model.load_state_dict(torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)["model"])
     model.eval()
-    batch = load_data(cfg).test[:64]
+    batch = load_data(cfg.data, cfg.scenario).test[:64]
     with torch.no_grad():
         out = model(batch)
     bound = cfg.encoder.log_var_bound

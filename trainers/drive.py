@@ -236,7 +236,7 @@ def brake_threshold(rule: str, cfg, model, corruption) -> float:
     from a2maml.data.storage import iterate_batches
     from trainers.trainer import VAL_STREAM
 
-    val = load_data(cfg).val
+    val = load_data(cfg.data, cfg.scenario).val
     if val is None:
         raise ValueError("eval.drive_threshold=val_rate needs a validation split (data.val_trails > 0)")
     probs, labels = [], []

@@ -47,7 +47,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     threads = cpu_threads(cfg.trainer.num_threads)
     if threads > 0:
         torch.set_num_threads(threads)
-    data = load_data(cfg)
+    data = load_data(cfg.data, cfg.scenario)
     stored_path = run_dir / "metrics.json"
     stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}
     if stored.get("dataset") and stored["dataset"] != str(data.path):

@@ -98,7 +98,7 @@ class Run:
         """The run's splits, as training saw them (a2maml.data.sources.load_data)."""
         from a2maml.data.sources import load_data
 
-        return load_data(self.cfg)
+        return load_data(self.cfg.data, self.cfg.scenario)
 
 
 def run_cli_args(args: Sequence[str], own: Sequence[str], prog: str, usage: str) -> tuple[dict, list[str]] | None:

@@ -24,7 +24,7 @@ register_configs()
 
 
 def run(cfg: DictConfig) -> str:
-    data = load_data(cfg)
+    data = load_data(cfg.data, cfg.scenario)
     meta = read_meta(data.path)
     splits = [("train", data.train), ("test", data.test)] + ([("val", data.val)] if data.val is not None else [])
     summary = {split: {**meta["splits"][split], "frames_after_balance": int(td.batch_size[0]), **occlusion_stats(td),

@@ -262,7 +262,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
 
-    data = load_data(cfg)
+    data = load_data(cfg.data, cfg.scenario)
     num_agents = data.train.get(C.AGENTS).batch_size[1]
     weight = class_balance_weight(data.train) if cfg.trainer.class_balance else None
     model = build_model(cfg, num_agents, brake_weight=weight)

@@ -34,45 +34,51 @@ def _splits(path: Path, splits: dict, want_val: bool = False) -> Data:
     return Data(path, splits["train"], splits["test"], splits.get("val"))
 
 
-def load_sim(cfg: DictConfig) -> Data:
+def load_sim(data: DictConfig, scenario: DictConfig) -> Data:
     from ..sim import SimConfig
     from .generate import ensure_dataset, generation_config
 
-    sim = OmegaConf.to_object(cfg.scenario.sim)
+    if scenario is None:
+        raise ValueError("data.source=sim generates the scenario's trails: load_data needs the scenario section")
+    sim = OmegaConf.to_object(scenario.sim)
     if not isinstance(sim, SimConfig):
         sim = SimConfig.from_dict(sim)
-    trails = {"train": int(cfg.data.train_trails), "test": int(cfg.data.test_trails)}
-    want_val = int(cfg.data.val_trails) > 0
+    trails = {"train": int(data.train_trails), "test": int(data.test_trails)}
+    want_val = int(data.val_trails) > 0
     if want_val:  # only then: configs without a val split keep their dataset hash
-        trails["val"] = int(cfg.data.val_trails)
-    if cfg.data.path:
-        expected = config_hash(generation_config(cfg.scenario.name, sim, trails, int(cfg.data.seed)))
-        path = Path(cfg.data.path)
+        trails["val"] = int(data.val_trails)
+    if data.path:
+        expected = config_hash(generation_config(scenario.name, sim, trails, int(data.seed)))
+        path = Path(data.path)
         return _splits(path, open_dataset(path, expected_hash=expected), want_val)
-    path, splits = ensure_dataset(cfg.data.cache_dir, cfg.scenario.name, sim, trails, int(cfg.data.seed),
-                                  progress=bool(cfg.data.progress))
+    path, splits = ensure_dataset(data.cache_dir, scenario.name, sim, trails, int(data.seed),
+                                  progress=bool(data.progress))
     return _splits(path, splits, want_val)
 
 
-def load_autocast(cfg: DictConfig) -> Data:
-    if not cfg.data.path:
+def load_autocast(data: DictConfig, scenario: DictConfig | None = None) -> Data:
+    if not data.path:
         raise ValueError("data.source=autocast needs data.path=<directory written by trainers.convert_autocast>")
-    path = Path(cfg.data.path)
+    path = Path(data.path)
     return _splits(path, open_dataset(path))  # a converted "val" split is used when present
 
 
-SOURCES: dict[str, Callable[[DictConfig], Data]] = {"sim": load_sim, "autocast": load_autocast}
+SOURCES: dict[str, Callable[[DictConfig, Optional[DictConfig]], Data]] = {"sim": load_sim, "autocast": load_autocast}
 
 
-def load_data(cfg: DictConfig) -> Data:
-    """The source's splits, each balanced by ``data.balance`` (a2maml/data/balance.py)."""
-    if cfg.data.source not in SOURCES:
-        raise ValueError(f"unknown data.source {cfg.data.source!r}; choose from {sorted(SOURCES)}")
-    balance = cfg.data.get("balance")
+def load_data(data_cfg: DictConfig, scenario_cfg: DictConfig | None = None) -> Data:
+    """The source's splits, each balanced by ``data.balance`` (a2maml/data/balance.py), from the
+    config's own sections: ``load_data(cfg.data, cfg.scenario)`` (the scenario for the simulator)."""
+    if "source" not in data_cfg:
+        raise TypeError("load_data takes the config's sections, load_data(cfg.data, cfg.scenario); "
+                        f"got a node without data.source (keys {sorted(data_cfg)[:6]})")
+    if data_cfg.source not in SOURCES:
+        raise ValueError(f"unknown data.source {data_cfg.source!r}; choose from {sorted(SOURCES)}")
+    balance = data_cfg.get("balance")
     # a run written before balancing existed has no data.balance: it used every frame
     balance = BalanceConfig(**OmegaConf.to_container(balance)) if balance is not None else BalanceConfig(mode="none")
     balance.validate()  # before the source generates anything
-    data = SOURCES[cfg.data.source](cfg)
+    data = SOURCES[data_cfg.source](data_cfg, scenario_cfg)
     data.stored_frames = {name: int(td.batch_size[0]) for name, td in
                           (("train", data.train), ("test", data.test), ("val", data.val)) if td is not None}
     data.train = balance_split(data.train, balance, "train")

@@ -20,6 +20,7 @@ from .. import contract as C
 from .. import objectives as O
 from ..modalities import MODALITY_UNITS, modality
 from ..models import stages as S
+from ..models.stages import collaborator_links  # noqa: F401  (the baselines import it from here)
 
 
 @dataclass
@@ -105,12 +106,6 @@ def build_encoders(enc: EncoderBase, sample: bool) -> list[S.GaussianEncoder]:
 def feature_layout(encoders: Sequence[S.GaussianEncoder]) -> dict[str, tuple]:
     """Each modality's feature shape: (D,) for a vector, (C, h, w) for a map (stored flattened)."""
     return {e.modality: e.map_shape or (e.feature_dim,) for e in encoders}
-
-
-def collaborator_links(td: TensorDictBase) -> torch.Tensor:
-    """[B, A] bool: the collaborators the ego can talk to (valid, in range, not the ego)."""
-    link = td.get(C.VALID) & td.get(C.IN_RANGE)
-    return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)
 
 
 def agent_level_stages(cfg, enc: EncoderConfig, collaboration, head_in: int) -> list:

@@ -183,6 +183,12 @@ def eligible(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     return eligible_sources(td, modalities) & td.get(C.IN_RANGE)[..., None]
 
 
+def collaborator_links(td: TensorDictBase) -> torch.Tensor:
+    """[B, A] bool: the collaborators the ego can talk to (valid, in range, not the ego)."""
+    link = td.get(C.VALID) & td.get(C.IN_RANGE)
+    return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)
+
+
 def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """The ego always keeps its own available modalities (agent index 0)."""
     ego_avail = stack_keys(td, [C.available_key(m) for m in modalities])[:, :1].to(select.dtype)
