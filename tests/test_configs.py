@@ -148,3 +148,19 @@ def test_a_run_directory_of_the_flat_encoder_keys_builds_the_same_model():
     flat.lidar_backbone = "pointnet"
     assert typed(legacy_encoder(flat), EncoderConfig) == typed(
         compose_config(["encoder/lidar=pointnet"]).encoder, EncoderConfig)
+
+
+def test_a_composed_config_survives_the_pickling_of_a_sweeps_workers():
+    """hydra/launcher=local2 (joblib, loky) sends each job's config to a worker with cloudpickle;
+    the encoder schema is built from the modality registry, and must arrive as the worker's own
+    class (a copy of it failed every run of a sweep: "EncoderConfig is not a subclass of EncoderConfig")."""
+    import pickle
+
+    import cloudpickle
+
+    from a2maml.methods import EncoderConfig
+    from trainers.experiment import build_model
+
+    assert pickle.loads(pickle.dumps(EncoderConfig)) is EncoderConfig
+    assert cloudpickle.loads(cloudpickle.dumps(EncoderConfig)) is EncoderConfig
+    build_model(cloudpickle.loads(cloudpickle.dumps(compose_config([]))), 4)

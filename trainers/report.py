@@ -676,13 +676,20 @@ def describe_job(job: dict | None) -> str:
 
 
 def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Path:
+    """results.md (and the LaTeX tables) of the sweep under ``root``, written to ``out`` (default: root)."""
     out = out or root
     out.mkdir(parents=True, exist_ok=True)
     runs = gather(root)
     agg = aggregate(runs)
-    grid = expected_grid(root)
-    done = {(r["method"], r["scenario"], round(float(r["p"]), 3), int(r["seed"])) for r in runs}
-    missing = [g for g in (grid or []) if (g["method"], g["scenario"], round(g["p"], 3), g["seed"]) not in done]
+    lines = [*_header_sections(root, out, runs, agg), *_per_p_sections(agg, runs), *_diagnostic_sections(agg),
+             *_figure_sections(out, runs, agg, qualitative), *_missing_section(root, runs)]
+    (out / "results.md").write_text("\n".join(lines))
+    _write_latex_tables(out, agg)
+    return out / "results.md"
+
+
+def _header_sections(root: Path, out: Path, runs: list, agg: dict) -> list[str]:
+    """Title, code commits, issue 11's and 15's checks, the paper's claims, the sweep's NOTES.md."""
     lines = [f"# Results from `{root}`", "",
              f"{len(runs)} finished runs; mean ± std over seeds (a value without ± comes from one seed); ADR, EIR in %; ECE in [0, 1]; "
              "PS = KiB received by the ego per in-range collaborator per frame (mean over scenarios). "
@@ -702,6 +709,13 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     notes = out / "NOTES.md"  # hand-written reading of the runs (why a claim does or does not hold)
     if notes.is_file():
         lines += ["## Notes by the people who ran this sweep (from NOTES.md)", "", notes.read_text().strip(), ""]
+    return lines
+
+
+def _per_p_sections(agg: dict, runs: list) -> list[str]:
+    """For every corruption probability: Tables 1 and 2, AUROC, the sensor-blind controls, the
+    closed loop, the bandwidth budget and the brake onset."""
+    lines = []
     ps_all = sorted({k[2] for k in agg})
     for p in ps_all:
         t1 = method_table(agg, TABLE1, p)
@@ -766,6 +780,12 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                       "says it brakes); trail detect = share of braking trails where the model fires within 3 "
                       "frames of the expert's first brake or earlier; detect lead = frames by which the "
                       "model's first brake precedes the expert's (negative: later).", "", *onset, ""]
+    return lines
+
+
+def _diagnostic_sections(agg: dict) -> list[str]:
+    """The validation split, the selection diagnostics, rho's AUROC and the hazard visibility."""
+    lines = []
     val_rows = [(k, st) for k, st in sorted(agg.items()) if st["val_adr"] is not None]
     if val_rows:
         lines += ["## Validation split (where choices between variants are made; not a result)", "",
@@ -794,6 +814,12 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                   "collaborator's, or nobody's. Only the middle group needs collaboration; a high single-agent ADR "
                   "there means the label is predictable from the ego's own state (its speed, the scene layout).", "",
                   *vis, ""]
+    return lines
+
+
+def _figure_sections(out: Path, runs: list, agg: dict, qualitative: bool) -> list[str]:
+    """The noise figure and, with ``qualitative``, the selection and uncertainty figures of an A2MAML run."""
+    lines = []
     if noise_figure(agg, out / "fig_noise.png"):
         lines += ["## ADR against corruption probability", "", "![noise](fig_noise.png)", ""]
     if qualitative:
@@ -817,6 +843,15 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                               "![uncertainty](fig_uncertainty.png)", ""]
             except Exception as err:
                 lines += [f"(uncertainty figure failed: {err})", ""]
+    return lines
+
+
+def _missing_section(root: Path, runs: list) -> list[str]:
+    """The runs the sweep asked for (its multirun.yaml) that did not finish, with what is known of each."""
+    grid = expected_grid(root)
+    done = {(r["method"], r["scenario"], round(float(r["p"]), 3), int(r["seed"])) for r in runs}
+    missing = [g for g in (grid or []) if (g["method"], g["scenario"], round(g["p"], 3), g["seed"]) not in done]
+    lines = []
     if grid is None:
         lines += ["No multirun.yaml found: the expected grid is unknown, so missing runs cannot be listed.", ""]
     elif missing:
@@ -826,13 +861,16 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
                   + describe_job(jobs.get(_grid_key(g))) for g in missing] + [""]
     else:
         lines += ["All runs of the sweep finished.", ""]
-    (out / "results.md").write_text("\n".join(lines))
+    return lines
+
+
+def _write_latex_tables(out: Path, agg: dict) -> None:
+    ps_all = sorted({k[2] for k in agg})
     for p in ps_all:
         suffix = "" if p == 0.3 else f"_p{p}"
         for name, methods, caption in (("table1", TABLE1, "Performance"), ("table2", TABLE2, "Ablations")):
             if sum(has_runs(agg, m, p) for m in methods) >= 2:  # a comparison, not one row
                 (out / f"{name}{suffix}.tex").write_text(latex_table(agg, methods, p, f"{caption} (\\%) at p={p}"))
-    return out / "results.md"
 
 
 def main() -> None:

@@ -45,6 +45,9 @@ class EncoderBase:
 # typed by the modality unit's own schema (a2maml/modalities), so a new modality adds no field here
 EncoderConfig = make_dataclass("EncoderConfig", [(name, Optional[unit.config_cls], field(default=None))
                                                  for name, unit in MODALITY_UNITS.items()], bases=(EncoderBase,))
+# importable by name, so pickling (a sweep's joblib workers get the composed config) sends a
+# reference to this class rather than a copy that would not be this class in the worker
+EncoderConfig.__module__ = __name__
 
 
 @dataclass
