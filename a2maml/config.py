@@ -28,14 +28,15 @@ class ScenarioConfig:
 
 @dataclass
 class DataConfig:
-    source: str = "sim"  # sim | autocast
-    cache_dir: str = ".a2maml_cache"
+    source: str = "sim"  # sim (the built-in simulator, generated on first use) | autocast (converted recordings)
+    cache_dir: str = "${oc.env:A2MAML_CACHE,.a2maml_cache}"  # datasets by config hash (sim only)
+    # trails per split (sim only; presets override: quick 384/96 of 40 frames, paper 24 of 180 frames)
     train_trails: int = 32
     test_trails: int = 16
-    val_trails: int = 0  # held-out trails for choices (hyper-parameters, variants); 0 = no validation split
-    seed: int = 0
-    path: Optional[str] = None  # explicit dataset directory (e.g. converted AutoCastSim data)
-    progress: bool = True
+    val_trails: int = 0  # held-out trails for choices (variants, hyper-parameters); 0 = no validation split
+    seed: int = 0  # the simulator's seed (sim only; conversion has its own, conf/autocast.yaml)
+    path: Optional[str] = None  # explicit dataset directory (required for autocast: the converted directory)
+    progress: bool = True  # a progress bar while generating
     # which stored frames train and score: none = all; kinematics = as many brake as no-brake frames
     # per (ego speed, zone distance) cell, so the ego's motion alone predicts nothing (issue 11)
     balance: BalanceConfig = field(default_factory=BalanceConfig)
@@ -43,26 +44,26 @@ class DataConfig:
 
 @dataclass
 class TrainerConfig:
-    epochs: int = 10
+    epochs: int = 10  # paper: 200 (preset=paper)
     batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 0.0
-    eval_every: int = 1
-    grad_clip: float = 0.0
+    eval_every: int = 1  # evaluate on the test split every N epochs (and always after the last)
+    grad_clip: float = 0.0  # 0 = off
     device: str = "auto"  # auto | cpu | cuda | cuda:N
-    amp: bool = False  # mixed precision (bf16 on GPU)
+    amp: bool = False  # mixed precision (bf16 autocast on GPU)
     num_threads: int = 0  # 0 = torch default
-    progress: bool = True
+    progress: bool = True  # tqdm bar with loss and metrics
     compile: bool = False  # torch.compile the training step (forward + loss); evaluation runs eagerly
     compile_backend: str = "inductor"  # any of torch.compiler.list_backends(); "eager" only traces (tests)
-    class_balance: bool = False  # weight brake frames by n_no_brake / n_brake of the training split
+    class_balance: bool = False  # BCE weights brake frames by n_no_brake / n_brake of the train split (docs/method.md)
 
 
 @dataclass
 class LoggerConfig:
-    backend: str = "csv"  # csv | tensorboard | wandb | mlflow
+    backend: str = "csv"  # csv | tensorboard | wandb | mlflow (torchrl.record.loggers.get_logger)
     project: str = "a2maml"
-    kwargs: dict[str, Any] = field(default_factory=dict)
+    kwargs: dict[str, Any] = field(default_factory=dict)  # passed on to the backend
 
 
 @dataclass

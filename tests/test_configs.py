@@ -107,6 +107,14 @@ def test_config_facts_are_written_once():
         assert not set(head) & set(own), f"{f.name} repeats {sorted(set(head) & set(own))}"
     for f in sorted((conf / "scenario").glob("*.yaml")):
         assert "sim" not in OmegaConf.load(f), f"{f.name} repeats SimConfig's defaults"
+    from a2maml.config import SCHEMAS
+
+    for group in ("data", "trainer", "corruption", "eval", "logger"):  # the schema holds the defaults
+        default = OmegaConf.structured(SCHEMAS[group])
+        for f in sorted((conf / group).glob("*.yaml")):
+            own = OmegaConf.load(f)
+            repeats = [k for k in own if k != "defaults" and k in default and own[k] == default[k]]
+            assert not repeats, f"{group}/{f.name} repeats its schema's defaults {repeats}"
 
 
 def test_each_modality_backbone_registry_is_mirrored_by_its_config_group():

@@ -42,14 +42,14 @@ LIDAR_TYPES = CORRUPTION_TYPES["lidar"]
 
 @dataclass
 class CorruptionConfig:
-    p: float = 0.3
-    mode: str = "instance"  # "instance" | "frame"
-    seed: int = 0
+    p: float = 0.3  # probability of corrupting an instance
+    mode: str = "instance"  # instance: per (frame, agent, modality); frame: all vehicles of a frame at once
+    seed: int = 0  # the corrupted test set is a function of (seed, p) only
     rgb_types: list[str] = field(default_factory=lambda: list(RGB_TYPES))
     lidar_types: list[str] = field(default_factory=lambda: list(LIDAR_TYPES))
-    noise_std: list[float] = field(default_factory=lambda: [0.25, 0.6])  # fraction of the 0..255 range
-    blur_length: list[int] = field(default_factory=lambda: [7, 17])  # kernel length in pixels (odd after rounding)
-    drop_fraction: list[float] = field(default_factory=lambda: [0.6, 0.95])
+    noise_std: list[float] = field(default_factory=lambda: [0.25, 0.6])  # Gaussian noise std, fraction of 255, per instance
+    blur_length: list[int] = field(default_factory=lambda: [7, 17])  # motion-blur kernel length in pixels, per instance
+    drop_fraction: list[float] = field(default_factory=lambda: [0.6, 0.95])  # LiDAR ray-drop fraction, per instance
 
     def types(self, modality_name: str) -> list[str]:
         """The corruption types drawn for a modality: ``<modality>_types``, or all of its unit's

@@ -1,15 +1,12 @@
 # Frames converted from AutoCastSim recordings (the paper's data) by
 #   python -m trainers.convert_autocast root=<recordings> out=<dir>
 # then: python -m trainers.train data=autocast data.path=<dir>   (docs/autocast.md)
+# data.path is required; the trail counts and the seed are unused (the recordings fix the trails,
+# conversion has its own seed in conf/autocast.yaml; a converted val split is read when present).
 defaults:
   - data_schema
   - _self_
 
 source: autocast
-cache_dir: ${oc.env:A2MAML_CACHE,.a2maml_cache}   # unused by this source
-train_trails: 0     # unused: the recordings fix the trails
-test_trails: 0      # unused
-val_trails: 0       # unused: a converted val split (splits.val=<folder>) is read when present
-seed: 0             # unused: conversion has its own seed (conf/autocast.yaml)
-path: null          # required: the converted directory
-progress: true
+train_trails: 0
+test_trails: 0

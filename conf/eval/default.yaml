@@ -5,9 +5,7 @@
 #   shuffle_meta -> shuffle_meta_*   the collaborators' poses and speeds from other test frames
 # Evaluation only: not in the checkpoint fingerprint (trainers/train.py). eval.controls=[] skips them;
 # `python -m trainers.evaluate run=<run dir>` adds them to a finished run (controls.json).
+# Every value is a2maml.config.EvalConfig's default (the one place it is written).
 defaults:
   - eval_schema
   - _self_
-
-controls: [none, ego, shuffle_meta]
-shuffle_seed: 0
