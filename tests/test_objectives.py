@@ -79,3 +79,35 @@ def test_a_checkpoint_written_before_the_objective_was_a_module_still_loads(obje
     fresh.load_state_dict(old)  # strict: every key found under its new name
     for k, v in trained.state_dict().items():
         assert torch.equal(fresh.state_dict()[k], v), k
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_runs_on_the_keys_its_stages_declare(method):
+    """The pipeline on ``td.select(*pipeline.in_keys)`` (what its stages declare and no earlier
+    stage writes) gives the same outputs as on the whole batch: a stage that read an undeclared
+    key would fail or differ here (issue 14)."""
+    torch.manual_seed(0)
+    model = build(method, 4).eval()
+    td = _batch()
+    declared = model.pipeline.in_keys
+    assert all(k not in declared for k in (C.LABEL, C.CLEAN)), declared  # never a model input
+    with torch.no_grad():
+        full = model(td.clone())
+        only = model(td.select(*declared, strict=False))  # (the oracle's flags are optional)
+    for key in (C.LOGIT, C.PACKAGE_BYTES, C.LINK):
+        assert torch.equal(full.get(key), only.get(key)), key
+
+
+def test_a_model_asks_only_for_the_sensor_data_it_reads():
+    """The sensor-blind control reads no pixel and no return, so a batch without them is fine for
+    it; a model that encodes a modality refuses a batch without that modality by name."""
+    td = _batch()
+    agents = td.get(C.AGENTS)
+    for m in C.MODALITIES:  # keep only the availability flags of each modality
+        agents.set(m, agents.get(m).select("available"))
+    with torch.no_grad():
+        build("blind", 4).eval()(td.clone())
+    no_lidar = _batch()
+    no_lidar.get(C.AGENTS).del_("lidar")
+    with pytest.raises(ValueError, match=r"reads the sensor data of \['rgb', 'lidar'\].*provide \['lidar'\]"):
+        build("a2maml", 4).eval()(no_lidar)

@@ -122,8 +122,11 @@ def agent_level_stages(cfg, enc: EncoderConfig, collaboration, head_in: int) -> 
                              ego_speed=cfg.head_ego_speed)]
 
 
-def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
-    """Clear errors for batches that do not follow the data contract (docs/data.md)."""
+def validate_batch(td: TensorDictBase, modalities: Sequence[str], encoded: Sequence[str] | None = None) -> None:
+    """Clear errors for batches that do not follow the data contract (docs/data.md): the agent
+    group, the flags of ``modalities`` and the raw entries of the ``encoded`` ones (default: all;
+    the sensor-blind control encodes none, so it reads no sensor data and needs none)."""
+    encoded = list(modalities) if encoded is None else list(encoded)
     if C.AGENTS not in td.keys():
         raise ValueError(f"batch has no {C.AGENTS!r} group; see docs/data.md for the frame layout")
     agents = td.get(C.AGENTS)
@@ -132,9 +135,9 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
     if agents.batch_size[1] < 1:
         raise ValueError("the agents group is empty: the ego (agent 0) must be present")
     have = [m for m in C.MODALITIES if m in agents.keys()]
-    missing = [m for m in modalities if m not in have]
+    missing = [m for m in encoded if m not in have]
     if missing:
-        raise ValueError(f"this model uses modalities {list(modalities)} but the batch has only {have}; "
+        raise ValueError(f"this model reads the sensor data of {encoded} but the batch has only {have}; "
                          f"set encoder.modalities={have} or provide {missing}")
     for key in (C.VALID, C.IN_RANGE, *[C.available_key(m) for m in modalities]):
         if key not in td.keys(include_nested=True):
@@ -144,7 +147,7 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
     # named rather than deep inside a convolution (issue 12, M9)
     expect = {C.VALID: (torch.bool, 2), C.IN_RANGE: (torch.bool, 2), C.POSE: ("float", 3), C.SPEED: ("float", 2),
               **{C.available_key(m): (torch.bool, 2) for m in modalities}}
-    for m in modalities:  # each modality's raw entries, as its unit declares them
+    for m in encoded:  # each modality's raw entries, as its unit declares them
         expect.update({key: (r.dtype or "float", r.dims) for key, r in zip(modality(m).raw_keys(), modality(m).raw)})
     for key, (dtype, dims) in expect.items():
         if key not in td.keys(include_nested=True):
@@ -157,7 +160,7 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str]) -> None:
                              f"{tuple(v.shape)}; see docs/data.md")
     if td.get(C.POSE).shape[-1] != 3:
         raise ValueError(f"{C.POSE}: the last dimension must be (x, y, yaw), got {tuple(td.get(C.POSE).shape)}")
-    for m in modalities:
+    for m in encoded:
         modality(m).check(td)
     if b == 0:
         raise ValueError("the batch holds no frame")
@@ -235,7 +238,9 @@ class Method(nn.Module):
         self.num_agents = num_agents
         self.feature_dim = enc.feature_dim
         self.pipeline = TensorDictSequential(*stages)
-        layout = feature_layout([s for s in stages if isinstance(s, S.GaussianEncoder)])
+        encoders = [s for s in stages if isinstance(s, S.GaussianEncoder)]
+        self.encoded = [e.modality for e in encoders]  # the modalities whose sensor data it reads
+        layout = feature_layout(encoders)
         # values per modality's feature: D for a vector, C*h*w for a map (what a package carries)
         self.feature_sizes = {m: int(torch.tensor(shape).prod()) for m, shape in layout.items()}
         hazard_weight = O.check_weight("method.hazard_weight", getattr(cfg, "hazard_weight", 0.0))
@@ -249,7 +254,7 @@ class Method(nn.Module):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """The pipeline, then the accounting as its last step, so the batch flows one way
         (storage -> corruption -> forward -> objective and metrics; issue 14)."""
-        validate_batch(td, self.modalities)
+        validate_batch(td, self.modalities, self.encoded)
         td = self.pipeline(drop_broken_messages(td))
         td.set(C.PACKAGE_BYTES, self.package_bytes(td).float())
         td.set(C.LINK, self.links(td))
