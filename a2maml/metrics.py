@@ -23,6 +23,9 @@
 """
 from __future__ import annotations
 
+import json
+import math
+
 import torch
 from tensordict import TensorDictBase
 from torchmetrics.classification import (
@@ -212,3 +215,20 @@ class EvalMetrics:
                 ok = bool(clean.any()) and bool(bad.any()) and bool(torch.isfinite(rho[use]).all())
                 out[f"rho_auroc_{m}{suffix}"] = float(binary_auroc(rho[use], bad[use].long())) if ok else float("nan")
         return out
+
+
+def json_metrics(result: dict) -> str:
+    """A result dict as strict JSON: a metric that is undefined on this split (NaN: no clean
+    collaborator to accept, one class only for an AUROC, no braking trail) is written as null, so
+    no NaN is ever written as a result and any JSON reader can read the file (docs/reliability.md).
+    ``trainers.report`` reads null back as "undefined"."""
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(result), indent=2, sort_keys=True, allow_nan=False)

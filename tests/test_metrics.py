@@ -80,3 +80,22 @@ def test_onset_metrics_on_crafted_trails():
     assert got["detect_lead"] == pytest.approx(((2 - 4) + (1 - 0)) / 2)
     nan = onset_metrics([0, 0], [0, 1], [0, 0], [1, 1])
     assert all(v != v for v in nan.values())  # no braking trail: NaN, not 0
+
+
+def test_undefined_metrics_are_written_as_null_and_read_back_as_undefined(tmp_path):
+    """json_metrics writes NaN/Inf as null (strict JSON, no NaN reported as a result); the report
+    reads null as undefined and skips it in the seed means."""
+    import json
+    import math
+
+    from a2maml.metrics import json_metrics
+    from trainers.report import _undefined_as_nan
+
+    text = json_metrics({"auroc": 0.75, "accept_rate_clean": float("nan"), "lead": float("inf"),
+                         "nested": {"x": float("nan")}, "note": None, "list": [1.0, float("nan")]})
+    back = json.loads(text)
+    assert back == {"auroc": 0.75, "accept_rate_clean": None, "lead": None, "nested": {"x": None}, "note": None,
+                    "list": [1.0, None]}
+    read = _undefined_as_nan(back)
+    assert math.isnan(read["accept_rate_clean"]) and read["note"] is None and read["auroc"] == 0.75
+

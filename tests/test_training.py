@@ -24,7 +24,10 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
     cfg = _cfg(tmp_path, data_cache)
     result = run(cfg)
     run_dir = tmp_path / "run"
-    metrics = json.loads((run_dir / "metrics.json").read_text())
+    def no_nan(token):  # strict JSON: an undefined metric is null, never NaN (docs/reliability.md)
+        raise AssertionError(f"metrics.json holds {token}")
+
+    metrics = json.loads((run_dir / "metrics.json").read_text(), parse_constant=no_nan)
     for key in ("adr", "eir", "package_size_kib", "ece", "precision", "f1", "auroc",
                 "accept_rate_clean", "accept_rate_corrupted", "adr_onset", "trail_detect", "detect_lead"):
         assert key in metrics
@@ -32,7 +35,9 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
     # the validation split (TINY: 1 trail) is evaluated beside the test split, under its own corruption
     assert 0.0 <= metrics["val_adr"] <= 1.0 and "val_auroc" in metrics and "val_accept_rate_clean" in metrics
     assert metrics["val_eir"] != metrics["eir"] or metrics["val_ece"] != metrics["ece"]
-    assert metrics == pytest.approx(json.loads(json.dumps(result)), nan_ok=True)
+    from a2maml.metrics import json_metrics
+
+    assert metrics == json.loads(json_metrics(result))  # what the run returns, undefined values as null
     assert OmegaConf.load(run_dir / "config.yaml").method.name == "a2maml"
     for name in ("last.pt", "best.pt"):  # plain tensors and containers only
         ckpt = torch.load(run_dir / "checkpoints" / name, weights_only=True)

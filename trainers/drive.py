@@ -39,6 +39,7 @@ from tensordict import TensorDict
 from a2maml import contract as C
 from a2maml.config import EvalConfig
 from a2maml.data.generate import SCENARIO_IDS, simulator_code_hash, trail_seed
+from a2maml.metrics import json_metrics
 from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.scenarios import check_config
@@ -312,7 +313,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         result["fingerprint"] = fingerprint(cfg)
     result.update({"frames": int(frames), "scenario": scenario, "p": float(cfg.corruption.p), "seed": int(cfg.seed),
                    "method": cfg.method.name, "trail_seeds": seeds[:3] + (["..."] if n > 3 else [])})
-    path.write_text(json.dumps(result, indent=2, sort_keys=True))
+    path.write_text(json_metrics(result))
     with open(out / (f"drive_{policy}.csv" if split == "test" else f"drive_{split}_{policy}.csv"), "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(TrailLog.__dataclass_fields__))
         writer.writeheader()

@@ -29,6 +29,7 @@ import torch
 from a2maml.data.controls import check_controls
 from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
+from a2maml.metrics import json_metrics
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
 from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, resolve_device
@@ -79,7 +80,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
         "fingerprint": config_fingerprint,
         "note": "test metrics of the last checkpoint under the sensor-blind controls (trainers/evaluate.py)",
     })
-    out_path.write_text(json.dumps(result, indent=2, sort_keys=True))
+    out_path.write_text(json_metrics(result))
     return result
 
 

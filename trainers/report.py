@@ -83,13 +83,13 @@ def gather(root: Path) -> list[dict]:
     runs = []
     for path in sorted(root.rglob("metrics.json")):
         try:
-            m = json.loads(path.read_text())
+            m = _undefined_as_nan(json.loads(path.read_text()))
         except json.JSONDecodeError:
             continue
         extra = path.with_name("controls.json")
         if extra.is_file():
             try:
-                controls = json.loads(extra.read_text())
+                controls = _undefined_as_nan(json.loads(extra.read_text()))
             except json.JSONDecodeError:
                 controls = {}
             if controls.get("fingerprint") == m.get("fingerprint"):
@@ -99,6 +99,15 @@ def gather(root: Path) -> list[dict]:
         m["_dir"] = str(path.parent)
         runs.append(m)
     return runs
+
+
+_TEXT_FIELDS = ("note", "commit", "dataset", "fingerprint", "method", "scenario", "corruption_mode")
+
+
+def _undefined_as_nan(d: dict) -> dict:
+    """A metric written as null (undefined on that split, a2maml.metrics.json_metrics) reads as NaN,
+    which every table here skips; older files hold NaN itself."""
+    return {k: float("nan") if v is None and k not in _TEXT_FIELDS else v for k, v in d.items()}
 
 
 def drive_metrics(run_dir: Path, fingerprint: str | None) -> dict:

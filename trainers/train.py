@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from a2maml import contract as C
 from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls
+from a2maml.metrics import json_metrics
 from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
@@ -308,7 +309,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     if trainer.dist.main:
         # config first, metrics last and atomically: metrics.json is what marks a run finished
         write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        write_atomic(run_dir / "metrics.json", json.dumps(result, indent=2, sort_keys=True))
+        write_atomic(run_dir / "metrics.json", json_metrics(result))
         print(format_table(result, f"{cfg.method.name} on {cfg.scenario.name}, p={cfg.corruption.p}, "
                                    f"seed={cfg.seed} -> {run_dir}"))
         if control_metrics:
