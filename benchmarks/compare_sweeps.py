@@ -1,0 +1,52 @@
+"""Two sweeps compared run by run: every metrics.json value equal except timings, commit and fingerprint.
+
+A refactor that claims "no behaviour change" runs the same sweep before and after and shows
+
+    python benchmarks/compare_sweeps.py <before sweep dir> <after sweep dir>
+
+(docs/testing.md). Undefined values (NaN, or null in files written since session 10) count as
+equal. Exit status 1 when a run differs or is missing after.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+# what may differ without a behaviour change: timings, the code's commit, the config's hash (a
+# renamed key changes it) and the dataset's path
+SKIP = {"commit", "wall_seconds", "train_frames_per_s", "fingerprint", "dataset"}
+
+
+def undefined(x) -> bool:
+    return x is None or (isinstance(x, float) and x != x)
+
+
+def compare(before: Path, after: Path) -> list[tuple[str, bool, str]]:
+    rows = []
+    for path in sorted(before.glob("*/*/p*/seed*/metrics.json")):
+        rel = path.relative_to(before).parent
+        other = after / rel / "metrics.json"
+        if not other.is_file():
+            rows.append((str(rel), False, "missing after"))
+            continue
+        a, b = json.loads(path.read_text()), json.loads(other.read_text())
+        keys = sorted((set(a) | set(b)) - SKIP)
+        diff = [k for k in keys if not (a.get(k) == b.get(k) or (undefined(a.get(k)) and undefined(b.get(k))))]
+        shown = ", ".join(f"{k}: {a.get(k)} -> {b.get(k)}" for k in diff[:4])
+        rows.append((str(rel), not diff, f"{len(keys) - len(diff)}/{len(keys)} values equal" + (f"; {shown}" if diff else "")))
+    return rows
+
+
+def main() -> None:
+    if len(sys.argv) != 3:
+        raise SystemExit(__doc__)
+    rows = compare(Path(sys.argv[1]), Path(sys.argv[2]))
+    for run, _, text in rows:
+        print(f"{run} | {text}")
+    if not rows or not all(ok for _, ok, _ in rows):
+        raise SystemExit(1)
+
+
+if __name__ == "__main__":
+    main()
