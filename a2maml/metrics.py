@@ -232,3 +232,17 @@ def json_metrics(result: dict) -> str:
         return v
 
     return json.dumps(clean(result), indent=2, sort_keys=True, allow_nan=False)
+
+
+# the text fields of a result file; any other null is an undefined metric
+TEXT_FIELDS = ("note", "commit", "dataset", "fingerprint", "method", "scenario", "corruption_mode")
+
+
+def read_metrics(text: str) -> dict:
+    """A result file written by ``json_metrics`` (or an older one with NaN) as the dict a run
+    returns: an undefined metric (null) reads as NaN, which every table and check skips."""
+    d = json.loads(text)
+    if not isinstance(d, dict):
+        return d
+    return {k: float("nan") if v is None and k not in TEXT_FIELDS else v for k, v in d.items()}
+

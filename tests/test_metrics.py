@@ -88,14 +88,13 @@ def test_undefined_metrics_are_written_as_null_and_read_back_as_undefined(tmp_pa
     import json
     import math
 
-    from a2maml.metrics import json_metrics
-    from trainers.report import _undefined_as_nan
+    from a2maml.metrics import json_metrics, read_metrics
 
     text = json_metrics({"auroc": 0.75, "accept_rate_clean": float("nan"), "lead": float("inf"),
                          "nested": {"x": float("nan")}, "note": None, "list": [1.0, float("nan")]})
     back = json.loads(text)
     assert back == {"auroc": 0.75, "accept_rate_clean": None, "lead": None, "nested": {"x": None}, "note": None,
                     "list": [1.0, None]}
-    read = _undefined_as_nan(back)
+    read = read_metrics(text)
     assert math.isnan(read["accept_rate_clean"]) and read["note"] is None and read["auroc"] == 0.75
 

@@ -39,7 +39,7 @@ from tensordict import TensorDict
 from a2maml import contract as C
 from a2maml.config import EvalConfig
 from a2maml.data.generate import SCENARIO_IDS, simulator_code_hash, trail_seed
-from a2maml.metrics import json_metrics
+from a2maml.metrics import json_metrics, read_metrics
 from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.scenarios import check_config
@@ -305,7 +305,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     out = run_dir if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / ("drive.json" if split == "test" else f"drive_{split}.json")
-    result = json.loads(path.read_text()) if path.is_file() else {}
+    result = read_metrics(path.read_text()) if path.is_file() else {}
     result.update(metrics)
     if policy == "model":  # which trained model drove: a retrained run invalidates the model rows
         from trainers.train import fingerprint

@@ -29,7 +29,7 @@ import torch
 from a2maml.data.controls import check_controls
 from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
-from a2maml.metrics import json_metrics
+from a2maml.metrics import json_metrics, read_metrics
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
 from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, resolve_device
@@ -50,7 +50,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
         torch.set_num_threads(threads)
     data = load_data(cfg.data, cfg.scenario)
     stored_path = run_dir / "metrics.json"
-    stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}
+    stored = read_metrics(stored_path.read_text()) if stored_path.is_file() else {}
     if stored.get("dataset") and stored["dataset"] != str(data.path):
         log.warning("%s was evaluated on %s; these controls use %s (a changed simulator or data config makes a new "
                     "dataset), so they do not compare with metrics.json", run_dir, stored["dataset"], data.path)
@@ -61,7 +61,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     metrics.update(evaluate_budgets(model, data.test, run.corruption, device, list(cfg.eval.budgets),
                                     list(cfg.eval.budget_ranks), stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     out_path = run_dir / "controls.json"
-    result = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    result = read_metrics(out_path.read_text()) if out_path.is_file() else {}
     if result.get("fingerprint") != config_fingerprint:
         result = {}  # another config's controls (the run directory was reused): start again
     result.update(metrics)
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
     except (CheckpointError, FileNotFoundError) as err:
         raise SystemExit(f"a2maml-evaluate: {err}") from err
     stored_path = run_dir / "metrics.json"
-    stored = json.loads(stored_path.read_text()) if stored_path.is_file() else {}
+    stored = read_metrics(stored_path.read_text()) if stored_path.is_file() else {}
     shown = {**{k: v for k, v in stored.items() if isinstance(v, (int, float))}, **result}
     print(format_controls(shown, f"{result['method']} on {result['scenario']}, p={result['p']}, seed={result['seed']} "
                                  f"-> {run_dir / 'controls.json'} (the controls just evaluated; other rows from metrics.json)"))

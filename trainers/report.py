@@ -28,6 +28,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from a2maml.data.controls import CONTROL_PREFIX
+from a2maml.metrics import read_metrics
 from a2maml.models.stages import BUDGET_RANKS
 from a2maml.sim.scenarios import SCENARIOS as SCENARIO_CLASSES
 
@@ -83,13 +84,13 @@ def gather(root: Path) -> list[dict]:
     runs = []
     for path in sorted(root.rglob("metrics.json")):
         try:
-            m = _undefined_as_nan(json.loads(path.read_text()))
+            m = read_metrics(path.read_text())
         except json.JSONDecodeError:
             continue
         extra = path.with_name("controls.json")
         if extra.is_file():
             try:
-                controls = _undefined_as_nan(json.loads(extra.read_text()))
+                controls = read_metrics(extra.read_text())
             except json.JSONDecodeError:
                 controls = {}
             if controls.get("fingerprint") == m.get("fingerprint"):
@@ -99,15 +100,6 @@ def gather(root: Path) -> list[dict]:
         m["_dir"] = str(path.parent)
         runs.append(m)
     return runs
-
-
-_TEXT_FIELDS = ("note", "commit", "dataset", "fingerprint", "method", "scenario", "corruption_mode")
-
-
-def _undefined_as_nan(d: dict) -> dict:
-    """A metric written as null (undefined on that split, a2maml.metrics.json_metrics) reads as NaN,
-    which every table here skips; older files hold NaN itself."""
-    return {k: float("nan") if v is None and k not in _TEXT_FIELDS else v for k, v in d.items()}
 
 
 def drive_metrics(run_dir: Path, fingerprint: str | None) -> dict:

@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from a2maml import contract as C
 from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls
-from a2maml.metrics import json_metrics
+from a2maml.metrics import json_metrics, read_metrics
 from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
@@ -92,7 +92,7 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
     if not path.is_file():
         return None
     try:
-        stored = json.loads(path.read_text())
+        stored = read_metrics(path.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{path} is not valid JSON ({err}): a run killed while writing it? delete it to train "
                          "this run again") from err
