@@ -5,10 +5,11 @@ The full set (about 6,000 mutants of the modules in pyproject.toml's [tool.mutmu
 (Wilson, 95 %), which is what "the score is 85 % or more" needs. Usage, from the repository root:
 
     pip install -e ".[test,mutation]"
-    OMP_NUM_THREADS=1 mutmut run "generate-only-no-such-mutant*"   # mutants + the test map, no mutant run
+    OMP_NUM_THREADS=1 mutmut run --max-children 2 "a2maml.hashing.x_hash32__mutmut_1"   # generates the mutants
     OMP_NUM_THREADS=1 python benchmarks/mutation_sample.py --n 80 --seed 0 [--children 2]
 
-It runs the sampled mutants with mutmut, then prints every status, the score over killed +
+It runs the sampled mutants with mutmut (a fresh test map, the clean run, then the mutants; the
+log goes to mutation-sample.log), then prints every status, the score over killed +
 survived (timeouts and suspicious ones are listed apart) and each survivor's name for triage
 (``mutmut show <name>``); survivors are then killed by a test or explained as equivalent in
 docs/testing.md.
@@ -22,6 +23,10 @@ import random
 import re
 import subprocess
 from collections import Counter
+from pathlib import Path
+
+EMOJI = {"🎉": "killed", "🫥": "no tests", "⏰": "timeout", "🤔": "suspicious", "🙁": "survived", "🔇": "skipped",
+         "🧙": "caught by type check"}
 
 
 def all_mutants() -> dict[str, str]:
@@ -56,8 +61,18 @@ def main() -> None:
         print("\n".join(sample))
         return
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    subprocess.run(["mutmut", "run", "--max-children", str(args.children), *sample], env=env)
-    status = all_mutants()
+    # a fresh test map: mutmut 3.10's incremental stats forgot every test after other commands
+    # (print-time-estimates) in session 10, and a mutant without tests is reported as "no tests"
+    stats = Path("mutants") / "mutmut-stats.json"
+    if stats.is_file():
+        stats.unlink()
+    run = subprocess.run(["mutmut", "run", "--max-children", str(args.children), *sample], env=env,
+                         capture_output=True, text=True)
+    Path("mutation-sample.log").write_text(run.stdout + run.stderr)
+    # the run's own summary, "<emoji> <mutant name>" per mutant, is the record of this run
+    printed = {m.group(2): EMOJI.get(m.group(1), m.group(1)) for m in
+               re.finditer(r"^(\S+) ([\w.ǁ]+__mutmut_\d+)$", run.stdout.replace("\r", "\n"), re.M)}
+    status = {**all_mutants(), **printed}
     got = {n: status.get(n, "?") for n in sample}
     counts = Counter(got.values())
     killed, survived = counts.get("killed", 0), counts.get("survived", 0)
