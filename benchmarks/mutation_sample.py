@@ -22,6 +22,7 @@ import os
 import random
 import re
 import subprocess
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -29,8 +30,14 @@ EMOJI = {"🎉": "killed", "🫥": "no tests", "⏰": "timeout", "🤔": "suspic
          "🧙": "caught by type check"}
 
 
+def mutmut() -> str:
+    """The mutmut of this interpreter's environment (it may not be on PATH), else PATH's."""
+    here = Path(sys.executable).parent / "mutmut"
+    return str(here) if here.is_file() else "mutmut"
+
+
 def all_mutants() -> dict[str, str]:
-    out = subprocess.run(["mutmut", "results", "--all", "true"], capture_output=True, text=True).stdout
+    out = subprocess.run([mutmut(), "results", "--all", "true"], capture_output=True, text=True).stdout
     return {m.group(1): m.group(2).strip() for m in re.finditer(r"^\s*([\w.]+__mutmut_\d+): (.+)$", out, re.M)}
 
 
@@ -55,7 +62,7 @@ def main() -> None:
         raise SystemExit("no mutants listed by `mutmut results --all true`: generate them first (see the docstring)")
     names = sorted(mutants)
     sample = sorted(random.Random(args.seed).sample(names, min(args.n, len(names))))
-    modules = Counter(n.split(".x_")[0].rsplit(".", 1)[0] if ".x_" in n else n.split("__mutmut")[0] for n in sample)
+    modules = Counter(re.split(r"\.x[_ǁ]", n)[0] for n in sample)  # a2maml.models.stages.xǁClassǁmethod__mutmut_3
     print(f"{len(names)} mutants; sample of {len(sample)} (seed {args.seed}) by module: {dict(sorted(modules.items()))}")
     if args.dry_run:
         print("\n".join(sample))
@@ -66,7 +73,7 @@ def main() -> None:
     stats = Path("mutants") / "mutmut-stats.json"
     if stats.is_file():
         stats.unlink()
-    run = subprocess.run(["mutmut", "run", "--max-children", str(args.children), *sample], env=env,
+    run = subprocess.run([mutmut(), "run", "--max-children", str(args.children), *sample], env=env,
                          capture_output=True, text=True)
     Path("mutation-sample.log").write_text(run.stdout + run.stderr)
     # the run's own summary, "<emoji> <mutant name>" per mutant, is the record of this run
