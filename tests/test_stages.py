@@ -270,3 +270,23 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
         on.losses(on(random_batch(3, 4, seed=1)))
     with pytest.raises(ValueError, match="hazard_weight"):
         build("a2maml", 4, ["method.hazard_weight=-1"])
+
+
+def test_a_rho_budget_keeps_the_collaborators_with_the_lowest_tokens():
+    """eval.budget_ranks=rho ranks accepted collaborators by -rho: the most certain first (a sampled
+    mutmut survivor flipped the sign, session 10)."""
+    from tensordict import TensorDict
+
+    from a2maml.models.stages import AcceptAll
+
+    stage = AcceptAll(["rgb"]).eval()
+    a = 4
+    td = TensorDict({C.AGENTS: TensorDict({"valid": torch.ones(1, a, dtype=torch.bool),
+                                           "in_range": torch.ones(1, a, dtype=torch.bool),
+                                           "rgb": {"available": torch.ones(1, a, dtype=torch.bool),
+                                                   "rho": torch.tensor([[0.0, 0.9, -0.4, 0.2]])}},
+                                          batch_size=[1, a])}, batch_size=[1])
+    stage.budget, stage.budget_rank = 1, "rho"
+    assert stage(td).get(C.select_key("rgb")).tolist() == [[1.0, 0.0, 1.0, 0.0]]  # the ego, then rho -0.4
+    stage.budget = 2
+    assert stage(td).get(C.select_key("rgb")).tolist() == [[1.0, 0.0, 1.0, 1.0]]
