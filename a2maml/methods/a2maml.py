@@ -67,7 +67,6 @@ class A2MAML(Method):
         stages = [*encoders, *pose, S.UncertaintyToken(mods), selector,
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages, brake_weight=brake_weight)
-        self.encoders = encoders  # also the pipeline's first stages: the feature_nll target re-runs them
         self.uses_tokens = cfg.communicate and cfg.selection and not cfg.selection_oracle
         self.log_var_bound = enc.log_var_bound
         # the objective's A2MAML terms (a2maml/objectives.py): the uncertainty term of
