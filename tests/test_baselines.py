@@ -366,3 +366,29 @@ def test_a2maml_variants_start_from_the_single_agent_weights():
         assert any(".head." in k for k in shared) and any("net." in k for k in shared), shared
         for k in shared:
             assert torch.equal(state[k], reference[k]), (name, k)
+
+
+# ----------------------------------------------------------- V2X-ViT delay
+def test_v2x_vit_encodes_delay_times_its_scale():
+    """The delay code is V2X-ViT's sinusoid of delay x ``delay_scale`` (seconds -> 100 ms steps):
+    with scale s a delay d gives the output of delay d * s at scale 1, and it is read at all."""
+    from a2maml.methods.v2x_vit import V2XViTFusion, sinusoidal_encoding
+
+    angles = torch.tensor([0.0, 1.0, 2.5])
+    code = sinusoidal_encoding(angles, 4)  # channels: sin t, cos t, sin t/100, cos t/100
+    expected = torch.stack([angles.sin(), angles.cos(), (angles / 100).sin(), (angles / 100).cos()], -1)
+    torch.testing.assert_close(code, expected)
+
+    torch.manual_seed(0)
+    fusion = V2XViTFusion(16, 1, 2, 32, 0.0, 50.0, 10.0, 10.0).eval()
+    td = batch(frames=3, agents=3)
+    td.set(S.AGENT_EMBEDDING, torch.randn(3, 3, 16))
+    delay = torch.tensor([[0.0, 0.1, 0.25], [0.0, 0.3, 0.05], [0.0, 0.2, 0.2]])
+
+    def fused(d, scale):
+        fusion.delay_scale = scale
+        with torch.no_grad():
+            return fusion(td.clone().set(C.DELAY, d)).get(S.FUSED_EMBEDDING)
+
+    torch.testing.assert_close(fused(delay, 10.0), fused(delay * 10.0, 1.0))
+    assert not torch.allclose(fused(delay, 10.0), fused(torch.zeros_like(delay), 10.0), atol=1e-4)

@@ -55,6 +55,27 @@ def test_each_type_does_what_it_says():
     assert (out[C.LIDAR_POINTS][~out[C.LIDAR_MASK]] == 0).all()
 
 
+@pytest.mark.parametrize("length", [[9, 9], [7, 17]])
+def test_motion_blur_is_a_horizontal_box_filter_of_a_length_in_the_configured_range(length):
+    """Each blurred image equals the box filter (edges replicated) of an odd width 2h+1 with h =
+    floor(L / 2) for a length L in ``corruption.blur_length``, and the widths cover the range."""
+    import torch.nn.functional as F
+
+    clean = _batch(120)
+    cfg = CorruptionConfig(p=1.0, rgb_types=["motion_blur"], lidar_types=["blackout"], blur_length=length)
+    out = SensorCorruption(cfg)(clean.clone())
+    img = clean[C.RGB_PIXELS].flatten(0, 1).float()
+    got = out[C.RGB_PIXELS].flatten(0, 1)
+    halves = range(length[0] // 2, length[1] // 2 + 1)
+    refs = []
+    for h in halves:
+        window = F.pad(img, (h, h, 0, 0), mode="replicate").unfold(-1, 2 * h + 1, 1).sum(-1)
+        refs.append((window / float(2 * h + 1)).round().clamp(0, 255).to(torch.uint8))
+    match = torch.stack([(ref == got).flatten(1).all(1) for ref in refs], 1)  # [instances, halves]
+    assert match.any(1).all(), f"{int((~match.any(1)).sum())} blurred images are no box filter of width {list(length)}"
+    assert match.any(0).float().mean() > 0.5  # the drawn lengths spread over the range
+
+
 def test_same_frames_same_corruption_whatever_the_batching():
     full = _batch(64)
     corr = SensorCorruption(CorruptionConfig(p=0.5, seed=3))

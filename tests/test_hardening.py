@@ -190,7 +190,7 @@ def test_a_split_that_cannot_fit_on_the_disk_is_refused_before_writing(tmp_path,
     (lambda td: td.set(C.LIDAR_MASK, td.get(C.LIDAR_MASK).float()), "mask.*bool"),
     (lambda td: td.set(C.VALID, td.get(C.VALID).float()), "valid.*bool"),
     (lambda td: td.set(C.POSE, td.get(C.POSE)[..., :2].contiguous()), "pose"),
-    (lambda td: td.set(C.SPEED, td.get(C.SPEED).long()), "speed.*floating"),
+    (lambda td: td.set(C.SPEED, td.get(C.SPEED).long()), r"speed.*: expected a floating dtype with"),
     (lambda td: td.get(C.AGENTS).del_("pose"), "lacks.*pose"),
 ])
 def test_off_contract_batches_fail_with_the_key_named(change, match):
@@ -330,3 +330,13 @@ def test_a_checkpoint_that_cannot_be_written_names_the_path_and_leaves_no_temp_f
 def test_a_one_frame_trail_is_refused_with_its_reason():
     with pytest.raises(ValueError, match="episode_length.*>= 2"):
         SimConfig(episode_length=1).validate()
+
+
+def test_an_unknown_method_is_refused_with_the_registered_names():
+    from types import SimpleNamespace
+
+    from a2maml.methods import METHODS, build_method
+
+    with pytest.raises(ValueError, match=r"unknown method 'a2mam'; registered: \['a2maml', "):
+        build_method(SimpleNamespace(name="a2mam"), None, 4)
+    assert "a2maml" in METHODS

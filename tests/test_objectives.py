@@ -91,6 +91,11 @@ def test_every_method_runs_on_the_keys_its_stages_declare(method):
     td = _batch()
     declared = model.pipeline.in_keys
     assert all(k not in declared for k in (C.LABEL, C.CLEAN)), declared  # never a model input
+    # a declared key the batch lacks must be one the contract makes optional (a misspelt key
+    # would otherwise pass, skipped by the non-strict select below)
+    optional = [C.DELAY, *(C.corrupted_key(m) for m in C.MODALITIES)]
+    absent = [k for k in declared if k not in td.keys(True, True)]
+    assert all(k in optional for k in absent), f"{method} declares keys no batch has: {absent}"
     with torch.no_grad():
         full = model(td.clone())
         only = model(td.select(*declared, strict=False))  # (the oracle's flags are optional)

@@ -71,7 +71,7 @@ class MetadataTokens(S.Stage):
 class MetadataAttention(S.Stage):
     """L V2X-ViT layers over the metadata tokens of the agents in range -> the ego's token."""
 
-    def __init__(self, dim: int, layers: int = 3, heads: int = 4, ffn_dim: int = 128, dropout: float = 0.3):
+    def __init__(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float):  # conf/method/blind.yaml
         super().__init__()
         self.layers = nn.ModuleList(V2XViTLayer(dim, heads, ffn_dim, dropout) for _ in range(layers))
         self.norm = nn.LayerNorm(dim)

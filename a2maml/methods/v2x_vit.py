@@ -144,8 +144,8 @@ class V2XViTLayer(nn.Module):
 class V2XViTFusion(S.Stage):
     """Agent tokens with prior and delay embeddings -> L HMSA layers -> the ego's token."""
 
-    def __init__(self, dim: int, layers: int = 3, heads: int = 4, ffn_dim: int = 128, dropout: float = 0.3,
-                 pose_scale: float = 50.0, speed_scale: float = 10.0, delay_scale: float = 10.0):
+    def __init__(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float,
+                 pose_scale: float, speed_scale: float, delay_scale: float):  # defaults: conf/method/v2x_vit.yaml
         super().__init__()
         self.dim = dim
         self.pose_scale, self.speed_scale, self.delay_scale = pose_scale, speed_scale, delay_scale
