@@ -116,3 +116,20 @@ def test_a_model_asks_only_for_the_sensor_data_it_reads():
     no_lidar.get(C.AGENTS).del_("lidar")
     with pytest.raises(ValueError, match=r"reads the sensor data of \['rgb', 'lidar'\].*provide \['lidar'\]"):
         build("a2maml", 4).eval()(no_lidar)
+
+
+def test_feature_nll_outside_training_reads_the_batch_itself_as_clean():
+    """Evaluation batches carry no clean copy: the term then takes the batch's own features as the
+    clean ones, which equals the term on a batch whose clean copy is its sensors; in training a
+    batch without the copy is refused by name."""
+    torch.manual_seed(0)
+    model = build("a2maml", 4, ["method.uncertainty_objective=feature_nll"]).eval()
+    with torch.no_grad():
+        with_copy = model(_batch())
+        without = model(_batch().exclude(C.CLEAN))
+        a, b = model.losses(with_copy), model.losses(without)
+    assert torch.isfinite(b["loss_uncertainty"]) and torch.equal(a["loss_uncertainty"], b["loss_uncertainty"])
+    model.train()
+    out = model(_batch().exclude(C.CLEAN))
+    with pytest.raises(KeyError, match="clean sensor copy"):
+        model.losses(out)

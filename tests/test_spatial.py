@@ -36,6 +36,11 @@ def test_rasterise_bev_by_hand():
 def test_bev_grid_must_cover_the_ego_and_be_well_formed():
     with pytest.raises(ValueError, match="does not cover the ego"):
         BEVNet(bev_extent=(10.0, 50.0, -10.0, 10.0))
+    # the ego's cell is [x0, x0 + cell): a grid may start at the ego, but not end there
+    assert BEVNet(bev_extent=(0.0, 40.0, 0.0, 16.0)).map_shape == (5, 2)
+    for ends_at_the_ego in ((-40.0, 0.0, -8.0, 8.0), (0.0, 40.0, -16.0, 0.0)):
+        with pytest.raises(ValueError, match="does not cover the ego"):
+            BEVNet(bev_extent=ends_at_the_ego)
     with pytest.raises(ValueError, match="encoder.lidar.extent"):
         BEVNet(bev_extent=(10.0, -5.0, -10.0, 10.0))
     with pytest.raises(ValueError, match="encoder.lidar.extent"):

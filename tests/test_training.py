@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -42,7 +43,16 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
     for name in ("last.pt", "best.pt"):  # plain tensors and containers only
         ckpt = torch.load(run_dir / "checkpoints" / name, weights_only=True)
         assert ckpt["fingerprint"] == fingerprint(cfg)
-    assert list((run_dir / "logs").rglob("*.csv")), "the csv logger wrote nothing"
+    # the csv logger: every epoch's loss terms and learning rate, and the epoch's evaluation
+    scalars = run_dir / "logs" / "scalars"
+    epochs = cfg.trainer.epochs
+    steps = lambda name: [int(r.split(",")[0]) for r in (scalars / f"{name}.csv").read_text().split()]
+    for name in ("train/loss_task", "train/lr"):
+        assert steps(name) == list(range(epochs)), name
+    for name in ("eval/adr", "eval/auroc"):  # at least after the last epoch
+        assert steps(name) and steps(name)[-1] == epochs - 1, name
+    lr = float((scalars / "train/lr.csv").read_text().split()[0].split(",")[1])
+    assert 0 < lr <= cfg.trainer.lr
 
 
 class _Crash(RuntimeError):
@@ -226,3 +236,11 @@ def test_a_finished_run_is_rebuilt_from_its_directory_in_two_lines(tmp_path, dat
     assert rebuilt.checkpoint["num_agents"] == rebuilt.model.num_agents
     with pytest.raises(CheckpointError, match="another config"):
         load_run(tmp_path / "run", overrides=["method.fusion_dim=32"])
+
+
+def test_the_progress_bar_shows_the_task_loss_and_the_evaluation(tmp_path, data_cache, capsys):
+    run(_cfg(tmp_path, data_cache, "trainer.progress=true"))
+    err = capsys.readouterr().err
+    # after each evaluation: the epoch's task loss (a BCE, never 0 on real labels) beside ADR and EIR
+    shown = re.findall(r"adr=\d\.\d{3}, eir=\d\.\d{3}, epoch=\d+, loss=(\d+\.\d{3})", err)  # tqdm sorts the keys
+    assert shown and all(float(v) > 0 for v in shown), err[-500:]
