@@ -392,3 +392,12 @@ def test_v2x_vit_encodes_delay_times_its_scale():
 
     torch.testing.assert_close(fused(delay, 10.0), fused(delay * 10.0, 1.0))
     assert not torch.allclose(fused(delay, 10.0), fused(torch.zeros_like(delay), 10.0), atol=1e-4)
+    torch.testing.assert_close(fused(delay.double(), 10.0), fused(delay, 10.0))  # any float, as the pose
+
+
+def test_a_delay_that_is_not_a_float_per_agent_is_refused_by_name():
+    model = build("v2x_vit").eval()
+    td = batch()
+    for wrong in (torch.zeros(4, TRAINED_AGENTS, dtype=torch.long), torch.zeros(4, TRAINED_AGENTS, 2)):
+        with pytest.raises(ValueError, match=r"'agents', 'delay'.*expected a floating dtype with 2 dims"):
+            model(td.clone().set(C.DELAY, wrong))

@@ -147,6 +147,8 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str], encoded: Seque
     # named rather than deep inside a convolution (issue 12, M9)
     expect = {C.VALID: (torch.bool, 2), C.IN_RANGE: (torch.bool, 2), C.POSE: ("float", 3), C.SPEED: ("float", 2),
               **{C.available_key(m): (torch.bool, 2) for m in modalities}}
+    if C.DELAY in td.keys(include_nested=True):  # optional (absent = no latency)
+        expect[C.DELAY] = ("float", 2)
     for m in encoded:  # each modality's raw entries, as its unit declares them
         expect.update({key: (r.dtype or "float", r.dims) for key, r in zip(modality(m).raw_keys(), modality(m).raw)})
     for key, (dtype, dims) in expect.items():
