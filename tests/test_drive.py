@@ -174,3 +174,28 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
     assert (run_dir / "drive_val.json").is_file() and val_drive["model_threshold"] == 0.5
     with pytest.raises(SystemExit, match="split must be one of"):
         drive_run(run_dir, "model", trails=2, frames=12, split="train")
+
+
+def test_a_trace_follows_each_trail_frame_by_frame_and_ends_where_it_collided():
+    """The filmstrip's input (trainers/filmstrip.py): one TracePoint per frame from frame 0, the
+    action taken, the hazard's position, and a last point marked where the ego collided."""
+    from trainers.filmstrip import panel_frames
+
+    cfg = SimConfig(episode_length=100)
+    seeds = _conflicting_seeds("red_light", 2)
+    trace = {policy: [[] for _ in seeds] for policy in ("expert", "never_brake")}
+    logs = {policy: drive("red_light", cfg, seeds, policy, trace=trace[policy]) for policy in trace}
+    for policy, per_trail in trace.items():
+        for log, points in zip(logs[policy], per_trail):
+            steps = [p for p in points if not p.collided]
+            assert [p.frame for p in steps] == list(range(log.frames))
+            assert sum(p.brake for p in steps) == log.brakes
+            assert any(p.collided for p in points) == log.collided
+            assert all(p.collided for p in points[len(steps):])  # only the last one, if any
+            assert all(abs(p.hazard_x) < 1e4 and abs(p.hazard_y) < 1e4 for p in points)  # a hazard is there
+    assert any(log.collided for log in logs["never_brake"]) and not any(log.collided for log in logs["expert"])
+    # the panels run from the start to 1.5 s after never_brake's collision
+    k = next(i for i, log in enumerate(logs["never_brake"]) if log.collided)
+    crash = next(p.frame for p in trace["never_brake"][k] if p.collided)
+    frames = panel_frames({"expert": trace["expert"][k], "never_brake": trace["never_brake"][k]})
+    assert frames[0] == 0 and frames[-1] == min(crash + 15, logs["expert"][k].frames - 1) and len(frames) == 4

@@ -41,6 +41,8 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
     assert "a2maml / overtaking / p=0.3 / seed=0" not in text.split("Missing")[-1]
     assert (sweep / "table1.tex").read_text().count(r"\\") >= 2
     assert (sweep / "fig_selection.png").exists(), text
+    # closed loop: both methods of seed 0 drive one dangerous test trail (trainers/filmstrip.py)
+    assert (sweep / "fig_filmstrip_overtaking.png").exists() and "## Closed loop on one test trail: overtaking" in text
 
 
 def test_claims_are_computed_from_the_runs():

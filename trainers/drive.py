@@ -27,6 +27,7 @@ import csv
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -101,9 +102,30 @@ class TrailLog:
     reached_goal: bool = False  # the ego left its last commit zone (passed the conflict)
 
 
+@dataclass
+class TracePoint:
+    """The ego and the hazard in world coordinates (metres) at one frame, and the action taken."""
+    frame: int
+    ego_x: float
+    ego_y: float
+    hazard_x: float  # NaN when the trail has no hazard
+    hazard_y: float
+    brake: int
+    collided: bool = False
+
+
+def trace_point(sim, frame: int, brake: int, collided: bool = False) -> TracePoint:
+    x, y, _ = sim.poses()
+    h = sim.trail.hazard
+    hx, hy = (float(x[h]), float(y[h])) if h >= 0 else (math.nan, math.nan)
+    return TracePoint(frame, float(x[0]), float(y[0]), hx, hy, int(brake), collided)
+
+
 def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None, corruption=None,
-          device: torch.device = torch.device("cpu"), threshold: float = 0.5) -> list[TrailLog]:
-    """Drive every trail of ``seeds`` in lockstep with ``policy``; one TrailLog per trail."""
+          device: torch.device = torch.device("cpu"), threshold: float = 0.5,
+          trace: list[list[TracePoint]] | None = None) -> list[TrailLog]:
+    """Drive every trail of ``seeds`` in lockstep with ``policy``; one TrailLog per trail.
+    ``trace``: one list per trail, filled with a TracePoint per frame (the filmstrip's input)."""
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
     if policy == "model" and model is None:
@@ -145,12 +167,16 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
             if not expert[j]:
                 log.expert_go_frames += 1
                 log.false_brakes += a
+            if trace is not None:
+                trace[k].append(trace_point(sims[k], int(info["frame"]), a))
             s0 = float(sims[k].s[0])
             obs, _, terminated, truncated, info = sims[k].step(a)
             log.distance += float(sims[k].s[0]) - s0
             log.frames += 1
             if terminated and info.get("collision"):
                 log.collided = True
+                if trace is not None:  # where it ended
+                    trace[k].append(trace_point(sims[k], int(info["frame"]), a, collided=True))
             if terminated or truncated:
                 zones = sims[k].trail.zones
                 log.reached_goal = bool(not log.collided and zones and sims[k].s[0] >= zones[-1][1])

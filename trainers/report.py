@@ -12,6 +12,7 @@ std), and writes into ``--out`` (default: the directory itself):
 * ``table1.tex``, ``table2.tex``;
 * ``fig_noise.png``: ADR against p per scenario, with error bars (Figure 4);
 * ``fig_selection.png``: a qualitative example like Figure 3 from an A2MAML run.
+* ``fig_filmstrip_<scenario>.png``: every method driving one test trail (runs with checkpoints).
 
 A hand-written ``NOTES.md`` in the output directory (why a claim holds or not)
 is copied into ``results.md`` under the computed claims.
@@ -844,6 +845,17 @@ def _figure_sections(out: Path, runs: list, agg: dict, qualitative: bool) -> lis
                               "![uncertainty](fig_uncertainty.png)", ""]
             except Exception as err:
                 lines += [f"(uncertainty figure failed: {err})", ""]
+        try:  # closed loop, one test trail per scenario, from the runs that kept their checkpoints
+            from trainers.filmstrip import sweep_filmstrips
+
+            for path in sweep_filmstrips(runs, out):
+                scenario = path.stem.removeprefix("fig_filmstrip_")
+                lines += [f"## Closed loop on one test trail: {scenario} (trainers/filmstrip.py)", "",
+                          "Each method's ego on the same dangerous test trail (the expert finishes it, never_brake "
+                          "collides), one seed, under the run's own corruption and brake threshold.", "",
+                          f"![filmstrip {scenario}]({path.name})", ""]
+        except Exception as err:
+            lines += [f"(filmstrip failed: {err})", ""]
     return lines
 
 

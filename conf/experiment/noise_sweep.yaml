@@ -10,3 +10,5 @@ hydra:
       corruption.p: 0.3,0.5,0.7
       scenario: overtaking,left_turn,red_light
       seed: 0,1,2,3
+eval:
+  drive: true  # closed loop after training (drive.json; docs/closed_loop.md), the report's closed-loop table

@@ -11,3 +11,5 @@ hydra:
       seed: 0,1,2,3
 corruption:
   p: 0.3
+eval:
+  drive: true  # closed loop after training (drive.json; docs/closed_loop.md), the report's closed-loop table
