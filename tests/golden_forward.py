@@ -17,13 +17,20 @@ from a2maml.methods import METHODS
 from a2maml.testing import random_batch
 
 GOLDEN = Path(__file__).resolve().parent / "golden" / "forward.json"
+# the other LiDAR backbones, pinned on A2MAML (each method above runs the default BEV encoder)
+VARIANTS = {"a2maml+pointnet": ("a2maml", "encoder/lidar=pointnet"),
+            "a2maml+point_transformer": ("a2maml", "encoder/lidar=point_transformer")}
 
 
-def golden_outputs(method: str) -> dict:
+def cases() -> dict[str, tuple[str, ...]]:
+    return {**{m: (m,) for m in sorted(METHODS)}, **VARIANTS}
+
+
+def golden_outputs(method: str, *overrides: str) -> dict:
     from tests.conftest import build
 
     torch.manual_seed(0)
-    model = build(method)
+    model = build(method, overrides=overrides)
     batch = random_batch(batch=6, height=24, width=24, points=128, seed=7)
     inputs = set(batch.keys(include_nested=True, leaves_only=True))
     model.eval()
@@ -49,7 +56,8 @@ def golden_outputs(method: str) -> dict:
 
 def main() -> None:
     GOLDEN.parent.mkdir(exist_ok=True)
-    GOLDEN.write_text(json.dumps({m: golden_outputs(m) for m in sorted(METHODS)}, indent=1, sort_keys=True) + "\n")
+    GOLDEN.write_text(json.dumps({name: golden_outputs(*case) for name, case in cases().items()}, indent=1,
+                                 sort_keys=True) + "\n")
     print(f"wrote {GOLDEN}")
 
 

@@ -55,7 +55,7 @@ def test_each_type_does_what_it_says():
     assert (out[C.LIDAR_POINTS][~out[C.LIDAR_MASK]] == 0).all()
 
 
-@pytest.mark.parametrize("length", [[9, 9], [7, 17]])
+@pytest.mark.parametrize("length", [[9, 9], [7, 17], [41, 45]])  # the last longer than the 16-pixel image
 def test_motion_blur_is_a_horizontal_box_filter_of_a_length_in_the_configured_range(length):
     """Each blurred image equals the box filter (edges replicated) of an odd width 2h+1 with h =
     floor(L / 2) for a length L in ``corruption.blur_length``, and the widths cover the range."""
@@ -94,6 +94,23 @@ def test_seed_and_stream_change_the_draws():
     c = SensorCorruption(CorruptionConfig(p=0.5, seed=0))(td.clone(), stream=1)
     f = lambda x: x[C.corrupted_key("rgb")]
     assert not torch.equal(f(a), f(b)) and not torch.equal(f(a), f(c))
+    # the per-return draws (which rays drop) too: each stream its own
+    corruption, index = SensorCorruption(CorruptionConfig(seed=0)), torch.arange(8)
+    assert not torch.equal(corruption.element_draws(index, 0, 1, 3, 16), corruption.element_draws(index, 1, 1, 3, 16))
+
+
+def test_the_draws_are_the_same_in_every_version():
+    """The corrupted test set is a function of (seed, p) only, across versions too: the hash that
+    makes every draw is pinned (values written when it was fixed; change them only with a note
+    that every published corrupted test set changes)."""
+    from a2maml.hashing import hashed_uniform
+
+    torch.testing.assert_close(hashed_uniform(3, 7, torch.arange(4)),
+                               torch.tensor([0.842139482498169, 0.15485060214996338, 0.10192455351352692,
+                                             0.19555644690990448]))
+    torch.testing.assert_close(hashed_uniform(0, torch.tensor([[1], [2]]), torch.arange(3)),
+                               torch.tensor([[0.28933900594711304, 0.8306317925453186, 0.05939517915248871],
+                                             [0.8612070083618164, 0.6908859014511108, 0.5980250835418701]]))
 
 
 def test_frame_mode_corrupts_every_vehicle_of_a_frame():

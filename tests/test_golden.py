@@ -6,19 +6,18 @@ import json
 
 import pytest
 
-from a2maml.methods import METHODS
-from tests.golden_forward import GOLDEN, golden_outputs
+from tests.golden_forward import GOLDEN, cases, golden_outputs
 
 PINNED = json.loads(GOLDEN.read_text())
 
 
 def test_every_registered_method_is_pinned():
-    assert sorted(PINNED) == sorted(METHODS), "new method: run python -m tests.golden_forward and commit the file"
+    assert sorted(PINNED) == sorted(cases()), "new method: run python -m tests.golden_forward and commit the file"
 
 
 @pytest.mark.parametrize("method", sorted(PINNED))
 def test_forward_pass_losses_and_package_equal_the_golden_values(method):
-    got, want = golden_outputs(method), PINNED[method]
+    got, want = golden_outputs(*cases()[method]), PINNED[method]
     assert got["logits"] == pytest.approx(want["logits"], abs=2e-6)
     assert got["losses"] == pytest.approx(want["losses"], abs=2e-6)
     assert got["package_bytes"] == want["package_bytes"]

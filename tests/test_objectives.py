@@ -49,6 +49,11 @@ def test_loss_weights_are_checked_when_the_model_is_built():
             build("a2maml", 4, [f"method.{key}=-0.1"])
 
 
+def test_a_zero_bandwidth_weight_adds_no_term():
+    assert "communication" not in build("a2maml", 4, ["method.comm_weight=0"]).objective.terms
+    assert "communication" in build("a2maml", 4, ["method.comm_weight=0.001"]).objective.terms
+
+
 def test_the_bandwidth_term_is_off_while_the_policy_warms_up():
     model = build("a2maml", 4, ["method.policy_warmup_epochs=1"]).train()
     out = model(_batch())

@@ -29,6 +29,9 @@ def test_rasterise_bev_by_hand():
     assert float(r[0, 2, 0, 2]) == pytest.approx((1.5 + 1.3) / 2)  # highest above the ground, /2
     assert float(r[0, 0, 2, 0]) == pytest.approx(math.log(2.0))  # x=5 -> row 2, y=-3 -> column 0
     assert float(r.sum()) == pytest.approx(math.log(3.0) + 1.4 + math.log(2.0))  # nothing else
+    # returns beyond the grid on any side count nothing (and index no other cloud's cells)
+    far = torch.tensor([[[-50.0, 0.0, 0.0], [90.0, 0.0, 0.0], [4.0, -60.0, 0.0], [7.0, 70.0, 0.0]]]).repeat(2, 1, 1)
+    assert float(rasterise_bev(far, torch.ones(2, 4, dtype=torch.bool), (0.0, 8.0, -4.0, 4.0), 2.0, -1.3).abs().sum()) == 0
     # masked returns count nothing
     assert float(rasterise_bev(pts, torch.zeros_like(mask), (0.0, 8.0, -4.0, 4.0), 2.0, -1.3).abs().sum()) == 0
 
@@ -358,3 +361,19 @@ def test_budgets_are_checked_and_only_put_on_methods_that_select():
         with selection_budget(v2x, 1):
             pass
     assert evaluate_budgets(v2x, None, None, torch.device("cpu"), [1], ["rho"]) == {}
+
+
+def test_a_budget_above_the_fleet_is_the_plain_evaluation_under_the_same_stream():
+    """With more slots than collaborators the budget changes nothing: the metrics equal those of
+    evaluate_method under the same corruption stream (here not the test stream's)."""
+    from a2maml.data.corruption import CorruptionConfig, SensorCorruption
+    from trainers.trainer import evaluate_budgets, evaluate_method
+
+    torch.manual_seed(0)
+    model = build("a2maml", 4).eval()
+    td = random_batch(24, 4, height=24, width=24, points=96, seed=2)
+    corruption = SensorCorruption(CorruptionConfig(p=0.5))
+    plain = evaluate_method(model, td, corruption, torch.device("cpu"), stream=3)
+    budget = evaluate_budgets(model, td, corruption, torch.device("cpu"), [8], ["rho"], stream=3)
+    for name in ("auroc", "adr", "package_size_kib", "accept_rate_corrupted"):
+        assert budget[f"budget8_rho_{name}"] == pytest.approx(plain[name], nan_ok=True), name

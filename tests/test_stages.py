@@ -68,6 +68,16 @@ def test_no_source_and_ego_only_are_defined():
     torch.testing.assert_close(out["fused", "lidar", "feature"], td[C.AGENTS, "lidar", "feature"][:, 0])
 
 
+def test_concat_fusion_marks_a_modality_nobody_provides_as_absent():
+    td = _fusion_input(b=2, a=3, d=4)
+    td[C.AGENTS, "rgb", "select"][:] = 0.0
+    td[C.AGENTS, "lidar", "select"][:] = 0.0
+    td[C.AGENTS, "lidar", "select"][0, 2] = 1.0  # frame 0: one collaborator's lidar
+    out = S.ConcatAggregation(MODS, 3, 4, {m: (4,) for m in MODS})(td.clone())
+    assert not out["fused", "rgb", "present"].any()
+    assert out["fused", "lidar", "present"].tolist() == [True, False]
+
+
 @pytest.mark.parametrize("overrides", [[], ["method.selection=false"], ["method.communicate=false"]])
 def test_collaborator_permutation_invariance(overrides):
     torch.manual_seed(0)

@@ -238,9 +238,38 @@ def test_a_finished_run_is_rebuilt_from_its_directory_in_two_lines(tmp_path, dat
         load_run(tmp_path / "run", overrides=["method.fusion_dim=32"])
 
 
+def test_an_unreadable_checkpoint_is_refused_with_its_path(tmp_path):
+    bad = tmp_path / "last.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"cannot load checkpoint .*last\.pt: "):
+        load_checkpoint(bad, "any")
+
+
 def test_the_progress_bar_shows_the_task_loss_and_the_evaluation(tmp_path, data_cache, capsys):
     run(_cfg(tmp_path, data_cache, "trainer.progress=true"))
     err = capsys.readouterr().err
     # after each evaluation: the epoch's task loss (a BCE, never 0 on real labels) beside ADR and EIR
     shown = re.findall(r"adr=\d\.\d{3}, eir=\d\.\d{3}, epoch=\d+, loss=(\d+\.\d{3})", err)  # tqdm sorts the keys
     assert shown and all(float(v) > 0 for v in shown), err[-500:]
+
+
+def test_an_epoch_reports_the_mean_of_its_step_losses_and_a_positive_throughput(tmp_path, data_cache):
+    """The history's loss terms are the mean over the epoch's optimisation steps (what the
+    post_loss hook sees), the throughput a positive frame rate; and eval.budgets are evaluated on
+    the test split of a selecting method (budget keys beside the plain ones)."""
+    seen = []
+
+    def record(losses):
+        seen.append({k: float(v.detach()) for k, v in losses.items()})
+        return losses
+
+    result = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", "trainer.batch_size=16", "eval.budgets=[0]"),
+                 trainer_hooks={"post_loss": [record]})
+    assert len(seen) >= 2
+    history = json.loads(torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)["history"])
+    mean = sum(s["loss_task"] for s in seen) / len(seen)
+    assert history[0]["loss_task"] == pytest.approx(mean, rel=1e-6)
+    assert result["train_frames_per_s"] > 0
+    # budget 0: the tokens only (a float per modality and link), far below the accepted features
+    assert 0.0 <= result["budget0_rho_adr"] <= 1.0
+    assert 0 < result["budget0_rho_package_size_kib"] < 0.1 * result["package_size_kib"]

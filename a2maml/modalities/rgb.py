@@ -74,11 +74,11 @@ class Camera(Modality):
             lo, hi = cfg.blur_length
             half = ((lo + (hi - lo) * u_strength[sel]) / 2).long().clamp_min(1)[:, None]  # [n, 1]
             w = img.shape[-1]
-            padded = F.pad(img[sel], (w, w, 0, 0), mode="replicate")
+            pad = int(half.max()) + 1  # edges replicated as far as the longest window reaches
+            padded = F.pad(img[sel], (pad, pad, 0, 0), mode="replicate")
             cs = F.pad(padded.cumsum(-1), (1, 0))
-            x = torch.arange(w, device=img.device)[None] + w
-            right = (x + half + 1).clamp_max(cs.shape[-1] - 1)
-            left = (x - half).clamp_min(0)
+            x = torch.arange(w, device=img.device)[None] + pad
+            right, left = x + half + 1, x - half  # within [1, w + 2 pad]: no clamping
             gather = lambda idx: cs.gather(-1, idx[:, None, None, :].expand(*cs.shape[:-1], w))
             img[sel] = (gather(right) - gather(left)) / (2 * half + 1)[:, None, None, :].float()
         agents[PIXELS] = img.round_().clamp_(0, 255).to(torch.uint8).view(shape)
