@@ -76,6 +76,16 @@ def test_motion_blur_is_a_horizontal_box_filter_of_a_length_in_the_configured_ra
     assert match.any(0).float().mean() > 0.5  # the drawn lengths spread over the range
 
 
+@pytest.mark.parametrize("rgb_type", ["gaussian_noise", "motion_blur", "blackout"])
+def test_each_type_alone_corrupts(rgb_type):
+    """Every type works when it is the only one drawn (type 0 too: no 'no type above 0' shortcut)."""
+    clean = _batch(16)
+    cfg = CorruptionConfig(p=1.0, rgb_types=[rgb_type], lidar_types=["ray_drop"])
+    out = SensorCorruption(cfg)(clean.clone())
+    assert not torch.equal(out[C.RGB_PIXELS], clean[C.RGB_PIXELS])
+    assert out[C.LIDAR_MASK].sum() < clean[C.LIDAR_MASK].sum()
+
+
 def test_same_frames_same_corruption_whatever_the_batching():
     full = _batch(64)
     corr = SensorCorruption(CorruptionConfig(p=0.5, seed=3))

@@ -300,3 +300,37 @@ def test_a_rho_budget_keeps_the_collaborators_with_the_lowest_tokens():
     assert stage(td).get(C.select_key("rgb")).tolist() == [[1.0, 0.0, 1.0, 0.0]]  # the ego, then rho -0.4
     stage.budget = 2
     assert stage(td).get(C.select_key("rgb")).tolist() == [[1.0, 0.0, 1.0, 1.0]]
+
+
+def test_the_head_declares_the_ego_speed_only_when_it_reads_it():
+    assert C.SPEED in S.PredictionHead(8, ego_speed=True).in_keys
+    assert C.SPEED not in S.PredictionHead(8, ego_speed=False).in_keys
+
+
+def test_a_random_budget_draws_each_modality_on_its_own():
+    """budget_rank=random ranks every (frame, agent, modality) by its own hash: with one slot,
+    the kept collaborator of RGB and of LiDAR differ in some frames."""
+    from a2maml.methods.base import selection_budget
+
+    torch.manual_seed(0)
+    model = build("a2maml", overrides=["method.selection=false"]).eval()
+    td = random_batch(32, 4, 24, 24, 96, seed=4, p_missing=0.0)
+    with torch.no_grad(), selection_budget(model, 1, "random"):
+        out = model(td)
+    kept = {m: out[C.select_key(m)][:, 1:].argmax(1) for m in ("rgb", "lidar")}
+    assert (out[C.select_key("rgb")][:, 1:].sum(1) == 1).all()
+    assert (kept["rgb"] != kept["lidar"]).any() and (kept["rgb"] == kept["lidar"]).any()
+
+
+def test_the_uncertainty_term_is_a_mean_over_sources_even_for_one():
+    """One eligible source (the ego's LiDAR) gives the same term as two identical frames of it."""
+    torch.manual_seed(0)
+    model = build("a2maml", overrides=["method.uncertainty_objective=eq8"]).eval()
+    one = random_batch(1, 1, 24, 24, 96, seed=6)
+    one[C.AGENTS, "rgb", "available"][:] = False
+    two = torch.cat([one, one.clone()])
+    two[C.INDEX] = torch.arange(2)
+    with torch.no_grad():
+        a = model.losses(model(one))["loss_uncertainty"]
+        b = model.losses(model(two))["loss_uncertainty"]
+    torch.testing.assert_close(a, b)

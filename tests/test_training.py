@@ -263,8 +263,10 @@ def test_an_epoch_reports_the_mean_of_its_step_losses_and_a_positive_throughput(
         seen.append({k: float(v.detach()) for k, v in losses.items()})
         return losses
 
+    epochs = []
     result = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", "trainer.batch_size=16", "eval.budgets=[0]"),
-                 trainer_hooks={"post_loss": [record]})
+                 trainer_hooks={"post_loss": [record], "pre_epoch": [lambda trainer: epochs.append(trainer.epoch)]})
+    assert epochs == [0]  # the hook gets the trainer
     assert len(seen) >= 2
     history = json.loads(torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)["history"])
     mean = sum(s["loss_task"] for s in seen) / len(seen)
