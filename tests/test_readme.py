@@ -48,6 +48,8 @@ def tiny_form(cmd: str, tmp: Path, state: dict) -> str | None:
         return f"{cmd} --train-trails 3 --test-trails 3 --meta-trails 12"
     if cmd.startswith("python -m trainers.report"):
         return f"python -m trainers.report {shlex.quote(state['sweep'])}"
+    if cmd.startswith("python -m trainers.filmstrip"):
+        return f"python -m trainers.filmstrip {shlex.quote(state['sweep'])} --out {shlex.quote(str(tmp / 'filmstrips'))}"
     if cmd.startswith("python -m trainers.drive"):
         return cmd.replace("<run dir>", shlex.quote(state["run_dir"])) + " trails=2 frames=8"
     if cmd.startswith("python -m trainers.evaluate"):
@@ -67,7 +69,8 @@ def tiny_form(cmd: str, tmp: Path, state: dict) -> str | None:
                   for k, n in cut.items()]
         sweep = str(tmp / f"sweep_{name}")  # the README's multirun/<date>: one directory per command
         state.setdefault("sweep", sweep)  # the report example reads the first
-        return f"{cmd} {tiny} {' '.join(shrink)} hydra.sweep.dir={sweep}"
+        drive = "eval.drive_trails=2 eval.drive_frames=12"  # the presets drive after training
+        return f"{cmd} {tiny} {' '.join(shrink)} {drive} hydra.sweep.dir={sweep}"
     return f"{cmd} {tiny}"
 
 
@@ -107,3 +110,5 @@ def test_every_readme_command_runs_in_a_tiny_form_and_none_overwrites_another(tm
     assert (Path(state["sweep"]) / "results.md").is_file()  # the report of the experiment sweeps
     assert (Path(state["run_dir"]) / "controls.json").is_file()  # trainers.evaluate's output
     assert (Path(state["run_dir"]) / "drive.json").is_file()  # trainers.drive's output
+    assert list(Path(state["sweep"]).rglob("drive.json"))  # the presets drive after training
+    assert list((tmp_path / "filmstrips").glob("fig_filmstrip_*.png"))  # trainers.filmstrip's output
