@@ -99,6 +99,14 @@ BASE = ("method.hazard_weight=0.2",)
 FIELD_BASE = {"pose_embedding": ("encoder/lidar=pointnet",)}
 
 
+def check_effect(base, changed, no_effect_reason: str | None, what: str) -> None:
+    """The changed setting must change the model, or, when listed without effect, must not."""
+    if no_effect_reason is not None:
+        assert same(base, changed), f"{what}: listed as without effect ({no_effect_reason}) but has one"
+    else:
+        assert not same(base, changed), f"{what}: the same model"
+
+
 def method_fields(name):
     method_cfg, _ = method_config(name, *BASE)
     return [f.name for f in dataclasses.fields(method_cfg) if f.name not in NOT_IN_THE_MODEL]
@@ -112,12 +120,8 @@ def test_every_method_setting_changes_the_model(name, field):
     method_cfg, enc_cfg = method_config(name, *BASE, *FIELD_BASE.get(field, ()))
     base = signature(method_cfg, enc_cfg)
     changed = dataclasses.replace(method_cfg, **{field: other_value(field, getattr(method_cfg, field))})
-    if (name, field) in NO_EFFECT_BY_DESIGN:
-        assert same(base, signature(changed, enc_cfg)), \
-            f"method={name}: {field} is listed as without effect ({NO_EFFECT_BY_DESIGN[name, field]}) but has one"
-        return
-    assert not same(base, signature(changed, enc_cfg)), \
-        f"method={name}: method.{field}={getattr(changed, field)!r} builds the same model as {getattr(method_cfg, field)!r}"
+    check_effect(base, signature(changed, enc_cfg), NO_EFFECT_BY_DESIGN.get((name, field)),
+                 f"method={name}: method.{field}={getattr(changed, field)!r} vs {getattr(method_cfg, field)!r}")
 
 
 SHARED = ("feature_dim", "log_var_bound", "norm", "rgb.widths", "lidar.widths")
@@ -156,12 +160,8 @@ def test_every_encoder_setting_changes_the_model(backbone, path):
         ENCODER_ALTERNATIVE.get(leaf, lambda v: other_value(leaf, v))(old)
     changed_node = dataclasses.replace(node, **{leaf: new})
     changed = dataclasses.replace(enc_cfg, **{parents[0]: changed_node}) if parents else changed_node
-    if (backbone, path) in ENCODER_NO_EFFECT:
-        assert same(base, signature(method_cfg, changed)), \
-            f"encoder/lidar={backbone}: {path} is listed as without effect ({ENCODER_NO_EFFECT[backbone, path]})"
-        return
-    assert not same(base, signature(method_cfg, changed)), \
-        f"encoder/lidar={backbone}: encoder.{path}={new!r} builds the same model as {old!r}"
+    check_effect(base, signature(method_cfg, changed), ENCODER_NO_EFFECT.get((backbone, path)),
+                 f"encoder/lidar={backbone}: encoder.{path}={new!r} vs {old!r}")
 
 
 @pytest.mark.parametrize("backbone", sorted(ENCODER_SETTINGS))
