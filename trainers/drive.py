@@ -87,6 +87,18 @@ def frames_from_obs(observations, trail_ids, frames, scenario_id: int, episode_l
     }, batch_size=[n])
 
 
+def label_frames(td: TensorDict, infos) -> TensorDict:
+    """Add the expert's labels of each frame's info to ``frames_from_obs``' frames: the keys
+    a2maml.data.generate.frames_from_rollout stores, so driven frames can join a training split."""
+    visible = torch.stack([torch.as_tensor(np.asarray(i["hazard_visible"])) for i in infos]).bool()
+    td.set((C.AGENTS, "rgb", "hazard_visible"), visible[..., 0])
+    td.set((C.AGENTS, "lidar", "hazard_visible"), visible[..., 1])
+    td.set(C.LABEL, torch.tensor([float(i["expert_brake"]) for i in infos], dtype=torch.float32))
+    td.set(C.HAZARD_PRESENT, torch.tensor([bool(i["hazard_present"]) for i in infos], dtype=torch.bool))
+    td.set(C.ZONE_DISTANCE, torch.tensor([float(i["zone_distance"]) for i in infos], dtype=torch.float32))
+    return td
+
+
 @dataclass
 class TrailLog:
     trail: int
@@ -123,9 +135,13 @@ def trace_point(sim, frame: int, brake: int, collided: bool = False) -> TracePoi
 
 def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None, corruption=None,
           device: torch.device = torch.device("cpu"), threshold: float = 0.5,
-          trace: list[list[TracePoint]] | None = None) -> list[TrailLog]:
+          trace: list[list[TracePoint]] | None = None, stream: int = TEST_STREAM,
+          record: list[TensorDict] | None = None, record_every: int = 1) -> list[TrailLog]:
     """Drive every trail of ``seeds`` in lockstep with ``policy``; one TrailLog per trail.
-    ``trace``: one list per trail, filled with a TracePoint per frame (the filmstrip's input)."""
+    ``trace``: one list per trail, filled with a TracePoint per frame (the filmstrip's input).
+    ``stream``: the corruption stream of the model's input (the test split's by default).
+    ``record``: a list that gets, every ``record_every``-th frame, the uncorrupted frames of the
+    trails still driving with the expert's labels (``label_frames``; trainers/dagger.py)."""
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
     if policy == "model" and model is None:
@@ -145,11 +161,17 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
             act = np.zeros(len(live), np.int64)
         elif policy == "always_brake":
             act = np.ones(len(live), np.int64)
-        else:
+        td = None
+        if policy == "model" or record is not None:
             td = frames_from_obs([state[k][0] for k in live], live, [i["frame"] for i in infos],
                                  SCENARIO_IDS[scenario], sim_cfg.episode_length)
+            if record is not None:
+                keep = [j for j, i in enumerate(infos) if int(i["frame"]) % record_every == 0]
+                if keep:
+                    record.append(label_frames(td[torch.tensor(keep)].clone(), [infos[j] for j in keep]))
+        if policy == "model":
             if corruption is not None:
-                td = corruption(td, stream=TEST_STREAM)
+                td = corruption(td, stream=stream)
             with torch.no_grad():
                 logit = model(td.to(device)).get(C.LOGIT).float().cpu()
             if not bool(torch.isfinite(logit).all()):
@@ -239,14 +261,15 @@ THRESHOLD_RULES = ("val_rate",)  # or a probability in (0, 1), e.g. "0.5"
 SPLITS = ("test", "val")
 
 
-def brake_threshold(rule: str, cfg, model, corruption) -> float:
+def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
     """The brake probability above which the model brakes while driving (``eval.drive_threshold``).
 
     A number in (0, 1) is used as it is ("0.5": the head's literal decision). ``val_rate``: the
     threshold at which the model brakes on the validation split's frames (under their own
     corruption draws) exactly as often as the expert does there, i.e. the (1 - brake rate)
     quantile of its brake probabilities. The class-balanced loss moves the 0.5 boundary towards
-    braking; matching the expert's rate undoes that shift without looking at the test split."""
+    braking; matching the expert's rate undoes that shift without looking at the test split.
+    ``val``: the validation split when the caller holds it (else it is loaded from ``cfg``)."""
     try:
         value = float(rule)
     except (TypeError, ValueError):
@@ -263,7 +286,8 @@ def brake_threshold(rule: str, cfg, model, corruption) -> float:
     from a2maml.data.storage import iterate_batches
     from trainers.trainer import VAL_STREAM
 
-    val = load_data(cfg.data, cfg.scenario).val
+    if val is None:
+        val = load_data(cfg.data, cfg.scenario).val
     if val is None:
         raise ValueError("eval.drive_threshold=val_rate needs a validation split (data.val_trails > 0)")
     probs, labels = [], []
@@ -271,9 +295,10 @@ def brake_threshold(rule: str, cfg, model, corruption) -> float:
     with torch.no_grad():
         for batch in iterate_batches(val, 256, shuffle=False):
             batch = corruption(batch, stream=VAL_STREAM) if corruption is not None else batch
-            probs.append(torch.sigmoid(model(batch).get(C.LOGIT).float()))
+            device = next(model.parameters()).device
+            probs.append(torch.sigmoid(model(batch.to(device)).get(C.LOGIT).float()))
             labels.append(batch.get(C.LABEL).float())
-    probs, labels = torch.cat(probs), torch.cat(labels)
+    probs, labels = torch.cat(probs).cpu(), torch.cat(labels).cpu()
     rate = float(labels.mean())
     if rate <= 0.0 or rate >= 1.0:
         raise ValueError(f"eval.drive_threshold=val_rate: the validation split's brake rate is {rate:.3f}; "

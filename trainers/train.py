@@ -132,6 +132,15 @@ def check_run_config(cfg: DictConfig) -> None:
     for name, ok, need in rules:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
+    if t.dagger_at:
+        from trainers.dagger import check_dagger
+
+        check_dagger(t.dagger_at, t.epochs, t.dagger_trails, t.dagger_frames)
+        if d.source != "sim":
+            raise ValueError(f"trainer.dagger_at needs the built-in simulator (data.source=sim), got data.source="
+                             f"{d.source!r}: the model drives new trails while it trains")
+        if str(t.dagger_threshold) == "val_rate" and d.val_trails < 1:
+            raise ValueError("trainer.dagger_threshold=val_rate needs a validation split (data.val_trails > 0)")
     if cfg.eval.drive and d.source != "sim":
         raise ValueError(f"eval.drive=true needs the built-in simulator (data.source=sim), got data.source="
                          f"{d.source!r}: recorded data cannot be driven in closed loop")
@@ -271,6 +280,17 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     logger = make_logger(cfg, run_dir) if int(os.environ.get("RANK", "0")) == 0 else None
     trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,
                       fingerprint(cfg), logger=logger, val=data.val)
+    dagger = None
+    if cfg.trainer.dagger_at:  # the model drives and the expert labels what it visits (trainers/dagger.py)
+        from a2maml.sim import SimConfig
+        from trainers.dagger import DaggerAggregation
+        from trainers.experiment import typed
+
+        dagger = DaggerAggregation(cfg.scenario.name, typed(cfg.scenario.sim, SimConfig), int(cfg.data.seed), data.val,
+                                   corruption, sorted(cfg.trainer.dagger_at), cfg.trainer.dagger_trails,
+                                   cfg.trainer.dagger_frames, cfg.trainer.dagger_threshold, run_dir / "dagger",
+                                   fingerprint(cfg))
+        trainer.register_op("pre_epoch", dagger)
     for hook, fns in (trainer_hooks or {}).items():
         for fn in fns:
             trainer.register_op(hook, fn)
@@ -300,6 +320,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         "wall_seconds": time.perf_counter() - started,
         "dataset": str(data.path),
         "train_split_frames": int(data.train.batch_size[0]),  # after data.balance ("frames": the test split's)
+        "dagger_frames": int(trainer.train_td.batch_size[0] - data.train.batch_size[0]),  # driven and labelled
         **{f"frames_stored_{k}": v for k, v in data.stored_frames.items()},  # before data.balance
         "parameters": sum(p.numel() for p in model.parameters()),
         "commit": git_commit(),

@@ -32,9 +32,14 @@ SCENARIO_IDS = {name: cls.id for name, cls in SCENARIOS.items()}  # stored with 
 INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "zone_distance")
 
 
+# the seed streams of trails: the stored splits, and "dagger", the trails a model drives while it
+# trains (trainers/dagger.py), which no stored split holds
+TRAIL_STREAMS = {**SPLIT_IDS, "dagger": max(SPLIT_IDS.values()) + 1}
+
+
 def trail_seed(data_seed: int, split: str, trail: int) -> int:
     """Seed of one trail: trails of different splits never share a seed."""
-    return int(np.random.SeedSequence([data_seed, SPLIT_IDS[split], trail]).generate_state(1)[0])
+    return int(np.random.SeedSequence([data_seed, TRAIL_STREAMS[split], trail]).generate_state(1)[0])
 
 
 def simulator_code_hash() -> str:
