@@ -1,0 +1,165 @@
+"""DAgger-style aggregation (trainers/dagger.py): recorded frames, the training hook, resume, errors."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.data.generate import ensure_dataset, trail_seed
+from a2maml.data.storage import DatasetError
+from a2maml.sim import SimConfig
+from a2maml.sim.behaviour import BehaviourConfig
+from tests.conftest import TINY, compose_config
+from trainers.drive import drive
+from trainers.train import check_run_config, run
+
+SMALL = dict(episode_length=30, camera=dict(height=24, width=24), lidar=dict(channels=8, azimuth_steps=32))
+
+
+def small_sim(**kw) -> SimConfig:
+    from trainers.experiment import typed
+
+    return typed({**SMALL, **kw}, SimConfig)
+
+
+def test_recorded_frames_are_the_generated_frames_when_the_expert_drives(tmp_path):
+    """Frames recorded while driving carry exactly what the data generator stores for the same
+    trail: the same keys, dtypes, sensors and labels (so they can join a training split)."""
+    sim = small_sim(behaviour=dataclasses.asdict(BehaviourConfig(expert_share=1.0)))
+    trails = {"train": 2, "test": 1, "val": 1}
+    _, splits = ensure_dataset(tmp_path, "left_turn", sim, trails, seed=3, progress=False)
+    stored = splits["train"]
+    # the generator seeds TorchRL's env with the trail seed, and its rollout's reset then draws the
+    # trail it plays from the env's generator: replay those trails
+    from a2maml.data.generate import make_torchrl_env
+
+    env = make_torchrl_env("left_turn", sim)
+    seeds = []
+    for k in range(2):
+        env.set_seed(trail_seed(3, "train", k))
+        env.reset()
+        seeds.append(int(env._env.unwrapped.sim.seed))
+    record = []
+    drive("left_turn", sim, seeds, "expert", record=record)
+    frames = torch.cat(record)
+    assert set(frames.keys(True, True)) == set(stored.keys(True, True))
+    for k in range(2):
+        got = frames[frames.get(C.TRAIL_ID) == k]
+        want = stored[stored.get(C.TRAIL_ID) == k]
+        got = got[got.get(C.FRAME_ID).argsort()]
+        n = got.batch_size[0]
+        assert n >= 20 and torch.equal(want.get(C.FRAME_ID)[:n], got.get(C.FRAME_ID))
+        for key in stored.keys(True, True):
+            if key == C.INDEX:  # the corruption key: the generator's running index, the driver's (trail, frame)
+                continue
+            a, b = want.get(key)[:n], got.get(key)
+            assert a.dtype == b.dtype and torch.equal(a, b), key
+
+
+def test_record_every_and_the_labels_follow_the_expert():
+    sim = small_sim()
+    seeds = [trail_seed(0, "dagger", k) for k in range(4)]
+    record = []
+    logs = drive("overtaking", sim, seeds, "never_brake", record=record, record_every=4)
+    frames = torch.cat(record)
+    assert bool((frames.get(C.FRAME_ID) % 4 == 0).all())
+    assert frames.batch_size[0] == sum(-(-log.frames // 4) for log in logs)
+    # every frame: the label is the expert's decision in the state the driver reached, whatever it did
+    record = []
+    logs = drive("overtaking", sim, seeds, "never_brake", record=record)
+    frames = torch.cat(record)
+    brakes = [int(frames.get(C.LABEL)[frames.get(C.TRAIL_ID) == k].sum()) for k in range(len(seeds))]
+    assert brakes == [log.frames - log.expert_go_frames for log in logs] and sum(brakes) > 0
+    assert frames.batch_size[0] == sum(log.frames for log in logs)
+
+
+def _cfg(tmp_path, data_cache, *extra, name="run"):
+    return compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / name}", "eval.controls=[]",
+                           "method=single_agent", "trainer.dagger_trails=2", "trainer.dagger_frames=16", *extra])
+
+
+def test_dagger_adds_driven_frames_and_a_resumed_run_reads_them(tmp_path, data_cache):
+    import trainers.dagger as G
+
+    extra = ["trainer.epochs=3", "trainer.dagger_at=[1]"]
+    straight = run(_cfg(tmp_path, data_cache, *extra, name="straight"))
+    plain = run(_cfg(tmp_path, data_cache, "trainer.epochs=3", name="plain"))
+    assert straight["dagger_frames"] > 0 and plain["dagger_frames"] == 0
+    assert straight["fingerprint"] != plain["fingerprint"]
+    meta = json.loads((tmp_path / "straight" / "dagger" / "round0" / "meta.json").read_text())
+    assert meta["dagger"]["frames"] == straight["dagger_frames"] and meta["dagger"]["epoch"] == 1
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "plain" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    assert any(not torch.equal(a[k], b[k]) for k in a), "the driven frames changed nothing"
+
+    class Crash(RuntimeError):
+        pass
+
+    def crash_after_second_epoch(trainer):
+        if trainer.epoch == 2:
+            raise Crash("simulated kill")
+
+    with pytest.raises(Crash):
+        run(_cfg(tmp_path, data_cache, *extra, name="crashed"), trainer_hooks={"post_epoch": [crash_after_second_epoch]})
+    # resumed after the round: the stored frames are read, nothing is driven again
+    real_drive = G.drive
+    G.drive = lambda *a, **k: (_ for _ in ()).throw(AssertionError("drove again"))
+    try:
+        resumed = run(_cfg(tmp_path, data_cache, *extra, "resume=true", name="crashed"))
+    finally:
+        G.drive = real_drive
+    assert resumed["dagger_frames"] == straight["dagger_frames"]
+    for key in ("adr", "auroc", "ece"):
+        assert resumed[key] == pytest.approx(straight[key], abs=0, nan_ok=True), key
+    c = torch.load(tmp_path / "crashed" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_resume_without_the_driven_frames_is_refused(tmp_path, data_cache):
+    import shutil
+
+    extra = ["trainer.epochs=3", "trainer.dagger_at=[1]"]
+
+    def crash(trainer):
+        if trainer.epoch == 2:
+            raise RuntimeError("simulated kill")
+
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        run(_cfg(tmp_path, data_cache, *extra), trainer_hooks={"post_epoch": [crash]})
+    shutil.rmtree(tmp_path / "run" / "dagger" / "round0")
+    with pytest.raises(DatasetError, match="resumed after DAgger round 0"):
+        run(_cfg(tmp_path, data_cache, *extra, "resume=true"))
+
+
+@pytest.mark.parametrize("override, message", [
+    ("trainer.dagger_at=[0]", r"every entry must be an epoch in 1 \.\. trainer.epochs - 1"),
+    ("trainer.dagger_at=[2]", r"every entry must be an epoch in 1 \.\. trainer.epochs - 1"),
+    ("trainer.dagger_at=[1,1]", "listed twice"),
+])
+def test_dagger_settings_are_checked_before_training(tmp_path, data_cache, override, message):
+    with pytest.raises(ValueError, match=message):
+        check_run_config(_cfg(tmp_path, data_cache, "trainer.epochs=2", override))
+
+
+def test_dagger_needs_the_simulator_and_a_validation_split(tmp_path, data_cache):
+    with pytest.raises(ValueError, match="trainer.dagger_at needs the built-in simulator"):
+        check_run_config(compose_config(["data=autocast", "data.path=/nonexistent", "trainer.epochs=2",
+                                         "trainer.dagger_at=[1]"]))
+    with pytest.raises(ValueError, match="dagger_threshold=val_rate needs a validation split"):
+        check_run_config(_cfg(tmp_path, data_cache, "trainer.epochs=2", "trainer.dagger_at=[1]", "data.val_trails=0"))
+    check_run_config(_cfg(tmp_path, data_cache, "trainer.epochs=2", "trainer.dagger_at=[1]", "data.val_trails=0",
+                          "trainer.dagger_threshold=0.5"))
+
+
+def test_frames_of_another_layout_are_refused():
+    from a2maml.testing import random_batch
+    from trainers.dagger import append_frames
+
+    train = random_batch(4)
+    other = train.exclude(C.ZONE_DISTANCE) if C.ZONE_DISTANCE in train.keys() else train.exclude(C.LABEL)
+    with pytest.raises(ValueError, match="do not match the training split's layout"):
+        append_frames(train, other)
+    assert append_frames(train, train.clone()).batch_size[0] == 8
