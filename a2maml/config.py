@@ -57,13 +57,14 @@ class TrainerConfig:
     compile: bool = False  # torch.compile the training step (forward + loss); evaluation runs eagerly
     compile_backend: str = "inductor"  # any of torch.compiler.list_backends(); "eager" only traces (tests)
     class_balance: bool = False  # BCE weights brake frames by n_no_brake / n_brake of the train split (docs/method.md)
-    # DAgger-style aggregation (trainers/dagger.py, docs/closed_loop.md): before each epoch listed
-    # here (0-based, 1 .. epochs-1) the model being trained drives dagger_trails new simulator trails
-    # of dagger_frames steps, the omniscient expert labels every frame it visits, and those frames
-    # join the training set for the remaining epochs: states an open-loop model meets only when it
-    # drives (a stopped ego with the road clear) become training data. [] = off. Built-in simulator only
-    dagger_at: list[int] = field(default_factory=list)
-    dagger_trails: int = 96
+    # DAgger-style aggregation (trainers/dagger.py, docs/closed_loop.md): in each of dagger_rounds
+    # rounds, spread evenly over training (trainers.dagger.dagger_epochs: before epochs 1, 2, 3 of 4),
+    # the model being trained drives dagger_trails new simulator trails of dagger_frames steps, the
+    # omniscient expert labels every frame it visits, and those frames join the training set for
+    # the remaining epochs: states an open-loop model meets only when it drives (a stopped ego with
+    # the road clear) become training data. 0 = off (the paper's open-loop training). Simulator only
+    dagger_rounds: int = 0
+    dagger_trails: int = 64
     dagger_frames: int = 100  # the closed loop's trail length (eval.drive_frames' default)
     dagger_threshold: str = "val_rate"  # the brake rule while it drives (as eval.drive_threshold)
 

@@ -23,7 +23,8 @@ def build(method: str = "a2maml", num_agents: int = 4, overrides=()):
 TINY = ["data.balance.mode=none", "data.train_trails=3", "data.test_trails=2", "data.val_trails=1",
         "scenario.sim.episode_length=30", "scenario.sim.camera.height=24", "scenario.sim.camera.width=24",
         "scenario.sim.lidar.channels=8", "scenario.sim.lidar.azimuth_steps=32",
-        "trainer.epochs=2", "trainer.progress=false", "data.progress=false"]
+        "trainer.epochs=2", "trainer.progress=false", "data.progress=false",
+        "trainer.dagger_trails=2", "trainer.dagger_frames=12"]  # the quick preset's DAgger: one tiny round
 
 
 @pytest.fixture(scope="session")

@@ -262,6 +262,8 @@ def test_converted_data_runs_a2maml_forward_and_the_trainer(recordings, tmp_path
     assert OmegaConf.to_object(cfg.data).source == "autocast"
     result = run(cfg)
     assert math.isfinite(result["adr"]) and result["dataset"] == str(out)
+    # the quick preset's DAgger rounds cannot drive recorded data: not applied, and recorded as such
+    assert cfg.trainer.dagger_rounds > 0 and result["dagger_rounds_run"] == 0 and result["dagger_frames"] == 0
 
 
 # ------------------------------------------------------------------------------- bad input

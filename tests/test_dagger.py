@@ -78,19 +78,20 @@ def test_record_every_and_the_labels_follow_the_expert():
 
 def _cfg(tmp_path, data_cache, *extra, name="run"):
     return compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / name}", "eval.controls=[]",
-                           "method=single_agent", "trainer.dagger_trails=2", "trainer.dagger_frames=16", *extra])
+                           "method=single_agent", "trainer.dagger_frames=16", *extra])
 
 
 def test_dagger_adds_driven_frames_and_a_resumed_run_reads_them(tmp_path, data_cache):
     import trainers.dagger as G
 
-    extra = ["trainer.epochs=3", "trainer.dagger_at=[1]"]
+    extra = ["trainer.epochs=4", "trainer.dagger_rounds=1"]  # one round, before epoch ceil(4 / 2) = 2
     straight = run(_cfg(tmp_path, data_cache, *extra, name="straight"))
-    plain = run(_cfg(tmp_path, data_cache, "trainer.epochs=3", name="plain"))
+    plain = run(_cfg(tmp_path, data_cache, "trainer.epochs=4", "trainer.dagger_rounds=0", name="plain"))
     assert straight["dagger_frames"] > 0 and plain["dagger_frames"] == 0
+    assert straight["dagger_rounds_run"] == 1 and plain["dagger_rounds_run"] == 0
     assert straight["fingerprint"] != plain["fingerprint"]
     meta = json.loads((tmp_path / "straight" / "dagger" / "round0" / "meta.json").read_text())
-    assert meta["dagger"]["frames"] == straight["dagger_frames"] and meta["dagger"]["epoch"] == 1
+    assert meta["dagger"]["frames"] == straight["dagger_frames"] and meta["dagger"]["epoch"] == 2
     a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "plain" / "checkpoints" / "last.pt", weights_only=True)["model"]
     assert any(not torch.equal(a[k], b[k]) for k in a), "the driven frames changed nothing"
@@ -98,12 +99,12 @@ def test_dagger_adds_driven_frames_and_a_resumed_run_reads_them(tmp_path, data_c
     class Crash(RuntimeError):
         pass
 
-    def crash_after_second_epoch(trainer):
-        if trainer.epoch == 2:
+    def crash_after_the_round(trainer):  # after epoch 2, the first trained on the driven frames (of 4)
+        if trainer.epoch == 3:
             raise Crash("simulated kill")
 
     with pytest.raises(Crash):
-        run(_cfg(tmp_path, data_cache, *extra, name="crashed"), trainer_hooks={"post_epoch": [crash_after_second_epoch]})
+        run(_cfg(tmp_path, data_cache, *extra, name="crashed"), trainer_hooks={"post_epoch": [crash_after_the_round]})
     # resumed after the round: the stored frames are read, nothing is driven again
     real_drive = G.drive
     G.drive = lambda *a, **k: (_ for _ in ()).throw(AssertionError("drove again"))
@@ -121,10 +122,10 @@ def test_dagger_adds_driven_frames_and_a_resumed_run_reads_them(tmp_path, data_c
 def test_resume_without_the_driven_frames_is_refused(tmp_path, data_cache):
     import shutil
 
-    extra = ["trainer.epochs=3", "trainer.dagger_at=[1]"]
+    extra = ["trainer.epochs=4", "trainer.dagger_rounds=1"]  # the round before epoch 2
 
     def crash(trainer):
-        if trainer.epoch == 2:
+        if trainer.epoch == 3:
             raise RuntimeError("simulated kill")
 
     with pytest.raises(RuntimeError, match="simulated kill"):
@@ -134,24 +135,34 @@ def test_resume_without_the_driven_frames_is_refused(tmp_path, data_cache):
         run(_cfg(tmp_path, data_cache, *extra, "resume=true"))
 
 
+@pytest.mark.parametrize("rounds, epochs, at", [
+    (3, 4, [1, 2, 3]), (3, 200, [50, 100, 150]), (1, 3, [2]), (3, 2, [1]), (2, 1, []), (0, 10, []), (1, 2, [1]),
+])
+def test_rounds_are_spread_over_training(rounds, epochs, at):
+    from trainers.dagger import dagger_epochs
+
+    assert dagger_epochs(rounds, epochs) == at
+
+
 @pytest.mark.parametrize("override, message", [
-    ("trainer.dagger_at=[0]", r"every entry must be an epoch in 1 \.\. trainer.epochs - 1"),
-    ("trainer.dagger_at=[2]", r"every entry must be an epoch in 1 \.\. trainer.epochs - 1"),
-    ("trainer.dagger_at=[1,1]", "listed twice"),
+    ("trainer.dagger_rounds=-1", "trainer.dagger_rounds must be >= 0"),
+    ("trainer.dagger_trails=0", "trainer.dagger_trails must be >= 1"),
+    ("trainer.dagger_threshold=often", "trainer.dagger_threshold must be a probability in"),
+    ("trainer.dagger_threshold=1.5", "trainer.dagger_threshold must be a probability in"),
+    ("eval.drive_threshold=never", "eval.drive_threshold must be a probability in"),
 ])
 def test_dagger_settings_are_checked_before_training(tmp_path, data_cache, override, message):
     with pytest.raises(ValueError, match=message):
         check_run_config(_cfg(tmp_path, data_cache, "trainer.epochs=2", override))
 
 
-def test_dagger_needs_the_simulator_and_a_validation_split(tmp_path, data_cache):
-    with pytest.raises(ValueError, match="trainer.dagger_at needs the built-in simulator"):
-        check_run_config(compose_config(["data=autocast", "data.path=/nonexistent", "trainer.epochs=2",
-                                         "trainer.dagger_at=[1]"]))
+def test_dagger_needs_a_validation_split_and_is_skipped_on_recorded_data(tmp_path, data_cache, caplog):
     with pytest.raises(ValueError, match="dagger_threshold=val_rate needs a validation split"):
-        check_run_config(_cfg(tmp_path, data_cache, "trainer.epochs=2", "trainer.dagger_at=[1]", "data.val_trails=0"))
-    check_run_config(_cfg(tmp_path, data_cache, "trainer.epochs=2", "trainer.dagger_at=[1]", "data.val_trails=0",
-                          "trainer.dagger_threshold=0.5"))
+        check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0"))
+    check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.dagger_threshold=0.5"))
+    check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.dagger_rounds=0"))
+    # recorded data cannot be driven: the preset's rounds are not applied, and the run says so
+    check_run_config(compose_config(["data=autocast", "data.path=/nonexistent"]))
 
 
 def test_frames_of_another_layout_are_refused():

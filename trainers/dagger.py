@@ -1,4 +1,4 @@
-"""DAgger-style data aggregation while training (``trainer.dagger_at``; docs/closed_loop.md).
+"""DAgger-style data aggregation while training (``trainer.dagger_rounds``; docs/closed_loop.md).
 
 An open-loop classifier trained on frames where another policy drove meets, once it drives,
 states its training data rarely holds: after a false alarm the ego is slow or stopped next to a
@@ -7,7 +7,8 @@ model keeps braking (session 8-11's over-braking: success below never-braking's)
 et al., 2011) closes that gap: the learner drives, the expert labels the states the learner
 visits, and those states join the training data.
 
-Before each epoch ``e`` of ``trainer.dagger_at`` the model being trained drives
+Before each epoch ``e`` of ``dagger_epochs(trainer.dagger_rounds, trainer.epochs)`` (rounds
+spread evenly over training) the model being trained drives
 ``trainer.dagger_trails`` fresh simulator trails of ``trainer.dagger_frames`` steps (seeds of
 their own stream, ``trail_seed(data.seed, "dagger", round * trails + k)``: no stored split holds
 them), with the run's sensor corruption under epoch ``e``'s training stream and the brake rule
@@ -41,18 +42,23 @@ from trainers.drive import brake_threshold, drive
 log = logging.getLogger("a2maml")
 
 
-def check_dagger(at, epochs: int, trails: int, frames: int) -> list[int]:
-    """The sorted aggregation epochs; each must leave at least one epoch to train on what it adds."""
-    at = [int(e) for e in at]
-    bad = [e for e in at if not 1 <= e < epochs]
-    if bad:
-        raise ValueError(f"trainer.dagger_at: every entry must be an epoch in 1 .. trainer.epochs - 1 = {epochs - 1} "
-                         f"(the model must have trained before it drives, and train after), got {bad}")
-    if len(set(at)) != len(at):
-        raise ValueError(f"trainer.dagger_at: an epoch is listed twice: {at}")
-    if trails < 1 or frames < 2:
+def dagger_epochs(rounds: int, epochs: int) -> list[int]:
+    """The epochs before which the rounds drive: ``ceil(k * epochs / (rounds + 1))`` for k = 1 ..
+    rounds, spread over training (4 epochs, 3 rounds: 1, 2, 3; 200 epochs, 3 rounds: 50, 100,
+    150), each in 1 .. epochs - 1 (the model must have trained before it drives, and train after
+    on what it adds); fewer epochs than that give fewer rounds (2 epochs: one round, before epoch 1)."""
+    if rounds < 0:
+        raise ValueError(f"trainer.dagger_rounds must be >= 0 (0 = off), got {rounds}")
+    at = {-(-k * epochs // (rounds + 1)) for k in range(1, rounds + 1)}
+    return sorted(e for e in at if 1 <= e < epochs)
+
+
+def check_dagger(rounds: int, epochs: int, trails: int, frames: int) -> list[int]:
+    """The aggregation epochs of ``trainer.dagger_rounds``, after checking its settings."""
+    at = dagger_epochs(rounds, epochs)
+    if rounds > 0 and (trails < 1 or frames < 2):
         raise ValueError(f"trainer.dagger_trails must be >= 1 and trainer.dagger_frames >= 2, got {trails} and {frames}")
-    return sorted(at)
+    return at
 
 
 class DaggerAggregation:
@@ -126,6 +132,6 @@ def append_frames(train: TensorDictBase, frames: TensorDictBase) -> TensorDictBa
     if want != have:
         diff = sorted(str(k) for k in set(want) ^ set(have)) or sorted(str(k) for k in want if want[k] != have.get(k))
         raise ValueError(f"DAgger frames do not match the training split's layout (keys {diff}): "
-                         "trainer.dagger_at needs the built-in simulator's frames")
+                         "trainer.dagger_rounds needs the built-in simulator's frames")
     return torch.cat([train.to_tensordict() if hasattr(train, "to_tensordict") else train,
                       frames.select(*train.keys(True, True))])

@@ -261,6 +261,17 @@ THRESHOLD_RULES = ("val_rate",)  # or a probability in (0, 1), e.g. "0.5"
 SPLITS = ("test", "val")
 
 
+def check_threshold_rule(rule, name: str = "eval.drive_threshold") -> float | None:
+    """A brake rule's probability, or None for a rule of THRESHOLD_RULES; a clear error otherwise."""
+    try:
+        value = float(rule)
+    except (TypeError, ValueError):
+        value = None
+    if (value is None and rule not in THRESHOLD_RULES) or (value is not None and not 0.0 < value < 1.0):
+        raise ValueError(f"{name} must be a probability in (0, 1) or one of {list(THRESHOLD_RULES)}, got {rule!r}")
+    return value
+
+
 def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
     """The brake probability above which the model brakes while driving (``eval.drive_threshold``).
 
@@ -270,18 +281,9 @@ def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
     quantile of its brake probabilities. The class-balanced loss moves the 0.5 boundary towards
     braking; matching the expert's rate undoes that shift without looking at the test split.
     ``val``: the validation split when the caller holds it (else it is loaded from ``cfg``)."""
-    try:
-        value = float(rule)
-    except (TypeError, ValueError):
-        value = None
+    value = check_threshold_rule(rule)
     if value is not None:
-        if not 0.0 < value < 1.0:
-            raise ValueError(f"eval.drive_threshold must be a probability in (0, 1) or one of {list(THRESHOLD_RULES)}, "
-                             f"got {rule!r}")
         return value
-    if rule not in THRESHOLD_RULES:
-        raise ValueError(f"eval.drive_threshold must be a probability in (0, 1) or one of {list(THRESHOLD_RULES)}, "
-                         f"got {rule!r}")
     from a2maml.data.sources import load_data
     from a2maml.data.storage import iterate_batches
     from trainers.trainer import VAL_STREAM

@@ -132,14 +132,15 @@ def check_run_config(cfg: DictConfig) -> None:
     for name, ok, need in rules:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
-    if t.dagger_at:
+    from trainers.drive import check_threshold_rule
+
+    check_threshold_rule(str(cfg.eval.drive_threshold), "eval.drive_threshold")
+    if t.dagger_rounds:
         from trainers.dagger import check_dagger
 
-        check_dagger(t.dagger_at, t.epochs, t.dagger_trails, t.dagger_frames)
-        if d.source != "sim":
-            raise ValueError(f"trainer.dagger_at needs the built-in simulator (data.source=sim), got data.source="
-                             f"{d.source!r}: the model drives new trails while it trains")
-        if str(t.dagger_threshold) == "val_rate" and d.val_trails < 1:
+        rounds = check_dagger(t.dagger_rounds, t.epochs, t.dagger_trails, t.dagger_frames)
+        check_threshold_rule(str(t.dagger_threshold), "trainer.dagger_threshold")
+        if rounds and d.source == "sim" and str(t.dagger_threshold) == "val_rate" and d.val_trails < 1:
             raise ValueError("trainer.dagger_threshold=val_rate needs a validation split (data.val_trails > 0)")
     if cfg.eval.drive and d.source != "sim":
         raise ValueError(f"eval.drive=true needs the built-in simulator (data.source=sim), got data.source="
@@ -280,14 +281,22 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     logger = make_logger(cfg, run_dir) if int(os.environ.get("RANK", "0")) == 0 else None
     trainer = Trainer(model, data.train, data.test, corruption, cfg.trainer, run_dir, cfg.seed,
                       fingerprint(cfg), logger=logger, val=data.val)
-    dagger = None
-    if cfg.trainer.dagger_at:  # the model drives and the expert labels what it visits (trainers/dagger.py)
+    t, dagger = cfg.trainer, None
+    if t.dagger_rounds and cfg.data.source != "sim":
+        log.warning("trainer.dagger_rounds=%d is not applied: recorded data (data.source=%s) cannot be driven in "
+                    "closed loop, so this run trains open loop only (metrics.json: dagger_rounds_run = 0)",
+                    t.dagger_rounds, cfg.data.source)
+    elif t.dagger_rounds:  # the model drives and the expert labels what it visits (trainers/dagger.py)
         from a2maml.sim import SimConfig
-        from trainers.dagger import DaggerAggregation
+        from trainers.dagger import DaggerAggregation, dagger_epochs
         from trainers.experiment import typed
 
+        at = dagger_epochs(t.dagger_rounds, t.epochs)
+        if len(at) < t.dagger_rounds:
+            log.warning("trainer.dagger_rounds=%d with trainer.epochs=%d: %d round(s), before epoch(s) %s (a round "
+                        "needs an epoch before and after it)", t.dagger_rounds, t.epochs, len(at), at)
         dagger = DaggerAggregation(cfg.scenario.name, typed(cfg.scenario.sim, SimConfig), int(cfg.data.seed), data.val,
-                                   corruption, sorted(cfg.trainer.dagger_at), cfg.trainer.dagger_trails,
+                                   corruption, at, cfg.trainer.dagger_trails,
                                    cfg.trainer.dagger_frames, cfg.trainer.dagger_threshold, run_dir / "dagger",
                                    fingerprint(cfg))
         trainer.register_op("pre_epoch", dagger)
@@ -295,6 +304,8 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         for fn in fns:
             trainer.register_op(hook, fn)
     metrics = trainer.fit(resume=bool(cfg.resume))
+    if dagger is not None:  # a finished run resumed: its stored rounds, for the counts below
+        dagger(trainer)
     # The validation split (data.val_trails > 0) is where choices between variants are made;
     # the test metrics above are reported, never chosen on (docs/method.md).
     if data.val is not None:  # the last epoch already evaluated the final model on val (deterministic): reuse it
@@ -321,6 +332,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         "dataset": str(data.path),
         "train_split_frames": int(data.train.batch_size[0]),  # after data.balance ("frames": the test split's)
         "dagger_frames": int(trainer.train_td.batch_size[0] - data.train.batch_size[0]),  # driven and labelled
+        "dagger_rounds_run": len(dagger.applied) if dagger is not None else 0,
         **{f"frames_stored_{k}": v for k, v in data.stored_frames.items()},  # before data.balance
         "parameters": sum(p.numel() for p in model.parameters()),
         "commit": git_commit(),
