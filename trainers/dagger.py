@@ -71,7 +71,6 @@ class DaggerAggregation:
         self.sim_cfg = dataclasses.replace(sim_cfg, episode_length=int(frames))
         self.store, self.fingerprint = Path(store), fingerprint
         self.applied: set[int] = set()
-        self.stats: list[dict] = []  # one row per round: frames added, brake share, collisions, threshold
 
     def __call__(self, trainer) -> None:
         for r, epoch in enumerate(self.at):
@@ -118,7 +117,6 @@ class DaggerAggregation:
             writer.write(frames)
             target.commit({"format": 1, "config": {"kind": "dagger", "round": r}, "config_hash": self._key(r),
                            "splits": {"train": {"trails": self.trails, **writer.close()}}, "dagger": stats})
-        self.stats.append(stats)
         log.info("DAgger round %d before epoch %d: %d trails driven (collision %.2f, threshold %.3f), %d frames "
                  "added (brake share %.2f), %.1f s", r, epoch, self.trails, stats["collision_rate"], cut, n,
                  stats["brake_share"], stats["seconds"])
