@@ -11,6 +11,7 @@ defaults:
   - data: sim
   - eval: default
   - preset: quick
+  - loop: open    # loop=dagger: DAgger rounds and the closed-loop evaluation (conf/loop/)
   - _self_
 
 seed: 0          # model init, data order, gumbel noise; corruption has its own seed (corruption.seed)

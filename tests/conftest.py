@@ -24,7 +24,7 @@ TINY = ["data.balance.mode=none", "data.train_trails=3", "data.test_trails=2", "
         "scenario.sim.episode_length=30", "scenario.sim.camera.height=24", "scenario.sim.camera.width=24",
         "scenario.sim.lidar.channels=8", "scenario.sim.lidar.azimuth_steps=32",
         "trainer.epochs=2", "trainer.progress=false", "data.progress=false",
-        "trainer.dagger_trails=2", "trainer.dagger_frames=12"]  # the quick preset's DAgger: one tiny round
+        "trainer.dagger_rounds=3", "trainer.dagger_trails=2", "trainer.dagger_frames=12"]  # loop=dagger's rounds: one tiny one
 
 
 @pytest.fixture(scope="session")

@@ -258,11 +258,12 @@ def test_converted_data_runs_a2maml_forward_and_the_trainer(recordings, tmp_path
         res = model(data["train"][:4].clone())
     assert res["logit"].shape == (4,) and torch.isfinite(res["logit"]).all()
     cfg = compose_config(["data=autocast", f"data.path={out}", "trainer.epochs=1", "trainer.batch_size=4",
-                          "trainer.progress=false", "data.progress=false", f"run_dir={tmp_path / 'run'}"])
+                          "trainer.progress=false", "data.progress=false", "trainer.dagger_rounds=3",
+                          f"run_dir={tmp_path / 'run'}"])
     assert OmegaConf.to_object(cfg.data).source == "autocast"
     result = run(cfg)
     assert math.isfinite(result["adr"]) and result["dataset"] == str(out)
-    # the quick preset's DAgger rounds cannot drive recorded data: not applied, and recorded as such
+    # loop=dagger's rounds cannot drive recorded data: not applied, and recorded as such
     assert cfg.trainer.dagger_rounds > 0 and result["dagger_rounds_run"] == 0 and result["dagger_frames"] == 0
 
 

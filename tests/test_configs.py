@@ -24,8 +24,8 @@ def test_every_config_composes_into_its_schema(group, option):
     from a2maml.methods import METHODS
 
     cfg = compose_config([f"{group}={option}"])
-    if group == "preset":
-        return  # presets are global overrides; composing them is the test
+    if group in ("preset", "loop"):
+        return  # global overrides of other groups; composing them is the test
     obj = OmegaConf.to_object(cfg[group])
     expected = METHODS[cfg.method.name].config_cls if group == "method" else SCHEMAS[group]
     assert isinstance(obj, expected), (group, option, type(obj))

@@ -135,6 +135,23 @@ def test_resume_without_the_driven_frames_is_refused(tmp_path, data_cache):
         run(_cfg(tmp_path, data_cache, *extra, "resume=true"))
 
 
+def test_the_main_job_trains_open_loop_and_the_driving_experiments_use_dagger():
+    """loop=open (the default) neither aggregates nor drives; loop=dagger, which the three paper
+    experiments select, does both; a run's results do not depend on how the values were set."""
+    from trainers.train import fingerprint
+
+    main = compose_config([])
+    assert main.trainer.dagger_rounds == 0 and not main.eval.drive
+    dagger = compose_config(["loop=dagger"])
+    assert dagger.trainer.dagger_rounds == 3 and dagger.trainer.dagger_trails == 64 and dagger.eval.drive
+    for experiment in ("table1", "table2", "noise_sweep"):
+        cfg = compose_config([f"+experiment={experiment}", "method=a2maml", "scenario=left_turn", "seed=1"])
+        assert cfg.trainer.dagger_rounds == 3 and cfg.eval.drive, experiment
+    by_hand = compose_config(["trainer.dagger_rounds=3", "trainer.dagger_trails=64", "eval.drive=true"])
+    assert fingerprint(by_hand) == fingerprint(dagger)
+    assert fingerprint(main) != fingerprint(dagger)
+
+
 @pytest.mark.parametrize("rounds, epochs, at", [
     (3, 4, [1, 2, 3]), (3, 200, [50, 100, 150]), (1, 3, [2]), (3, 2, [1]), (2, 1, []), (0, 10, []), (1, 2, [1]),
 ])
@@ -161,8 +178,8 @@ def test_dagger_needs_a_validation_split_and_is_skipped_on_recorded_data(tmp_pat
         check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0"))
     check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.dagger_threshold=0.5"))
     check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.dagger_rounds=0"))
-    # recorded data cannot be driven: the preset's rounds are not applied, and the run says so
-    check_run_config(compose_config(["data=autocast", "data.path=/nonexistent"]))
+    # recorded data cannot be driven: the rounds are not applied (tests/test_autocast.py), not refused
+    check_run_config(compose_config(["data=autocast", "data.path=/nonexistent", "trainer.dagger_rounds=3"]))
 
 
 def test_frames_of_another_layout_are_refused():

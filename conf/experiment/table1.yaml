@@ -2,6 +2,10 @@
 # Paper Table 1: six methods and the sensor-blind control (blind) x 3 scenarios x 4 seeds at p = 0.3
 # (quick scale; add preset=paper). Every run also writes the sensor-blind controls (conf/eval/).
 #   python -m trainers.train +experiment=table1 [hydra/launcher=joblib trainer.num_threads=1]
+defaults:
+  # DAgger rounds while training and the closed loop after it (drive.json): the report's closed-loop table
+  - override /loop: dagger
+
 hydra:
   mode: MULTIRUN
   sweeper:
@@ -11,5 +15,3 @@ hydra:
       seed: 0,1,2,3
 corruption:
   p: 0.3
-eval:
-  drive: true  # closed loop after training (drive.json; docs/closed_loop.md), the report's closed-loop table

@@ -16,10 +16,3 @@ trainer:
                        # "never brake" on red light at this scale (docs/method.md)
   epochs: 4
   eval_every: 4   # evaluation does not change training; the last epoch is always evaluated
-  # DAgger (trainers/dagger.py): before epochs 1, 2 and 3 the model drives 64 new trails and the
-  # expert labels what it visits. Chosen on 48 validation trails (docs/closed_loop.md, session 12):
-  # mean closed-loop success of A2MAML and the single agent over the three scenarios 0.48, against
-  # 0.41 for 2 rounds of 48 trails and 0.33 without; open-loop AUROC unchanged. About 2-3x the wall
-  # time of a run (trainer.dagger_rounds=0 for the open-loop-only training of sessions 5-11)
-  dagger_rounds: 3
-  dagger_trails: 64
