@@ -9,6 +9,7 @@ flows one way: storage -> corruption -> pipeline -> objective and metrics.
     EvidenceUncertainty           a per-source information bottleneck (uncertainty_objective=evidence)
     FeatureNLLUncertainty         u predicts how far corruption moved f (the default, issue 15)
     CommunicationLoss             the bandwidth price of what the policy accepts (not in the paper)
+    SelectionSupervisionLoss      pi_theta learns the oracle's choice from the tokens (not in the paper)
 
 docs/method.md derives each; the uncertainty terms are chosen by ``method.uncertainty_objective``
 from ``UNCERTAINTY_OBJECTIVES``.
@@ -225,6 +226,38 @@ class CommunicationLoss(LossTerm):
         if not self.active:
             return TensorDict({}, batch_size=[])
         return TensorDict({"loss_communication": self.weight * self.expected_kib_per_link(td)}, batch_size=[])
+
+
+class SelectionSupervisionLoss(LossTerm):
+    """weight x eq.selection_supervision over the eligible collaborator links: pi_theta is taught to
+    accept a source exactly when the corruption stage left it clean (``C.corrupted_key``, which
+    the trainer's on-the-fly corruption writes for every training batch; a batch without the
+    flags counts as clean, as for OracleSelection). Not in the paper. Its reason: the
+    straight-through gradient barely reaches the policy, because inverse-variance fusion already
+    gives a broken source (high u) almost no weight, so accepting or rejecting it changes the task
+    loss by nearly nothing, and trained policies accepted corrupted and clean sources alike
+    (docs/method.md). The flags are read by this loss only, never by the forward pass, and only
+    the policy learns from them: it is applied to the detached tokens, so u keeps learning from
+    its own objective alone (rho_auroc still measures that, not the flags)."""
+
+    def __init__(self, modalities: Sequence[str], weight: float, policy: nn.Module):
+        super().__init__()
+        self.modalities = list(modalities)
+        self.weight = weight
+        self._policy = (policy,)  # a tuple: not a submodule (it lives in the pipeline)
+        self.in_keys = [k for m in self.modalities for k in (S.rho_key(m), C.available_key(m))]
+        self.in_keys += [C.VALID, C.IN_RANGE]
+        self.out_keys = ["loss_selection"]
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        keys = td.keys(include_nested=True)
+        links = S.eligible(td, self.modalities) & S.collaborator_links(td)[..., None]  # [B, A, M]
+        rho = S.stack_keys(td, [S.rho_key(m) for m in self.modalities]).detach()
+        prob = self._policy[0].logits(rho).softmax(-1)[..., 1]  # Eq. 3 on the tokens, as the forward pass
+        broken = torch.stack([td.get(C.corrupted_key(m)).bool() if C.corrupted_key(m) in keys
+                              else torch.zeros_like(links[..., 0]) for m in self.modalities], dim=2)
+        loss = eq.selection_supervision(prob, broken, links.to(prob.dtype))
+        return TensorDict({"loss_selection": self.weight * loss}, batch_size=[])
 
 
 class Objective(nn.Module):

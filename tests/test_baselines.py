@@ -330,6 +330,45 @@ def test_bandwidth_term_prices_the_expected_package_and_trains_the_policy():
         assert "loss_communication" not in other.losses(run(other, td, True)).keys()
 
 
+def policy_name(model) -> str:
+    return next(n for n, m in model.named_modules() if m is model.policy) + "."
+
+
+def test_selection_supervision_is_the_bce_towards_the_clean_sources_and_trains_only_the_policy():
+    """method.selection_supervision: loss_selection = weight x BCE(accept prob, not corrupted) over
+    the eligible collaborator links (the ego and ineligible slots excluded; a batch without flags
+    counts as clean); its gradient reaches pi_theta and nothing upstream of the tokens' use."""
+    td = batch(frames=8, seed=5)
+    model = build("a2maml", TRAINED_AGENTS, "method.selection_supervision=0.5")
+    out = run(model, td, True)
+    flags = {m: torch.rand(out.get(S.accept_prob_key(m)).shape, generator=torch.Generator().manual_seed(1)) < 0.4
+             for m in model.modalities}
+    for m, f in flags.items():
+        out.set(C.corrupted_key(m), f)
+    loss = model.losses(out)["loss_selection"]
+    links = S.eligible(out, model.modalities) & S.collaborator_links(out)[..., None]
+    assert links[:, 0].sum() == 0 and links.sum() > 0
+    prob = torch.stack([out.get(S.accept_prob_key(m)) for m in model.modalities], 2)[links]
+    target = (~torch.stack([flags[m] for m in model.modalities], 2))[links].float()
+    expected = -(target * prob.log() + (1 - target) * (1 - prob).log()).mean()
+    torch.testing.assert_close(loss, 0.5 * expected)
+    loss.backward()
+    policy = model.policy
+    assert policy.w1.grad is not None and policy.w1.grad.abs().sum() > 0
+    others = [p.grad for n, p in model.named_parameters() if not n.startswith(policy_name(model))]
+    assert others and all(g is None or g.abs().sum() == 0 for g in others)  # only pi_theta learns from the flags
+    for m in model.modalities:  # no flags: every source counts as clean
+        out.exclude(C.corrupted_key(m), inplace=True)
+    clean = model.losses(out)["loss_selection"].detach()
+    torch.testing.assert_close(clean, 0.5 * -prob.detach().log().mean())
+    for name in ("a2maml_wo_selection", "single_agent", "a2maml_oracle"):  # no learned policy: no term
+        other = build(name, TRAINED_AGENTS, "method.selection_supervision=0.5")
+        assert "loss_selection" not in other.losses(run(other, td, True)).keys()
+    assert "loss_selection" not in build("a2maml").losses(run(build("a2maml"), td, True)).keys()  # off by default
+    with pytest.raises(ValueError, match="method.selection_supervision must be a finite number >= 0"):
+        build("a2maml", TRAINED_AGENTS, "method.selection_supervision=-1")
+
+
 def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part():
     """uncertainty_objective=evidence: loss_uncertainty = lambda x mean over available sources of
     0.5 (f^2 + e^u - u - 1) (zero at the prior f = 0, u = 0), plus a per-source BCE whose

@@ -52,6 +52,12 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "lo
                 "data.progress", "data.cache_dir", "eval")
 
 
+# keys added after runs were published, with the value that reproduces those runs: at that value
+# a key is left out of the fingerprint, so earlier runs (whose config.yaml lacks it) keep theirs
+# and skip_done / resume / evaluation still find them; any other value is a different result
+_ADDED_KEYS = {"method.selection_supervision": 0.0}
+
+
 def fingerprint(cfg: DictConfig) -> str:
     c = OmegaConf.to_container(cfg, resolve=True)
     for dotted in _NOT_RESULTS:
@@ -60,6 +66,10 @@ def fingerprint(cfg: DictConfig) -> str:
             c.get(node, {}).pop(rest[0], None)
         else:
             c.pop(node, None)
+    for dotted, unchanged in _ADDED_KEYS.items():
+        node, leaf = dotted.split(".")
+        if isinstance(c.get(node), dict) and leaf in c[node] and c[node][leaf] == unchanged:
+            del c[node][leaf]
     world = world_size()
     if world > 1:  # DDP trains on other batches: not the one-process run's result (single runs keep their hash)
         c["world_size"] = world

@@ -33,6 +33,9 @@ class A2MAMLConfig(MethodConfig):
     pose_embedding: bool  # add a learned embedding of each agent's pose to its features (not in the paper)
     selection_oracle: bool  # diagnostic: select by the ground-truth corruption flags (a2maml_oracle, issue 15)
     policy_warmup_epochs: int  # training epochs that accept every eligible modality before pi_theta decides
+    # weight of the policy's supervision by the corruption flags (not in the paper; 0 = off). The one
+    # field with a default: run directories from before session 13 lack it (trainers.train._ADDED_KEYS)
+    selection_supervision: float = 0.0
 
 
 class A2MAML(Method):
@@ -78,6 +81,9 @@ class A2MAML(Method):
         comm_weight = O.check_weight("method.comm_weight", cfg.comm_weight)
         if self.uses_tokens and comm_weight > 0:
             self.objective.add("communication", O.CommunicationLoss(mods, comm_weight, self._bytes_per_modality()))
+        supervision = O.check_weight("method.selection_supervision", cfg.selection_supervision)
+        if self.uses_tokens and supervision > 0:  # like the bandwidth term: only a learned policy has it to learn
+            self.objective.add("selection", O.SelectionSupervisionLoss(mods, supervision, self.policy))
 
     @property
     def policy(self) -> S.SelectionPolicy | None:

@@ -74,6 +74,19 @@ def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, b
     return fused, fused_u, any_chosen.any(-1)
 
 
+def selection_supervision(prob: torch.Tensor, corrupted: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The selection supervision term (``method.selection_supervision``; not in the paper): the
+    binary cross-entropy of pi_theta's accept probability (Eq. 3) against "this source is not
+    corrupted", averaged over the sources of ``weight`` (the eligible collaborator links): the
+    oracle selection (accept exactly the clean sources) distilled into a policy that reads the
+    tokens alone. The flags are the training target only; the decision never reads them.
+    prob, weight float [...], corrupted bool [...] -> scalar."""
+    target = (~corrupted).to(prob.dtype)
+    p = prob.clamp(1e-6, 1 - 1e-6)
+    bce = -(target * p.log() + (1 - target) * (1 - p).log())
+    return (bce * weight).sum() / weight.sum().clamp_min(1.0)
+
+
 def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: torch.Tensor | float = 1.0) -> torch.Tensor:
     """The feature_nll uncertainty objective (issue 15; not in the paper), per source, mean over D:
 
