@@ -364,7 +364,9 @@ def test_selection_supervision_is_the_bce_towards_the_clean_sources_and_trains_o
     for name in ("a2maml_wo_selection", "single_agent", "a2maml_oracle"):  # no learned policy: no term
         other = build(name, TRAINED_AGENTS, "method.selection_supervision=0.5")
         assert "loss_selection" not in other.losses(run(other, td, True)).keys()
-    assert "loss_selection" not in build("a2maml").losses(run(build("a2maml"), td, True)).keys()  # off by default
+    assert "loss_selection" in build("a2maml").losses(run(build("a2maml"), td, True)).keys()  # on by default
+    paper = build("a2maml", TRAINED_AGENTS, "method.selection_supervision=0")
+    assert "loss_selection" not in paper.losses(run(paper, td, True)).keys()
     with pytest.raises(ValueError, match="method.selection_supervision must be a finite number >= 0"):
         build("a2maml", TRAINED_AGENTS, "method.selection_supervision=-1")
 

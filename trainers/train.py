@@ -66,6 +66,10 @@ def fingerprint(cfg: DictConfig) -> str:
             c.get(node, {}).pop(rest[0], None)
         else:
             c.pop(node, None)
+    method = c.get("method") if isinstance(c.get("method"), dict) else {}
+    if "selection_supervision" in method and not (method.get("selection") and method.get("communicate")
+                                                  and not method.get("selection_oracle")):
+        method["selection_supervision"] = 0.0  # no learned policy: the term is not built, its weight changes nothing
     for dotted, unchanged in _ADDED_KEYS.items():
         node, leaf = dotted.split(".")
         if isinstance(c.get(node), dict) and leaf in c[node] and c[node][leaf] == unchanged:

@@ -18,6 +18,6 @@ comm_weight: 0.001         # bandwidth term: lambda_c x expected KiB received pe
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
 pose_embedding: false      # add a learned embedding of each agent's pose to its features before fusion (not in the paper; docs/method.md)
 policy_warmup_epochs: 1    # training epochs that accept everything before pi_theta decides (docs/method.md)
-selection_supervision: 0.0 # teach pi_theta the oracle's choice (accept the uncorrupted) from the tokens (not in the paper; docs/method.md)
+selection_supervision: 1.0 # pi_theta also learns the oracle's choice (accept the uncorrupted) from the tokens; 0 = the paper (not in the paper; chosen on validation, docs/method.md)
 selection_oracle: false    # diagnostic only: select by the ground-truth corruption flags (method=a2maml_oracle)
 fusion_dim: 64             # per-modality projection before concatenation into F
