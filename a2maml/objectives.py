@@ -17,6 +17,7 @@ from ``UNCERTAINTY_OBJECTIVES``.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager, nullcontext
 from typing import Sequence
 
 import torch
@@ -157,11 +158,17 @@ class FeatureNLLUncertainty(_Uncertainty):
     runs without gradient. Outside training, without a clean copy, the error is 0 (the term reduces
     to mean(u)); a training batch without the copy is refused."""
 
-    def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module]):
+    CLEAN_PASS_NORMS = ("own", "shared")
+
+    def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module],
+                 clean_pass_norm: str = "own"):
         super().__init__(modalities, weight)
+        if clean_pass_norm not in self.CLEAN_PASS_NORMS:
+            raise ValueError(f"method.clean_pass_norm={clean_pass_norm!r}; choose from {list(self.CLEAN_PASS_NORMS)}")
         self._encoders = tuple(encoders)  # a tuple: not submodules (they live in the pipeline)
         self.in_keys = self.in_keys + [C.CLEAN] + [k for e in self._encoders for k in e.in_keys]
         self.needs_clean_inputs = True
+        self._stats = SharedBatchStats(self._encoders) if clean_pass_norm == "shared" else None
 
     def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
         """f of every agent per modality on the uncorrupted input, without gradient."""
@@ -174,7 +181,7 @@ class FeatureNLLUncertainty(_Uncertainty):
         agents.update(td.get(C.CLEAN))
         clean = td.exclude(C.CLEAN, C.AGENTS)
         clean.set(C.AGENTS, agents)
-        with torch.no_grad():
+        with torch.no_grad(), (self._stats.replay() if self._stats is not None and self.training else nullcontext()):
             for encoder in self._encoders:
                 clean = encoder(clean)
         return [clean.get(S.feature_key(m)) for m in self.modalities]
@@ -183,6 +190,50 @@ class FeatureNLLUncertainty(_Uncertainty):
         have = [avail[..., i] > 0 for i in range(len(fs))]
         return torch.stack([eq.feature_nll(u, f, f_clean, clean_spread(f_clean, h))
                             for f, u, f_clean, h in zip(fs, us, self.clean_features(td), have)], -1)
+
+
+class SharedBatchStats:
+    """``method.clean_pass_norm=shared``: the clean pass of feature_nll normalises with the batch
+    statistics of the training forward pass it is compared with. With its own statistics
+    (``own``) a BatchNorm layer normalises the clean batch differently from the corrupted one
+    (a blacked-out image in the batch shifts every image's features), so even an untouched
+    source shows a feature error, and u learns that coupling as well as the corruption. Each
+    BatchNorm of the encoders records the mean and (biased) variance of its last training
+    input; ``replay()`` runs the clean pass in evaluation mode on exactly those statistics and
+    restores the running statistics after, so the clean pass does not move them either."""
+
+    def __init__(self, encoders: Sequence[nn.Module]):
+        self.layers = [m for e in encoders for m in e.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        self.seen: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._replaying = False
+        for layer in self.layers:
+            layer.register_forward_pre_hook(self._record)
+
+    def _record(self, layer, inputs):
+        if layer.training and not self._replaying:
+            x = inputs[0].detach()
+            dims = [d for d in range(x.dim()) if d != 1]
+            self.seen[id(layer)] = (x.mean(dims), x.var(dims, unbiased=False))
+
+    @contextmanager
+    def replay(self):
+        saved = [(layer.training, layer.running_mean.clone(), layer.running_var.clone()) for layer in self.layers]
+        self._replaying = True
+        try:
+            for layer in self.layers:
+                if id(layer) not in self.seen:
+                    raise RuntimeError("method.clean_pass_norm=shared: the clean pass ran before the training pass")
+                mean, var = self.seen[id(layer)]
+                layer.running_mean.copy_(mean)
+                layer.running_var.copy_(var)
+                layer.eval()
+            yield
+        finally:
+            for layer, (training, mean, var) in zip(self.layers, saved):
+                layer.running_mean.copy_(mean)
+                layer.running_var.copy_(var)
+                layer.train(training)
+            self._replaying = False
 
 
 def clean_spread(f_clean: torch.Tensor, have: torch.Tensor) -> torch.Tensor:

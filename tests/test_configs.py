@@ -175,14 +175,14 @@ def test_a_composed_config_survives_the_pickling_of_a_sweeps_workers():
 
 
 def test_an_added_key_at_its_earlier_value_or_without_effect_keeps_the_fingerprint():
-    """method.selection_supervision came in session 13: at 0 (the earlier behaviour), or on a
+    """method.selection_supervision and method.clean_pass_norm came in session 13: at 0 (the earlier behaviour), or on a
     variant without a learned policy (nothing to supervise), a run keeps the fingerprint it had
     without the key, so published runs still resume, skip and evaluate; on A2MAML it is a new result."""
     from trainers.train import fingerprint
 
     def without_key(overrides):  # the config as a run directory of an earlier session stores it
         cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
-        del cfg.method["selection_supervision"]
+        del cfg.method["selection_supervision"], cfg.method["clean_pass_norm"]
         return fingerprint(cfg)
 
     for method in ("single_agent", "a2maml_wo_selection", "a2maml_wo_both", "a2maml_oracle"):
@@ -190,5 +190,7 @@ def test_an_added_key_at_its_earlier_value_or_without_effect_keeps_the_fingerpri
     paper = ["method=a2maml", "method.selection_supervision=0"]
     assert fingerprint(compose_config(paper)) == without_key(paper)
     assert fingerprint(compose_config(["method=a2maml"])) != without_key(["method=a2maml"])
+    shared = [*paper, "method.clean_pass_norm=shared"]
+    assert fingerprint(compose_config(shared)) != without_key(shared)
     wo_bayesian = ["method=a2maml_wo_bayesian"]  # keeps the learned policy: the weight matters
     assert fingerprint(compose_config(wo_bayesian)) != without_key(wo_bayesian)

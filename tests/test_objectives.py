@@ -138,3 +138,41 @@ def test_feature_nll_outside_training_reads_the_batch_itself_as_clean():
     out = model(_batch().exclude(C.CLEAN))
     with pytest.raises(KeyError, match="clean sensor copy"):
         model.losses(out)
+
+
+@pytest.mark.parametrize("norm", ["own", "shared"])
+def test_the_clean_pass_with_shared_batch_statistics_sees_no_error_on_untouched_sources(norm):
+    """method.clean_pass_norm=shared: the clean pass normalises with the training pass's batch
+    statistics, so a source the corruption left alone has exactly its training-pass feature, while
+    a blacked-out one differs; with its own statistics every source differs (the blackout shifts
+    the batch's statistics), and the clean pass moves the running statistics."""
+    from trainers.trainer import clean_sensor_copy
+
+    torch.manual_seed(0)
+    model = build("a2maml", 4, [f"method.clean_pass_norm={norm}"])
+    model.train()
+    td = random_batch(8, seed=2)
+    td.set(C.CLEAN, clean_sensor_copy(td))
+    pixels = td.get(C.RGB_PIXELS).clone()
+    pixels[:2] = 0  # frames 0-1: every camera blacked out, frames 2-7 untouched
+    td.set(C.RGB_PIXELS, pixels)
+    out = model(td)
+    term = model.objective.terms["uncertainty"]
+    layers = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    running = [m.running_mean.clone() for m in layers]
+    clean = term.clean_features(out)[model.modalities.index("rgb")]
+    feat = out.get(C.feature_key("rgb")).detach()
+    have = out.get(C.RGB_AVAILABLE) & out.get(C.VALID)
+    untouched, broken = have.clone(), have.clone()
+    untouched[:2], broken[2:] = False, False
+    assert untouched.any() and broken.any()
+    err = (feat - clean).abs().amax(-1)
+    assert bool((err[broken] > 1e-3).all())
+    moved = any(not torch.equal(a, m.running_mean) for a, m in zip(running, layers))
+    if norm == "shared":
+        torch.testing.assert_close(feat[untouched], clean[untouched], rtol=1e-4, atol=1e-5)
+        assert not moved and all(m.training for m in layers)
+    else:
+        assert bool((err[untouched] > 1e-4).any()) and moved
+    with pytest.raises(ValueError, match="method.clean_pass_norm='global'"):
+        build("a2maml", 4, ["method.clean_pass_norm=global"])

@@ -36,6 +36,9 @@ class A2MAMLConfig(MethodConfig):
     # weight of the policy's supervision by the corruption flags (not in the paper; 0 = off). The one
     # field with a default: run directories from before session 13 lack it (trainers.train._ADDED_KEYS)
     selection_supervision: float = 0.0
+    # feature_nll's clean pass: "own" BatchNorm statistics (sessions 7-12) or the training pass's
+    # "shared" ones (objectives.SharedBatchStats); a default for the same reason (_ADDED_KEYS)
+    clean_pass_norm: str = "own"
 
 
 class A2MAML(Method):
@@ -75,7 +78,7 @@ class A2MAML(Method):
         # the objective's A2MAML terms (a2maml/objectives.py): the uncertainty term of
         # ``uncertainty_objective`` and, with a learned policy, the bandwidth price
         weight = O.check_weight("method.uncertainty_weight", cfg.uncertainty_weight)
-        extra = {"eq8": {}, "evidence": {"feature_sizes": self.feature_sizes}, "feature_nll": {"encoders": encoders}}
+        extra = {"eq8": {}, "evidence": {"feature_sizes": self.feature_sizes}, "feature_nll": {"encoders": encoders, "clean_pass_norm": cfg.clean_pass_norm}}
         term = O.UNCERTAINTY_OBJECTIVES[cfg.uncertainty_objective]
         self.objective.add("uncertainty", term(mods, weight, **extra[cfg.uncertainty_objective]))
         comm_weight = O.check_weight("method.comm_weight", cfg.comm_weight)
