@@ -365,6 +365,7 @@ class Trainer:
         metrics = self.history[-1]["eval"] if self.history and "eval" in self.history[-1] else {}
         while self.epoch < self.cfg.epochs:
             self._run_hooks("pre_epoch", self)
+            bar.total = bar.n + (self.cfg.epochs - self.epoch) * self.steps_per_epoch()  # a hook may add frames (DAgger)
             losses = self.train_epoch(bar)
             record = {"epoch": self.epoch, **losses, "lr": self.scheduler.get_last_lr()[0]}
             is_last = self.epoch + 1 == self.cfg.epochs
