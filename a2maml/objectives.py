@@ -200,7 +200,7 @@ class SharedBatchStats:
     source shows a feature error, and u learns that coupling as well as the corruption. Each
     BatchNorm of the encoders records the mean and (biased) variance of its last training
     input; ``replay()`` runs the clean pass in evaluation mode on exactly those statistics and
-    restores the running statistics after, so the clean pass does not move them either."""
+    puts the running statistics back after, so the clean pass does not move them either."""
 
     def __init__(self, encoders: Sequence[nn.Module]):
         self.layers = [m for e in encoders for m in e.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
@@ -217,21 +217,20 @@ class SharedBatchStats:
 
     @contextmanager
     def replay(self):
-        saved = [(layer.training, layer.running_mean.clone(), layer.running_var.clone()) for layer in self.layers]
+        # the buffers are swapped, never written: the training pass's graph holds the running
+        # statistics for its backward, and an in-place write would invalidate it
+        saved = [(layer.training, layer.running_mean, layer.running_var) for layer in self.layers]
         self._replaying = True
         try:
             for layer in self.layers:
                 if id(layer) not in self.seen:
                     raise RuntimeError("method.clean_pass_norm=shared: the clean pass ran before the training pass")
-                mean, var = self.seen[id(layer)]
-                layer.running_mean.copy_(mean)
-                layer.running_var.copy_(var)
+                layer.running_mean, layer.running_var = self.seen[id(layer)]
                 layer.eval()
             yield
         finally:
             for layer, (training, mean, var) in zip(self.layers, saved):
-                layer.running_mean.copy_(mean)
-                layer.running_var.copy_(var)
+                layer.running_mean, layer.running_var = mean, var
                 layer.train(training)
             self._replaying = False
 

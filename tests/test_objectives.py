@@ -174,5 +174,8 @@ def test_the_clean_pass_with_shared_batch_statistics_sees_no_error_on_untouched_
         assert not moved and all(m.training for m in layers)
     else:
         assert bool((err[untouched] > 1e-4).any()) and moved
+    model.zero_grad()
+    sum(model.losses(out).values()).backward()  # the training pass's graph survives the clean pass
+    assert all(p.grad is not None for p in model.policy.parameters())
     with pytest.raises(ValueError, match="method.clean_pass_norm='global'"):
         build("a2maml", 4, ["method.clean_pass_norm=global"])
