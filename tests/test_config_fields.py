@@ -25,7 +25,8 @@ from tests.test_baselines import method_config
 AGENTS = 3
 SIZES = dict(height=16, width=16, points=64)
 NOT_IN_THE_MODEL = {"name": "the registry key, not a setting"}
-SELECTION_ONLY = ("policy_hidden", "policy_per_modality", "gumbel_tau", "comm_weight", "policy_warmup_epochs")
+SELECTION_ONLY = ("policy_hidden", "policy_per_modality", "gumbel_tau", "comm_weight", "policy_warmup_epochs",
+                  "selection_supervision")
 # (method, field) -> why the field cannot change that method's model
 NO_EFFECT_BY_DESIGN = {
     **{(m, f): "selection is off in this method" for m in ("single_agent", "a2maml_wo_selection", "a2maml_wo_both")
@@ -38,10 +39,12 @@ NO_EFFECT_BY_DESIGN = {
     ("a2maml_oracle", "comm_weight"): "the oracle's choice has no gradient to pay for",
     ("a2maml_oracle", "policy_warmup_epochs"): "the oracle has no policy to warm up",
     ("a2maml_oracle", "selection"): "selection_oracle selects by the flags whatever method.selection says",
+    ("a2maml_oracle", "selection_supervision"): "the oracle has no learned policy to supervise",
 }
 # another valid value for fields whose neighbours are not valid (heads must divide the width)
 ALTERNATIVE = {"threshold": lambda v: 0.5 if v < 0.5 else 0.1, "heads": lambda v: v // 2 if v > 1 else 2, "aggregation": lambda v: "max" if v != "max" else "mean",
-               "uncertainty_objective": lambda v: next(o for o in sorted(UNCERTAINTY_OBJECTIVES) if o != v)}
+               "uncertainty_objective": lambda v: next(o for o in sorted(UNCERTAINTY_OBJECTIVES) if o != v),
+               "clean_pass_norm": lambda v: "shared" if v != "shared" else "own"}
 
 
 def other_value(name: str, value):
@@ -65,6 +68,11 @@ def make_batch():
     for m in C.MODALITIES:
         td.set(C.hazard_visible_key(m), torch.rand(5, AGENTS, generator=g) < 0.5)  # the hazard probe's target
         td.set(C.corrupted_key(m), torch.rand(5, AGENTS, generator=g) < 0.5)  # what the oracle's choice reads
+    # the sensors as corrupted in training: the first frame's cameras blacked out after the clean copy
+    # was taken (what feature_nll compares with, and what clean_pass_norm normalises differently)
+    pixels = td.get(C.RGB_PIXELS).clone()
+    pixels[0] = 0
+    td.set(C.RGB_PIXELS, pixels)
     return td
 
 
