@@ -300,13 +300,10 @@ class SelectionSupervisionLoss(LossTerm):
         self.out_keys = ["loss_selection"]
 
     def forward(self, td: TensorDictBase) -> TensorDict:
-        keys = td.keys(include_nested=True)
         links = S.eligible(td, self.modalities) & S.collaborator_links(td)[..., None]  # [B, A, M]
         rho = S.stack_keys(td, [S.rho_key(m) for m in self.modalities]).detach()
         prob = self._policy[0].logits(rho).softmax(-1)[..., 1]  # Eq. 3 on the tokens, as the forward pass
-        broken = torch.stack([td.get(C.corrupted_key(m)).bool() if C.corrupted_key(m) in keys
-                              else torch.zeros_like(links[..., 0]) for m in self.modalities], dim=2)
-        loss = eq.selection_supervision(prob, broken, links.to(prob.dtype))
+        loss = eq.selection_supervision(prob, S.corrupted_sources(td, self.modalities), links.to(prob.dtype))
         return TensorDict({"loss_selection": self.weight * loss}, batch_size=[])
 
 

@@ -189,6 +189,15 @@ def collaborator_links(td: TensorDictBase) -> torch.Tensor:
     return torch.cat([torch.zeros_like(link[:, :1]), link[:, 1:]], dim=1)
 
 
+def corrupted_sources(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
+    """[B, A, M] bool: the corruption stage's ground-truth flags (diagnostic keys, for the oracle and
+    the losses only); a batch without a modality's flags (no corruption applied) counts as clean."""
+    keys = td.keys(include_nested=True)
+    valid = td.get(C.VALID)
+    return torch.stack([td.get(C.corrupted_key(m)).bool() if C.corrupted_key(m) in keys
+                        else torch.zeros_like(valid, dtype=torch.bool) for m in modalities], dim=2)
+
+
 def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """The ego always keeps its own available modalities (agent index 0)."""
     ego_avail = stack_keys(td, [C.available_key(m) for m in modalities])[:, :1].to(select.dtype)
@@ -229,11 +238,7 @@ class _SelectionBase(Stage):
             return hashed_uniform(index[:, None, None], torch.arange(a)[None, :, None],
                                   torch.arange(m)[None, None, :], 0xB0D9).to(prob.device)
         if self.budget_rank == "oracle":  # clean before corrupted, then the policy's order
-            keys = td.keys(include_nested=True)
-            broken = torch.stack([td.get(C.corrupted_key(x)) if C.corrupted_key(x) in keys
-                                  else torch.zeros(b, a, dtype=torch.bool, device=prob.device)
-                                  for x in self.modalities], dim=2)
-            return prob - 2.0 * broken.to(prob.dtype)
+            return prob - 2.0 * corrupted_sources(td, self.modalities).to(prob.dtype)
         raise ValueError(f"unknown budget rank {self.budget_rank!r}; choose from {list(BUDGET_RANKS)}")
 
 
@@ -303,11 +308,7 @@ class OracleSelection(_SelectionBase):
         self.in_keys = self.in_keys + [C.corrupted_key(m) for m in self.modalities]
 
     def forward(self, td):
-        keys = td.keys(include_nested=True)
-        eligible_now = eligible(td, self.modalities)
-        broken = torch.stack([td.get(C.corrupted_key(m)) if C.corrupted_key(m) in keys
-                              else torch.zeros_like(eligible_now[..., 0]) for m in self.modalities], dim=2)
-        z = (eligible_now & ~broken).float()
+        z = (eligible(td, self.modalities) & ~corrupted_sources(td, self.modalities)).float()
         return self._write(td, _with_ego(z, td, self.modalities), z)
 
 
