@@ -280,6 +280,9 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
         on.losses(on(random_batch(3, 4, seed=1)))
     with pytest.raises(ValueError, match="hazard_weight"):
         build("a2maml", 4, ["method.hazard_weight=-1"])
+    with pytest.warns(UserWarning, match=r"method.hazard_weight=0.5 has no effect on method 'blind'"):
+        blind = build("blind", 4, ["method.hazard_weight=0.5"])
+    assert "hazard" not in blind.objective.terms
 
 
 def test_a_rho_budget_keeps_the_collaborators_with_the_lowest_tokens():

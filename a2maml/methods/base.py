@@ -8,6 +8,7 @@ dataclass (``<name>_schema``). Adding a baseline = one module file calling
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass, field, make_dataclass
 from typing import Callable, Optional, Sequence
 
@@ -251,6 +252,9 @@ class Method(nn.Module):
         self.objective = O.Objective({"task": O.TaskLoss(brake_weight)})
         if hazard_weight > 0 and self.feature_sizes:
             self.objective.add("hazard", O.HazardProbeLoss(self.feature_sizes, hazard_weight))
+        elif hazard_weight > 0:  # a sweep may set it for every method; say so rather than ignore it
+            warnings.warn(f"method.hazard_weight={hazard_weight} has no effect on method {getattr(cfg, 'name', '?')!r}: "
+                          "it encodes no sensor, so there is no feature to probe")
         self._register_load_state_dict_pre_hook(_rename_pre_objective_keys)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
