@@ -158,7 +158,10 @@ class FeatureNLLUncertainty(_Uncertainty):
     runs without gradient. Outside training, without a clean copy, the error is 0 (the term reduces
     to mean(u)); a training batch without the copy is refused."""
 
-    CLEAN_PASS_NORMS = ("own", "shared")
+    # own: the clean pass's own BatchNorm statistics; shared: the training pass's (SharedBatchStats);
+    # exact: own, but a source the corruption stage left untouched is its own target (error 0), so
+    # u never learns the BatchNorm coupling between the two passes, only what corruption does
+    CLEAN_PASS_NORMS = ("own", "shared", "exact")
 
     def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module],
                  clean_pass_norm: str = "own"):
@@ -169,6 +172,9 @@ class FeatureNLLUncertainty(_Uncertainty):
         self.in_keys = self.in_keys + [C.CLEAN] + [k for e in self._encoders for k in e.in_keys]
         self.needs_clean_inputs = True
         self._stats = SharedBatchStats(self._encoders) if clean_pass_norm == "shared" else None
+        self.exact_untouched = clean_pass_norm == "exact"
+        if self.exact_untouched:
+            self.in_keys = self.in_keys + [C.corrupted_key(m) for m in self.modalities]
 
     def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
         """f of every agent per modality on the uncorrupted input, without gradient."""
@@ -188,8 +194,13 @@ class FeatureNLLUncertainty(_Uncertainty):
 
     def per_source(self, td, fs, us, avail, out):
         have = [avail[..., i] > 0 for i in range(len(fs))]
-        return torch.stack([eq.feature_nll(u, f, f_clean, clean_spread(f_clean, h))
-                            for f, u, f_clean, h in zip(fs, us, self.clean_features(td), have)], -1)
+        clean = self.clean_features(td)
+        targets = clean
+        if self.exact_untouched and C.CLEAN in td.keys():  # the corruption stage's flags [B, A, M]
+            hit = S.corrupted_sources(td, self.modalities)
+            targets = [torch.where(hit[..., i, None], t.to(f.dtype), f.detach()) for i, (t, f) in enumerate(zip(clean, fs))]
+        return torch.stack([eq.feature_nll(u, f, target, clean_spread(c, h))  # the spread: of the clean pass
+                            for f, u, target, c, h in zip(fs, us, targets, clean, have)], -1)
 
 
 class SharedBatchStats:

@@ -8,6 +8,7 @@ import torch
 
 from a2maml import contract as C
 from a2maml.methods import METHODS
+from a2maml.models import stages as S
 from a2maml.objectives import UNCERTAINTY_OBJECTIVES
 from a2maml.testing import random_batch
 from tests.conftest import build
@@ -138,6 +139,49 @@ def test_feature_nll_outside_training_reads_the_batch_itself_as_clean():
     out = model(_batch().exclude(C.CLEAN))
     with pytest.raises(KeyError, match="clean sensor copy"):
         model.losses(out)
+
+
+def test_clean_pass_norm_exact_gives_untouched_sources_no_error_and_broken_ones_the_own_pass_error():
+    """method.clean_pass_norm=exact: a source the corruption stage flagged keeps the own-statistics
+    clean pass's error (the same per-source loss as ``own``), an untouched one is its own target,
+    so its feature_nll is mean(u) exactly (no BatchNorm coupling); the gradient reaches u."""
+    from tensordict import TensorDict
+    from trainers.trainer import clean_sensor_copy
+
+    td = random_batch(8, seed=2)
+    td.set(C.CLEAN, clean_sensor_copy(td))
+    pixels = td.get(C.RGB_PIXELS).clone()
+    pixels[:2] = 0  # frames 0-1: every camera blacked out and flagged, frames 2-7 untouched
+    td.set(C.RGB_PIXELS, pixels)
+    flags = torch.zeros(td.get(C.VALID).shape, dtype=torch.bool)
+    flags[:2] = True
+    td.set(C.corrupted_key("rgb"), flags)
+    per = {}
+    for norm in ("own", "exact"):
+        torch.manual_seed(0)
+        model = build("a2maml", 4, [f"method.clean_pass_norm={norm}"]).train()
+        torch.manual_seed(1)
+        out = model(td.clone())
+        term = model.objective.terms["uncertainty"]
+        fs, us = term.features(out)
+        avail = S.eligible_sources(out, model.modalities).float()
+        per[norm] = term.per_source(out, fs, us, avail, TensorDict({}, batch_size=[]))
+        if norm == "exact":
+            u_mean = torch.stack([u.mean(-1) for u in us], -1)
+            loss = term(out)["loss_uncertainty"]
+    rgb = model.modalities.index("rgb")
+    have = avail[..., rgb] > 0
+    broken, untouched = have.clone(), have.clone()
+    broken[2:], untouched[:2] = False, False
+    assert broken.any() and untouched.any()
+    torch.testing.assert_close(per["exact"][..., rgb][broken], per["own"][..., rgb][broken])
+    torch.testing.assert_close(per["exact"][..., rgb][untouched], u_mean[..., rgb][untouched].detach())
+    assert bool((per["own"][..., rgb][untouched] > u_mean[..., rgb][untouched] + 1e-6).any())  # own: coupling error
+    lidar = model.modalities.index("lidar")  # no lidar flag set: every lidar source is untouched
+    torch.testing.assert_close(per["exact"][..., lidar][avail[..., lidar] > 0],
+                               u_mean[..., lidar][avail[..., lidar] > 0].detach())
+    loss.backward()
+    assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for n, p in model.named_parameters() if "log_var" in n)
 
 
 @pytest.mark.parametrize("norm", ["own", "shared"])
