@@ -377,3 +377,38 @@ def test_a_budget_above_the_fleet_is_the_plain_evaluation_under_the_same_stream(
     budget = evaluate_budgets(model, td, corruption, torch.device("cpu"), [8], ["rho"], stream=3)
     for name in ("auroc", "adr", "package_size_kib", "accept_rate_corrupted"):
         assert budget[f"budget8_rho_{name}"] == pytest.approx(plain[name], nan_ok=True), name
+
+
+def test_u_stats_feed_the_uncertainty_only_and_see_a_horizontal_blur():
+    """encoder.rgb.u_stats: the backbone appends each block's spatial mean and std after its pooled
+    feature; f is the feature of the plain backbone (same weights), only u reads the statistics;
+    and the statistics differ between an image and its horizontally blurred copy."""
+    from a2maml.models.encoders import GaussianHead, SmallCNN
+    torch.manual_seed(0)
+    plain, stats = SmallCNN(), SmallCNN(u_stats=True)
+    stats.load_state_dict(plain.state_dict())  # the option adds no weights to the backbone
+    plain.eval(), stats.eval()
+    pixels = torch.randn(5, 3, 48, 48)
+    h = stats(pixels)
+    assert h.shape == (5, stats.out_dim + stats.stats_dim) and stats.stats_dim == 2 * (16 + 32 + 64)
+    assert torch.allclose(h[:, :stats.out_dim], plain(pixels), atol=1e-6)
+    head = GaussianHead(stats.out_dim, 8, 6.0, stats.stats_dim)
+    f, u = head(h)
+    h2 = h.clone()
+    h2[:, stats.out_dim:] += 1.0  # other statistics: f must not move, u must
+    f2, u2 = head(h2)
+    assert torch.equal(f, f2) and not torch.allclose(u, u2)
+    blurred = torch.nn.functional.avg_pool2d(pixels, (1, 9), stride=1, padding=(0, 4))
+    first_block_std = slice(stats.out_dim + 16, stats.out_dim + 32)
+    assert not torch.allclose(stats(blurred)[:, first_block_std], h[:, first_block_std], atol=1e-2)
+
+
+def test_u_stats_is_built_into_the_model_and_refused_where_it_cannot_apply():
+    model = build("a2maml", 3, ["encoder.rgb.u_stats=true"])
+    enc = next(m for m in model.modules() if isinstance(m, S.GaussianEncoder) and m.modality == "rgb")
+    assert enc.head.log_var.in_features == enc.head.mean.in_features + enc.backbone.stats_dim > enc.head.mean.in_features
+    td = random_batch(batch=3, agents=3)
+    out = model(td)
+    assert torch.isfinite(out.get(C.LOGIT)).all()
+    with pytest.raises(ValueError, match="encoder.rgb.u_stats"):
+        build("a2maml", 3, ["encoder/rgb=resnet18", "encoder.feature_dim=512", "encoder.rgb.u_stats=true"])

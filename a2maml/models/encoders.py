@@ -52,11 +52,17 @@ def _register(table):
 # ----------------------------------------------------------------------------- RGB
 @_register(RGB_BACKBONES)
 class SmallCNN(nn.Module):
-    """Strided 3x3 conv blocks then global average pooling; input uint8 or float [N, 3, H, W]."""
+    """Strided 3x3 conv blocks then global average pooling; input uint8 or float [N, 3, H, W].
+
+    ``u_stats=True`` appends, after the ``out_dim`` pooled feature, the spatial mean and standard
+    deviation of every block's output channels (``stats_dim`` values): what the image's texture is
+    at each scale, so the uncertainty head can see a degraded image (blur removes the fine scales'
+    energy) that the pooled feature alone does not show. ``GaussianHead`` gives them to u only.
+    """
 
     name = "small_cnn"
 
-    def __init__(self, widths: Sequence[int] = (16, 32, 64), norm: str = "batch", **_):
+    def __init__(self, widths: Sequence[int] = (16, 32, 64), norm: str = "batch", u_stats: bool = False, **_):
         super().__init__()
         layers, c_in = [], 3
         for c_out in widths:
@@ -64,9 +70,19 @@ class SmallCNN(nn.Module):
             c_in = c_out
         self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten()).to(memory_format=torch.channels_last)
         self.out_dim = c_in
+        self.u_stats = u_stats
+        self.stats_dim = 2 * sum(widths) if u_stats else 0
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        return self.net(pixels.contiguous(memory_format=torch.channels_last))
+        x = pixels.contiguous(memory_format=torch.channels_last)
+        if not self.u_stats:
+            return self.net(x)
+        stats = []
+        for layer in self.net:
+            x = layer(x)
+            if isinstance(layer, nn.ReLU):  # the end of a block
+                stats += [x.mean((-1, -2)), x.flatten(2).std(-1, correction=0)]
+        return torch.cat([x, *stats], dim=1)
 
 
 @_register(RGB_BACKBONES)
@@ -75,9 +91,12 @@ class ResNet18(nn.Module):
 
     name = "resnet18"
 
-    def __init__(self, weights_path: str | None = None, **_):
+    def __init__(self, weights_path: str | None = None, u_stats: bool = False, **_):
         super().__init__()
         from torchvision.models import resnet18
+
+        if u_stats:
+            raise ValueError("encoder.rgb.u_stats=true is built for encoder/rgb=small_cnn only, not resnet18")
 
         net = resnet18(weights=None)  # never download at run time
         if weights_path:
@@ -86,6 +105,7 @@ class ResNet18(nn.Module):
         net.fc = nn.Identity()
         self.net = net
         self.out_dim = 512
+        self.stats_dim = 0
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.net(pixels)
@@ -326,16 +346,19 @@ class GaussianHead(nn.Module):
 
     u is kept in [-bound, bound] by ``bound * tanh(raw / bound)`` (identity near 0),
     so exp(-u) never overflows; see docs/method.md for why u needs a bound.
+    A backbone with ``stats_dim`` > 0 appends image statistics after its ``in_dim`` feature:
+    f reads the feature only, u the feature and the statistics.
     """
 
-    def __init__(self, in_dim: int, feature_dim: int, bound: float):
+    def __init__(self, in_dim: int, feature_dim: int, bound: float, stats_dim: int = 0):
         super().__init__()
         self.mean = nn.Linear(in_dim, feature_dim)
-        self.log_var = nn.Linear(in_dim, feature_dim)
+        self.log_var = nn.Linear(in_dim + stats_dim, feature_dim)
+        self.in_dim = in_dim
         self.bound = bound
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.mean(h), self.bound * torch.tanh(self.log_var(h) / self.bound)
+        return self.mean(h[:, :self.in_dim]), self.bound * torch.tanh(self.log_var(h) / self.bound)
 
 
 class GaussianMapHead(nn.Module):
