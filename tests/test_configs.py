@@ -152,10 +152,11 @@ def test_a_run_directory_of_the_flat_encoder_keys_builds_the_same_model():
         "feature_dim": 64, "log_var_bound": 6.0, "point_scale": 50.0, "lidar_ego_frame": True,
         "lidar_bev_extent": [-16.0, 112.0, -48.0, 48.0], "lidar_bev_cell": 2.0, "lidar_bev_widths": [16, 32, 32],
         "lidar_bev_strides": [1, 2, 2], "lidar_bev_channels": 8, "norm": "batch"})
-    assert typed(legacy_encoder(flat), EncoderConfig) == typed(compose_config([]).encoder, EncoderConfig)
+    earlier = ["encoder.rgb.u_stats=false"]  # a flat-key run predates u_stats
+    assert typed(legacy_encoder(flat), EncoderConfig) == typed(compose_config(earlier).encoder, EncoderConfig)
     flat.lidar_backbone = "pointnet"
     assert typed(legacy_encoder(flat), EncoderConfig) == typed(
-        compose_config(["encoder/lidar=pointnet"]).encoder, EncoderConfig)
+        compose_config(["encoder/lidar=pointnet", *earlier]).encoder, EncoderConfig)
 
 
 def test_a_composed_config_survives_the_pickling_of_a_sweeps_workers():
@@ -185,12 +186,30 @@ def test_an_added_key_at_its_earlier_value_or_without_effect_keeps_the_fingerpri
         del cfg.method["selection_supervision"], cfg.method["clean_pass_norm"]
         return fingerprint(cfg)
 
+    earlier = ["method.clean_pass_norm=own", "encoder.rgb.u_stats=false"]  # the defaults of session 13 (15 changed them)
     for method in ("single_agent", "a2maml_wo_selection", "a2maml_wo_both", "a2maml_oracle"):
-        assert fingerprint(compose_config([f"method={method}"])) == without_key([f"method={method}"]), method
-    paper = ["method=a2maml", "method.selection_supervision=0"]
+        run = [f"method={method}", *earlier]
+        assert fingerprint(compose_config(run)) == without_key(run), method
+    paper = ["method=a2maml", "method.selection_supervision=0", *earlier]
     assert fingerprint(compose_config(paper)) == without_key(paper)
-    assert fingerprint(compose_config(["method=a2maml"])) != without_key(["method=a2maml"])
+    assert fingerprint(compose_config(["method=a2maml", *earlier])) != without_key(["method=a2maml", *earlier])
     shared = [*paper, "method.clean_pass_norm=shared"]
     assert fingerprint(compose_config(shared)) != without_key(shared)
-    wo_bayesian = ["method=a2maml_wo_bayesian"]  # keeps the learned policy: the weight matters
+    wo_bayesian = ["method=a2maml_wo_bayesian", *earlier]  # keeps the learned policy: the weight matters
     assert fingerprint(compose_config(wo_bayesian)) != without_key(wo_bayesian)
+
+
+def test_encoder_rgb_u_stats_at_its_earlier_value_keeps_the_fingerprint():
+    """encoder.rgb.u_stats came in session 15 (a key three levels deep): false, the earlier model,
+    hashes as a run directory without the key does; true is a different result."""
+    from trainers.train import fingerprint
+
+    def without_key(overrides):
+        cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
+        del cfg.encoder.rgb["u_stats"]
+        return fingerprint(cfg)
+
+    off = ["encoder.rgb.u_stats=false"]
+    assert fingerprint(compose_config(off)) == without_key(off)
+    on = ["encoder.rgb.u_stats=true"]
+    assert fingerprint(compose_config(on)) != without_key(on)

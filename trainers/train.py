@@ -55,7 +55,7 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "lo
 # keys added after runs were published, with the value that reproduces those runs: at that value
 # a key is left out of the fingerprint, so earlier runs (whose config.yaml lacks it) keep theirs
 # and skip_done / resume / evaluation still find them; any other value is a different result
-_ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own"}
+_ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False}
 
 
 def fingerprint(cfg: DictConfig) -> str:
@@ -71,9 +71,12 @@ def fingerprint(cfg: DictConfig) -> str:
                                                   and not method.get("selection_oracle")):
         method["selection_supervision"] = 0.0  # no learned policy: the term is not built, its weight changes nothing
     for dotted, unchanged in _ADDED_KEYS.items():
-        node, leaf = dotted.split(".")
-        if isinstance(c.get(node), dict) and leaf in c[node] and c[node][leaf] == unchanged:
-            del c[node][leaf]
+        *path, leaf = dotted.split(".")
+        node = c
+        for name in path:
+            node = node.get(name) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf in node and node[leaf] == unchanged:
+            del node[leaf]
     world = world_size()
     if world > 1:  # DDP trains on other batches: not the one-process run's result (single runs keep their hash)
         c["world_size"] = world

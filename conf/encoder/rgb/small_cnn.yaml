@@ -1,3 +1,4 @@
 # Strided 3x3 conv blocks and global average pooling (a2maml.models.encoders.SmallCNN).
 backbone: small_cnn
 widths: [16, 32, 64]
+u_stats: true     # u also reads each block's spatial mean and std (image texture per scale; false = the earlier head; docs/method.md)
