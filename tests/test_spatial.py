@@ -401,6 +401,10 @@ def test_u_stats_feed_the_uncertainty_only_and_see_a_horizontal_blur():
     blurred = torch.nn.functional.avg_pool2d(pixels, (1, 9), stride=1, padding=(0, 4))
     first_block_std = slice(stats.out_dim + 16, stats.out_dim + 32)
     assert not torch.allclose(stats(blurred)[:, first_block_std], h[:, first_block_std], atol=1e-2)
+    stats.train()
+    black = torch.zeros(4, 3, 48, 48)  # a blacked-out camera: channels constant over the image, std 0
+    head(stats(black))[1].sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in stats.parameters() if p.grad is not None)
 
 
 def test_u_stats_is_built_into_the_model_and_refused_where_it_cannot_apply():
