@@ -301,10 +301,11 @@ class SelectionSupervisionLoss(LossTerm):
     the policy learns from them: it is applied to the detached tokens, so u keeps learning from
     its own objective alone (rho_auroc still measures that, not the flags)."""
 
-    def __init__(self, modalities: Sequence[str], weight: float, policy: nn.Module):
+    def __init__(self, modalities: Sequence[str], weight: float, policy: nn.Module, balanced: bool = False):
         super().__init__()
         self.modalities = list(modalities)
         self.weight = weight
+        self.balanced = balanced  # clean and corrupted sources weigh half each (eq.selection_supervision)
         self._policy = (policy,)  # a tuple: not a submodule (it lives in the pipeline)
         self.in_keys = [k for m in self.modalities for k in (S.rho_key(m), C.available_key(m))]
         self.in_keys += [C.VALID, C.IN_RANGE]
@@ -314,7 +315,8 @@ class SelectionSupervisionLoss(LossTerm):
         links = S.eligible(td, self.modalities) & S.collaborator_links(td)[..., None]  # [B, A, M]
         rho = S.stack_keys(td, [S.rho_key(m) for m in self.modalities]).detach()
         prob = self._policy[0].logits(rho).softmax(-1)[..., 1]  # Eq. 3 on the tokens, as the forward pass
-        loss = eq.selection_supervision(prob, S.corrupted_sources(td, self.modalities), links.to(prob.dtype))
+        loss = eq.selection_supervision(prob, S.corrupted_sources(td, self.modalities), links.to(prob.dtype),
+                                        balanced=self.balanced)
         return TensorDict({"loss_selection": self.weight * loss}, batch_size=[])
 
 

@@ -442,3 +442,22 @@ def test_a_delay_that_is_not_a_float_per_agent_is_refused_by_name():
     for wrong in (torch.zeros(4, TRAINED_AGENTS, dtype=torch.long), torch.zeros(4, TRAINED_AGENTS, 2)):
         with pytest.raises(ValueError, match=r"'agents', 'delay'.*expected a floating dtype with 2 dims"):
             model(td.clone().set(C.DELAY, wrong))
+
+
+def test_balanced_selection_supervision_weighs_each_class_half_by_hand():
+    """method.selection_supervision_balanced: the mean of the clean sources' mean BCE and the
+    corrupted sources' mean BCE (one clean and three corrupted links: the clean one weighs 1/2, not
+    1/4); a batch with one class only is that class's mean; ineligible links count for nothing."""
+    from a2maml.models import equations as eq
+    prob = torch.tensor([0.9, 0.2, 0.6, 0.3, 0.5])
+    corrupted = torch.tensor([False, True, True, True, False])
+    weight = torch.tensor([1.0, 1.0, 1.0, 1.0, 0.0])  # the last link is not eligible
+    bce = -torch.where(corrupted, (1 - prob).log(), prob.log())
+    torch.testing.assert_close(eq.selection_supervision(prob, corrupted, weight, balanced=True),
+                               0.5 * bce[0] + 0.5 * bce[1:4].mean())
+    torch.testing.assert_close(eq.selection_supervision(prob, corrupted, weight), bce[:4].mean())
+    only_corrupted = torch.tensor([0.0, 1.0, 1.0, 1.0, 0.0])
+    torch.testing.assert_close(eq.selection_supervision(prob, corrupted, only_corrupted, balanced=True),
+                               bce[1:4].mean())
+    model = build("a2maml", TRAINED_AGENTS, "method.selection_supervision_balanced=true")
+    assert model.objective.terms["selection"].balanced

@@ -55,7 +55,8 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "lo
 # keys added after runs were published, with the value that reproduces those runs: at that value
 # a key is left out of the fingerprint, so earlier runs (whose config.yaml lacks it) keep theirs
 # and skip_done / resume / evaluation still find them; any other value is a different result
-_ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False}
+_ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False,
+               "method.selection_supervision_balanced": False}
 
 
 def fingerprint(cfg: DictConfig) -> str:

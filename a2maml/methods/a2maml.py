@@ -39,6 +39,8 @@ class A2MAMLConfig(MethodConfig):
     # feature_nll's clean pass: "own" BatchNorm statistics (sessions 7-12) or the training pass's
     # "shared" ones (objectives.SharedBatchStats); a default for the same reason (_ADDED_KEYS)
     clean_pass_norm: str = "own"
+    # the supervision's two classes (clean, corrupted) weigh half each, whatever p (session 15; _ADDED_KEYS)
+    selection_supervision_balanced: bool = False
 
 
 class A2MAML(Method):
@@ -86,7 +88,8 @@ class A2MAML(Method):
             self.objective.add("communication", O.CommunicationLoss(mods, comm_weight, self._bytes_per_modality()))
         supervision = O.check_weight("method.selection_supervision", cfg.selection_supervision)
         if self.uses_tokens and supervision > 0:  # like the bandwidth term: only a learned policy has it to learn
-            self.objective.add("selection", O.SelectionSupervisionLoss(mods, supervision, self.policy))
+            self.objective.add("selection", O.SelectionSupervisionLoss(mods, supervision, self.policy,
+                                                                          cfg.selection_supervision_balanced))
 
     @property
     def policy(self) -> S.SelectionPolicy | None:

@@ -74,17 +74,26 @@ def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, b
     return fused, fused_u, any_chosen.any(-1)
 
 
-def selection_supervision(prob: torch.Tensor, corrupted: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def selection_supervision(prob: torch.Tensor, corrupted: torch.Tensor, weight: torch.Tensor,
+                          balanced: bool = False) -> torch.Tensor:
     """The selection supervision term (``method.selection_supervision``; not in the paper): the
     binary cross-entropy of pi_theta's accept probability (Eq. 3) against "this source is not
     corrupted", averaged over the sources of ``weight`` (the eligible collaborator links): the
     oracle selection (accept exactly the clean sources) distilled into a policy that reads the
     tokens alone. The flags are the training target only; the decision never reads them.
+    ``balanced`` (``method.selection_supervision_balanced``): the clean and the corrupted sources
+    each carry half of the weight (the mean of the two classes' mean BCE; one class alone when the
+    batch lacks the other), so the learned threshold does not follow the training corruption
+    rate p: the policy then accepts where a source looks clean more likely than corrupted.
     prob, weight float [...], corrupted bool [...] -> scalar."""
     target = (~corrupted).to(prob.dtype)
     p = prob.clamp(1e-6, 1 - 1e-6)
     bce = -(target * p.log() + (1 - target) * (1 - p).log())
-    return (bce * weight).sum() / weight.sum().clamp_min(1.0)
+    if not balanced:
+        return (bce * weight).sum() / weight.sum().clamp_min(1.0)
+    per_class = [((bce * w).sum() / w.sum(), w.sum() > 0) for w in (weight * target, weight * (1 - target))]
+    present = [loss for loss, has in per_class if has]
+    return torch.stack(present).mean() if present else (bce * weight).sum()
 
 
 def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: torch.Tensor | float = 1.0) -> torch.Tensor:
