@@ -163,11 +163,21 @@ class FeatureNLLUncertainty(_Uncertainty):
     # u never learns the BatchNorm coupling between the two passes, only what corruption does
     CLEAN_PASS_NORMS = ("own", "shared", "exact")
 
+    # all: the clean pass encodes every source; corrupted (with exact only): just the sources the
+    # corruption stage touched, the only ones whose target it gives (a quarter to a half of the step)
+    CLEAN_PASS_SOURCES = ("all", "corrupted")
+
     def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module],
-                 clean_pass_norm: str = "own"):
+                 clean_pass_norm: str = "own", clean_pass_sources: str = "all"):
         super().__init__(modalities, weight)
         if clean_pass_norm not in self.CLEAN_PASS_NORMS:
             raise ValueError(f"method.clean_pass_norm={clean_pass_norm!r}; choose from {list(self.CLEAN_PASS_NORMS)}")
+        if clean_pass_sources not in self.CLEAN_PASS_SOURCES:
+            raise ValueError(f"method.clean_pass_sources={clean_pass_sources!r}; choose from {list(self.CLEAN_PASS_SOURCES)}")
+        if clean_pass_sources == "corrupted" and clean_pass_norm != "exact":
+            raise ValueError(f"method.clean_pass_sources=corrupted needs method.clean_pass_norm=exact (got "
+                             f"{clean_pass_norm!r}): only then do the untouched sources need no clean pass")
+        self.corrupted_only = clean_pass_sources == "corrupted"
         self._encoders = tuple(encoders)  # a tuple: not submodules (they live in the pipeline)
         self.in_keys = self.in_keys + [C.CLEAN] + [k for e in self._encoders for k in e.in_keys]
         self.needs_clean_inputs = True
@@ -176,8 +186,10 @@ class FeatureNLLUncertainty(_Uncertainty):
         if self.exact_untouched:
             self.in_keys = self.in_keys + [C.corrupted_key(m) for m in self.modalities]
 
-    def clean_features(self, td: TensorDictBase) -> list[torch.Tensor]:
-        """f of every agent per modality on the uncorrupted input, without gradient."""
+    def clean_features(self, td: TensorDictBase, only: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """f of every agent per modality on the uncorrupted input, without gradient. ``only``
+        [B, A, M] bool: encode just those sources (the others get the encoder's f = 0 of a
+        missing input), so the BatchNorm statistics are those of the encoded sources."""
         if C.CLEAN not in td.keys():
             if self.training:
                 raise KeyError(f"method.uncertainty_objective=feature_nll trains on the batch's clean sensor copy "
@@ -185,6 +197,12 @@ class FeatureNLLUncertainty(_Uncertainty):
             return [td.get(S.feature_key(m)).detach() for m in self.modalities]
         agents = td.get(C.AGENTS).copy()  # shallow: only the sensor subtrees are replaced
         agents.update(td.get(C.CLEAN))
+        if only is not None:
+            for i, m in enumerate(self.modalities):
+                sub = agents.get(m).copy()  # a new subtree: the batch's own entries stay as they are
+                key = C.available_key(m)[2:]
+                sub.set(key, sub.get(key) & only[..., i])
+                agents.set(m, sub)
         clean = td.exclude(C.CLEAN, C.AGENTS)
         clean.set(C.AGENTS, agents)
         with torch.no_grad(), (self._stats.replay() if self._stats is not None and self.training else nullcontext()):
@@ -194,13 +212,16 @@ class FeatureNLLUncertainty(_Uncertainty):
 
     def per_source(self, td, fs, us, avail, out):
         have = [avail[..., i] > 0 for i in range(len(fs))]
-        clean = self.clean_features(td)
+        exact = self.exact_untouched and C.CLEAN in td.keys()
+        hit = S.corrupted_sources(td, self.modalities) if exact else None  # the corruption stage's flags [B, A, M]
+        clean = self.clean_features(td, only=hit if self.corrupted_only else None)
         targets = clean
-        if self.exact_untouched and C.CLEAN in td.keys():  # the corruption stage's flags [B, A, M]
-            hit = S.corrupted_sources(td, self.modalities)
+        if exact:
             targets = [torch.where(hit[..., i, None], t.to(f.dtype), f.detach()) for i, (t, f) in enumerate(zip(clean, fs))]
-        return torch.stack([eq.feature_nll(u, f, target, clean_spread(c, h))  # the spread: of the clean pass
-                            for f, u, target, c, h in zip(fs, us, targets, clean, have)], -1)
+        # the spread: of the clean pass, or, where it encoded only the corrupted sources, of the targets
+        spreads = targets if self.corrupted_only else clean
+        return torch.stack([eq.feature_nll(u, f, target, clean_spread(c, h))
+                            for f, u, target, c, h in zip(fs, us, targets, spreads, have)], -1)
 
 
 class SharedBatchStats:

@@ -223,3 +223,57 @@ def test_the_clean_pass_with_shared_batch_statistics_sees_no_error_on_untouched_
     assert all(p.grad is not None for p in model.policy.parameters())
     with pytest.raises(ValueError, match="method.clean_pass_norm='global'"):
         build("a2maml", 4, ["method.clean_pass_norm=global"])
+
+
+def test_clean_pass_of_the_corrupted_sources_only_encodes_just_them_and_keeps_exacts_losses_elsewhere():
+    """method.clean_pass_sources=corrupted (with exact): the clean pass runs the encoder on the clean
+    inputs of the flagged sources only (the backbone sees exactly their pre-corruption pixels, and a
+    modality with no flag is not encoded again at all); an untouched source's feature_nll stays
+    mean(u), the batch's own availability is left as it was, and the gradient reaches u."""
+    from tensordict import TensorDict
+    from trainers.trainer import clean_sensor_copy
+
+    td = random_batch(8, seed=2)
+    td.set(C.CLEAN, clean_sensor_copy(td))
+    clean_pixels = td.get(C.RGB_PIXELS).clone()
+    pixels = clean_pixels.clone()
+    pixels[:2] = 0  # frames 0-1: every camera blacked out and flagged, frames 2-7 untouched
+    td.set(C.RGB_PIXELS, pixels)
+    flags = torch.zeros(td.get(C.VALID).shape, dtype=torch.bool)
+    flags[:2] = True
+    td.set(C.corrupted_key("rgb"), flags)
+    torch.manual_seed(0)
+    model = build("a2maml", 4, ["method.clean_pass_sources=corrupted"]).train()
+    out = model(td.clone())
+    seen = {}
+    encoders = {e.modality: e for e in model.pipeline if isinstance(e, S.GaussianEncoder)}
+    for m, enc in encoders.items():
+        enc.backbone.register_forward_hook(lambda mod, args, res, m=m: seen.setdefault(m, []).append(args[0].detach()))
+    term = model.objective.terms["uncertainty"]
+    fs, us = term.features(out)
+    avail = S.eligible_sources(out, model.modalities).float()
+    available_before = out.get(C.RGB_AVAILABLE).clone()
+    per = term.per_source(out, fs, us, avail, TensorDict({}, batch_size=[]))
+    rgb, lidar = model.modalities.index("rgb"), model.modalities.index("lidar")
+    have = avail[..., rgb] > 0
+    broken = have & flags
+    assert broken.any() and (have & ~flags).any()
+    assert "lidar" not in seen  # no lidar flag: no lidar clean pass
+    (encoded,) = seen["rgb"]
+    assert encoded.shape[0] == int(broken.sum())
+    as_clean = out.clone()
+    as_clean.set(C.RGB_PIXELS, clean_pixels)
+    prepared, _, _ = encoders["rgb"]._prepare(as_clean)  # the encoder's own input preparation
+    torch.testing.assert_close(encoded, prepared[broken.flatten()])
+    assert not torch.equal(encoded, encoders["rgb"]._prepare(out)[0][broken.flatten()])  # not the blacked-out ones
+    u_mean = torch.stack([u.mean(-1) for u in us], -1)
+    torch.testing.assert_close(per[..., rgb][have & ~flags], u_mean[..., rgb][have & ~flags].detach())
+    assert bool((per[..., rgb][broken] > u_mean[..., rgb][broken] + 1e-3).all())  # a blackout moves f
+    torch.testing.assert_close(per[..., lidar][avail[..., lidar] > 0], u_mean[..., lidar][avail[..., lidar] > 0].detach())
+    assert torch.equal(out.get(C.RGB_AVAILABLE), available_before)
+    term(out)["loss_uncertainty"].backward()
+    assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for n, p in model.named_parameters() if "log_var" in n)
+    with pytest.raises(ValueError, match="method.clean_pass_sources=corrupted needs method.clean_pass_norm=exact"):
+        build("a2maml", 4, ["method.clean_pass_sources=corrupted", "method.clean_pass_norm=own"])
+    with pytest.raises(ValueError, match="method.clean_pass_sources='some'"):
+        build("a2maml", 4, ["method.clean_pass_sources=some"])

@@ -41,6 +41,8 @@ class A2MAMLConfig(MethodConfig):
     clean_pass_norm: str = "own"
     # the supervision's two classes (clean, corrupted) weigh half each, whatever p (session 15; _ADDED_KEYS)
     selection_supervision_balanced: bool = False
+    # feature_nll's clean pass encodes every source ("all") or, with exact, the corrupted ones only (_ADDED_KEYS)
+    clean_pass_sources: str = "all"
 
 
 class A2MAML(Method):
@@ -80,7 +82,8 @@ class A2MAML(Method):
         # the objective's A2MAML terms (a2maml/objectives.py): the uncertainty term of
         # ``uncertainty_objective`` and, with a learned policy, the bandwidth price
         weight = O.check_weight("method.uncertainty_weight", cfg.uncertainty_weight)
-        extra = {"eq8": {}, "evidence": {"feature_sizes": self.feature_sizes}, "feature_nll": {"encoders": encoders, "clean_pass_norm": cfg.clean_pass_norm}}
+        extra = {"eq8": {}, "evidence": {"feature_sizes": self.feature_sizes}, "feature_nll": {"encoders": encoders, "clean_pass_norm": cfg.clean_pass_norm,
+                                                            "clean_pass_sources": cfg.clean_pass_sources}}
         term = O.UNCERTAINTY_OBJECTIVES[cfg.uncertainty_objective]
         self.objective.add("uncertainty", term(mods, weight, **extra[cfg.uncertainty_objective]))
         comm_weight = O.check_weight("method.comm_weight", cfg.comm_weight)
