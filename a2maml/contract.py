@@ -105,6 +105,13 @@ def corruption_type_key(modality: str) -> tuple[str, str, str]:
     return (AGENTS, modality, "corruption_type")
 
 
+def feature_error_key(modality: str) -> tuple[str, str, str]:
+    """float32 [B, A]: how far the corruption moved the source's feature, mean over D of
+    (f - f_clean)^2 / spread (training only: feature_nll writes it, the selection supervision of
+    ``method.selection_target=feature_error`` reads it; never a model input)."""
+    return (AGENTS, modality, "feature_error")
+
+
 # Keys a model must never read (tests check the method graphs against this).
-DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type")
+DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type", "feature_error")
 DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT, ZONE_DISTANCE, CLEAN)

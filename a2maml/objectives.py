@@ -178,6 +178,8 @@ class FeatureNLLUncertainty(_Uncertainty):
             raise ValueError(f"method.clean_pass_sources=corrupted needs method.clean_pass_norm=exact (got "
                              f"{clean_pass_norm!r}): only then do the untouched sources need no clean pass")
         self.corrupted_only = clean_pass_sources == "corrupted"
+        # per source, how far the corruption moved f: the target of method.selection_target=feature_error
+        self.writes = [C.feature_error_key(m) for m in self.modalities]
         self._encoders = tuple(encoders)  # a tuple: not submodules (they live in the pipeline)
         self.in_keys = self.in_keys + [C.CLEAN] + [k for e in self._encoders for k in e.in_keys]
         self.needs_clean_inputs = True
@@ -219,9 +221,11 @@ class FeatureNLLUncertainty(_Uncertainty):
         if exact:
             targets = [torch.where(hit[..., i, None], t.to(f.dtype), f.detach()) for i, (t, f) in enumerate(zip(clean, fs))]
         # the spread: of the clean pass, or, where it encoded only the corrupted sources, of the targets
-        spreads = targets if self.corrupted_only else clean
-        return torch.stack([eq.feature_nll(u, f, target, clean_spread(c, h))
-                            for f, u, target, c, h in zip(fs, us, targets, spreads, have)], -1)
+        spreads = [clean_spread(c, h) for c, h in zip(targets if self.corrupted_only else clean, have)]
+        for m, f, target, spread in zip(self.modalities, fs, targets, spreads):
+            td.set(C.feature_error_key(m), ((f.detach() - target.to(f.dtype)).square() / spread).mean(-1))
+        return torch.stack([eq.feature_nll(u, f, target, spread)
+                            for f, u, target, spread in zip(fs, us, targets, spreads)], -1)
 
 
 class SharedBatchStats:
@@ -322,22 +326,41 @@ class SelectionSupervisionLoss(LossTerm):
     the policy learns from them: it is applied to the detached tokens, so u keeps learning from
     its own objective alone (rho_auroc still measures that, not the flags)."""
 
-    def __init__(self, modalities: Sequence[str], weight: float, policy: nn.Module, balanced: bool = False):
+    # what "reject" means: "corrupted", the corruption stage's flags (the oracle's choice), or
+    # "feature_error", the corruption moved the feature further than ``error_threshold`` times the
+    # clean features' spread (feature_nll's error, C.feature_error_key): a source that is broken but
+    # still informative (a scan with some rays dropped) is then taught to be accepted
+    TARGETS = ("corrupted", "feature_error")
+
+    def __init__(self, modalities: Sequence[str], weight: float, policy: nn.Module, balanced: bool = False,
+                 target: str = "corrupted", error_threshold: float = 1.0):
         super().__init__()
+        if target not in self.TARGETS:
+            raise ValueError(f"method.selection_target={target!r}; choose from {list(self.TARGETS)}")
+        if not (math.isfinite(float(error_threshold)) and float(error_threshold) > 0):
+            raise ValueError(f"method.selection_error_threshold must be a finite number > 0, got {error_threshold!r}")
         self.modalities = list(modalities)
         self.weight = weight
         self.balanced = balanced  # clean and corrupted sources weigh half each (eq.selection_supervision)
+        self.target, self.error_threshold = target, float(error_threshold)
         self._policy = (policy,)  # a tuple: not a submodule (it lives in the pipeline)
         self.in_keys = [k for m in self.modalities for k in (S.rho_key(m), C.available_key(m))]
         self.in_keys += [C.VALID, C.IN_RANGE]
+        if target == "feature_error":
+            self.in_keys += [C.feature_error_key(m) for m in self.modalities]
         self.out_keys = ["loss_selection"]
+
+    def rejected(self, td: TensorDictBase) -> torch.Tensor:
+        """[B, A, M] bool: the sources the policy is taught to reject."""
+        if self.target == "corrupted":
+            return S.corrupted_sources(td, self.modalities)
+        return S.stack_keys(td, [C.feature_error_key(m) for m in self.modalities]) > self.error_threshold
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         links = S.eligible(td, self.modalities) & S.collaborator_links(td)[..., None]  # [B, A, M]
         rho = S.stack_keys(td, [S.rho_key(m) for m in self.modalities]).detach()
         prob = self._policy[0].logits(rho).softmax(-1)[..., 1]  # Eq. 3 on the tokens, as the forward pass
-        loss = eq.selection_supervision(prob, S.corrupted_sources(td, self.modalities), links.to(prob.dtype),
-                                        balanced=self.balanced)
+        loss = eq.selection_supervision(prob, self.rejected(td), links.to(prob.dtype), balanced=self.balanced)
         return TensorDict({"loss_selection": self.weight * loss}, batch_size=[])
 
 
@@ -355,7 +378,13 @@ class Objective(nn.Module):
 
     @property
     def in_keys(self) -> list:
-        return list(dict.fromkeys(k for t in self.terms.values() for k in t.in_keys))
+        """What the terms read from the model's output: not what an earlier term writes (``writes``),
+        as for a TensorDictSequential."""
+        keys, written = [], set()
+        for term in self.terms.values():
+            keys += [k for k in term.in_keys if k not in written]
+            written.update(getattr(term, "writes", ()))
+        return list(dict.fromkeys(keys))
 
     @property
     def needs_clean_inputs(self) -> bool:

@@ -15,7 +15,8 @@ from tests.conftest import build
 
 CASES = [(m, []) for m in sorted(METHODS)] + [
     ("a2maml", [f"method.uncertainty_objective={o}"]) for o in UNCERTAINTY_OBJECTIVES] + [
-    ("a2maml", ["method.hazard_weight=0.5"]), ("v2x_vit", ["method.hazard_weight=0.5"])]
+    ("a2maml", ["method.hazard_weight=0.5"]), ("v2x_vit", ["method.hazard_weight=0.5"]),
+    ("a2maml", ["method.selection_target=feature_error"])]
 
 
 def _batch():
@@ -277,3 +278,53 @@ def test_clean_pass_of_the_corrupted_sources_only_encodes_just_them_and_keeps_ex
         build("a2maml", 4, ["method.clean_pass_sources=corrupted", "method.clean_pass_norm=own"])
     with pytest.raises(ValueError, match="method.clean_pass_sources='some'"):
         build("a2maml", 4, ["method.clean_pass_sources=some"])
+
+
+def test_the_feature_error_selection_target_rejects_sources_whose_feature_moved_beyond_the_threshold():
+    """method.selection_target=feature_error: feature_nll writes, per source, the mean of
+    (f - f_clean)^2 / spread (0 where the corruption left the source alone, exact), and the policy's
+    supervision is the BCE against "error <= threshold" (by hand), not against the corruption flags;
+    the objective does not ask the model's output for the key an earlier term writes; bad settings
+    are refused by name."""
+    from a2maml.models import equations as eq
+    from trainers.trainer import clean_sensor_copy
+
+    td = random_batch(8, seed=2)
+    td.set(C.CLEAN, clean_sensor_copy(td))
+    pixels = td.get(C.RGB_PIXELS).clone()
+    pixels[:2] = 0  # frames 0-1: blacked out; frames 2-3 flagged but left as they were
+    td.set(C.RGB_PIXELS, pixels)
+    flags = torch.zeros(td.get(C.VALID).shape, dtype=torch.bool)
+    flags[:4] = True
+    td.set(C.corrupted_key("rgb"), flags)
+    torch.manual_seed(0)
+    model = build("a2maml", 4, ["method.selection_target=feature_error", "method.selection_error_threshold=0.5"]).train()
+    out = model(td.clone())
+    assert C.feature_error_key("rgb") not in model.objective.in_keys
+    losses = model.losses(out)
+    error = out.get(C.feature_error_key("rgb"))
+    have = out.get(C.RGB_AVAILABLE) & out.get(C.VALID)
+    assert torch.equal(error[have & ~flags], torch.zeros_like(error[have & ~flags]))  # untouched: no error
+    # a blackout moves f further than a flag on an unchanged image (only the two passes' BatchNorm
+    # statistics differ there): a threshold between them rejects the first and accepts the second
+    moved, unmoved = error[:2][have[:2]], error[2:4][have[2:4]]
+    assert bool(moved.min() > unmoved.max())
+    term = model.objective.terms["selection"]
+    assert term.error_threshold == 0.5
+    term.error_threshold = float(moved.min() + unmoved.max()) / 2
+    rejected = term.rejected(out)
+    mods = model.modalities
+    assert torch.equal(rejected[..., mods.index("rgb")], error > term.error_threshold)
+    assert not torch.equal(rejected[..., mods.index("rgb")] & have, flags & have)  # not the flags
+    links = S.eligible(out, mods) & S.collaborator_links(out)[..., None]
+    rho = S.stack_keys(out, [S.rho_key(m) for m in mods]).detach()
+    prob = model.policy.logits(rho).softmax(-1)[..., 1]
+    by_hand = 1.0 * eq.selection_supervision(prob, rejected, links.float())
+    torch.testing.assert_close(term(out)["loss_selection"], by_hand)
+    assert torch.isfinite(losses["loss_selection"])
+    with pytest.raises(ValueError, match="method.selection_target='flags'"):
+        build("a2maml", 4, ["method.selection_target=flags"])
+    with pytest.raises(ValueError, match="needs method.uncertainty_objective=feature_nll"):
+        build("a2maml", 4, ["method.selection_target=feature_error", "method.uncertainty_objective=eq8"])
+    with pytest.raises(ValueError, match="method.selection_error_threshold"):
+        build("a2maml", 4, ["method.selection_target=feature_error", "method.selection_error_threshold=0"])

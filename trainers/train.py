@@ -56,7 +56,8 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "lo
 # a key is left out of the fingerprint, so earlier runs (whose config.yaml lacks it) keep theirs
 # and skip_done / resume / evaluation still find them; any other value is a different result
 _ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False,
-               "method.selection_supervision_balanced": False, "method.clean_pass_sources": "all"}
+               "method.selection_supervision_balanced": False, "method.clean_pass_sources": "all",
+               "method.selection_target": "corrupted", "method.selection_error_threshold": 1.0}
 
 
 def fingerprint(cfg: DictConfig) -> str:

@@ -43,6 +43,10 @@ class A2MAMLConfig(MethodConfig):
     selection_supervision_balanced: bool = False
     # feature_nll's clean pass encodes every source ("all") or, with exact, the corrupted ones only (_ADDED_KEYS)
     clean_pass_sources: str = "all"
+    # what the selection supervision teaches to reject: the corruption flags ("corrupted") or a feature
+    # moved by the corruption beyond selection_error_threshold x the clean spread ("feature_error"; _ADDED_KEYS)
+    selection_target: str = "corrupted"
+    selection_error_threshold: float = 1.0
 
 
 class A2MAML(Method):
@@ -91,8 +95,12 @@ class A2MAML(Method):
             self.objective.add("communication", O.CommunicationLoss(mods, comm_weight, self._bytes_per_modality()))
         supervision = O.check_weight("method.selection_supervision", cfg.selection_supervision)
         if self.uses_tokens and supervision > 0:  # like the bandwidth term: only a learned policy has it to learn
-            self.objective.add("selection", O.SelectionSupervisionLoss(mods, supervision, self.policy,
-                                                                          cfg.selection_supervision_balanced))
+            if cfg.selection_target == "feature_error" and cfg.uncertainty_objective != "feature_nll":
+                raise ValueError("method.selection_target=feature_error learns from feature_nll's feature error; "
+                                 f"it needs method.uncertainty_objective=feature_nll (got {cfg.uncertainty_objective!r})")
+            self.objective.add("selection", O.SelectionSupervisionLoss(
+                mods, supervision, self.policy, cfg.selection_supervision_balanced,
+                target=cfg.selection_target, error_threshold=cfg.selection_error_threshold))
 
     @property
     def policy(self) -> S.SelectionPolicy | None:
