@@ -163,9 +163,10 @@ class FeatureNLLUncertainty(_Uncertainty):
     # u never learns the BatchNorm coupling between the two passes, only what corruption does
     CLEAN_PASS_NORMS = ("own", "shared", "exact")
 
-    # all: the clean pass encodes every source; corrupted (with exact only): just the sources the
-    # corruption stage touched, the only ones whose target it gives (a quarter to a half of the step)
-    CLEAN_PASS_SOURCES = ("all", "corrupted")
+    # all: the clean pass encodes every source; needed: only the sources whose target it gives, i.e.
+    # with exact the ones the corruption stage touched (a third of the training step at p = 0.3),
+    # with own or shared every source (the same as all)
+    CLEAN_PASS_SOURCES = ("all", "needed")
 
     def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module],
                  clean_pass_norm: str = "own", clean_pass_sources: str = "all"):
@@ -174,10 +175,7 @@ class FeatureNLLUncertainty(_Uncertainty):
             raise ValueError(f"method.clean_pass_norm={clean_pass_norm!r}; choose from {list(self.CLEAN_PASS_NORMS)}")
         if clean_pass_sources not in self.CLEAN_PASS_SOURCES:
             raise ValueError(f"method.clean_pass_sources={clean_pass_sources!r}; choose from {list(self.CLEAN_PASS_SOURCES)}")
-        if clean_pass_sources == "corrupted" and clean_pass_norm != "exact":
-            raise ValueError(f"method.clean_pass_sources=corrupted needs method.clean_pass_norm=exact (got "
-                             f"{clean_pass_norm!r}): only then do the untouched sources need no clean pass")
-        self.corrupted_only = clean_pass_sources == "corrupted"
+        self.corrupted_only = clean_pass_sources == "needed" and clean_pass_norm == "exact"
         # per source, how far the corruption moved f: the target of method.selection_target=feature_error
         self.writes = [C.feature_error_key(m) for m in self.modalities]
         self._encoders = tuple(encoders)  # a tuple: not submodules (they live in the pipeline)

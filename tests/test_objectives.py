@@ -160,7 +160,8 @@ def test_clean_pass_norm_exact_gives_untouched_sources_no_error_and_broken_ones_
     per = {}
     for norm in ("own", "exact"):
         torch.manual_seed(0)
-        model = build("a2maml", 4, [f"method.clean_pass_norm={norm}"]).train()
+        # the full clean pass (all): the one whose BatchNorm statistics equal own's
+        model = build("a2maml", 4, [f"method.clean_pass_norm={norm}", "method.clean_pass_sources=all"]).train()
         torch.manual_seed(1)
         out = model(td.clone())
         term = model.objective.terms["uncertainty"]
@@ -226,8 +227,8 @@ def test_the_clean_pass_with_shared_batch_statistics_sees_no_error_on_untouched_
         build("a2maml", 4, ["method.clean_pass_norm=global"])
 
 
-def test_clean_pass_of_the_corrupted_sources_only_encodes_just_them_and_keeps_exacts_losses_elsewhere():
-    """method.clean_pass_sources=corrupted (with exact): the clean pass runs the encoder on the clean
+def test_clean_pass_of_the_needed_sources_only_encodes_the_corrupted_ones_and_keeps_exacts_losses_elsewhere():
+    """method.clean_pass_sources=needed (with exact): the clean pass runs the encoder on the clean
     inputs of the flagged sources only (the backbone sees exactly their pre-corruption pixels, and a
     modality with no flag is not encoded again at all); an untouched source's feature_nll stays
     mean(u), the batch's own availability is left as it was, and the gradient reaches u."""
@@ -244,7 +245,7 @@ def test_clean_pass_of_the_corrupted_sources_only_encodes_just_them_and_keeps_ex
     flags[:2] = True
     td.set(C.corrupted_key("rgb"), flags)
     torch.manual_seed(0)
-    model = build("a2maml", 4, ["method.clean_pass_sources=corrupted"]).train()
+    model = build("a2maml", 4, ["method.clean_pass_sources=needed", "method.clean_pass_norm=exact"]).train()
     out = model(td.clone())
     seen = {}
     encoders = {e.modality: e for e in model.pipeline if isinstance(e, S.GaussianEncoder)}
@@ -274,8 +275,8 @@ def test_clean_pass_of_the_corrupted_sources_only_encodes_just_them_and_keeps_ex
     assert torch.equal(out.get(C.RGB_AVAILABLE), available_before)
     term(out)["loss_uncertainty"].backward()
     assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for n, p in model.named_parameters() if "log_var" in n)
-    with pytest.raises(ValueError, match="method.clean_pass_sources=corrupted needs method.clean_pass_norm=exact"):
-        build("a2maml", 4, ["method.clean_pass_sources=corrupted", "method.clean_pass_norm=own"])
+    own = build("a2maml", 4, ["method.clean_pass_sources=needed", "method.clean_pass_norm=own"])
+    assert not own.objective.terms["uncertainty"].corrupted_only  # own: every source needs its clean pass
     with pytest.raises(ValueError, match="method.clean_pass_sources='some'"):
         build("a2maml", 4, ["method.clean_pass_sources=some"])
 

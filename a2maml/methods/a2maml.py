@@ -41,7 +41,7 @@ class A2MAMLConfig(MethodConfig):
     clean_pass_norm: str = "own"
     # the supervision's two classes (clean, corrupted) weigh half each, whatever p (session 15; _ADDED_KEYS)
     selection_supervision_balanced: bool = False
-    # feature_nll's clean pass encodes every source ("all") or, with exact, the corrupted ones only (_ADDED_KEYS)
+    # feature_nll's clean pass encodes every source ("all") or those whose target it gives ("needed"; _ADDED_KEYS)
     clean_pass_sources: str = "all"
     # what the selection supervision teaches to reject: the corruption flags ("corrupted") or a feature
     # moved by the corruption beyond selection_error_threshold x the clean spread ("feature_error"; _ADDED_KEYS)

@@ -20,7 +20,7 @@ pose_embedding: false      # add a learned embedding of each agent's pose to its
 policy_warmup_epochs: 1    # training epochs that accept everything before pi_theta decides (docs/method.md)
 selection_supervision: 1.0 # pi_theta also learns the oracle's choice (accept the uncorrupted) from the tokens; 0 = the paper (not in the paper; chosen on validation, docs/method.md)
 clean_pass_norm: exact     # feature_nll's clean pass: "exact" (own BatchNorm statistics; untouched sources are their own target, chosen on validation), "own", or "shared" with the training pass (docs/method.md)
-clean_pass_sources: all    # feature_nll's clean pass encodes every source, or "corrupted" (with exact): only those the corruption touched, the only ones it gives a target (docs/method.md)
+clean_pass_sources: needed  # the clean pass encodes only the sources whose target it gives: with exact, those the corruption touched (a third of the step at p = 0.3, same validation AUROC); "all" encodes every source (docs/method.md)
 selection_target: corrupted  # what the supervision teaches to reject: "corrupted" (the corruption flags) or "feature_error" (the corruption moved f beyond selection_error_threshold x the clean spread; docs/method.md)
 selection_error_threshold: 1.0  # feature_error's threshold, in units of the clean features' spread
 selection_supervision_balanced: false  # the supervision's clean and corrupted sources weigh half each, whatever p (docs/method.md)
