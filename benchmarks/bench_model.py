@@ -3,7 +3,8 @@
     python benchmarks/bench_model.py [--presets quick paper] [--threads 2]
 
 * training throughput: frames/s of forward + backward + Adam on random contract
-  batches of 32 (4 agents) at the preset's sensor sizes;
+  batches of 32 (4 agents) at the preset's sensor sizes, a random 30 % of the sources flagged
+  as corrupted (corruption.p = 0.3: what feature_nll's clean pass encodes);
 * latency: one ego decision (batch 1, 4 agents), eval mode, median over runs;
 * FLOP/s ratio: the model's achieved FLOP/s (FLOPs counted by
   torch.utils.flop_counter over one training step) divided by a plain
@@ -26,6 +27,7 @@ from trainers.experiment import build_model, compose  # noqa: E402  (the one con
 from trainers.trainer import clean_sensor_copy  # noqa: E402
 from a2maml import contract as C  # noqa: E402
 
+CORRUPTION_P = 0.3  # the quick preset's training corruption rate (corruption.p)
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
 
 
@@ -42,8 +44,13 @@ def bench(preset, steps, method="a2maml", overrides=()):
     model = build_model(compose([f"preset={preset}", f"method={method}", *overrides]), 4)
     size = SIZES[preset]
     batch = random_batch(32, 4, size["height"], size["width"], size["points"], seed=0)
-    if getattr(model, "needs_clean_inputs", False):  # feature_nll: the trainer's clean copy (no corruption here)
+    if getattr(model, "needs_clean_inputs", False):  # feature_nll: the trainer's clean copy
         batch.set(C.CLEAN, clean_sensor_copy(batch))
+    # the corruption stage's flags at the training rate (the sensors themselves stay as drawn): which
+    # sources feature_nll's clean pass encodes (method.clean_pass_sources=needed) depends on them
+    g = torch.Generator().manual_seed(5)
+    for m in C.MODALITIES:
+        batch.set(C.corrupted_key(m), torch.rand(batch.get(C.VALID).shape, generator=g) < CORRUPTION_P)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
 
     def step():
