@@ -233,17 +233,7 @@ def test_clean_pass_of_the_needed_sources_only_encodes_the_corrupted_ones_and_ke
     modality with no flag is not encoded again at all); an untouched source's feature_nll stays
     mean(u), the batch's own availability is left as it was, and the gradient reaches u."""
     from tensordict import TensorDict
-    from trainers.trainer import clean_sensor_copy
-
-    td = random_batch(8, seed=2)
-    td.set(C.CLEAN, clean_sensor_copy(td))
-    clean_pixels = td.get(C.RGB_PIXELS).clone()
-    pixels = clean_pixels.clone()
-    pixels[:2] = 0  # frames 0-1: every camera blacked out and flagged, frames 2-7 untouched
-    td.set(C.RGB_PIXELS, pixels)
-    flags = torch.zeros(td.get(C.VALID).shape, dtype=torch.bool)
-    flags[:2] = True
-    td.set(C.corrupted_key("rgb"), flags)
+    td, clean_pixels, flags = _camera_training_batch(blacked=2, flagged=2)  # frames 2-7 untouched
     torch.manual_seed(0)
     model = build("a2maml", 4, ["method.clean_pass_sources=needed", "method.clean_pass_norm=exact"]).train()
     out = model(td.clone())
@@ -288,16 +278,8 @@ def test_the_feature_error_selection_target_rejects_sources_whose_feature_moved_
     the objective does not ask the model's output for the key an earlier term writes; bad settings
     are refused by name."""
     from a2maml.models import equations as eq
-    from trainers.trainer import clean_sensor_copy
 
-    td = random_batch(8, seed=2)
-    td.set(C.CLEAN, clean_sensor_copy(td))
-    pixels = td.get(C.RGB_PIXELS).clone()
-    pixels[:2] = 0  # frames 0-1: blacked out; frames 2-3 flagged but left as they were
-    td.set(C.RGB_PIXELS, pixels)
-    flags = torch.zeros(td.get(C.VALID).shape, dtype=torch.bool)
-    flags[:4] = True
-    td.set(C.corrupted_key("rgb"), flags)
+    td, _, flags = _camera_training_batch(blacked=2, flagged=4)  # frames 2-3 flagged but left as they were
     torch.manual_seed(0)
     model = build("a2maml", 4, ["method.selection_target=feature_error", "method.selection_error_threshold=0.5"]).train()
     out = model(td.clone())
@@ -329,3 +311,20 @@ def test_the_feature_error_selection_target_rejects_sources_whose_feature_moved_
         build("a2maml", 4, ["method.selection_target=feature_error", "method.uncertainty_objective=eq8"])
     with pytest.raises(ValueError, match="method.selection_error_threshold"):
         build("a2maml", 4, ["method.selection_target=feature_error", "method.selection_error_threshold=0"])
+
+
+def _camera_training_batch(blacked: int, flagged: int):
+    """A training batch of 8 frames with its clean copy: the cameras of the first ``blacked`` frames
+    blacked out, those of the first ``flagged`` frames flagged as corrupted; -> (td, clean pixels, flags)."""
+    from trainers.trainer import clean_sensor_copy
+
+    td = random_batch(8, seed=2)
+    td.set(C.CLEAN, clean_sensor_copy(td))
+    clean_pixels = td.get(C.RGB_PIXELS).clone()
+    pixels = clean_pixels.clone()
+    pixels[:blacked] = 0
+    td.set(C.RGB_PIXELS, pixels)
+    flags = torch.zeros(td.get(C.VALID).shape, dtype=torch.bool)
+    flags[:flagged] = True
+    td.set(C.corrupted_key("rgb"), flags)
+    return td, clean_pixels, flags

@@ -3,7 +3,7 @@
 
     python docs/results/selection/feature_error_by_type.py <run dir>
 """
-import sys, torch, collections
+import sys, torch
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3]))
 from a2maml import contract as C
 from a2maml.models import stages as S
@@ -11,7 +11,7 @@ from a2maml.data.sources import load_data
 from a2maml.data.corruption import CORRUPTION_TYPES
 from a2maml.objectives import clean_spread
 from trainers.experiment import load_run
-from trainers.trainer import TEST_STREAM, clean_sensor_copy
+from trainers.trainer import TEST_STREAM
 torch.set_num_threads(1)
 run = load_run(sys.argv[1]); data = load_data(run.cfg.data, run.cfg.scenario)
 model = run.model.eval()
