@@ -90,6 +90,10 @@ class EvalConfig:
     # as budget<K>_<rank>_<metric>; methods without a selection stage are skipped
     budgets: list[int] = field(default_factory=list)
     budget_ranks: list[str] = field(default_factory=lambda: ["policy", "rho", "random", "oracle"])
+    # test-time localisation error (a2maml/data/messages.py): the test metrics again with every
+    # collaborator's pose off by N(0, sigma) m in x, y and N(0, sigma) deg in yaw, for each sigma,
+    # written as pose_error<sigma>_<metric> (docs/corruption.md "Faults in the messages")
+    pose_errors: list[float] = field(default_factory=list)
     drive: bool = False
     drive_trails: int = 48
     drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)

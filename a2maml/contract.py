@@ -105,6 +105,11 @@ def corruption_type_key(modality: str) -> tuple[str, str, str]:
     return (AGENTS, modality, "corruption_type")
 
 
+# diagnostic, int8 [B, A]: the fault of each collaborator's message (-1 = none, else the index in
+# a2maml.data.messages.MESSAGE_FAULT_TYPES); written only where message faults are applied
+MESSAGE_FAULT = (AGENTS, "message_fault")
+
+
 def feature_error_key(modality: str) -> tuple[str, str, str]:
     """float32 [B, A]: how far the corruption moved the source's feature, mean over D of
     (f - f_clean)^2 / spread (training only: feature_nll writes it, the selection supervision of
@@ -113,5 +118,5 @@ def feature_error_key(modality: str) -> tuple[str, str, str]:
 
 
 # Keys a model must never read (tests check the method graphs against this).
-DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type", "feature_error")
+DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type", "feature_error", "message_fault")
 DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT, ZONE_DISTANCE, CLEAN)

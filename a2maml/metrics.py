@@ -151,9 +151,14 @@ class EvalMetrics:
                 else torch.zeros_like(eligible)
             selected = td.get(sel_key).detach() > 0.5
             rho = td.get(C.rho_key(m)) if C.rho_key(m) in td.keys(include_nested=True) else None
-            for name, group in (("clean", eligible & ~corrupted), ("corrupted", eligible & corrupted)):
-                self.accept[name][0] += float((selected & group).sum())
-                self.accept[name][1] += float(group.sum())
+            groups = [("clean", eligible & ~corrupted), ("corrupted", eligible & corrupted)]
+            if C.MESSAGE_FAULT in td.keys(include_nested=True):  # a faulted message is not a clean source
+                faulted = td.get(C.MESSAGE_FAULT) >= 0
+                groups = [("clean", eligible & ~corrupted & ~faulted), groups[1], ("message_fault", eligible & faulted)]
+            for name, group in groups:
+                acc = self.accept.setdefault(name, [0.0, 0.0])
+                acc[0] += float((selected & group).sum())
+                acc[1] += float(group.sum())
                 acc = self.accept.setdefault(f"{m}_{name}", [0.0, 0.0])
                 acc[0] += float((selected & group).sum())
                 acc[1] += float(group.sum())

@@ -256,7 +256,8 @@ def test_the_progress_bar_shows_the_task_loss_and_the_evaluation(tmp_path, data_
 def test_an_epoch_reports_the_mean_of_its_step_losses_and_a_positive_throughput(tmp_path, data_cache):
     """The history's loss terms are the mean over the epoch's optimisation steps (what the
     post_loss hook sees), the throughput a positive frame rate; and eval.budgets are evaluated on
-    the test split of a selecting method (budget keys beside the plain ones)."""
+    the test split of a selecting method (budget keys beside the plain ones), as is eval.pose_errors
+    on a run trained with faulty messages."""
     seen = []
 
     def record(losses):
@@ -264,7 +265,8 @@ def test_an_epoch_reports_the_mean_of_its_step_losses_and_a_positive_throughput(
         return losses
 
     epochs = []
-    result = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", "trainer.batch_size=16", "eval.budgets=[0]"),
+    result = run(_cfg(tmp_path, data_cache, "trainer.epochs=1", "trainer.batch_size=16", "eval.budgets=[0]",
+                      "eval.pose_errors=[4]", "corruption.message_p=0.3"),
                  trainer_hooks={"post_loss": [record], "pre_epoch": [lambda trainer: epochs.append(trainer.epoch)]})
     assert epochs == [0]  # the hook gets the trainer
     assert len(seen) >= 2
@@ -275,3 +277,6 @@ def test_an_epoch_reports_the_mean_of_its_step_losses_and_a_positive_throughput(
     # budget 0: the tokens only (a float per modality and link), far below the accepted features
     assert 0.0 <= result["budget0_rho_adr"] <= 1.0
     assert 0 < result["budget0_rho_package_size_kib"] < 0.1 * result["package_size_kib"]
+    # trained and tested under faulty messages (a2maml/data/messages.py), then the test-time pose error
+    assert 0.0 <= result["accept_rate_message_fault"] <= 1.0
+    assert 0.0 <= result["pose_error4_auroc"] <= 1.0 and result["pose_error4_frames"] == result["frames"]

@@ -2,6 +2,7 @@
 
     python -m trainers.evaluate run=outputs/a2maml/overtaking/p0.3/seed0
     python -m trainers.evaluate run=<run dir> eval.controls=[none] trainer.device=cpu
+    python -m trainers.evaluate run=<run dir> eval.controls=[] eval.pose_errors=[0.5,1,2]  # localisation error
 
 Rebuilds the run's model from ``<run>/config.yaml`` and ``<run>/checkpoints/last.pt``
 (loaded with ``weights_only=True``; a checkpoint of another config is refused),
@@ -26,13 +27,14 @@ from pathlib import Path
 
 import torch
 
-from a2maml.data.controls import check_controls
+from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
 from a2maml.metrics import json_metrics, read_metrics
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
-from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, resolve_device
+from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, evaluate_pose_errors, \
+    resolve_device
 
 log = logging.getLogger("a2maml")
 USAGE = "usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] [key=value ...]"
@@ -44,6 +46,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     run = load_run(run_dir, "last.pt", overrides)  # refuses another config's checkpoint
     cfg, ckpt, ckpt_path, model = run.cfg, run.checkpoint, run_dir / "checkpoints" / "last.pt", run.model
     check_controls(cfg.eval.controls)
+    pose_errors = check_pose_errors(cfg.eval.pose_errors)
     config_fingerprint = fingerprint(cfg)
     threads = cpu_threads(cfg.trainer.num_threads)
     if threads > 0:
@@ -60,6 +63,8 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
                                 int(cfg.eval.shuffle_seed), stream=TEST_STREAM, amp=bool(cfg.trainer.amp))
     metrics.update(evaluate_budgets(model, data.test, run.corruption, device, list(cfg.eval.budgets),
                                     list(cfg.eval.budget_ranks), stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
+    metrics.update(evaluate_pose_errors(model, data.test, run.corruption, device, list(cfg.eval.pose_errors),
+                                        stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     out_path = run_dir / "controls.json"
     result = read_metrics(out_path.read_text()) if out_path.is_file() else {}
     if result.get("fingerprint") != config_fingerprint:
@@ -68,6 +73,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     result.update({
         "controls": sorted(set(result.get("controls", [])) | set(cfg.eval.controls)),
         "budgets": sorted(set(result.get("budgets", [])) | {int(b) for b in cfg.eval.budgets}),
+        "pose_errors": sorted(set(result.get("pose_errors", [])) | set(pose_errors)),
         "shuffle_seed": int(cfg.eval.shuffle_seed),
         "method": cfg.method.name,
         "scenario": cfg.scenario.name,

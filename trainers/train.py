@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from a2maml import contract as C
 from a2maml.config import register_configs
-from a2maml.data.controls import CONTROL_PREFIX, check_controls
+from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_errors
 from a2maml.metrics import json_metrics, read_metrics
 from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
 from trainers.cluster import failure_record, job_record
@@ -57,7 +57,8 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "lo
 # and skip_done / resume / evaluation still find them; any other value is a different result
 _ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False,
                "method.selection_supervision_balanced": False, "method.clean_pass_sources": "all",
-               "method.selection_target": "corrupted", "method.selection_error_threshold": 1.0}
+               "method.selection_target": "corrupted", "method.selection_error_threshold": 1.0,
+               "corruption.message_p": 0.0}  # faults in the messages (session 17); off, the other fields are left out
 
 
 def fingerprint(cfg: DictConfig) -> str:
@@ -72,6 +73,10 @@ def fingerprint(cfg: DictConfig) -> str:
     if "selection_supervision" in method and not (method.get("selection") and method.get("communicate")
                                                   and not method.get("selection_oracle")):
         method["selection_supervision"] = 0.0  # no learned policy: the term is not built, its weight changes nothing
+    corruption = c.get("corruption") if isinstance(c.get("corruption"), dict) else {}
+    if not corruption.get("message_p"):  # no message is faulted: how they would be changes nothing
+        for key in ("message_types", "pose_std_m", "pose_std_deg"):
+            corruption.pop(key, None)
     for dotted, unchanged in _ADDED_KEYS.items():
         *path, leaf = dotted.split(".")
         node = c
@@ -287,6 +292,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
             log.warning("moved the previous run's logs of %s to logs.previous-%d", run_dir, k)
     controls = check_controls(cfg.eval.controls)  # a misspelt control fails now, not after training
     check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
+    check_pose_errors(cfg.eval.pose_errors)
     threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
     if threads > 0:
         torch.set_num_threads(threads)
@@ -336,6 +342,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     # away; a result counts only where they are clearly below it (docs/results/README.md).
     control_metrics = trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed))
     control_metrics.update(trainer.evaluate_budgets(cfg.eval.budgets, cfg.eval.budget_ranks))
+    control_metrics.update(trainer.evaluate_pose_errors(cfg.eval.pose_errors))
     result = {
         **metrics,
         **val,

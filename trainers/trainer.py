@@ -33,7 +33,8 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from a2maml import contract as C
-from a2maml.data.controls import CONTROL_PREFIX, check_controls, make_control
+from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_errors, make_control, pose_error, \
+    pose_error_prefix
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
 from a2maml.distributed import adopt_slurm_ddp
@@ -153,6 +154,20 @@ def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, 
         metrics = evaluate_method(method, td, corruption, device, stream, amp=amp,
                                   control=make_control(name, td, shuffle_seed))
         out.update({f"{CONTROL_PREFIX[name]}_{k}": v for k, v in metrics.items()})
+    return out
+
+
+def evaluate_pose_errors(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
+                         sigmas, stream: int = TEST_STREAM, amp: bool = False) -> dict:
+    """The metrics of ``evaluate_method`` with every collaborator's pose off by a localisation error
+    of std sigma (m and deg) on top of the test corruption, for each sigma of ``sigmas``, keyed
+    ``pose_error<sigma>_<metric>`` (a2maml.data.controls.pose_error; the draws are a function of
+    the corruption seed, so every method meets the same errors)."""
+    out = {}
+    for sigma in check_pose_errors(sigmas):
+        metrics = evaluate_method(method, td, corruption, device, stream, amp=amp,
+                                  control=pose_error(sigma, int(corruption.config.seed)))
+        out.update({f"{pose_error_prefix(sigma)}_{k}": v for k, v in metrics.items()})
     return out
 
 
@@ -345,6 +360,10 @@ class Trainer:
         """The test metrics under each sensor-blind control (``<prefix>_<metric>``)."""
         return evaluate_controls(self.method, self.test_td, self.corruption, self.device, controls, shuffle_seed,
                                  amp=self.cfg.amp)
+
+    def evaluate_pose_errors(self, sigmas) -> dict:
+        """The test metrics under each test-time localisation error (``pose_error<sigma>_<metric>``)."""
+        return evaluate_pose_errors(self.method, self.test_td, self.corruption, self.device, sigmas, amp=self.cfg.amp)
 
     def evaluate_budgets(self, budgets, ranks) -> dict:
         """The test metrics under each bandwidth budget and ranking (``budget<K>_<rank>_<metric>``)."""

@@ -18,6 +18,10 @@ to the reported metrics:
   another frame of the same split, sensors kept: how much a model leans on
   the metadata rather than on what the sensors show. Prefixed ``shuffle_meta_``.
 
+Beside them, not a sensor-blind control but a robustness axis of the same kind:
+``pose_error(sigma)`` (``eval.pose_errors``) offsets every collaborator's pose by
+a localisation error of std sigma (m and deg), prefixed ``pose_error<sigma>_``.
+
 Blacked-out instances are also flagged as blackout corruption in the
 diagnostic keys (``corrupted`` / ``corruption_type``, which no model reads),
 so the selection diagnostics count them as corrupted, not as clean.
@@ -31,6 +35,7 @@ from tensordict import TensorDictBase
 
 from .. import contract as C
 from .corruption import CORRUPTION_TYPES, blackout
+from .messages import apply_message_faults
 
 CONTROLS = ("none", "ego", "shuffle_meta")
 # the metrics.json prefix of each control: ``<prefix>_<metric>``
@@ -142,6 +147,38 @@ _BUILDERS: dict[str, Callable[[TensorDictBase, int], Callable[[TensorDictBase], 
     "shuffle_meta": lambda split, seed: ShuffleMeta(split, seed),
 }
 assert tuple(_BUILDERS) == CONTROLS and tuple(CONTROL_PREFIX) == CONTROLS
+
+
+# the corruption stream of the test-time pose errors: neither the test (0), a training epoch
+# (1 + e) nor the validation split (0x7FFFFFFF) reaches it, so the errors are their own draws
+POSE_ERROR_STREAM = 0x7FFFFFFE
+
+
+def check_pose_errors(sigmas) -> list[float]:
+    """``eval.pose_errors`` (std of the test-time localisation error, m and deg) checked before training."""
+    out = []
+    for s in list(sigmas):
+        if isinstance(s, bool) or not isinstance(s, (int, float)) or not (float(s) >= 0 and float(s) < float("inf")):
+            raise ValueError(f"eval.pose_errors must be finite numbers >= 0 (the error's std in m and deg), got {s!r}")
+        out.append(float(s))
+    return out
+
+
+def pose_error_prefix(sigma: float) -> str:
+    """The metrics.json prefix of the test-time pose error of std ``sigma``: ``pose_error<sigma>``."""
+    return f"pose_error{float(sigma):g}"
+
+
+def pose_error(sigma: float, seed: int = 0) -> Callable[[TensorDictBase], TensorDictBase]:
+    """The test-time localisation error: every linked collaborator's pose off by N(0, sigma) m in x
+    and y and N(0, sigma) deg in yaw (a2maml/data/messages.py), sensors kept; how much a method
+    leans on collaborators being where they say they are (V2X-ViT's and CoAlign's robustness axis)."""
+    check_pose_errors([sigma])
+
+    def control(td: TensorDictBase) -> TensorDictBase:
+        return apply_message_faults(td, seed, POSE_ERROR_STREAM, 1.0, ["pose"], sigma, sigma)
+
+    return control
 
 
 def make_control(name: str, split: TensorDictBase, seed: int = 0) -> Callable[[TensorDictBase], TensorDictBase]:

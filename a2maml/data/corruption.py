@@ -33,6 +33,7 @@ from tensordict import TensorDictBase
 from .. import contract as C
 from ..hashing import hashed_uniform
 from ..modalities import MODALITY_UNITS, modality
+from .messages import MESSAGE_FAULT_TYPES, apply_message_faults, check_message_faults
 
 # each modality's corruption types are its unit's (a2maml/modalities); named here for the config
 CORRUPTION_TYPES = {name: unit.corruption_types for name, unit in MODALITY_UNITS.items()}
@@ -50,6 +51,13 @@ class CorruptionConfig:
     noise_std: list[float] = field(default_factory=lambda: [0.25, 0.6])  # Gaussian noise std, fraction of 255, per instance
     blur_length: list[int] = field(default_factory=lambda: [7, 17])  # motion-blur kernel length in pixels, per instance
     drop_fraction: list[float] = field(default_factory=lambda: [0.6, 0.95])  # LiDAR ray-drop fraction, per instance
+    # faults in the messages (a2maml/data/messages.py, docs/corruption.md): each linked collaborator's
+    # message of a frame is faulted with probability message_p (0: the paper's setting), its type
+    # drawn from message_types; a pose fault adds N(0, pose_std_m) m to x and y, N(0, pose_std_deg) deg to yaw
+    message_p: float = 0.0
+    message_types: list[str] = field(default_factory=lambda: list(MESSAGE_FAULT_TYPES))
+    pose_std_m: float = 1.0
+    pose_std_deg: float = 1.0
 
     def types(self, modality_name: str) -> list[str]:
         """The corruption types drawn for a modality: ``<modality>_types``, or all of its unit's
@@ -74,6 +82,7 @@ class CorruptionConfig:
             if not (low <= lo <= hi and (high is None or hi <= high)):
                 bound = f"{low} <= lo <= hi" + (f" <= {high}" if high is not None else "")
                 raise ValueError(f"corruption.{name} must satisfy {bound}, got {rng}")
+        check_message_faults(self.message_p, list(self.message_types), self.pose_std_m, self.pose_std_deg)
 
 
 def blackout(agents: TensorDictBase, modality_name: str, which: torch.Tensor) -> TensorDictBase:
@@ -154,4 +163,8 @@ class SensorCorruption(torch.nn.Module):
             unit.corrupt(self, agents, kind, u_strength, u_aux, index, stream)
             agents.set(C.corrupted_key(name)[1:], fire)
             agents.set(C.corruption_type_key(name)[1:], kind.to(torch.int8))
+        if self.config.message_p > 0:  # after the sensors: its draws are its own, the sensors' stay as they were
+            apply_message_faults(td, self.config.seed, stream, self.config.message_p, self.config.message_types,
+                                 self.config.pose_std_m, self.config.pose_std_deg,
+                                 per_frame=self.config.mode == "frame")
         return td

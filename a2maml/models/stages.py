@@ -191,11 +191,16 @@ def collaborator_links(td: TensorDictBase) -> torch.Tensor:
 
 def corrupted_sources(td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
     """[B, A, M] bool: the corruption stage's ground-truth flags (diagnostic keys, for the oracle and
-    the losses only); a batch without a modality's flags (no corruption applied) counts as clean."""
+    the losses only); a batch without a modality's flags (no corruption applied) counts as clean.
+    A collaborator whose message is faulted (``C.MESSAGE_FAULT``, a2maml/data/messages.py: a wrong
+    pose places every one of its sources wrongly) counts as corrupted in every modality."""
     keys = td.keys(include_nested=True)
     valid = td.get(C.VALID)
-    return torch.stack([td.get(C.corrupted_key(m)).bool() if C.corrupted_key(m) in keys
-                        else torch.zeros_like(valid, dtype=torch.bool) for m in modalities], dim=2)
+    flags = torch.stack([td.get(C.corrupted_key(m)).bool() if C.corrupted_key(m) in keys
+                         else torch.zeros_like(valid, dtype=torch.bool) for m in modalities], dim=2)
+    if C.MESSAGE_FAULT in keys:
+        flags = flags | (td.get(C.MESSAGE_FAULT) >= 0)[..., None]
+    return flags
 
 
 def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str]) -> torch.Tensor:
@@ -306,6 +311,7 @@ class OracleSelection(_SelectionBase):
     def __init__(self, modalities: Sequence[str]):
         super().__init__(modalities)
         self.in_keys = self.in_keys + [C.corrupted_key(m) for m in self.modalities]
+        self.optional_in_keys = [C.MESSAGE_FAULT]  # written only where messages are faulted
 
     def forward(self, td):
         z = (eligible(td, self.modalities) & ~corrupted_sources(td, self.modalities)).float()
