@@ -47,7 +47,7 @@ def test_never_brake_collides_where_the_expert_does_not_and_always_brake_never_f
 def test_a_tiny_run_drives_deterministically_and_writes_its_files(tmp_path, data_cache):
     run_dir = tmp_path / "run"
     run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "method=single_agent",
-                        "trainer.epochs=1"]))
+                        "trainer.epochs=1", "corruption.message_p=0.5"]))  # faulty messages reach the driving batches too
     first = drive_run(run_dir, "model", trails=2, frames=12)
     again = drive_run(run_dir, "model", trails=2, frames=12, out=tmp_path / "again")
     keys = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")

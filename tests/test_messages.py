@@ -171,3 +171,22 @@ def test_message_faults_off_keep_the_fingerprint_and_on_make_a_new_one():
     on = fingerprint(compose_config(["corruption.message_p=0.3"]))
     assert on != without([])
     assert fingerprint(compose_config(["corruption.message_p=0.3", "corruption.pose_std_m=3"])) != on
+
+
+def test_report_has_the_pose_error_table_from_metrics_or_controls_json(tmp_path):
+    from tests.test_controls import _write
+    from trainers.report import report
+
+    for seed, (plain, at2) in enumerate(((0.80, 0.70), (0.84, 0.74))):
+        _write(tmp_path, "a2maml", "overtaking", seed, plain, 0.6,
+               {"pose_error0.5_auroc": plain - 0.01, "pose_error2_auroc": at2})
+    _write(tmp_path, "single_agent", "overtaking", 0, 0.70, 0.5,
+           controls_file={"pose_error0.5_auroc": 0.70, "pose_error2_auroc": 0.70})  # from trainers.evaluate
+    _write(tmp_path, "v2vnet", "overtaking", 0, 0.75, 0.5)  # a run without them: no row
+    text = report(tmp_path, qualitative=False).read_text()
+    section = text.split("## Localisation error at test time, p = 0.3")[1].split("\n## ")[0]
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in section.splitlines() if line.startswith("| ")}
+    assert rows["method"].endswith("| no error | 0.5 m/deg | 2 m/deg |")
+    assert rows["A2MAML"].endswith("| 2 | 0.820±0.028 | 0.810±0.028 | 0.720±0.028 |")
+    assert rows["Single-Agent"].endswith("| 1 | 0.700 | 0.700 | 0.700 |")
+    assert "V2VNet" not in rows

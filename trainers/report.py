@@ -55,6 +55,8 @@ DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
 ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
 # eval.budgets (trainers/trainer.py evaluate_budgets): budget<K>_<rank>_<metric>
 BUDGET_KEY = re.compile(rf"budget(\d+)_({'|'.join(BUDGET_RANKS)})_(auroc|adr|package_size_kib)")
+# eval.pose_errors (trainers/trainer.py evaluate_pose_errors): pose_error<sigma>_<metric>
+POSE_ERROR_KEY = re.compile(r"pose_error([0-9.e+-]+)_(auroc|adr|accept_rate_message_fault)")
 # Coopernaut (Cui et al., CVPR 2022, project page), CARLA closed loop, success / collision %:
 # their world, not ours: a reference for the size of a collaboration gain, never a comparison
 COOPERNAUT = {"Coopernaut's no-V2V": {"overtaking": (45, 36), "left_turn": (40, 56), "red_light": (47, 51)},
@@ -95,7 +97,7 @@ def gather(root: Path) -> list[dict]:
             except json.JSONDecodeError:
                 controls = {}
             if controls.get("fingerprint") == m.get("fingerprint"):
-                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget",)
+                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error")
                 m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
         m.update(drive_metrics(path.parent, m.get("fingerprint")))
         m["_dir"] = str(path.parent)
@@ -189,7 +191,7 @@ def aggregate(runs: list[dict]) -> dict:
     groups = defaultdict(list)
     for r in runs:
         groups[(r["method"], r["scenario"], round(float(r["p"]), 3))].append(r)
-    budget_keys = sorted({k for r in runs for k in r if BUDGET_KEY.fullmatch(k)})  # eval.budgets' metrics
+    budget_keys = sorted({k for r in runs for k in r if BUDGET_KEY.fullmatch(k) or POSE_ERROR_KEY.fullmatch(k)})
     out = {}
     for key, rs in groups.items():
         stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
@@ -589,6 +591,27 @@ def budget_table(agg, runs, methods, p) -> list[str]:
     return lines
 
 
+def pose_error_table(agg, methods, p) -> list[str]:
+    """Test AUROC under each test-time localisation error (eval.pose_errors), every method and scenario,
+    beside its AUROC without one: how much of a method's result rests on collaborators being where
+    they say they are."""
+    sigmas = sorted({float(POSE_ERROR_KEY.fullmatch(k).group(1)) for st in agg.values() for k in st
+                     if POSE_ERROR_KEY.fullmatch(k) and st[k] is not None})
+    rows = [(m, sc) for m in methods for sc in SCENARIOS
+            if any(agg.get((m, sc, p), {}).get(f"pose_error{x:g}_auroc") is not None for x in sigmas)]
+    if not rows:
+        return []
+    lines = ["| method | scenario | seeds | no error | " + " | ".join(f"{x:g} m/deg" for x in sigmas) + " |",
+             "|---|---|---|---|" + "---|" * len(sigmas)]
+    for m, sc in rows:
+        st = agg[(m, sc, p)]
+        n = st["n"]
+        cells = [_pm(st.get(f"pose_error{x:g}_auroc"), 1, 3, n) for x in sigmas]
+        lines.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[sc]} | {n} | {_pm(st['auroc'], 1, 3, n)} | "
+                     + " | ".join(cells) + " |")
+    return lines
+
+
 def onset_table(agg, methods, p) -> list[str]:
     """Open-loop onset metrics (a2maml/metrics.py onset_metrics) beside ADR."""
     rows = [(m, s) for m in methods for s in SCENARIOS
@@ -775,6 +798,13 @@ def _per_p_sections(agg: dict, runs: list) -> list[str]:
                       "reads them). Every ranking spends the same bytes. Without a budget the fusion's "
                       "inverse-variance weights already discount a broken source, so rejecting it buys little; "
                       "under a binding budget the choice itself decides what the ego sees.", "", *budget]
+        pose = pose_error_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
+        if pose:
+            lines += [f"## Localisation error at test time, p = {p} (eval.pose_errors; docs/corruption.md)", "",
+                      "The same models, test AUROC again with every linked collaborator's broadcast pose off by "
+                      "N(0, sigma) m in x and y and N(0, sigma) deg in yaw (the same draws for every method), "
+                      "sensors as usual. The single agent reads no collaborator: its row is the reference that "
+                      "a method falls to when what it takes from collaborators is worth nothing.", "", *pose, ""]
         onset = onset_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
         if onset:
             lines += [f"## Brake onset, open loop, p = {p}", "",

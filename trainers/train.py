@@ -19,6 +19,7 @@ import contextlib
 import logging
 import os
 import subprocess
+import re
 import time
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from a2maml import contract as C
 from a2maml.config import register_configs
-from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_errors
+from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_errors, pose_error_prefix
 from a2maml.metrics import json_metrics, read_metrics
 from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
 from trainers.cluster import failure_record, job_record
@@ -204,6 +205,9 @@ def format_controls(metrics: dict, title: str, keys=("auroc", "adr", "eir")) -> 
     """The test metrics beside each sensor-blind control present in ``metrics`` (``<prefix>_<metric>``)."""
     rows = [("sensors", "")] + [(name, f"{prefix}_") for name, prefix in CONTROL_PREFIX.items()
                                  if f"{prefix}_{keys[0]}" in metrics]
+    sigmas = sorted(float(k[len("pose_error"):-len(keys[0]) - 1]) for k in metrics
+                    if re.fullmatch(rf"pose_error[0-9.e+-]+_{keys[0]}", k))  # eval.pose_errors
+    rows += [(f"pose error {s:g} m/deg", f"{pose_error_prefix(s)}_") for s in sigmas]
     lines = [f"\n{title}", "| control | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     lines += [f"| {name} | " + " | ".join(f"{metrics.get(pre + k, float('nan')):.3f}" for k in keys) + " |"
               for name, pre in rows]
