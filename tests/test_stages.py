@@ -337,3 +337,24 @@ def test_the_uncertainty_term_is_a_mean_over_sources_even_for_one():
         a = model.losses(model(one))["loss_uncertainty"]
         b = model.losses(model(two))["loss_uncertainty"]
     torch.testing.assert_close(a, b)
+
+
+def test_an_encoder_gives_each_instance_the_same_f_and_u_whether_or_not_every_slot_holds_the_sensor():
+    """The encoder skips the gather and scatter when every slot holds the sensor (a fast path for
+    one ego decision); the other path must give the same values for the same instances."""
+    model = build("a2maml").eval()
+    td = random_batch(3, 4, 48, 48, 256, seed=4)
+    for m in C.MODALITIES:
+        td.set(C.available_key(m), torch.ones(3, 4, dtype=torch.bool))
+    td.set(C.VALID, torch.ones(3, 4, dtype=torch.bool))
+    for stage in model.pipeline[:2]:  # the two GaussianEncoders
+        key_f, key_u = stage.out_keys
+        with torch.no_grad():
+            full = stage(td.clone())
+            partial_in = td.clone()
+            partial_in.set(C.available_key(stage.modality), torch.tensor([[True, True, False, True]] * 3))
+            partial = stage(partial_in)
+        keep = torch.tensor([0, 1, 3])
+        assert torch.allclose(full.get(key_f)[:, keep], partial.get(key_f)[:, keep], atol=1e-5), stage.modality
+        assert torch.allclose(full.get(key_u)[:, keep], partial.get(key_u)[:, keep], atol=1e-5), stage.modality
+        assert (partial.get(key_u)[:, 2] == stage.bound).all()

@@ -112,17 +112,25 @@ class GaussianEncoder(Stage):
         """Flattened inputs [B*A, ...], a mask or None, and a per-instance 'finite' flag."""
         return self.unit.prepare(td, self.settings, self.ego_frame)
 
+    def _sample(self, f: torch.Tensor, u: torch.Tensor):
+        """The "stochastic estimate" f + exp(u / 2) * eps while training with ``sample``, else f."""
+        if self.training and self.sample:
+            f = f + torch.exp(0.5 * u) * torch.randn_like(f)
+        return f, u
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         b, a = td.get(C.VALID).shape
         x, mask, finite = self._prepare(td)
         use = (td.get(C.available_key(self.modality)) & td.get(C.VALID)).flatten() & finite
         feature = x.new_zeros(b * a, self.feature_dim)
         log_var = x.new_full((b * a, self.feature_dim), self.bound)
-        if use.any():
+        if bool(use.all()):  # every slot holds the sensor (one ego decision, say): no gather, no scatter
+            h = self.backbone(x) if mask is None else self.backbone(x, mask)
+            feature, log_var = self._sample(*self.head(h))
+            feature, log_var = feature.to(x.dtype), log_var.to(x.dtype)
+        elif use.any():
             h = self.backbone(x[use]) if mask is None else self.backbone(x[use], mask[use])
-            f, u = self.head(h)
-            if self.training and self.sample:
-                f = f + torch.exp(0.5 * u) * torch.randn_like(f)
+            f, u = self._sample(*self.head(h))
             feature = feature.index_put((use.nonzero().squeeze(1),), f.to(feature.dtype))
             log_var = log_var.index_put((use.nonzero().squeeze(1),), u.to(log_var.dtype))
         td.set(self.out_keys[0], feature.view(b, a, -1))
