@@ -231,9 +231,12 @@ def test_evaluate_command_rebuilds_the_run_and_writes_controls_json(tiny_runs, c
     assert not [k for k in controls if k.startswith(("sensors_ego_", "shuffle_meta_"))]
     for metric in ("auroc", "adr", "eir", "ece", "package_size_kib"):  # the same model, the same test frames
         assert controls[f"sensors_none_{metric}"] == pytest.approx(result[f"sensors_none_{metric}"], abs=0, nan_ok=True)
-    main([f"run={run_dir}", "eval.controls=[ego]"])  # a second call adds to controls.json
+    main([f"run={run_dir}", "eval.controls=[ego]", "eval.pose_errors=[2]"])  # a second call adds to controls.json
     controls = json.loads((run_dir / "controls.json").read_text())
     assert controls["controls"] == ["ego", "none"] and "sensors_none_auroc" in controls and "sensors_ego_auroc" in controls
+    # the test-time localisation error: the single agent reads no collaborator, so nothing changes
+    assert controls["pose_errors"] == [2.0] and controls["pose_error2_auroc"] == pytest.approx(result["auroc"], abs=0)
+    assert "| pose error 2 m/deg |" in capsys.readouterr().out
 
 
 def test_evaluate_command_errors_are_clear(tiny_runs, tmp_path):
@@ -254,6 +257,8 @@ def test_evaluate_command_errors_are_clear(tiny_runs, tmp_path):
         main(["eval.controls=[none]"])
     with pytest.raises(ValueError, match="eval.controls"):
         main([f"run={run_dir}", "eval.controls=[nothing]"])
+    with pytest.raises(ValueError, match="eval.pose_errors"):
+        main([f"run={run_dir}", "eval.pose_errors=[-1]"])
     with pytest.raises(SystemExit, match="another config"):  # an override that changes the model
         main([f"run={run_dir}", "method.fusion_dim=32"])
 

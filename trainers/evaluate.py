@@ -37,7 +37,8 @@ from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, eva
     resolve_device
 
 log = logging.getLogger("a2maml")
-USAGE = "usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] [key=value ...]"
+USAGE = ("usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] "
+         "[eval.pose_errors=[0.5,1,2,4]] [key=value ...]")
 
 
 def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
