@@ -15,3 +15,7 @@ hydra:
       seed: 0,1,2,3
 corruption:
   p: 0.3
+eval:
+  # the test metrics again under a localisation error of the collaborators (docs/corruption.md
+  # "Faults in the messages"): the report's "Localisation error at test time"; evaluation only
+  pose_errors: [1, 4]
