@@ -190,3 +190,12 @@ def test_report_has_the_pose_error_table_from_metrics_or_controls_json(tmp_path)
     assert rows["A2MAML"].endswith("| 2 | 0.820±0.028 | 0.810±0.028 | 0.720±0.028 |")
     assert rows["Single-Agent"].endswith("| 1 | 0.700 | 0.700 | 0.700 |")
     assert "V2VNet" not in rows
+
+
+def test_the_messages_corruption_option_adds_faulty_messages_to_the_default_sensor_corruption():
+    from tests.test_configs import compose_config
+
+    cfg = compose_config(["corruption=messages"])
+    default = compose_config([])
+    assert cfg.corruption.message_p == 0.3 and default.corruption.message_p == 0.0
+    assert cfg.corruption.p == default.corruption.p and list(cfg.corruption.message_types) == list(MESSAGE_FAULT_TYPES)
