@@ -382,6 +382,28 @@ def test_collaborators_do_not_depend_on_the_hazard_mode(name):
         scenario.sample(np.random.default_rng(0), cfg, mode="sometimes")
 
 
+def test_the_left_turn_lookout_is_placed_up_the_road_and_does_not_know_the_hazard():
+    """sim.lookout=true adds a slot (a slow northbound car 35-80 m north of the box, which sees
+    the hazard's hidden approach): it is filled in some trails, never depends on the hazard mode,
+    and off (the default) every trail is the one drawn before the option existed."""
+    from a2maml.sim.scenarios import HAZARD_MODES
+
+    scenario, on = SCENARIOS["left_turn"](), SimConfig(lookout=True)
+    placed = 0
+    for seed in range(25):
+        trails = {m: scenario.sample(np.random.default_rng(seed), on, mode=m) for m in HAZARD_MODES}
+        assert _collaborators(trails["conflict"]) == _collaborators(trails["harmless"]) == _collaborators(trails["none"])
+        for kind, s0, speed, length, rgb, lidar, x in _collaborators(trails["none"]):
+            if abs(x - 1.75) < 0.1 and s0 > scenario.R + 30.0:
+                placed += 1
+                assert 1.0 <= speed <= 4.0
+    assert 3 <= placed <= 22, placed
+    off = scenario.sample(np.random.default_rng(3), SimConfig(), mode="conflict")
+    assert all(not (abs(c[6] - 1.75) < 0.1 and c[1] > scenario.R + 30.0) for c in _collaborators(off))
+    with pytest.raises(ValueError, match="lookout"):
+        SimConfig(lookout="yes").validate()
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_collaborator_metadata_does_not_predict_the_hazard(name):
     """Statistical check over many trails (issue 11 asks <= 0.6; 0.57 leaves room for the

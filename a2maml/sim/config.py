@@ -73,6 +73,11 @@ class SimConfig:
     # from frame 0); 13 = every onset inside the trail, but position then predicts the label
     # better (sensor-blind control 0.67-0.72 vs 0.56; docs/simulator.md)
     start_extra: float = 0.0
+    # the scenario's lookout collaborator slot, where it has one (left turn: a car that has crossed
+    # the box northbound, 35-80 m up the road, whose sensors see the hazard's approach that the
+    # truck and the buildings hide from everyone else). Off by default: a session-18 probe raised
+    # the left-turn collaboration gain only from about 0 to +0.015 (docs/simulator.md)
+    lookout: bool = False
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
@@ -124,6 +129,8 @@ class SimConfig:
                 f"got {self.episode_length!r}")
         if not isinstance(self.record_every, int) or isinstance(self.record_every, bool) or self.record_every < 1:
             bad("record_every", f"must be an integer >= 1, got {self.record_every!r}")
+        if not isinstance(self.lookout, bool):
+            bad("lookout", f"must be true or false, got {self.lookout!r}")
         if self.expert_knows not in EXPERT_KNOWS:
             bad("expert_knows", f"must be one of {EXPERT_KNOWS}, got {self.expert_knows!r}")
         for name in ("hazard_prob", "p_missing_rgb", "p_missing_lidar"):

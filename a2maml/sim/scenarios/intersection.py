@@ -132,8 +132,18 @@ class LeftTurn(_Intersection):
             a.s0 = truck.s0 - truck.length / 2 - rng.uniform(1.5, 3.0) - a.length / 2
             return a
 
+        def leaving_north():
+            # SimConfig.lookout: a car that has crossed the box northbound, slow, 35-80 m up the
+            # road: its sensors see the hazard's approach, which the truck and the corner buildings
+            # hide from everyone else (nobody sees the hazard in half of the brake frames, the
+            # expert reacting 40-90 m ahead); placed the same way whatever the hazard mode
+            return sample_vehicle(rng, b.kind(("sedan", "suv", "van")), COLLABORATOR, self.nb_l,
+                                  R + rng.uniform(35.0, 80.0), rng.uniform(1.0, 4.0))
+
         slots = [follower, behind_truck,
                  self._waiting(b, self.wb_i, R - W - 0.5), self._waiting(b, self.eb_i, R - W - 0.5)]
+        if b.cfg.lookout:
+            slots.append(leaving_north)
         lanes = self._lanes_common() + [
             Lane(self.nb_t, R - 120.0, R + 120.0, (8.0, 12.0)),  # parallel lane, never crossed
             Lane(self.sb_l, R - 60.0, R - 20.0, (0.0, 0.0)),  # queue behind the truck
