@@ -199,3 +199,32 @@ def test_the_messages_corruption_option_adds_faulty_messages_to_the_default_sens
     default = compose_config([])
     assert cfg.corruption.message_p == 0.3 and default.corruption.message_p == 0.0
     assert cfg.corruption.p == default.corruption.p and list(cfg.corruption.message_types) == list(MESSAGE_FAULT_TYPES)
+
+
+def test_the_mutual_observation_check_flags_a_pose_that_both_lidars_contradict():
+    """benchmarks/pose_consistency.py (the session-18 measurement in docs/method.md): a collaborator
+    8 m ahead that the ego's LiDAR sees as obstacle returns, and whose LiDAR sees the ego's body,
+    scores lower (more consistent) with its true pose than with one 6 m off onto free road; with no
+    return near either place the pair has no evidence."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "pose_consistency", Path(__file__).resolve().parents[1] / "benchmarks" / "pose_consistency.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ground, top = mod.GROUND_Z - 0.2, mod.GROUND_Z + 1.0
+    # the ego: obstacle returns on the collaborator's body at (8, 0), ground returns on the road at (8, 6)
+    ego = torch.tensor([[[8.0, 0.0, top], [8.3, 0.2, top], [8.0, 6.0, ground], [8.2, 6.3, ground]]])
+    # the collaborator (at x = 8, facing the ego: yaw pi): the ego's body 8 m ahead of it
+    collab = torch.tensor([[[8.0, 0.0, top], [8.2, 0.3, top], [30.0, 0.0, ground], [31.0, 0.0, ground]]])
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    true = torch.tensor([[8.0, 0.0, math.pi]])
+    off = torch.tensor([[8.0, 6.0, math.pi]])
+    s_true, e_true = mod.consistency(ego, mask, collab, mask, true)
+    s_off, e_off = mod.consistency(ego, mask, collab, mask, off)
+    assert bool(e_true) and bool(e_off)
+    assert float(s_true) < 0.0 < float(s_off), (float(s_true), float(s_off))
+    far = torch.tensor([[80.0, 40.0, 0.0]])
+    _, e_far = mod.consistency(ego, mask, collab + torch.tensor([200.0, 0.0, 0.0]), mask, far)
+    assert not bool(e_far)
