@@ -5,7 +5,9 @@
 * training throughput: frames/s of forward + backward + Adam on random contract
   batches of 32 (4 agents) at the preset's sensor sizes, a random 30 % of the sources flagged
   as corrupted (corruption.p = 0.3: what feature_nll's clean pass encodes);
-* latency: one ego decision (batch 1, 4 agents), eval mode, median over runs;
+* latency: one ego decision (batch 1, 4 agents), eval mode, median over runs, of the model as
+  `trainers.drive` decides with it (BatchNorm folded into the convolutions,
+  a2maml.models.inference) and, in the last column, of the eval-mode model as trained;
 * FLOP/s ratio: the model's achieved FLOP/s (FLOPs counted by
   torch.utils.flop_counter over one training step) divided by a plain
   float32 matmul's FLOP/s measured in the same process.
@@ -26,6 +28,7 @@ from a2maml.testing import random_batch  # noqa: E402
 from trainers.experiment import build_model, compose  # noqa: E402  (the one config -> model assembly)
 from trainers.trainer import clean_sensor_copy  # noqa: E402
 from a2maml import contract as C  # noqa: E402
+from a2maml.models.inference import fold_batch_norm  # noqa: E402
 
 CORRUPTION_P = 0.3  # the quick preset's training corruption rate (corruption.p)
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
@@ -72,16 +75,19 @@ def bench(preset, steps, method="a2maml", overrides=()):
         times.append(time.perf_counter() - start)
     t_step = statistics.median(times)
     model.eval()
+    decider = fold_batch_norm(model)  # what trainers.drive decides with (BatchNorm folded)
     one = random_batch(1, 4, size["height"], size["width"], size["points"], seed=1)
-    lat = []
+    lat = {"folded": [], "eager": []}
     with torch.no_grad():
         for _ in range(3):
-            model(one.clone())
-        for _ in range(30):
-            start = time.perf_counter()
-            model(one.clone())
-            lat.append(time.perf_counter() - start)
-    return 32 / t_step, statistics.median(lat) * 1000, flops / t_step
+            model(one.clone()), decider(one.clone())
+        for _ in range(30):  # interleaved, so load changes hit both alike
+            for name, m in (("folded", decider), ("eager", model)):
+                start = time.perf_counter()
+                m(one.clone())
+                lat[name].append(time.perf_counter() - start)
+    return (32 / t_step, statistics.median(lat["folded"]) * 1000, flops / t_step,
+            statistics.median(lat["eager"]) * 1000)
 
 
 def main():
@@ -97,11 +103,12 @@ def main():
     torch.set_num_threads(args.threads)
     peak = matmul_flops()
     print(f"torch {torch.__version__}, {args.threads} threads, matmul reference {peak / 1e9:.1f} GFLOP/s\n")
-    print("| preset | train frames/s | latency per decision (ms, batch 1, 4 agents) | model GFLOP/s | ratio to matmul |")
-    print("|---|---|---|---|---|")
+    print("| preset | train frames/s | latency per decision (ms, batch 1, 4 agents) | model GFLOP/s | ratio to matmul "
+          "| latency, BatchNorm not folded (ms) |")
+    print("|---|---|---|---|---|---|")
     for preset in args.presets:
-        fps, lat, flops = bench(preset, args.steps if preset == "quick" else max(2, args.steps // 5))
-        print(f"| {preset} | {fps:.0f} | {lat:.2f} | {flops / 1e9:.2f} | {flops / peak:.3f} |")
+        fps, lat, flops, eager = bench(preset, args.steps if preset == "quick" else max(2, args.steps // 5))
+        print(f"| {preset} | {fps:.0f} | {lat:.2f} | {flops / 1e9:.2f} | {flops / peak:.3f} | {eager:.2f} |")
     if args.variant:
         variants = [("default", [])] + [(v, v.split()) for v in args.variant]
         runs = {name: [] for name, _ in variants}

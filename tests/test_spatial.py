@@ -80,6 +80,39 @@ def test_channels_last_encoders_equal_the_default_layout():
             assert torch.allclose(fast, plain, rtol=1e-4, atol=1e-4 * float(plain.abs().max()))
 
 
+@pytest.mark.parametrize("method", ["a2maml", "v2x_vit"])
+def test_folding_batch_norm_keeps_every_output_and_leaves_the_model_trainable(method):
+    """a2maml.models.inference.fold_batch_norm (the drive's model): every float output of a
+    trained-statistics model in eval mode is the same up to rounding, the copy has no BatchNorm
+    left in a conv block, and the original still has its BatchNorms and trains."""
+    from a2maml.models.inference import fold_batch_norm
+    from trainers.experiment import build_model, compose
+
+    torch.manual_seed(0)
+    model = build_model(compose(["preset=quick", f"method={method}"]), 4)
+    with torch.no_grad():  # running statistics away from their initial 0 / 1
+        for seed in range(3):
+            model(random_batch(6, 4, 48, 48, 256, seed=seed))
+    model.eval()
+    folded = fold_batch_norm(model)
+    norms = lambda m: sum(isinstance(x, torch.nn.BatchNorm2d) for x in m.modules())
+    assert norms(folded) == 0 < norms(model)
+    batch = random_batch(5, 4, 48, 48, 256, seed=7)
+    with torch.no_grad():
+        a, b = model(batch.clone()), folded(batch.clone())
+    keys = [k for k in a.keys(True, True) if a.get(k).is_floating_point()]
+    assert keys
+    for k in keys:
+        x, y = a.get(k), b.get(k)
+        assert torch.allclose(x, y, rtol=1e-4, atol=1e-4 * max(1.0, float(x.abs().max()))), k
+    model.train()
+    before = next(p for n, p in model.named_parameters() if "net.1" in n or "bn" in n).clone()
+    loss = sum(model.losses(model(random_batch(6, 4, 48, 48, 256, seed=9))).values())
+    loss.backward()
+    assert all(p.grad is not None for n, p in model.named_parameters() if p.requires_grad and ".net.1." in n)
+    assert torch.equal(before, next(p for n, p in model.named_parameters() if "net.1" in n or "bn" in n))
+
+
 def test_map_encoder_needs_ego_frame_and_refuses_pose_embedding():
     with pytest.raises(ValueError, match="encoder.lidar.ego_frame"):
         build("a2maml", 4, [*BEV, "encoder.lidar.ego_frame=false"])

@@ -41,6 +41,7 @@ from a2maml import contract as C
 from a2maml.config import EvalConfig
 from a2maml.data.generate import SCENARIO_IDS, simulator_code_hash, trail_seed
 from a2maml.metrics import json_metrics, read_metrics
+from a2maml.models.inference import fold_batch_norm
 from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.scenarios import check_config
@@ -151,7 +152,8 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
     state = [sim.reset(s) for sim, s in zip(sims, seeds)]  # (obs, info) per trail
     live = list(range(len(sims)))
     if model is not None:
-        model.eval().to(device)
+        # a copy with BatchNorm folded into the convolutions: the same decisions, fewer operations
+        model = fold_batch_norm(model.eval().to(device))
     while live:
         infos = [state[k][1] for k in live]
         expert = np.array([int(i["expert_brake"]) for i in infos])
