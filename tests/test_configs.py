@@ -213,3 +213,20 @@ def test_encoder_rgb_u_stats_at_its_earlier_value_keeps_the_fingerprint():
     assert fingerprint(compose_config(off)) == without_key(off)
     on = ["encoder.rgb.u_stats=true"]
     assert fingerprint(compose_config(on)) != without_key(on)
+
+
+def test_scenario_sim_lookout_off_keeps_the_fingerprint_of_runs_without_the_key():
+    """scenario.sim.lookout came in session 18: off (the default, the same trails as before), a run
+    hashes as a run directory of an earlier session, which lacks the key; on is a new result."""
+    from trainers.train import fingerprint
+
+    def without_key(overrides):
+        cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
+        del cfg.scenario.sim["lookout"]
+        return fingerprint(cfg)
+
+    for scenario in ("left_turn", "overtaking"):
+        off = [f"scenario={scenario}"]
+        assert fingerprint(compose_config(off)) == without_key(off)
+    on = ["scenario=left_turn", "scenario.sim.lookout=true"]
+    assert fingerprint(compose_config(on)) != without_key(on)
