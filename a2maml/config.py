@@ -53,6 +53,9 @@ class TrainerConfig:
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     amp: bool = False  # mixed precision (bf16 autocast on GPU)
     num_threads: int = 0  # 0 = torch default
+    # reuse: glibc keeps freed memory for the next step instead of faulting in fresh pages (about a
+    # quarter of a quick training step on a VM; same numbers); system: glibc's defaults (a2maml/runtime.py)
+    allocator: str = "reuse"
     progress: bool = True  # tqdm bar with loss and metrics
     compile: bool = False  # torch.compile the training step (forward + loss); evaluation runs eagerly
     compile_backend: str = "inductor"  # any of torch.compiler.list_backends(); "eager" only traces (tests)

@@ -29,6 +29,7 @@ from trainers.experiment import build_model, compose  # noqa: E402  (the one con
 from trainers.trainer import clean_sensor_copy  # noqa: E402
 from a2maml import contract as C  # noqa: E402
 from a2maml.models.inference import fold_batch_norm  # noqa: E402
+from a2maml.runtime import ALLOCATORS, configure_allocator  # noqa: E402
 
 CORRUPTION_P = 0.3  # the quick preset's training corruption rate (corruption.p)
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
@@ -99,10 +100,14 @@ def main():
                         help="also time the quick preset with these space-separated Hydra overrides "
                              "(interleaved with the default, for same-run ratios); repeatable")
     parser.add_argument("--rounds", type=int, default=1, help="passes over default + variants (median reported)")
+    parser.add_argument("--allocator", choices=ALLOCATORS, default="reuse",
+                        help="trainer.allocator for this process (a2maml/runtime.py; the trainer's default: reuse)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    tuned = configure_allocator(args.allocator)
     peak = matmul_flops()
-    print(f"torch {torch.__version__}, {args.threads} threads, matmul reference {peak / 1e9:.1f} GFLOP/s\n")
+    print(f"torch {torch.__version__}, {args.threads} threads, allocator {args.allocator} "
+          f"({'set' if tuned else 'glibc defaults'}), matmul reference {peak / 1e9:.1f} GFLOP/s\n")
     print("| preset | train frames/s | latency per decision (ms, batch 1, 4 agents) | model GFLOP/s | ratio to matmul "
           "| latency, BatchNorm not folded (ms) |")
     print("|---|---|---|---|---|---|")

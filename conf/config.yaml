@@ -35,5 +35,5 @@ hydra:
     config:
       override_dirname:
         # keys already in the path, or that do not change results (the fingerprint's _NOT_RESULTS)
-        exclude_keys: [method, scenario, corruption.p, seed, experiment, +experiment, trainer.progress, data.progress, trainer.num_threads,
+        exclude_keys: [method, scenario, corruption.p, seed, experiment, +experiment, trainer.progress, data.progress, trainer.num_threads, trainer.allocator,
                        trainer.device, data.cache_dir, logger, resume, skip_done, run_dir]

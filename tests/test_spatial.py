@@ -36,6 +36,39 @@ def test_rasterise_bev_by_hand():
     assert float(rasterise_bev(pts, torch.zeros_like(mask), (0.0, 8.0, -4.0, 4.0), 2.0, -1.3).abs().sum()) == 0
 
 
+def _rasterise_by_point(points, mask, extent, cell, ground_z):
+    """The raster of rasterise_bev built one return at a time (the definition, slow)."""
+    x0, x1, y0, y1 = extent
+    h, w = int(round((x1 - x0) / cell)), int(round((y1 - y0) / cell))
+    counts = torch.zeros(points.shape[0], 2, h, w)
+    top = torch.zeros(points.shape[0], h, w)
+    for k, cloud in enumerate(points):
+        for (x, y, z), keep in zip(cloud.tolist(), mask[k].tolist()):
+            i, j = math.floor((x - x0) / cell), math.floor((y - y0) / cell)
+            if keep and 0 <= i < h and 0 <= j < w:
+                counts[k, int(z - ground_z > 0), i, j] += 1
+                if z - ground_z > 0:
+                    top[k, i, j] = max(float(top[k, i, j]), float(torch.tensor(z) - ground_z))
+    return torch.cat([torch.log1p(counts), top[:, None] / 2.0], dim=1)
+
+
+def test_rasterise_bev_equals_its_definition_bit_for_bit():
+    """The vectorised raster (one bincount, log1p by lookup, channels-last) gives exactly the
+    values of the definition on clouds that overflow the grid and pile many returns in one cell."""
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randn(3, 400, 3, generator=g) * torch.tensor([30.0, 30.0, 1.5]) + torch.tensor([40.0, 0.0, -1.0])
+    pts[1, :150] = torch.tensor([5.1, 0.3, 0.4])  # 150 obstacle returns in one cell
+    # 6 obstacle and 46 ground returns in two cells: counts where log(1 + c) and log1p(c) differ by a bit
+    pts[2, :6], pts[2, 6:52] = torch.tensor([10.1, 5.3, 0.2]), torch.tensor([20.1, -7.7, -1.6])
+    mask = torch.rand(3, 400, generator=g) > 0.2
+    mask[:, :150] = True
+    fast = rasterise_bev(pts, mask, EXTENT, 2.0, -1.3)
+    assert fast.shape == (3, 3, 64, 48) and fast.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(fast, _rasterise_by_point(pts, mask, EXTENT, 2.0, -1.3))
+    empty = rasterise_bev(torch.zeros(2, 0, 3), torch.zeros(2, 0, dtype=torch.bool), EXTENT, 2.0, -1.3)
+    assert empty.shape == (2, 3, 64, 48) and float(empty.abs().sum()) == 0
+
+
 def test_bev_grid_must_cover_the_ego_and_be_well_formed():
     with pytest.raises(ValueError, match="does not cover the ego"):
         BEVNet(bev_extent=(10.0, 50.0, -10.0, 10.0))

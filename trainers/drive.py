@@ -42,6 +42,7 @@ from a2maml.config import EvalConfig
 from a2maml.data.generate import SCENARIO_IDS, simulator_code_hash, trail_seed
 from a2maml.metrics import json_metrics, read_metrics
 from a2maml.models.inference import fold_batch_norm
+from a2maml.runtime import configure_allocator
 from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.scenarios import check_config
@@ -329,6 +330,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         raise SystemExit(f"a2maml-drive: {err}") from err
     if cfg.data.source != "sim":
         raise SystemExit("a2maml-drive: closed-loop driving needs the built-in simulator (data.source=sim)")
+    configure_allocator(cfg)
     sim_cfg = typed(cfg.scenario.sim, SimConfig)
     sim_cfg.episode_length = int(frames)
     check_config(cfg.scenario.name, sim_cfg)

@@ -30,6 +30,7 @@ import torch
 from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
+from a2maml.runtime import configure_allocator
 from a2maml.metrics import json_metrics, read_metrics
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
@@ -52,6 +53,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     threads = cpu_threads(cfg.trainer.num_threads)
     if threads > 0:
         torch.set_num_threads(threads)
+    configure_allocator(cfg)
     data = load_data(cfg.data, cfg.scenario)
     stored_path = run_dir / "metrics.json"
     stored = read_metrics(stored_path.read_text()) if stored_path.is_file() else {}

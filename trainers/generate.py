@@ -16,6 +16,7 @@ from a2maml.config import register_configs
 from a2maml.data.sources import load_data
 from a2maml.data.stats import occlusion_stats, onset_stats
 from a2maml.data.storage import read_meta
+from a2maml.runtime import configure_allocator
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -24,6 +25,7 @@ register_configs()
 
 
 def run(cfg: DictConfig) -> str:
+    configure_allocator(cfg)
     data = load_data(cfg.data, cfg.scenario)
     meta = read_meta(data.path)
     splits = [("train", data.train), ("test", data.test)] + ([("val", data.val)] if data.val is not None else [])

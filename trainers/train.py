@@ -33,6 +33,7 @@ from a2maml.config import register_configs
 from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_errors, pose_error_prefix
 from a2maml.metrics import json_metrics, read_metrics
 from a2maml.distributed import adopt_slurm_ddp, cpu_threads, world_size
+from a2maml.runtime import check_allocator, configure_allocator
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
@@ -49,7 +50,7 @@ register_configs()
 # nothing differently, so a checkpoint serves any eval setting (trainers/evaluate.py relies on it)
 # and runs from before the controls keep their fingerprint. A skip_done hit returns the stored
 # metrics as they are; `python -m trainers.evaluate run=<dir>` adds missing controls (controls.json).
-_NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "logger", "resume", "skip_done", "run_dir",
+_NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "trainer.allocator", "logger", "resume", "skip_done", "run_dir",
                 "data.progress", "data.cache_dir", "eval")
 
 
@@ -157,6 +158,7 @@ def check_run_config(cfg: DictConfig) -> None:
     for name, ok, need in rules:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
+    check_allocator(t.allocator)
     from trainers.drive import check_threshold_rule
 
     check_threshold_rule(str(cfg.eval.drive_threshold), "eval.drive_threshold")
@@ -300,6 +302,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
     if threads > 0:
         torch.set_num_threads(threads)
+    configure_allocator(cfg)
     torch.manual_seed(cfg.seed)
 
     data = load_data(cfg.data, cfg.scenario)

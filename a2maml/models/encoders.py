@@ -271,25 +271,27 @@ def rasterise_bev(points: torch.Tensor, mask: torch.Tensor, extent: Sequence[flo
     y from ``extent[2]`` to ``extent[3]``, ``cell`` metres each. Channels: log(1 + ground
     returns) (what the sensor observed as free road), log(1 + obstacle returns) (z above
     ``ground_z``), and the highest obstacle return above the ground (metres / 2). Returns
-    outside the grid are dropped. One scatter over all clouds at once, no loop.
+    outside the grid are dropped. One scatter over all clouds at once, no loop. The result is
+    channels-last in memory (``BEVNet`` convolves it in that layout without a copy).
     """
     x0, x1, y0, y1 = extent
     h, w = int(round((x1 - x0) / cell)), int(round((y1 - y0) / cell))
-    n = points.shape[0]
+    n, p = points.shape[:2]
     ix = torch.floor((points[..., 0] - x0) / cell).long()
     iy = torch.floor((points[..., 1] - y0) / cell).long()
     inside = mask & (ix >= 0) & (ix < h) & (iy >= 0) & (iy < w)
     flat = (torch.arange(n, device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1))
     height = points[..., 2] - ground_z
     obstacle = inside & (height > 0)
-    ground = inside & ~obstacle
-    flat = flat.flatten()
-    counts_ground = points.new_zeros(n * h * w).index_add_(0, flat, ground.flatten().to(points.dtype))
-    counts_obstacle = points.new_zeros(n * h * w).index_add_(0, flat, obstacle.flatten().to(points.dtype))
+    # both counts of a cell side by side (channels last), from one bincount; a count is an integer
+    # in [0, p], so log(1 + count) is a lookup in a table of p + 1 values (torch.log1p over the whole
+    # raster costs more than the rest of this function on CPU, and the table gives the same bits)
+    counts = torch.bincount((flat * 2 + obstacle.long())[inside], minlength=n * h * w * 2)
+    log_count = torch.log1p(torch.arange(p + 1, dtype=points.dtype, device=points.device))
     top = points.new_zeros(n * h * w).scatter_reduce_(
-        0, flat, torch.where(obstacle, height, torch.zeros_like(height)).flatten(), reduce="amax")
-    raster = torch.stack([torch.log1p(counts_ground), torch.log1p(counts_obstacle), top / 2.0], dim=0)
-    return raster.view(3, n, h, w).transpose(0, 1)
+        0, flat.flatten(), torch.where(obstacle, height, torch.zeros_like(height)).flatten(), reduce="amax")
+    raster = torch.cat([log_count[counts].view(n, h, w, 2), (top / 2.0).view(n, h, w, 1)], dim=-1)
+    return raster.permute(0, 3, 1, 2)  # [N, 3, H, W], stored channels last as the CNN reads it
 
 
 @_register(LIDAR_BACKBONES)
