@@ -7,7 +7,8 @@
   as corrupted (corruption.p = 0.3: what feature_nll's clean pass encodes);
 * latency: one ego decision (batch 1, 4 agents), eval mode, median over runs, of the model as
   `trainers.drive` decides with it (BatchNorm folded into the convolutions,
-  a2maml.models.inference) and, in the last column, of the eval-mode model as trained;
+  a2maml.models.inference; under torch.inference_mode) and, in the last column, of the
+  eval-mode model as trained;
 * FLOP/s ratio: the model's achieved FLOP/s (FLOPs counted by
   torch.utils.flop_counter over one training step) divided by a plain
   float32 matmul's FLOP/s measured in the same process.
@@ -79,7 +80,7 @@ def bench(preset, steps, method="a2maml", overrides=()):
     decider = fold_batch_norm(model)  # what trainers.drive decides with (BatchNorm folded)
     one = random_batch(1, 4, size["height"], size["width"], size["points"], seed=1)
     lat = {"folded": [], "eager": []}
-    with torch.no_grad():
+    with torch.inference_mode():  # as trainers.drive decides
         for _ in range(3):
             model(one.clone()), decider(one.clone())
         for _ in range(30):  # interleaved, so load changes hit both alike

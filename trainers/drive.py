@@ -175,7 +175,7 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
         if policy == "model":
             if corruption is not None:
                 td = corruption(td, stream=stream)
-            with torch.no_grad():
+            with torch.inference_mode():  # no autograd bookkeeping at all (td is not kept after the step)
                 logit = model(td.to(device)).get(C.LOGIT).float().cpu()
             if not bool(torch.isfinite(logit).all()):
                 raise ValueError("the model predicted a non-finite logit while driving; refusing to score it")
