@@ -68,9 +68,11 @@ class Modality:
                              f"(encoder/{self.name}=<backbone>)")
         return self.backbones[cfg.backbone](**self.backbone_kwargs(cfg, norm))
 
-    def prepare(self, td: TensorDictBase, cfg, ego_frame: bool):
+    def prepare(self, td: TensorDictBase, cfg, ego_frame: bool, rows: torch.Tensor | None = None):
         """The backbone's input over all (frame, agent) instances: (x [B*A, ...], mask or None,
-        finite [B*A] bool: the instance's input holds no NaN or Inf)."""
+        finite [B*A] bool: the instance's input holds no NaN or Inf). ``rows`` (indices into the
+        flattened B*A instances): prepare only those, in that order (R instead of B*A rows), so an
+        encoder pays nothing for padded slots or sources it does not encode."""
         raise NotImplementedError
 
     # ------------------------------------------------------------- corruption

@@ -68,13 +68,16 @@ class Lidar(Modality):
                     bev_extent=cfg.extent, bev_cell=cfg.cell, bev_widths=cfg.widths, bev_strides=cfg.strides,
                     scale=cfg.point_scale, norm=norm)
 
-    def prepare(self, td, cfg, ego_frame):
-        pts = td.get(C.LIDAR_POINTS).flatten(0, 1)
-        mask = td.get(C.LIDAR_MASK).flatten(0, 1)
+    def prepare(self, td, cfg, ego_frame, rows=None):
+        def flat(key):
+            v = td.get(key).flatten(0, 1)
+            return v if rows is None else v[rows]
+
+        pts, mask = flat(C.LIDAR_POINTS), flat(C.LIDAR_MASK)
         finite = torch.isfinite(pts).flatten(1).all(1)
         pts = torch.nan_to_num(pts, 0.0, 0.0, 0.0)
         if ego_frame:
-            pts = to_ego_frame(pts, td.get(C.POSE).flatten(0, 1))
+            pts = to_ego_frame(pts, flat(C.POSE))
         return pts / cfg.point_scale, mask, finite
 
     def blackout(self, agents, which):

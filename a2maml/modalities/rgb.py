@@ -40,8 +40,9 @@ class Camera(Modality):
     def backbone_kwargs(self, cfg, norm):
         return dict(widths=cfg.widths, weights_path=cfg.weights_path, norm=norm, u_stats=cfg.u_stats)
 
-    def prepare(self, td, cfg, ego_frame):
+    def prepare(self, td, cfg, ego_frame, rows=None):
         x = td.get(C.RGB_PIXELS).flatten(0, 1)
+        x = x if rows is None else x[rows]
         finite = torch.isfinite(x.float()).flatten(1).all(1) if x.is_floating_point() else torch.ones(
             x.shape[0], dtype=torch.bool, device=x.device)
         x = torch.nan_to_num(x.float(), 0.0, 0.0, 0.0)

@@ -108,9 +108,10 @@ class GaussianEncoder(Stage):
         self.in_keys = raw + [C.available_key(modality), C.VALID]
         self.out_keys = [feature_key(modality), log_var_key(modality)]
 
-    def _prepare(self, td: TensorDictBase):
-        """Flattened inputs [B*A, ...], a mask or None, and a per-instance 'finite' flag."""
-        return self.unit.prepare(td, self.settings, self.ego_frame)
+    def _prepare(self, td: TensorDictBase, rows: torch.Tensor | None = None):
+        """Flattened inputs [B*A, ...] (or of ``rows`` only), a mask or None, and a per-instance
+        'finite' flag."""
+        return self.unit.prepare(td, self.settings, self.ego_frame, rows)
 
     def _sample(self, f: torch.Tensor, u: torch.Tensor):
         """The "stochastic estimate" f + exp(u / 2) * eps while training with ``sample``, else f."""
@@ -120,19 +121,25 @@ class GaussianEncoder(Stage):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         b, a = td.get(C.VALID).shape
-        x, mask, finite = self._prepare(td)
-        use = (td.get(C.available_key(self.modality)) & td.get(C.VALID)).flatten() & finite
+        have = (td.get(C.available_key(self.modality)) & td.get(C.VALID)).flatten()
+        every = bool(have.all())
+        # only the instances that hold the sensor are prepared (a training batch pads a quarter of
+        # its slots; feature_nll's clean pass encodes a third of the sources), in slot order
+        rows = None if every else have.nonzero().squeeze(1)
+        x, mask, finite = self._prepare(td, rows)
+        if not bool(finite.all()):  # a NaN or Inf input: not encoded (f = 0, u = +bound below)
+            rows = finite.nonzero().squeeze(1) if rows is None else rows[finite]
+            x, mask = x[finite], None if mask is None else mask[finite]
         feature = x.new_zeros(b * a, self.feature_dim)
         log_var = x.new_full((b * a, self.feature_dim), self.bound)
-        if bool(use.all()):  # every slot holds the sensor (one ego decision, say): no gather, no scatter
+        if x.shape[0]:
             h = self.backbone(x) if mask is None else self.backbone(x, mask)
-            feature, log_var = self._sample(*self.head(h))
-            feature, log_var = feature.to(x.dtype), log_var.to(x.dtype)
-        elif use.any():
-            h = self.backbone(x[use]) if mask is None else self.backbone(x[use], mask[use])
             f, u = self._sample(*self.head(h))
-            feature = feature.index_put((use.nonzero().squeeze(1),), f.to(feature.dtype))
-            log_var = log_var.index_put((use.nonzero().squeeze(1),), u.to(log_var.dtype))
+            if rows is None:  # every slot holds the sensor (one ego decision, say): no scatter
+                feature, log_var = f.to(x.dtype), u.to(x.dtype)
+            else:
+                feature = feature.index_put((rows,), f.to(feature.dtype))
+                log_var = log_var.index_put((rows,), u.to(log_var.dtype))
         td.set(self.out_keys[0], feature.view(b, a, -1))
         td.set(self.out_keys[1], log_var.view(b, a, -1))
         return td
