@@ -31,7 +31,7 @@ import torch
 from tensordict import TensorDictBase
 
 from .. import contract as C
-from ..hashing import hashed_uniform
+from ..hashing import hash_fold, hashed_uniform, to_uniform
 from ..modalities import MODALITY_UNITS, modality
 from .messages import MESSAGE_FAULT_TYPES, apply_message_faults, check_message_faults
 
@@ -124,11 +124,13 @@ class SensorCorruption(torch.nn.Module):
         frame = index.view(-1, 1)
         seed = int(self.config.seed)
 
-        def u(slot, agent_key=agent, mod=modality):
-            return hashed_uniform(seed, stream, frame, agent_key, mod, slot).to(index.device)
+        instance = hash_fold(seed, stream, frame, agent, modality)  # the keys every slot's draw shares
+
+        def u(slot):  # = hashed_uniform(seed, stream, frame, agent, modality, slot)
+            return to_uniform(hash_fold(slot, h=instance)).to(index.device)
 
         if self.config.mode == "frame":  # one decision per frame for all agents and modalities
-            fire = u(_SLOT_FLAG, agent_key=torch.zeros_like(agent), mod=99)
+            fire = hashed_uniform(seed, stream, frame, torch.zeros_like(agent), 99, _SLOT_FLAG).to(index.device)
         else:
             fire = u(_SLOT_FLAG)
         return fire.expand(-1, num_agents) < self.config.p, u(_SLOT_TYPE), u(_SLOT_STRENGTH), u(_SLOT_AUX)
