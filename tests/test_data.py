@@ -257,3 +257,18 @@ def test_record_every_keeps_every_kth_frame_of_the_same_trails(tmp_path):
     assert torch.equal(b[C.INDEX], torch.arange(b.batch_size[0]))
     with pytest.raises(ValueError, match="record_every"):
         _sim(record_every=0).validate()
+
+
+def test_simulator_code_hash_reads_the_generating_modules_only(monkeypatch):
+    """The dataset name changes with every module that makes frames (the simulator, the scenarios,
+    this generator), not with the analysis script labelstats: editing it keeps the cached data."""
+    from pathlib import Path
+
+    from a2maml.data import generate
+
+    read = []
+    original = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: read.append(self.name) or original(self))
+    generate.simulator_code_hash()
+    assert {"simulator.py", "raycast.py", "behaviour.py", "generate.py"} <= set(read)
+    assert "labelstats.py" not in read

@@ -332,6 +332,24 @@ def test_label_stats_cli_prints_one_row_per_scenario(capsys):
     assert all(len(r.split("|")) == len(COLUMNS) + 3 for r in rows)
 
 
+def test_label_stats_cli_sets_simulator_fields_and_picks_scenarios(capsys):
+    """``--set`` changes a (nested) SimConfig field for the rows, typed; ``--scenarios`` picks rows;
+    a misspelt field is a clear error naming it (docs/simulator.md's LiDAR field-of-view table)."""
+    from a2maml.sim.config import SimConfig
+    from a2maml.sim.labelstats import _with_field, main
+
+    cfg = _with_field(SimConfig(), "lidar.fov_down_deg=-10")
+    assert isinstance(cfg, SimConfig) and cfg.lidar.fov_down_deg == -10.0 and cfg.lidar.channels == 16
+    assert _with_field(cfg, "lookout=true").lookout is True
+    for bad in ("lidar.fov=3", "lidar.channels=many", "lookout"):
+        with pytest.raises(SystemExit, match="--set"):
+            _with_field(cfg, bad)
+    main(["--train-trails", "2", "--test-trails", "2", "--meta-trails", "8", "--scenarios", "left_turn",
+          "--set", "lidar.fov_down_deg=-10"])
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert len(rows) == 2 and rows[1].startswith("| left_turn |")
+
+
 def test_hazard_pose_features_are_the_hazard_in_the_ego_frame():
     """The ceiling column of labelstats reads the hazard's pose relative to the ego: rotation
     and translation by hand against the world poses; zeros (but the ego's speed) without one."""

@@ -42,6 +42,10 @@ def trail_seed(data_seed: int, split: str, trail: int) -> int:
     return int(np.random.SeedSequence([data_seed, TRAIL_STREAMS[split], trail]).generate_state(1)[0])
 
 
+# modules of a2maml/sim that read the simulator but make no frame (analysis): editing them keeps the data
+NOT_GENERATION = ("labelstats.py",)
+
+
 def simulator_code_hash() -> str:
     """Hash of the simulator's and this module's source: a code change also invalidates cached data."""
     import hashlib
@@ -50,7 +54,8 @@ def simulator_code_hash() -> str:
 
     digest = hashlib.sha256()
     root = Path(sim_pkg.__file__).parent
-    for path in sorted(root.rglob("*.py"), key=lambda p: p.relative_to(root).as_posix()) + [Path(__file__)]:
+    sources = [p for p in root.rglob("*.py") if p.relative_to(root).as_posix() not in NOT_GENERATION]
+    for path in sorted(sources, key=lambda p: p.relative_to(root).as_posix()) + [Path(__file__)]:
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
 

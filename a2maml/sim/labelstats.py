@@ -202,6 +202,19 @@ COLUMNS = ["trails_with_hazard", "brake_fraction", "collaborator_only", "ego_see
            "braking_from_first_frame", "collisions", "expert_collisions"]
 
 
+def _with_field(cfg: SimConfig, item: str) -> SimConfig:
+    """``cfg`` with one (nested) field set from ``field=value``, typed by the dataclass (OmegaConf)."""
+    from omegaconf import OmegaConf
+
+    if "=" not in item:
+        raise SystemExit(f"--set wants FIELD=VALUE, got {item!r}")
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(cfg), OmegaConf.from_dotlist([item]))
+    except Exception as err:  # omegaconf's key and type errors: name the item, not a traceback
+        raise SystemExit(f"--set {item}: {str(err).splitlines()[0]}") from None
+    return OmegaConf.to_object(merged)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--train-trails", type=int, default=96)
@@ -210,10 +223,15 @@ def main(argv=None) -> None:
     ap.add_argument("--expert-knows", default=SimConfig.expert_knows)
     ap.add_argument("--meta-trails", type=int, default=400, help="trails per side of the metadata test")
     ap.add_argument("--expert-share", type=float, default=None, help="override SimConfig.behaviour.expert_share")
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
+    ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                    help="SimConfig fields as for scenario.sim, e.g. lidar.fov_down_deg=-10 lookout=true")
     args = ap.parse_args(argv)
     cfg = SimConfig(expert_knows=args.expert_knows)
     if args.expert_share is not None:
         cfg.behaviour.expert_share = args.expert_share
+    for item in args.set:
+        cfg = _with_field(cfg, item)
     cfg.validate()
     s0 = args.first_seed
     train = range(s0, s0 + args.train_trails)
@@ -222,7 +240,7 @@ def main(argv=None) -> None:
           f"{args.test_trails} test trails")
     print("| scenario | " + " | ".join(c.replace("_", " ") for c in COLUMNS) + " |")
     print("|---|" + "---|" * len(COLUMNS))
-    for name in SCENARIOS:
+    for name in args.scenarios:
         s = benchmark_stats(name, cfg, train, test, args.meta_trails)
         cells = [f"{s[c]:.2f}" if isinstance(s[c], float) else str(s[c]) for c in COLUMNS]
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
