@@ -61,8 +61,12 @@ class Camera(Modality):
         cfg = corruption.config
         types = self.corruption_types
         shape = pixels.shape
-        img = pixels.flatten(0, 1).float()  # [B*A, 3, H, W]
-        kind, u_strength, u_aux = kind.flatten(), u_strength.flatten(), u_aux.flatten()
+        flat_kind = kind.flatten()
+        # only the images that noise or blur changes are converted to float and back (a blackout
+        # is a fill below): a batch's other images are left as stored
+        touched = ((flat_kind == types.index("gaussian_noise")) | (flat_kind == types.index("motion_blur"))).nonzero().squeeze(1)
+        img = pixels.flatten(0, 1)[touched].float()  # [T, 3, H, W]
+        kind, u_strength, u_aux = flat_kind[touched], u_strength.flatten()[touched], u_aux.flatten()[touched]
         # Gaussian noise: a bank image picked per instance, scaled per instance.
         sel = (kind == types.index("gaussian_noise")).nonzero().squeeze(1)
         if sel.numel():
@@ -83,8 +87,11 @@ class Camera(Modality):
             right, left = x + half + 1, x - half  # within [1, w + 2 pad]: no clamping
             gather = lambda idx: cs.gather(-1, idx[:, None, None, :].expand(*cs.shape[:-1], w))
             img[sel] = (gather(right) - gather(left)) / (2 * half + 1)[:, None, None, :].float()
-        agents[PIXELS] = img.round_().clamp_(0, 255).to(torch.uint8).view(shape)
-        self.blackout(agents, kind.view(shape[:2]) == types.index("blackout"))
+        if touched.numel():
+            flat = pixels.flatten(0, 1).clone()
+            flat[touched] = img.round_().clamp_(0, 255).to(torch.uint8)
+            agents[PIXELS] = flat.view(shape)
+        self.blackout(agents, flat_kind.view(shape[:2]) == types.index("blackout"))
 
     def random(self, g, avail, height, width, points):
         b, a = avail.shape
