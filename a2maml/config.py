@@ -54,7 +54,7 @@ class TrainerConfig:
     amp: bool = False  # mixed precision (bf16 autocast on GPU)
     num_threads: int = 0  # 0 = torch default
     # reuse: glibc keeps freed memory for the next step instead of faulting in fresh pages (about a
-    # quarter of a quick training step on a VM; same numbers); system: glibc's defaults (a2maml/runtime.py)
+    # sixth of a quick training step on a VM; same numbers); system: glibc's defaults (a2maml/runtime.py)
     allocator: str = "reuse"
     progress: bool = True  # tqdm bar with loss and metrics
     compile: bool = False  # torch.compile the training step (forward + loss); evaluation runs eagerly
