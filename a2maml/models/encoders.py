@@ -283,14 +283,21 @@ def rasterise_bev(points: torch.Tensor, mask: torch.Tensor, extent: Sequence[flo
     flat = (torch.arange(n, device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1))
     height = points[..., 2] - ground_z
     obstacle = inside & (height > 0)
-    # both counts of a cell side by side (channels last), from one bincount; a count is an integer
-    # in [0, p], so log(1 + count) is a lookup in a table of p + 1 values (torch.log1p over the whole
-    # raster costs more than the rest of this function on CPU, and the table gives the same bits)
-    counts = torch.bincount((flat * 2 + obstacle.long())[inside], minlength=n * h * w * 2)
+    # one slot per cell and channel, channels last (cell * 3 + channel): a return counts in its
+    # cell's ground (0) or obstacle (1) slot, one outside the grid or masked in an extra last bin
+    # that is dropped (cheaper than selecting the inside returns first); a count is an integer in
+    # [0, p], so log(1 + count) is a lookup in a table of p + 1 values (torch.log1p over the whole
+    # raster costs more than the rest of this function on CPU, and the table gives the same bits;
+    # index_select, not advanced indexing, which is about 6x slower here)
+    cells = n * h * w
+    slot = torch.where(inside, flat * 3 + obstacle.long(), cells * 3)
+    counts = torch.bincount(slot.flatten(), minlength=cells * 3 + 1)[:-1]
     log_count = torch.log1p(torch.arange(p + 1, dtype=points.dtype, device=points.device))
-    top = points.new_zeros(n * h * w).scatter_reduce_(
-        0, flat.flatten(), torch.where(obstacle, height, torch.zeros_like(height)).flatten(), reduce="amax")
-    raster = torch.cat([log_count[counts].view(n, h, w, 2), (top / 2.0).view(n, h, w, 1)], dim=-1)
+    raster = log_count.index_select(0, counts)  # slot 2 of every cell: count 0, log(1) = 0
+    # the highest obstacle return into slot 2, in place: max(0, h_i / 2) = max(0, h_i) / 2 exactly
+    raster.scatter_reduce_(0, (flat * 3 + 2).flatten(),
+                           torch.where(obstacle, height / 2.0, torch.zeros_like(height)).flatten(), reduce="amax")
+    raster = raster.view(n, h, w, 3)
     return raster.permute(0, 3, 1, 2)  # [N, 3, H, W], stored channels last as the CNN reads it
 
 

@@ -366,7 +366,9 @@ class BayesianAggregation(Stage):
         f = torch.cat(fs, -1)[:, :, None]  # [B, A, 1, sum D_m]
         u = torch.cat([td.get(log_var_key(m)) for m in self.modalities], -1)[:, :, None]
         select = stack_keys(td, [select_key(m) for m in self.modalities])  # [B, A, M]
-        z = torch.repeat_interleave(select, torch.tensor(sizes, device=select.device), dim=-1)[:, :, None]
+        # each modality's decision over its D_m elements: views expanded then one copy (repeat_interleave
+        # builds an index and gathers, several times slower at one decision)
+        z = torch.cat([s[..., None].expand(*s.shape, d) for s, d in zip(select.unbind(-1), sizes)], -1)[:, :, None]
         fused, fused_u, _ = eq.inverse_variance_fusion(f, u, z, self.bound)
         present = (select.detach() > 0).any(dim=1)  # [B, M]
         for m, fm, um, pm in zip(self.modalities, fused[:, 0].split(sizes, -1), fused_u[:, 0].split(sizes, -1),
