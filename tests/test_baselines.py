@@ -77,8 +77,9 @@ def test_a_few_steps_give_finite_losses_and_gradients(name):
         loss.backward()
         for pname, p in model.named_parameters():
             reason = [why for part, why in exempt.items() if part in pname]
-            if reason:
-                assert p.grad is None, f"{name}: {pname} is listed as unused ({reason[0]}) but got a gradient"
+            if reason:  # no gradient, or exact zeros (a layer computed together with a used one)
+                assert p.grad is None or not p.grad.any(), \
+                    f"{name}: {pname} is listed as unused ({reason[0]}) but got a gradient"
                 continue
             assert p.grad is not None, f"{name}: no gradient reaches {pname}"
             assert torch.isfinite(p.grad).all(), f"{name}: non-finite gradient in {pname}"

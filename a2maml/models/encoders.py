@@ -24,6 +24,7 @@ from typing import Callable, Sequence
 
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 RGB_BACKBONES: dict[str, Callable[..., nn.Module]] = {}
 NORMS = ("batch", "group")
@@ -394,6 +395,11 @@ class GaussianMapHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pooled = torch.cat([h.mean((-1, -2)), h.amax((-1, -2))], dim=1)
-        raw = self.log_var(h) + self.log_var_global(pooled)[..., None, None]
+        # f's and u's 1x1 convolutions as one over both weights (about half the time of two calls,
+        # forward and backward); the two modules keep their own parameters
+        both = F.conv2d(h, torch.cat([self.mean.weight, self.log_var.weight]),
+                        torch.cat([self.mean.bias, self.log_var.bias]))
+        mean, raw = both.split(self.shape[0], dim=1)
+        raw = raw + self.log_var_global(pooled)[..., None, None]
         u = self.bound * torch.tanh(raw / self.bound)
-        return self.mean(h).flatten(1), u.flatten(1)
+        return mean.flatten(1), u.flatten(1)

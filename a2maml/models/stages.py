@@ -130,8 +130,9 @@ class GaussianEncoder(Stage):
         if not bool(finite.all()):  # a NaN or Inf input: not encoded (f = 0, u = +bound below)
             rows = finite.nonzero().squeeze(1) if rows is None else rows[finite]
             x, mask = x[finite], None if mask is None else mask[finite]
-        feature = x.new_zeros(b * a, self.feature_dim)
-        log_var = x.new_full((b * a, self.feature_dim), self.bound)
+        if rows is not None or not x.shape[0]:  # slots left out: f = 0, u = +bound there
+            feature = x.new_zeros(b * a, self.feature_dim)
+            log_var = x.new_full((b * a, self.feature_dim), self.bound)
         if x.shape[0]:
             h = self.backbone(x) if mask is None else self.backbone(x, mask)
             f, u = self._sample(*self.head(h))
@@ -474,10 +475,13 @@ class ModalityFusion(Stage):
         self.out_keys = [FUSED_EMBEDDING]
 
     def forward(self, td):
-        f = read_out(self.readouts, [td.get(fused_key(m, C.FUSED_FEATURE)) for m in self.modalities], dim=1)  # [B, M, D]
-        if self.ego_skip:
-            ego = read_out(self.readouts, [td.get(feature_key(m))[:, 0] for m in self.modalities], dim=1)
-            f = torch.cat([f, ego], dim=-1)
+        f = [td.get(fused_key(m, C.FUSED_FEATURE)) for m in self.modalities]
+        if self.ego_skip:  # the fused and the ego's own feature through the readouts in one batch of 2B
+            ego = [td.get(feature_key(m))[:, 0] for m in self.modalities]
+            fused, own = read_out(self.readouts, [torch.cat(pair) for pair in zip(f, ego)], dim=1).chunk(2)
+            f = torch.cat([fused, own], dim=-1)  # [B, M, 2D]
+        else:
+            f = read_out(self.readouts, f, dim=1)  # [B, M, D]
         present = stack_keys(td, [fused_key(m, C.FUSED_PRESENT) for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
         proj = proj * present[..., None]
