@@ -762,57 +762,57 @@ def _per_p_sections(agg: dict, runs: list) -> list[str]:
                          for sc in SCENARIOS]
                 lines.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
             lines.append("")
+    shown = TABLE1 + TABLE2[1:] + ORACLES
     for p in ps_all:
-        ctrl = controls_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
-        if ctrl:
-            lines += [f"## Sensor-blind controls, p = {p}", "",
-                      "The test metrics again with the sensors taken away at test time, on top of the same test "
-                      "corruption (a2maml/data/controls.py): *none* = every agent's RGB and LiDAR blacked out, "
-                      "*ego* = only the collaborators' sensors blacked out, *shuffle meta* = the collaborators' "
-                      "poses and speeds taken from other test frames. *AUROC − blind* = the method's mean AUROC "
-                      "minus the mean AUROC of the `blind` method (pose, speed and sensor flags only, no sensor "
-                      "data) in the same scenario; * = clearly above it (by more than the two seed stds together). "
-                      "A result says something about the sensors only where blind is clearly below it and "
-                      "*none* falls; – = the runs predate the controls (`python -m trainers.evaluate run=<dir>` "
-                      "adds them).", "", *ctrl, ""]
+        lines += _section(
+            f"Sensor-blind controls, p = {p}",
+            "The test metrics again with the sensors taken away at test time, on top of the same test "
+            "corruption (a2maml/data/controls.py): *none* = every agent's RGB and LiDAR blacked out, "
+            "*ego* = only the collaborators' sensors blacked out, *shuffle meta* = the collaborators' "
+            "poses and speeds taken from other test frames. *AUROC − blind* = the method's mean AUROC "
+            "minus the mean AUROC of the `blind` method (pose, speed and sensor flags only, no sensor "
+            "data) in the same scenario; * = clearly above it (by more than the two seed stds together). "
+            "A result says something about the sensors only where blind is clearly below it and "
+            "*none* falls; – = the runs predate the controls (`python -m trainers.evaluate run=<dir>` "
+            "adds them).", controls_table(agg, shown, p))
     for p in ps_all:
-        loop = closed_loop_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
-        if loop:
-            lines += [f"## Closed loop, p = {p} (eval.drive; docs/closed_loop.md)", "",
-                      "The run's model brakes the ego on held-out test trails of 100 frames, with the run's sensor "
-                      "corruption applied online; collision and success in % of trails (success = no collision "
-                      "and at least 80 % of the expert's distance), progress = distance / the expert's. The rows "
-                      "in italics need no model; Coopernaut's rows are its CARLA closed-loop figures "
-                      "(success / collision % from its project page), another world than ours: a reference for "
-                      "the size of a collaboration gain, not a comparison.", "", *loop, ""]
-            checks = closed_loop_checks(agg, p)
-            if checks:
-                lines += ["Claims, closed loop:", "", *checks, ""]
-        budget = budget_table(agg, runs, TABLE1 + TABLE2[1:] + ORACLES, p)
-        if budget:
-            lines += [f"## Selection under a bandwidth budget, p = {p} (eval.budgets; issue 15)", "",
-                      "The same models evaluated with at most K collaborators per modality and frame reaching the "
-                      "fusion, chosen among those the selection accepted by: *policy* = the policy's accept "
-                      "probability, *rho* = lowest uncertainty token first, *random* = a fixed random order (the "
-                      "control), *oracle* = clean before corrupted by the ground-truth flags (a diagnostic that "
-                      "reads them). Every ranking spends the same bytes. Without a budget the fusion's "
-                      "inverse-variance weights already discount a broken source, so rejecting it buys little; "
-                      "under a binding budget the choice itself decides what the ego sees.", "", *budget]
-        pose = pose_error_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
-        if pose:
-            lines += [f"## Localisation error at test time, p = {p} (eval.pose_errors; docs/corruption.md)", "",
-                      "The same models, test AUROC again with every linked collaborator's broadcast pose off by "
-                      "N(0, sigma) m in x and y and N(0, sigma) deg in yaw (the same draws for every method), "
-                      "sensors as usual. The single agent reads no collaborator: its row is the reference that "
-                      "a method falls to when what it takes from collaborators is worth nothing.", "", *pose, ""]
-        onset = onset_table(agg, TABLE1 + TABLE2[1:] + ORACLES, p)
-        if onset:
-            lines += [f"## Brake onset, open loop, p = {p}", "",
-                      "ADR onset = recall on the first 3 frames of every brake episode (before the ego's speed "
-                      "says it brakes); trail detect = share of braking trails where the model fires within 3 "
-                      "frames of the expert's first brake or earlier; detect lead = frames by which the "
-                      "model's first brake precedes the expert's (negative: later).", "", *onset, ""]
+        loop = _section(
+            f"Closed loop, p = {p} (eval.drive; docs/closed_loop.md)",
+            "The run's model brakes the ego on held-out test trails of 100 frames, with the run's sensor "
+            "corruption applied online; collision and success in % of trails (success = no collision "
+            "and at least 80 % of the expert's distance), progress = distance / the expert's. The rows "
+            "in italics need no model; Coopernaut's rows are its CARLA closed-loop figures "
+            "(success / collision % from its project page), another world than ours: a reference for "
+            "the size of a collaboration gain, not a comparison.", closed_loop_table(agg, shown, p))
+        checks = closed_loop_checks(agg, p) if loop else []
+        lines += loop + (["Claims, closed loop:", "", *checks, ""] if checks else [])
+        lines += _section(
+            f"Selection under a bandwidth budget, p = {p} (eval.budgets; issue 15)",
+            "The same models evaluated with at most K collaborators per modality and frame reaching the "
+            "fusion, chosen among those the selection accepted by: *policy* = the policy's accept "
+            "probability, *rho* = lowest uncertainty token first, *random* = a fixed random order (the "
+            "control), *oracle* = clean before corrupted by the ground-truth flags (a diagnostic that "
+            "reads them). Every ranking spends the same bytes. Without a budget the fusion's "
+            "inverse-variance weights already discount a broken source, so rejecting it buys little; "
+            "under a binding budget the choice itself decides what the ego sees.", budget_table(agg, runs, shown, p))
+        lines += _section(
+            f"Localisation error at test time, p = {p} (eval.pose_errors; docs/corruption.md)",
+            "The same models, test AUROC again with every linked collaborator's broadcast pose off by "
+            "N(0, sigma) m in x and y and N(0, sigma) deg in yaw (the same draws for every method), "
+            "sensors as usual. The single agent reads no collaborator: its row is the reference that "
+            "a method falls to when what it takes from collaborators is worth nothing.", pose_error_table(agg, shown, p))
+        lines += _section(
+            f"Brake onset, open loop, p = {p}",
+            "ADR onset = recall on the first 3 frames of every brake episode (before the ego's speed "
+            "says it brakes); trail detect = share of braking trails where the model fires within 3 "
+            "frames of the expert's first brake or earlier; detect lead = frames by which the "
+            "model's first brake precedes the expert's (negative: later).", onset_table(agg, shown, p))
     return lines
+
+
+def _section(title: str, text: str, rows: list[str]) -> list[str]:
+    """A titled report section (its explanation, then its rows), or nothing when it has no rows."""
+    return [f"## {title}", "", text, "", *rows, ""] if rows else []
 
 
 def _diagnostic_sections(agg: dict) -> list[str]:
