@@ -261,7 +261,8 @@ def test_record_every_keeps_every_kth_frame_of_the_same_trails(tmp_path):
 
 def test_simulator_code_hash_reads_the_generating_modules_only(monkeypatch):
     """The dataset name changes with every module that makes frames (the simulator, the scenarios,
-    this generator), not with the analysis script labelstats: editing it keeps the cached data."""
+    this generator, the env that rolls the trails out), not with the analysis script labelstats or
+    the drawing module viz: editing those keeps the cached data."""
     from pathlib import Path
 
     from a2maml.data import generate
@@ -270,5 +271,5 @@ def test_simulator_code_hash_reads_the_generating_modules_only(monkeypatch):
     original = Path.read_bytes
     monkeypatch.setattr(Path, "read_bytes", lambda self: read.append(self.name) or original(self))
     generate.simulator_code_hash()
-    assert {"simulator.py", "raycast.py", "behaviour.py", "generate.py"} <= set(read)
-    assert "labelstats.py" not in read
+    assert {"simulator.py", "raycast.py", "behaviour.py", "env.py", "generate.py"} <= set(read)
+    assert not {"labelstats.py", "viz.py"} & set(read)

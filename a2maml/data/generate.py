@@ -42,8 +42,8 @@ def trail_seed(data_seed: int, split: str, trail: int) -> int:
     return int(np.random.SeedSequence([data_seed, TRAIL_STREAMS[split], trail]).generate_state(1)[0])
 
 
-# modules of a2maml/sim that read the simulator but make no frame (analysis): editing them keeps the data
-NOT_GENERATION = ("labelstats.py",)
+# modules of a2maml/sim that make no frame (analysis, drawing): editing them keeps the cached data
+NOT_GENERATION = ("labelstats.py", "viz.py")
 
 
 def simulator_code_hash() -> str:
