@@ -44,8 +44,10 @@ def _rasterise_by_point(points, mask, extent, cell, ground_z):
     top = torch.zeros(points.shape[0], h, w)
     for k, cloud in enumerate(points):
         for (x, y, z), keep in zip(cloud.tolist(), mask[k].tolist()):
+            if not keep:
+                continue
             i, j = math.floor((x - x0) / cell), math.floor((y - y0) / cell)
-            if keep and 0 <= i < h and 0 <= j < w:
+            if 0 <= i < h and 0 <= j < w:
                 counts[k, int(z - ground_z > 0), i, j] += 1
                 if z - ground_z > 0:
                     top[k, i, j] = max(float(top[k, i, j]), float(torch.tensor(z) - ground_z))
@@ -62,6 +64,7 @@ def test_rasterise_bev_equals_its_definition_bit_for_bit():
     pts[2, :6], pts[2, 6:52] = torch.tensor([10.1, 5.3, 0.2]), torch.tensor([20.1, -7.7, -1.6])
     mask = torch.rand(3, 400, generator=g) > 0.2
     mask[:, :150] = True
+    pts[0, 380:], mask[0, 380:] = float("nan"), False  # masked padding may hold anything
     fast = rasterise_bev(pts, mask, EXTENT, 2.0, -1.3)
     assert fast.shape == (3, 3, 64, 48) and fast.is_contiguous(memory_format=torch.channels_last)
     assert torch.equal(fast, _rasterise_by_point(pts, mask, EXTENT, 2.0, -1.3))
