@@ -28,14 +28,6 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from torchmetrics.classification import (
-    BinaryAccuracy,
-    BinaryAUROC,
-    BinaryCalibrationError,
-    BinaryF1Score,
-    BinaryPrecision,
-    BinaryRecall,
-)
 
 from . import contract as C
 from .data.corruption import CORRUPTION_TYPES
@@ -96,6 +88,11 @@ class EvalMetrics:
     """Accumulates over batches; ``compute()`` returns plain floats."""
 
     def __init__(self, modalities, threshold: float = 0.5):
+        # imported here: torchmetrics takes about 0.8 s to import (all its domains), which the
+        # closed loop and the report, readers of this module's JSON helpers only, need not pay
+        from torchmetrics.classification import (BinaryAccuracy, BinaryAUROC, BinaryCalibrationError,
+                                                 BinaryF1Score, BinaryPrecision, BinaryRecall)
+
         self.modalities = list(modalities)
         self.threshold = threshold
         kw = dict(threshold=threshold)
