@@ -61,6 +61,14 @@ def test_a_tiny_run_drives_deterministically_and_writes_its_files(tmp_path, data
     assert "model_progress" in stored and stored["expert_collision_rate"] == 0.0  # policies add up in one file
     rows = (run_dir / "drive_model.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("trail,seed,frames")
+    # the trails driven in two forked processes: every trail keeps its index and its corruption draws
+    sharded = drive_run(run_dir, "model", trails=2, frames=12, out=tmp_path / "sharded", workers=2)
+    assert (tmp_path / "sharded" / "drive_model.csv").read_text() == (tmp_path / "again" / "drive_model.csv").read_text()
+    for k, v in again.items():
+        if k.startswith("model_"):
+            assert sharded[k] == v or (sharded[k] != sharded[k] and v != v), k  # equal, or both NaN
+    with pytest.raises(SystemExit, match="workers must be an integer >= 1"):
+        drive_run(run_dir, "model", trails=2, frames=12, workers=0)
 
 
 def test_drive_errors_are_clear(tmp_path, data_cache):

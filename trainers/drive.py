@@ -2,6 +2,7 @@
 
     python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake]
                              [trails=<n, default the run's data.test_trails>] [frames=100] [out=<dir, default the run dir>]
+                             [workers=<n, default 1: processes that drive shards of the trails>]
 
 The test trails of the run's scenario (the seeds of its test split) are replayed in the built-in
 simulator; at every frame the policy decides brake / go from what the ego's fleet observes, with
@@ -53,7 +54,8 @@ POLICIES = ("model", "expert", "never_brake", "always_brake")
 DRIVE_FRAMES = EvalConfig.drive_frames  # 10 s: every conflict of a trail falls inside it
 SUCCESS_PROGRESS = 0.8  # a trail is finished when the ego drove 80 % of the expert's distance on it
 USAGE = ("usage: python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake] "
-         "[trails=<n>] [frames=<n>] [out=<dir>] [threshold=val_rate|<probability>] [split=test|val]")
+         "[trails=<n>] [frames=<n>] [out=<dir>] [threshold=val_rate|<probability>] [split=test|val] "
+         "[workers=<processes, default 1>]")
 
 
 def frames_from_obs(observations, trail_ids, frames, scenario_id: int, episode_length: int) -> TensorDict:
@@ -138,18 +140,20 @@ def trace_point(sim, frame: int, brake: int, collided: bool = False) -> TracePoi
 def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None, corruption=None,
           device: torch.device = torch.device("cpu"), threshold: float = 0.5,
           trace: list[list[TracePoint]] | None = None, stream: int = TEST_STREAM,
-          record: list[TensorDict] | None = None, record_every: int = 1) -> list[TrailLog]:
+          record: list[TensorDict] | None = None, record_every: int = 1, first_trail: int = 0) -> list[TrailLog]:
     """Drive every trail of ``seeds`` in lockstep with ``policy``; one TrailLog per trail.
     ``trace``: one list per trail, filled with a TracePoint per frame (the filmstrip's input).
     ``stream``: the corruption stream of the model's input (the test split's by default).
     ``record``: a list that gets, every ``record_every``-th frame, the uncorrupted frames of the
-    trails still driving with the expert's labels (``label_frames``; trainers/dagger.py)."""
+    trails still driving with the expert's labels (``label_frames``; trainers/dagger.py).
+    ``first_trail``: the index of ``seeds[0]`` among the trails of the split (a shard of
+    ``drive_sharded``), which keys the corruption and names the trail in its log."""
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
     if policy == "model" and model is None:
         raise ValueError("policy=model needs a trained model (run=<run dir>)")
     sims = [make_sim(scenario, sim_cfg) for _ in seeds]
-    logs = [TrailLog(k, s) for k, s in enumerate(seeds)]
+    logs = [TrailLog(first_trail + k, s) for k, s in enumerate(seeds)]
     state = [sim.reset(s) for sim, s in zip(sims, seeds)]  # (obs, info) per trail
     live = list(range(len(sims)))
     if model is not None:
@@ -166,7 +170,7 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
             act = np.ones(len(live), np.int64)
         td = None
         if policy == "model" or record is not None:
-            td = frames_from_obs([state[k][0] for k in live], live, [i["frame"] for i in infos],
+            td = frames_from_obs([state[k][0] for k in live], [first_trail + k for k in live], [i["frame"] for i in infos],
                                  SCENARIO_IDS[scenario], sim_cfg.episode_length)
             if record is not None:
                 keep = [j for j, i in enumerate(infos) if int(i["frame"]) % record_every == 0]
@@ -210,6 +214,44 @@ def drive(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, mode
             still.append(k)
         live = still
     return logs
+
+
+# what the forked shard workers of drive_sharded drive with (inherited through fork, never pickled)
+_SHARD_CONTEXT: dict = {}
+
+
+def _drive_shard(bounds: tuple[int, int]) -> list[TrailLog]:
+    c = _SHARD_CONTEXT
+    torch.set_num_threads(1)
+    a, b = bounds
+    return drive(c["scenario"], c["sim_cfg"], c["seeds"][a:b], c["policy"], c["model"], c["corruption"],
+                 threshold=c["threshold"], first_trail=a)
+
+
+def drive_sharded(workers: int, scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None,
+                  corruption=None, threshold: float = 0.5) -> list[TrailLog]:
+    """``drive`` over ``workers`` contiguous shards of the trails, each in a forked process of one
+    torch thread (the simulators step one trail at a time, two thirds of a drive: docs/benchmarks.md),
+    logs in trail order. Every trail keeps its index, so its corruption draws are the ones of
+    ``workers=1``; the model sees smaller batches, which changes its outputs at most by float rounding.
+    For a lone drive on a multi-core machine; a sweep's workers already fill the cores."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    workers = min(workers, len(seeds))
+    if workers <= 1:
+        return drive(scenario, sim_cfg, seeds, policy, model, corruption, threshold=threshold)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    cuts = np.linspace(0, len(seeds), workers + 1).round().astype(int).tolist()
+    _SHARD_CONTEXT.update(scenario=scenario, sim_cfg=sim_cfg, seeds=list(seeds), policy=policy, model=model,
+                          corruption=corruption, threshold=threshold)
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            shards = list(pool.map(_drive_shard, list(zip(cuts[:-1], cuts[1:]))))
+    finally:
+        _SHARD_CONTEXT.clear()
+    return [log for shard in shards for log in shard]
 
 
 def reference_logs(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str,
@@ -312,7 +354,8 @@ def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
 
 
 def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,
-              overrides=(), frames: int = DRIVE_FRAMES, threshold: str | None = None, split: str = "test") -> dict:
+              overrides=(), frames: int = DRIVE_FRAMES, threshold: str | None = None, split: str = "test",
+              workers: int = 1) -> dict:
     """Closed-loop evaluation of a run (or of a reference policy on its trails); writes drive.json
     (``split=val``: on the validation trails, to choose between variants, written as drive_val.json)."""
     if run_dir is None:
@@ -339,6 +382,8 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")
     if split not in SPLITS:
         raise SystemExit(f"a2maml-drive: split must be one of {list(SPLITS)}, got {split!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise SystemExit(f"a2maml-drive: workers must be an integer >= 1, got {workers!r}")
     seeds = [trail_seed(int(cfg.data.seed), split, k) for k in range(n)]
     scenario = cfg.scenario.name
     cache = cfg.data.get("cache_dir")
@@ -350,7 +395,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
             cut = brake_threshold(rule, cfg, model, corruption)
         except ValueError as err:
             raise SystemExit(f"a2maml-drive: {err}") from err
-        logs = drive(scenario, sim_cfg, seeds, policy, model, corruption, threshold=cut)
+        logs = drive_sharded(workers, scenario, sim_cfg, seeds, policy, model, corruption, threshold=cut)
         extra = {"model_threshold": cut, "model_threshold_rule": rule}
     else:
         logs = reference_logs(scenario, sim_cfg, seeds, policy, cache)
@@ -379,16 +424,27 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     return result
 
 
+def _positive_int(text: str, name: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise SystemExit(f"a2maml-drive: {name} must be an integer >= 1, got {text!r}\n{USAGE}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> None:
     parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv),
-                          ("run", "policy", "trails", "out", "frames", "threshold", "split"), "a2maml-drive", USAGE)
+                          ("run", "policy", "trails", "out", "frames", "threshold", "split", "workers"), "a2maml-drive", USAGE)
     if parsed is None:
         print(__doc__)
         return
     kv, overrides = parsed
     result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
                        int(kv["trails"]) if "trails" in kv else None, Path(kv["out"]) if "out" in kv else None,
-                       overrides, int(kv.get("frames", DRIVE_FRAMES)), kv.get("threshold"), kv.get("split", "test"))
+                       overrides, int(kv.get("frames", DRIVE_FRAMES)), kv.get("threshold"), kv.get("split", "test"),
+                       _positive_int(kv.get("workers", "1"), "workers"))
     print(json.dumps({k: v for k, v in result.items() if isinstance(v, float)}, indent=2, sort_keys=True))
 
 
