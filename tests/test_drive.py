@@ -69,6 +69,11 @@ def test_a_tiny_run_drives_deterministically_and_writes_its_files(tmp_path, data
             assert sharded[k] == v or (sharded[k] != sharded[k] and v != v), k  # equal, or both NaN
     with pytest.raises(SystemExit, match="workers must be an integer >= 1"):
         drive_run(run_dir, "model", trails=2, frames=12, workers=0)
+    from trainers.drive import main
+
+    for bad in ("workers=two", "trails=2.5"):
+        with pytest.raises(SystemExit, match=f"{bad.split('=')[0]} must be an integer"):
+            main([f"run={run_dir}", bad])
 
 
 def test_drive_errors_are_clear(tmp_path, data_cache):

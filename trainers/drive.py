@@ -424,14 +424,14 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     return result
 
 
-def _positive_int(text: str, name: str) -> int:
+def _int_arg(kv: dict, name: str, default: int | None) -> int | None:
+    """A command-line value as an integer (its range is drive_run's to check), or a clear error."""
+    if name not in kv:
+        return default
     try:
-        value = int(text)
+        return int(kv[name])
     except ValueError:
-        value = 0
-    if value < 1:
-        raise SystemExit(f"a2maml-drive: {name} must be an integer >= 1, got {text!r}\n{USAGE}")
-    return value
+        raise SystemExit(f"a2maml-drive: {name} must be an integer, got {kv[name]!r}\n{USAGE}") from None
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -442,9 +442,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     kv, overrides = parsed
     result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
-                       int(kv["trails"]) if "trails" in kv else None, Path(kv["out"]) if "out" in kv else None,
-                       overrides, int(kv.get("frames", DRIVE_FRAMES)), kv.get("threshold"), kv.get("split", "test"),
-                       _positive_int(kv.get("workers", "1"), "workers"))
+                       _int_arg(kv, "trails", None), Path(kv["out"]) if "out" in kv else None,
+                       overrides, _int_arg(kv, "frames", DRIVE_FRAMES), kv.get("threshold"), kv.get("split", "test"),
+                       _int_arg(kv, "workers", 1))
     print(json.dumps({k: v for k, v in result.items() if isinstance(v, float)}, indent=2, sort_keys=True))
 
 
