@@ -228,6 +228,12 @@ def _drive_shard(bounds: tuple[int, int]) -> list[TrailLog]:
                  threshold=c["threshold"], first_trail=a)
 
 
+def check_workers(workers) -> None:
+    """``workers`` of drive_sharded / drive_run: an integer >= 1, or a ValueError naming it."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+
+
 def drive_sharded(workers: int, scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None,
                   corruption=None, threshold: float = 0.5) -> list[TrailLog]:
     """``drive`` over ``workers`` contiguous shards of the trails, each in a forked process of one
@@ -235,8 +241,7 @@ def drive_sharded(workers: int, scenario: str, sim_cfg: SimConfig, seeds: list[i
     logs in trail order. Every trail keeps its index, so its corruption draws are the ones of
     ``workers=1``; the model sees smaller batches, which changes its outputs at most by float rounding.
     For a lone drive on a multi-core machine; a sweep's workers already fill the cores."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    check_workers(workers)
     workers = min(workers, len(seeds))
     if workers <= 1:
         return drive(scenario, sim_cfg, seeds, policy, model, corruption, threshold=threshold)
@@ -382,8 +387,10 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")
     if split not in SPLITS:
         raise SystemExit(f"a2maml-drive: split must be one of {list(SPLITS)}, got {split!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise SystemExit(f"a2maml-drive: workers must be an integer >= 1, got {workers!r}")
+    try:
+        check_workers(workers)  # before the expert's pass and the threshold, not after them
+    except ValueError as err:
+        raise SystemExit(f"a2maml-drive: {err}") from err
     seeds = [trail_seed(int(cfg.data.seed), split, k) for k in range(n)]
     scenario = cfg.scenario.name
     cache = cfg.data.get("cache_dir")
