@@ -422,6 +422,25 @@ def test_the_left_turn_lookout_is_placed_up_the_road_and_does_not_know_the_hazar
         SimConfig(lookout="yes").validate()
 
 
+def test_the_left_turn_lookout_always_fills_a_place_in_every_trail_whatever_the_hazard():
+    """sim.lookout_always=true puts the lookout first: every trail has it, the trail's other
+    collaborators still come from the random slots, and nothing depends on the hazard mode."""
+    from a2maml.sim.scenarios import HAZARD_MODES
+
+    scenario, cfg = SCENARIOS["left_turn"](), SimConfig(lookout=True, lookout_always=True)
+    counts = set()
+    for seed in range(12):
+        trails = {m: scenario.sample(np.random.default_rng(seed), cfg, mode=m) for m in HAZARD_MODES}
+        collabs = _collaborators(trails["none"])
+        assert _collaborators(trails["conflict"]) == _collaborators(trails["harmless"]) == collabs
+        lookouts = [c for c in collabs if abs(c[6] - 1.75) < 0.1 and c[1] > scenario.R + 30.0]
+        assert len(lookouts) == 1, (seed, collabs)
+        counts.add(len(collabs))
+    assert len(counts) > 1  # the number of collaborators is still drawn
+    with pytest.raises(ValueError, match="lookout_always"):
+        SimConfig(lookout_always=True).validate()
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_collaborator_metadata_does_not_predict_the_hazard(name):
     """Statistical check over many trails (issue 11 asks <= 0.6; 0.57 leaves room for the

@@ -60,7 +60,8 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "tr
 _ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False,
                "method.selection_supervision_balanced": False, "method.clean_pass_sources": "all",
                "method.selection_target": "corrupted", "method.selection_error_threshold": 1.0,
-               "corruption.message_p": 0.0, "scenario.sim.lookout": False}  # faults in the messages (session 17); off, the other fields are left out
+               "corruption.message_p": 0.0, "scenario.sim.lookout": False,
+               "scenario.sim.lookout_always": False}  # faults in the messages (session 17); off, the other fields are left out
 
 
 def fingerprint(cfg: DictConfig) -> str:

@@ -78,6 +78,9 @@ class SimConfig:
     # truck and the buildings hide from everyone else). Off by default: a session-18 probe raised
     # the left-turn collaboration gain only from about 0 to +0.015 (docs/simulator.md)
     lookout: bool = False
+    # the lookout fills one of the trail's collaborator places in every trail, before the random
+    # slots (needs lookout=true): with it only a candidate, it is present in about 2 trails in 5
+    lookout_always: bool = False
     camera: CameraConfig = field(default_factory=CameraConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
@@ -129,8 +132,11 @@ class SimConfig:
                 f"got {self.episode_length!r}")
         if not isinstance(self.record_every, int) or isinstance(self.record_every, bool) or self.record_every < 1:
             bad("record_every", f"must be an integer >= 1, got {self.record_every!r}")
-        if not isinstance(self.lookout, bool):
-            bad("lookout", f"must be true or false, got {self.lookout!r}")
+        for name in ("lookout", "lookout_always"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, f"must be true or false, got {getattr(self, name)!r}")
+        if self.lookout_always and not self.lookout:
+            bad("lookout_always", "needs lookout=true (the slot it fills first)")
         if self.expert_knows not in EXPERT_KNOWS:
             bad("expert_knows", f"must be one of {EXPERT_KNOWS}, got {self.expert_knows!r}")
         for name in ("hazard_prob", "p_missing_rgb", "p_missing_lidar"):

@@ -164,8 +164,12 @@ class Scenario:
         # collaborators: random slots, each retried a few times
         n_c = int(rng.integers(cfg.min_collaborators, cfg.max_collaborators + 1))
         collabs: list[int] = []
+        # a slot marked ``always`` (e.g. the left turn's lookout with lookout_always) is tried first;
+        # the permutation is drawn either way, so without one every trail is the one drawn before
+        always = [i for i, fn in enumerate(slots) if getattr(fn, "always", False)]
         for _ in range(3):  # passes over the slots, in case some fail
-            for slot in rng.permutation(len(slots)):
+            drawn_order = rng.permutation(len(slots))
+            for slot in always + [int(i) for i in drawn_order if i not in always]:
                 if len(collabs) >= n_c:
                     break
                 fn = slots[slot]

@@ -143,6 +143,7 @@ class LeftTurn(_Intersection):
         slots = [follower, behind_truck,
                  self._waiting(b, self.wb_i, R - W - 0.5), self._waiting(b, self.eb_i, R - W - 0.5)]
         if b.cfg.lookout:
+            leaving_north.always = b.cfg.lookout_always
             slots.append(leaving_north)
         lanes = self._lanes_common() + [
             Lane(self.nb_t, R - 120.0, R + 120.0, (8.0, 12.0)),  # parallel lane, never crossed
