@@ -48,6 +48,8 @@ def tiny_form(cmd: str, tmp: Path, state: dict) -> str | None:
         return f"{cmd} --train-trails 3 --test-trails 3 --meta-trails 12"
     if cmd.startswith("python -m trainers.report"):
         return f"python -m trainers.report {shlex.quote(state['sweep'])}"
+    if cmd.startswith("python -m trainers.paired"):  # the first experiment sweep (table1: its first two methods)
+        return cmd.replace("multirun/<date>", shlex.quote(state["sweep"])) + " resamples=20"
     if cmd.startswith("python -m trainers.filmstrip"):
         return f"python -m trainers.filmstrip {shlex.quote(state['sweep'])} --out {shlex.quote(str(tmp / 'filmstrips'))}"
     if cmd.startswith("python -m trainers.drive"):
