@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
+import functools
 import json
 import math
 import os
@@ -47,7 +48,7 @@ from a2maml.runtime import configure_allocator
 from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.scenarios import check_config
-from trainers.experiment import load_run, run_cli_args, run_config, typed
+from trainers.experiment import cli_int, load_run, run_cli_args, run_config, typed
 from trainers.trainer import TEST_STREAM, CheckpointError
 
 POLICIES = ("model", "expert", "never_brake", "always_brake")
@@ -431,16 +432,6 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     return result
 
 
-def _int_arg(kv: dict, name: str, default: int | None) -> int | None:
-    """A command-line value as an integer (its range is drive_run's to check), or a clear error."""
-    if name not in kv:
-        return default
-    try:
-        return int(kv[name])
-    except ValueError:
-        raise SystemExit(f"a2maml-drive: {name} must be an integer, got {kv[name]!r}\n{USAGE}") from None
-
-
 def main(argv: list[str] | None = None) -> None:
     parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv),
                           ("run", "policy", "trails", "out", "frames", "threshold", "split", "workers"), "a2maml-drive", USAGE)
@@ -448,10 +439,12 @@ def main(argv: list[str] | None = None) -> None:
         print(__doc__)
         return
     kv, overrides = parsed
+    number = functools.partial(cli_int, kv, prog="a2maml-drive", usage=USAGE)  # the range is drive_run's one check
+
     result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
-                       _int_arg(kv, "trails", None), Path(kv["out"]) if "out" in kv else None,
-                       overrides, _int_arg(kv, "frames", DRIVE_FRAMES), kv.get("threshold"), kv.get("split", "test"),
-                       _int_arg(kv, "workers", 1))
+                       number("trails", None), Path(kv["out"]) if "out" in kv else None,
+                       overrides, number("frames", DRIVE_FRAMES), kv.get("threshold"), kv.get("split", "test"),
+                       number("workers", 1))
     print(json.dumps({k: v for k, v in result.items() if isinstance(v, float)}, indent=2, sort_keys=True))
 
 

@@ -115,6 +115,20 @@ def run_cli_args(args: Sequence[str], own: Sequence[str], prog: str, usage: str)
     return {k: v for k, v in pairs if k in own}, [a for a, (k, _) in zip(args, pairs) if k not in own]
 
 
+def cli_int(kv: dict, name: str, default: int | None, prog: str, usage: str, low: int | None = None) -> int | None:
+    """``kv[name]`` of a run-directory command as an integer (``default`` where absent), at least
+    ``low`` when given; otherwise a clear SystemExit naming the key."""
+    if name not in kv:
+        return default
+    try:
+        value = int(kv[name])
+    except ValueError:
+        raise SystemExit(f"{prog}: {name} must be an integer, got {kv[name]!r}\n{usage}") from None
+    if low is not None and value < low:
+        raise SystemExit(f"{prog}: {name} must be >= {low}, got {value}")
+    return value
+
+
 def run_config(run_dir: Path, overrides: Sequence[str] = ()) -> DictConfig:
     """The run's resolved config.yaml with ``overrides``; runs older than the ``eval`` group get its defaults."""
     run_dir = Path(run_dir)

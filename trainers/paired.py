@@ -34,7 +34,7 @@ from a2maml import contract as C
 from a2maml.data.sources import load_data
 from a2maml.data.storage import iterate_batches
 from a2maml.metrics import read_metrics
-from trainers.experiment import load_run, run_cli_args
+from trainers.experiment import cli_int, load_run, run_cli_args
 from trainers.trainer import TEST_STREAM, VAL_STREAM, CheckpointError
 
 log = logging.getLogger("a2maml")
@@ -60,27 +60,30 @@ def finished_runs(sweep: Path, method: str) -> dict[tuple, Path]:
 
 
 @torch.no_grad()
-def frame_probabilities(run_dir: Path, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(brake probability, label, trail id) per frame of ``split``, as the trainer scores it
-    (the run's corruption under the split's stream, batches of 256, evaluation mode); None
-    where the run has no such split (``data.val_trails=0``)."""
+def frame_probabilities(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per split the run has (validation, test): (brake probability, label, trail id) per frame, as
+    the trainer scores it (the run's corruption under the split's stream, batches of 256,
+    evaluation mode). The model and data are loaded once for both splits."""
     run = load_run(run_dir)
     data = load_data(run.cfg.data, run.cfg.scenario)
-    td = getattr(data, split, None)
-    if td is None:
-        return None
-    probs, labels, trails = [], [], []
-    for batch in iterate_batches(td, 256, shuffle=False):
-        batch = run.corruption(batch, stream=STREAMS[split])
-        out = run.model(batch)
-        probs.append(torch.sigmoid(out.get(C.LOGIT).float()))
-        labels.append(batch.get(C.LABEL).long())
-        trails.append(batch.get(C.TRAIL_ID).long())
-    return torch.cat(probs).numpy(), torch.cat(labels).numpy(), torch.cat(trails).numpy()
+    scored = {}
+    for split, stream in STREAMS.items():
+        td = getattr(data, split, None)
+        if td is None:  # data.val_trails=0
+            continue
+        probs, labels, trails = [], [], []
+        for batch in iterate_batches(td, 256, shuffle=False):
+            batch = run.corruption(batch, stream=stream)
+            probs.append(torch.sigmoid(run.model(batch).get(C.LOGIT).float()))
+            labels.append(batch.get(C.LABEL).long())
+            trails.append(batch.get(C.TRAIL_ID).long())
+        scored[split] = torch.cat(probs).numpy(), torch.cat(labels).numpy(), torch.cat(trails).numpy()
+    return scored
 
 
 def auroc(label: np.ndarray, prob: np.ndarray) -> float:
-    """Binary AUROC by ranks (ties share their mean rank, as torchmetrics); NaN for one class."""
+    """Binary AUROC by ranks (ties share their mean rank, as torchmetrics); NaN for one class, where
+    torchmetrics returns 0. In numpy: the bootstrap calls it thousands of times."""
     pos = label.astype(bool)
     n_pos, n_neg = int(pos.sum()), int((~pos).sum())
     if n_pos == 0 or n_neg == 0:
@@ -130,25 +133,18 @@ def compare(sweep: Path, a: str, b: str, resamples: int = 1000, seed: int = 0) -
                          f"{b!r} under {sweep}")
     rows = []
     for (scenario, p, _dataset), keys in sorted(groups.items()):
+        scored = [(frame_probabilities(runs_a[key]), frame_probabilities(runs_b[key])) for key in keys]
         for split in STREAMS:
-            pa, pb, ref = [], [], None
-            for key in keys:
-                scored = frame_probabilities(runs_a[key], split), frame_probabilities(runs_b[key], split)
-                if None in scored:
-                    break
-                (prob_a, label, trail), (prob_b, label_b, trail_b) = scored
-                if ref is None:
-                    ref = (label, trail)
-                if not all(np.array_equal(x, y) for x, y in ((label, label_b), (trail, trail_b), (label, ref[0]),
-                                                             (trail, ref[1]))):
-                    raise SystemExit(f"a2maml-paired: the {split} frames of {runs_a[key]} and {runs_b[key]} differ; "
-                                     "paired runs must score the same frames")
-                pa.append(prob_a)
-                pb.append(prob_b)
-            if len(pa) < len(keys):  # a run without this split (no validation split)
+            if not all(split in a_ and split in b_ for a_, b_ in scored):
                 log.warning("%s, p=%s: no %s split in every paired run; skipped", scenario, p, split)
                 continue
-            row = paired_gain(pa, pb, ref[0], ref[1], resamples, seed)
+            label, trail = scored[0][0][split][1:]
+            for key, (a_, b_) in zip(keys, scored):
+                if not all(np.array_equal(x[split][1], label) and np.array_equal(x[split][2], trail) for x in (a_, b_)):
+                    raise SystemExit(f"a2maml-paired: the {split} frames of {runs_a[key]} and {runs_b[key]} differ; "
+                                     "paired runs must score the same frames")
+            row = paired_gain([a_[split][0] for a_, _ in scored], [b_[split][0] for _, b_ in scored], label, trail,
+                              resamples, seed)
             rows.append({"scenario": scenario, "p": p, "split": split, "seeds": [k[2] for k in keys], **row})
     return rows
 
@@ -165,17 +161,6 @@ def format_rows(rows: list[dict], a: str, b: str) -> str:
     return "\n".join(lines)
 
 
-def _positive_int(kv: dict, name: str, default: int, low: int) -> int:
-    raw = kv.get(name, default)
-    try:
-        value = int(raw)
-    except (TypeError, ValueError):
-        raise SystemExit(f"a2maml-paired: {name} must be an integer, got {raw!r}\n{USAGE}") from None
-    if value < low:
-        raise SystemExit(f"a2maml-paired: {name} must be >= {low}, got {value}")
-    return value
-
-
 def main(argv: list[str] | None = None) -> None:
     parsed = run_cli_args(sys.argv[1:] if argv is None else list(argv), _KEYS, "a2maml-paired", USAGE)
     if parsed is None:
@@ -187,8 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     missing = [k for k in ("sweep", "a", "b") if k not in kv]
     if missing:
         raise SystemExit(f"a2maml-paired: missing {missing}\n{USAGE}")
-    resamples = _positive_int(kv, "resamples", 1000, 20)
-    seed = _positive_int(kv, "seed", 0, 0)
+    resamples = cli_int(kv, "resamples", 1000, "a2maml-paired", USAGE, low=20)
+    seed = cli_int(kv, "seed", 0, "a2maml-paired", USAGE, low=0)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     torch.set_num_threads(1)
     try:
