@@ -112,6 +112,7 @@ class EvalMetrics:
         self.rho_instances = {}  # modality -> lists of (rho, corruption type; -1 clean) of collaborator instances
         self.by_visibility = {g: [0.0, 0.0] for g in VISIBILITY_GROUPS}  # [detected, brake frames]
         self.sequence = {"trail": [], "frame": [], "label": [], "pred": []}  # for the onset metrics
+        self.counts = {"brake": 0, "no_brake": 0, "predicted_brake": 0}  # which scores are defined
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor | None = None,
@@ -131,6 +132,10 @@ class EvalMetrics:
         target = td.get(C.LABEL).long().cpu()
         for metric in self.scores.values():
             metric.update(prob, target)
+        brake = int(target.sum())
+        self.counts["brake"] += brake
+        self.counts["no_brake"] += target.numel() - brake
+        self.counts["predicted_brake"] += int((prob > self.threshold).sum())
         if C.TRAIL_ID in td.keys() and C.FRAME_ID in td.keys():
             for name, x in (("trail", td.get(C.TRAIL_ID)), ("frame", td.get(C.FRAME_ID)), ("label", target),
                             ("pred", prob > self.threshold)):
@@ -184,8 +189,26 @@ class EvalMetrics:
             self.by_visibility[name][0] += float((detected & brake & group).sum())
             self.by_visibility[name][1] += float((brake & group).sum())
 
+    def undefined_scores(self) -> set[str]:
+        """The scores this split cannot define, reported as NaN (written as null) instead of the 0
+        torchmetrics returns with a warning: recall (ADR) and F1 without a brake frame, AUROC
+        without both classes, precision without a predicted brake."""
+        n = self.counts
+        out = set()
+        if not n["brake"]:
+            out |= {"adr", "f1", "auroc"}
+        if not n["no_brake"]:
+            out.add("auroc")
+        if not n["predicted_brake"]:
+            out.add("precision")
+        return out
+
     def compute(self) -> dict[str, float]:
-        out = {name: float(metric.compute()) for name, metric in self.scores.items()}
+        if not self.frames:
+            raise ValueError("no frames were scored: the evaluation split is empty")
+        undefined = self.undefined_scores()
+        out = {name: float("nan") if name in undefined else float(metric.compute())
+               for name, metric in self.scores.items()}
         out["package_size_kib"] = self.bytes_sum / max(self.links, 1.0) / 1024.0
         out["frames"] = self.frames
         for name, (acc, total) in self.accept.items():

@@ -19,8 +19,10 @@ def build(method: str = "a2maml", num_agents: int = 4, overrides=()):
     return build_model(compose_config([f"method={method}", *overrides]), num_agents)
 
 
-# data.balance.mode=none: tiny splits have too few frames per kinematic cell (tests/test_balance.py covers it)
-TINY = ["data.balance.mode=none", "data.train_trails=3", "data.test_trails=2", "data.val_trails=1",
+# data.balance.mode=none: tiny splits have too few frames per kinematic cell (tests/test_balance.py covers it);
+# hazard_prob=0.8: the 1-trail validation and 2-trail test splits of every scenario then hold brake and
+# no-brake frames, so the tests score a defined AUROC and ADR (a one-class split scores NaN)
+TINY = ["data.balance.mode=none", "scenario.sim.hazard_prob=0.8", "data.train_trails=3", "data.test_trails=2", "data.val_trails=1",
         "scenario.sim.episode_length=30", "scenario.sim.camera.height=24", "scenario.sim.camera.width=24",
         "scenario.sim.lidar.channels=8", "scenario.sim.lidar.azimuth_steps=32",
         "trainer.epochs=2", "trainer.progress=false", "data.progress=false",

@@ -98,3 +98,32 @@ def test_undefined_metrics_are_written_as_null_and_read_back_as_undefined(tmp_pa
     read = read_metrics(text)
     assert math.isnan(read["accept_rate_clean"]) and read["note"] is None and read["auroc"] == 0.75
 
+
+
+@pytest.mark.parametrize("labels, logits, undefined", [
+    ([0, 0, 0], [5, -5, -5], {"adr", "f1", "auroc"}),        # no brake frame: recall, F1, AUROC undefined
+    ([1, 1, 1], [5, -5, 5], {"auroc"}),                      # every frame brakes: AUROC undefined
+    ([1, 0, 0], [-5, -5, -5], {"precision"}),                # nothing predicted as a brake
+    ([1, 0, 1], [5, -5, -5], set()),                         # both classes, one predicted brake
+])
+def test_a_score_the_split_cannot_define_is_nan_not_zero(labels, logits, undefined):
+    # torchmetrics returns 0 (with a UserWarning) for these; a 0 AUROC or ADR in metrics.json would
+    # read as "the model is wrong on every frame", so they are NaN here and null in the file
+    from a2maml.metrics import json_metrics, read_metrics
+    import json
+
+    td, links = _frames(labels, logits, [0] * 3, [0] * 3, [1] * 3)
+    m = EvalMetrics(["rgb", "lidar"])
+    m.update(td, torch.zeros(3, 2), links)
+    out = m.compute()
+    scores = ("adr", "eir", "precision", "f1", "auroc", "ece")
+    assert {k for k in scores if math.isnan(out[k])} == undefined
+    assert all(0.0 <= out[k] <= 1.0 for k in scores if k not in undefined)
+    written = json.loads(json_metrics(out))
+    assert {k for k in scores if written[k] is None} == undefined
+    assert {k for k in scores if math.isnan(read_metrics(json_metrics(out))[k])} == undefined
+
+
+def test_computing_metrics_of_no_frames_is_a_clear_error():
+    with pytest.raises(ValueError, match="no frames"):
+        EvalMetrics(["rgb", "lidar"]).compute()

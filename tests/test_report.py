@@ -165,3 +165,16 @@ def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
     assert ("Left Turn, p = 0.3: A2MAML has the lowest collision rate of 3 methods: **does not hold** "
             "(A2MAML 15.0 %, lowest V2X-ViT 5.0 %)") in text
     assert "at least 35 points above the single agent's: holds (85.0 vs 45.0 %)" in text
+
+
+def test_paired_wins_skip_a_seed_whose_adr_is_undefined():
+    # a seed without brake frames scores ADR NaN (a2maml/metrics.py): it is neither a win nor a loss
+    from trainers.report import aggregate
+
+    nan = float("nan")
+    rows = [(m, seed, adr) for m, adrs in (("a2maml", (0.8, 0.7, nan)), ("single_agent", (0.6, 0.9, 0.5)))
+            for seed, adr in enumerate(adrs)]
+    runs = [{"method": m, "scenario": "overtaking", "p": 0.3, "seed": s, "adr": a} for m, s, a in rows]
+    stats = aggregate(runs)[("a2maml", "overtaking", 0.3)]
+    assert stats["paired_wins_over_single"] == (1, 2)
+    assert stats["adr"][0] == 0.75  # the mean over the seeds that define it

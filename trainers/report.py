@@ -206,7 +206,8 @@ def aggregate(runs: list[dict]) -> dict:
         if m != "single_agent" and ("single_agent", s, p) in out:
             mine = {r["seed"]: r["adr"] for r in groups[(m, s, p)]}
             ref = {r["seed"]: r["adr"] for r in groups[("single_agent", s, p)]}
-            both = sorted(set(mine) & set(ref))
+            # a seed whose ADR is undefined (no brake frame on its split: NaN) is no win and no loss
+            both = sorted(k for k in set(mine) & set(ref) if not (math.isnan(mine[k]) or math.isnan(ref[k])))
             if both:
                 stats["paired_wins_over_single"] = (sum(mine[k] > ref[k] for k in both), len(both))
     return out
