@@ -95,6 +95,11 @@ def hazard_visible_key(modality: str) -> tuple[str, str, str]:
     return (AGENTS, modality, "hazard_visible")
 
 
+# diagnostic, bool [B, A, P]: the LiDAR return hit the hazard actor (built-in simulator only; the
+# target of the hazard map loss, method.hazard_map_weight; corruption masks returns, never moves them)
+LIDAR_HAZARD_HIT = (AGENTS, "lidar", "hazard_hit")
+
+
 def corrupted_key(modality: str) -> tuple[str, str, str]:
     """bool [B, A]: ground-truth corruption flag written by the corruption stage (diagnostic)."""
     return (AGENTS, modality, "corrupted")
@@ -118,5 +123,5 @@ def feature_error_key(modality: str) -> tuple[str, str, str]:
 
 
 # Keys a model must never read (tests check the method graphs against this).
-DIAGNOSTIC_PREFIXES = ("hazard_visible", "corrupted", "corruption_type", "feature_error", "message_fault")
+DIAGNOSTIC_PREFIXES = ("hazard_visible", "hazard_hit", "corrupted", "corruption_type", "feature_error", "message_fault")
 DIAGNOSTIC_ROOT_KEYS = (LABEL, HAZARD_PRESENT, ZONE_DISTANCE, CLEAN)

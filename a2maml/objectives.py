@@ -5,6 +5,8 @@ flows one way: storage -> corruption -> pipeline -> objective and metrics.
 
     TaskLoss                      the brake BCE (paper Eq. 8, first term), class weight fixed here
     HazardProbeLoss               auxiliary perception loss (not in the paper; method.hazard_weight)
+    HazardMapLoss                 its dense form: which LiDAR map cells hold the hazard's returns
+                                  (not in the paper; method.hazard_map_weight)
     Eq8Uncertainty                Eq. 8's uncertainty term, made well-posed: u + exp(-u) - 1
     EvidenceUncertainty           a per-source information bottleneck (uncertainty_objective=evidence)
     FeatureNLLUncertainty         u predicts how far corruption moved f (the default, issue 15)
@@ -86,6 +88,65 @@ class HazardProbeLoss(LossTerm):
             total = total + (bce * use).sum()
             count = count + use.sum()
         return TensorDict({"loss_hazard": self.weight * (total / max(float(count), 1.0))}, batch_size=[])
+
+
+def hazard_cells(points: torch.Tensor, hit: torch.Tensor, extent: Sequence[float], map_shape: Sequence[int]) -> torch.Tensor:
+    """[N, h, w] float 0/1: the cells of a map of ``map_shape`` cells over the ego-centred grid
+    ``extent`` (x_min, x_max, y_min, y_max, metres) that hold at least one return flagged in ``hit``
+    [N, P] (points [N, P, 3] in the ego frame, metres). Rows run along x, columns along y, as in
+    ``a2maml.models.encoders.rasterise_bev``; returns outside the grid are dropped."""
+    x0, x1, y0, y1 = (float(v) for v in extent)
+    h, w = int(map_shape[0]), int(map_shape[1])
+    n = points.shape[0]
+    ix = torch.floor((points[..., 0] - x0) * (h / (x1 - x0))).long()
+    iy = torch.floor((points[..., 1] - y0) * (w / (y1 - y0))).long()
+    inside = hit & (ix >= 0) & (ix < h) & (iy >= 0) & (iy < w)
+    flat = torch.arange(n, device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1)
+    cells = torch.zeros(n * h * w + 1, device=points.device)
+    cells[torch.where(inside, flat, n * h * w).flatten()] = 1.0  # a return outside or not a hit: the last bin
+    return cells[:-1].view(n, h, w)
+
+
+class HazardMapLoss(LossTerm):
+    """weight x balanced BCE of a 1x1-convolution probe on each source's LiDAR f map: which cells of
+    the ego-centred grid hold returns of that source's own scan that hit the hazard (the
+    ``C.LIDAR_HAZARD_HIT`` flags of the returns the model got, so after corruption: a dropped return
+    is no target, and a blacked-out scan has none). Not in the paper: the dense form of
+    ``HazardProbeLoss``, which docs/method.md names as the next remedy at the intersections, where
+    *where* the hazard is decides the label, not *whether* a sensor sees it. Positive and negative
+    cells weigh half each (a car fills one or two of the map's cells; a batch without a hit has the
+    negative half only). Read only by the objective, never by the forward pass; the same term for
+    every method on the map encoder."""
+
+    def __init__(self, map_shape: Sequence[int], extent: Sequence[float], weight: float):
+        super().__init__()
+        self.weight = weight
+        self.map_shape = tuple(int(v) for v in map_shape)  # (C, h, w)
+        self.extent = tuple(float(v) for v in extent)
+        self.probe = nn.Conv2d(self.map_shape[0], 1, 1)
+        self.in_keys = [S.feature_key("lidar"), C.LIDAR_POINTS, C.LIDAR_MASK, C.POSE, C.available_key("lidar"),
+                        C.VALID, C.LIDAR_HAZARD_HIT]
+        self.out_keys = ["loss_hazard_map"]
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        from .modalities.lidar import to_ego_frame
+
+        if C.LIDAR_HAZARD_HIT not in td.keys(include_nested=True):
+            raise KeyError(f"method.hazard_map_weight > 0 trains on {C.LIDAR_HAZARD_HIT!r}, which this batch lacks "
+                           "(the built-in simulator writes it; a dataset generated before it, or recorded data, "
+                           "cannot use the hazard map loss)")
+        feature = td.get(S.feature_key("lidar"))
+        rows = (td.get(C.available_key("lidar")) & td.get(C.VALID)).flatten().nonzero().squeeze(1)
+        if not len(rows):  # no scan in the batch: nothing to supervise (a zero that keeps the graph)
+            return TensorDict({"loss_hazard_map": feature.sum() * 0.0}, batch_size=[])
+        flat = lambda key: td.get(key).flatten(0, 1)[rows]
+        points = to_ego_frame(torch.nan_to_num(flat(C.LIDAR_POINTS).float()), flat(C.POSE).float())
+        target = hazard_cells(points, flat(C.LIDAR_HAZARD_HIT) & flat(C.LIDAR_MASK), self.extent, self.map_shape[1:])
+        logit = self.probe(flat(S.feature_key("lidar")).float().view(-1, *self.map_shape)).squeeze(1)
+        bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+        hit = target > 0.5
+        halves = [bce[part].mean() for part in (hit, ~hit) if bool(part.any())]
+        return TensorDict({"loss_hazard_map": self.weight * sum(halves) / len(halves)}, batch_size=[])
 
 
 class _Uncertainty(LossTerm):

@@ -33,6 +33,7 @@ NO_EFFECT_BY_DESIGN = {
        for f in SELECTION_ONLY},
     **{("single_agent", f): "no collaborator is read" for f in ("selection", "selection_oracle", "bytes_per_value")},
     ("blind", "hazard_weight"): "no sensor feature to probe",
+    ("blind", "hazard_map_weight"): "no LiDAR map to probe",
     ("a2maml_oracle", "gumbel_tau"): "the oracle's choice reads the corruption flags, not the policy's logits",
     ("a2maml_oracle", "policy_hidden"): "the oracle's choice reads the corruption flags, not the policy's logits",
     ("a2maml_oracle", "policy_per_modality"): "the oracle's choice reads the corruption flags, not the policy's logits",
@@ -75,6 +76,8 @@ def make_batch():
     for m in C.MODALITIES:
         td.set(C.hazard_visible_key(m), torch.rand(5, AGENTS, generator=g) < 0.5)  # the hazard probe's target
         td.set(C.corrupted_key(m), torch.rand(5, AGENTS, generator=g) < 0.5)  # what the oracle's choice reads
+    # the hazard map loss's target: some returns off the hazard
+    td.set(C.LIDAR_HAZARD_HIT, td.get(C.LIDAR_MASK) & (torch.rand(td.get(C.LIDAR_MASK).shape, generator=g) < 0.1))
     # the sensors as corrupted in training: the first frame's cameras blacked out after the clean copy
     # was taken (what feature_nll compares with, and what clean_pass_norm normalises differently)
     pixels = td.get(C.RGB_PIXELS).clone()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from a2maml import contract as C
 from a2maml.methods import METHODS
@@ -16,13 +17,16 @@ from tests.conftest import build
 CASES = [(m, []) for m in sorted(METHODS)] + [
     ("a2maml", [f"method.uncertainty_objective={o}"]) for o in UNCERTAINTY_OBJECTIVES] + [
     ("a2maml", ["method.hazard_weight=0.5"]), ("v2x_vit", ["method.hazard_weight=0.5"]),
-    ("a2maml", ["method.selection_target=feature_error"])]
+    ("a2maml", ["method.selection_target=feature_error"]),
+    ("a2maml", ["method.hazard_map_weight=1.0"]), ("v2vnet", ["method.hazard_map_weight=1.0"])]
 
 
 def _batch():
     td = random_batch(4, 4, height=24, width=24, points=96, seed=3)
     for i, m in enumerate(C.MODALITIES):  # the diagnostic the hazard probe trains on
         td.set(C.hazard_visible_key(m), torch.rand(4, 4, generator=torch.Generator().manual_seed(i)) > 0.5)
+    mask = td.get(C.LIDAR_MASK)  # the hazard map loss's target: some returns off the hazard
+    td.set(C.LIDAR_HAZARD_HIT, mask & (torch.rand(mask.shape, generator=torch.Generator().manual_seed(9)) < 0.1))
     return td
 
 
@@ -328,3 +332,83 @@ def _camera_training_batch(blacked: int, flagged: int):
     flags[:flagged] = True
     td.set(C.corrupted_key("rgb"), flags)
     return td, clean_pixels, flags
+
+
+def test_hazard_cells_marks_the_map_cells_of_hazard_returns():
+    from a2maml.objectives import hazard_cells
+
+    extent, shape = (-16.0, 112.0, -48.0, 48.0), (16, 12)  # 8 m map cells
+    points = torch.tensor([[[10.0, 0.0, 0.0], [10.0, 0.0, 0.0], [-20.0, 0.0, 0.0], [100.0, -47.0, 0.0],
+                            [50.0, 20.0, 0.0]]])
+    hit = torch.tensor([[True, True, True, True, False]])  # the 3rd is outside the grid, the 5th no hit
+    cells = hazard_cells(points, hit, extent, shape)
+    assert cells.shape == (1, 16, 12) and cells.sum() == 2
+    assert cells[0, 3, 6] == 1 and cells[0, 14, 0] == 1  # x 10 m -> row 3, y 0 -> column 6; (100, -47)
+
+
+def _map_loss_case(weight=2.0, bias=0.7):
+    """A map model's loss on a hand-made batch: the probe reads only its bias, so every cell's
+    logit is ``bias`` and the balanced BCE has a closed form."""
+    from a2maml.objectives import HazardMapLoss
+
+    b, a, p = 2, 2, 4
+    shape = (8, 16, 12)
+    points = torch.zeros(b, a, p, 3)
+    points[..., 0] = 10.0  # every return 10 m ahead of its agent
+    td = TensorDict({C.AGENTS: TensorDict({
+        "lidar": {"points": points, "mask": torch.ones(b, a, p, dtype=torch.bool),
+                  "available": torch.tensor([[True, True], [True, False]]),
+                  "hazard_hit": torch.zeros(b, a, p, dtype=torch.bool),
+                  "feature": torch.randn(b, a, 8 * 16 * 12, requires_grad=True)},
+        "valid": torch.ones(b, a, dtype=torch.bool),
+        "pose": torch.zeros(b, a, 3)}, batch_size=[b, a])}, batch_size=[b])
+    term = HazardMapLoss(shape, (-16.0, 112.0, -48.0, 48.0), weight)
+    with torch.no_grad():
+        term.probe.weight.zero_()
+        term.probe.bias.fill_(bias)
+    return term, td
+
+
+def test_the_hazard_map_loss_is_a_balanced_bce_per_cell():
+    import math as _m
+
+    softplus = lambda x: _m.log1p(_m.exp(x))
+    term, td = _map_loss_case(weight=2.0, bias=0.7)
+    no_hit = term(td)["loss_hazard_map"]  # no return off the hazard: the negative half alone
+    assert no_hit.item() == pytest.approx(2.0 * softplus(0.7), rel=1e-5)
+    hit = td.get(C.LIDAR_HAZARD_HIT).clone()
+    hit[0, 1, 2] = True  # one return of frame 0's collaborator hits the hazard, 10 m ahead
+    td.set(C.LIDAR_HAZARD_HIT, hit)
+    both = term(td)["loss_hazard_map"]
+    assert both.item() == pytest.approx(2.0 * 0.5 * (softplus(-0.7) + softplus(0.7)), rel=1e-5)
+    mask = td.get(C.LIDAR_MASK).clone()
+    mask[0, 1] = False  # that scan blacked out: its hit is no target any more
+    td.set(C.LIDAR_MASK, mask)
+    assert term(td)["loss_hazard_map"].item() == pytest.approx(no_hit.item(), rel=1e-6)
+
+
+def test_the_hazard_map_loss_trains_the_lidar_map_and_needs_its_target():
+    term, td = _map_loss_case()
+    with torch.no_grad():
+        term.probe.weight.normal_()
+    hit = td.get(C.LIDAR_HAZARD_HIT).clone()
+    hit[1, 0, 0] = True
+    td.set(C.LIDAR_HAZARD_HIT, hit)
+    term(td)["loss_hazard_map"].backward()
+    grad = td.get(S.feature_key("lidar")).grad
+    assert grad[0].abs().sum() > 0 and grad[1, 0].abs().sum() > 0
+    assert grad[1, 1].abs().sum() == 0  # frame 1's collaborator has no LiDAR: not supervised
+    del td[C.LIDAR_HAZARD_HIT]
+    with pytest.raises(KeyError, match="hazard_hit"):
+        term(td)
+
+
+def test_the_hazard_map_weight_builds_its_term_only_on_a_map_encoder():
+    assert "hazard_map" not in build("a2maml", 4).objective.terms  # off by default
+    assert "hazard_map" in build("single_agent", 4, ["method.hazard_map_weight=1.0"]).objective.terms
+    with pytest.raises(ValueError, match="hazard_map_weight"):
+        build("a2maml", 4, ["method.hazard_map_weight=-1"])
+    with pytest.raises(ValueError, match="hazard_map_weight.*encoder/lidar=bev"):
+        build("a2maml", 4, ["method.hazard_map_weight=1.0", "encoder/lidar=pointnet"])
+    with pytest.warns(UserWarning, match="hazard_map_weight=1.0 has no effect on method 'blind'"):
+        build("blind", 4, ["method.hazard_map_weight=1.0"])

@@ -98,6 +98,7 @@ def label_frames(td: TensorDict, infos) -> TensorDict:
     visible = torch.stack([torch.as_tensor(np.asarray(i["hazard_visible"])) for i in infos]).bool()
     td.set((C.AGENTS, "rgb", "hazard_visible"), visible[..., 0])
     td.set((C.AGENTS, "lidar", "hazard_visible"), visible[..., 1])
+    td.set(C.LIDAR_HAZARD_HIT, torch.stack([torch.as_tensor(np.asarray(i["lidar_hazard_hit"])) for i in infos]).bool())
     td.set(C.LABEL, torch.tensor([float(i["expert_brake"]) for i in infos], dtype=torch.float32))
     td.set(C.HAZARD_PRESENT, torch.tensor([bool(i["hazard_present"]) for i in infos], dtype=torch.bool))
     td.set(C.ZONE_DISTANCE, torch.tensor([float(i["zone_distance"]) for i in infos], dtype=torch.float32))

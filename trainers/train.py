@@ -61,7 +61,7 @@ _ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "o
                "method.selection_supervision_balanced": False, "method.clean_pass_sources": "all",
                "method.selection_target": "corrupted", "method.selection_error_threshold": 1.0,
                "corruption.message_p": 0.0, "scenario.sim.lookout": False,
-               "scenario.sim.lookout_always": False}  # faults in the messages (session 17); off, the other fields are left out
+               "scenario.sim.lookout_always": False, "method.hazard_map_weight": 0.0}  # faults in the messages (session 17); off, the other fields are left out
 
 
 def fingerprint(cfg: DictConfig) -> str:

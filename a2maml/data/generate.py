@@ -29,7 +29,7 @@ from ..sim.scenarios import SCENARIOS, check_config
 from .storage import SPLIT_IDS, DatasetDir, SplitWriter, config_hash, open_dataset
 
 SCENARIO_IDS = {name: cls.id for name, cls in SCENARIOS.items()}  # stored with every frame (C.SCENARIO)
-INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "zone_distance")
+INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "lidar_hazard_hit", "zone_distance")
 
 
 # the seed streams of trails: the stored splits, and "dagger", the trails a model drives while it
@@ -100,6 +100,7 @@ def make_torchrl_env(scenario: str, sim: SimConfig):
         expert_brake=Unbounded(shape=(), dtype=torch.int64),
         hazard_present=Unbounded(shape=(), dtype=torch.bool),
         hazard_visible=Unbounded(shape=(num_agents, 2), dtype=torch.int8),
+        lidar_hazard_hit=Unbounded(shape=(num_agents, sim.lidar.num_points), dtype=torch.int8),
         zone_distance=Unbounded(shape=(), dtype=torch.float32),
     )
     env.set_info_dict_reader(_NumpyInfoReader(list(INFO_KEYS), spec=info_spec))
@@ -148,6 +149,7 @@ def frames_from_rollout(ro: TensorDict, scenario_id: int, trail_id: int, first_i
                 "mask": as_bool(agents_in["lidar", "mask"]),
                 "available": as_bool(agents_in["lidar", "available"]),
                 "hazard_visible": visible[..., 1],
+                "hazard_hit": ro["lidar_hazard_hit"].to(torch.bool),
             },
             "valid": as_bool(agents_in["valid"]),
             "in_range": as_bool(agents_in["in_range"]),

@@ -64,6 +64,9 @@ class MethodConfig:
     # auxiliary loss (not in the paper, off by default): each source's feature predicts whether its
     # own sensor hits the hazard (the hazard_visible diagnostic), supervising perception (docs/method.md)
     hazard_weight: float
+    # its dense form (not in the paper, off by default): each source's LiDAR f map predicts which of
+    # its cells hold that scan's returns off the hazard (the hazard_hit diagnostic; the map encoder only)
+    hazard_map_weight: float = field(default=0.0, kw_only=True)  # kw_only: runs saved before it rebuild
 
 
 @dataclass
@@ -255,6 +258,18 @@ class Method(nn.Module):
         elif hazard_weight > 0:  # a sweep may set it for every method; say so rather than ignore it
             warnings.warn(f"method.hazard_weight={hazard_weight} has no effect on method {getattr(cfg, 'name', '?')!r}: "
                           "it encodes no sensor, so there is no feature to probe")
+        map_weight = O.check_weight("method.hazard_map_weight", getattr(cfg, "hazard_map_weight", 0.0))
+        lidar_maps = [e for e in encoders if e.modality == "lidar" and e.map_shape is not None]
+        if map_weight > 0 and lidar_maps:
+            self.objective.add("hazard_map", O.HazardMapLoss(lidar_maps[0].map_shape, lidar_maps[0].backbone.extent,
+                                                             map_weight))
+        elif map_weight > 0 and any(e.modality == "lidar" for e in encoders):
+            raise ValueError(f"method.hazard_map_weight={map_weight} supervises the cells of a LiDAR map: it needs "
+                             "the map encoder (encoder/lidar=bev), not encoder.lidar.backbone="
+                             f"{next(e for e in encoders if e.modality == 'lidar').settings.backbone!r}")
+        elif map_weight > 0:  # blind, or a camera-only model: nothing to supervise
+            warnings.warn(f"method.hazard_map_weight={map_weight} has no effect on method "
+                          f"{getattr(cfg, 'name', '?')!r}: it encodes no LiDAR, so there is no map to probe")
         self._register_load_state_dict_pre_hook(_rename_pre_objective_keys)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:

@@ -181,15 +181,17 @@ class Simulator:
         hits = self._sensor_hits(r, n, len(keep))  # [n, 2, boxes]
         self._seen[keep[hits[in_range[:n].astype(bool)].any(axis=(0, 1))]] = True
         vis = np.zeros((A, 2), np.int8)
+        hazard_hit = np.zeros((A, P), np.int8)  # which LiDAR returns hit the hazard (the map loss's target)
         hz = self.trail.hazard
         if hz >= 0 and lookup[hz] >= 0:
             vis[:n] = hits[:, :, lookup[hz]]
+            hazard_hit[:n] = r["lidar_id"] == lookup[hz]
         obs = {"agents": {
             "rgb": {"pixels": rgb, "available": rgb_av},
             "lidar": {"points": pts, "mask": mask, "available": lid_av},
             "valid": valid, "in_range": in_range, "pose": pose, "speed": speed}}
         info = {"expert_brake": self.expert_brake(), "hazard_present": bool(self.trail.hazard_present),
-                "hazard_visible": vis, "trail_seed": self.seed, "frame": self.frame,
+                "hazard_visible": vis, "lidar_hazard_hit": hazard_hit, "trail_seed": self.seed, "frame": self.frame,
                 "zone_distance": self.zone_distance()}
         return obs, info
 
