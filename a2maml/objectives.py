@@ -30,6 +30,7 @@ from torch import nn
 
 from . import contract as C
 from .models import equations as eq
+from .models.encoders import grid_cell_index
 from .models import stages as S
 
 
@@ -98,10 +99,7 @@ def hazard_cells(points: torch.Tensor, hit: torch.Tensor, extent: Sequence[float
     x0, x1, y0, y1 = (float(v) for v in extent)
     h, w = int(map_shape[0]), int(map_shape[1])
     n = points.shape[0]
-    ix = torch.floor((points[..., 0] - x0) * (h / (x1 - x0))).long()
-    iy = torch.floor((points[..., 1] - y0) * (w / (y1 - y0))).long()
-    inside = hit & (ix >= 0) & (ix < h) & (iy >= 0) & (iy < w)
-    flat = torch.arange(n, device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1)
+    flat, inside = grid_cell_index(points, hit, (x0, y0), ((x1 - x0) / h, (y1 - y0) / w), (h, w))
     cells = torch.zeros(n * h * w + 1, device=points.device)
     cells[torch.where(inside, flat, n * h * w).flatten()] = 1.0  # a return outside or not a hit: the last bin
     return cells[:-1].view(n, h, w)
@@ -142,7 +140,7 @@ class HazardMapLoss(LossTerm):
         flat = lambda key: td.get(key).flatten(0, 1)[rows]
         points = to_ego_frame(torch.nan_to_num(flat(C.LIDAR_POINTS).float()), flat(C.POSE).float())
         target = hazard_cells(points, flat(C.LIDAR_HAZARD_HIT) & flat(C.LIDAR_MASK), self.extent, self.map_shape[1:])
-        logit = self.probe(flat(S.feature_key("lidar")).float().view(-1, *self.map_shape)).squeeze(1)
+        logit = self.probe(feature.flatten(0, 1)[rows].float().view(-1, *self.map_shape)).squeeze(1)
         bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
         hit = target > 0.5
         halves = [bce[part].mean() for part in (hit, ~hit) if bool(part.any())]

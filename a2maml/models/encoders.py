@@ -264,6 +264,21 @@ class PointTransformer(nn.Module):
         return torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
 
 
+def grid_cell_index(points: torch.Tensor, mask: torch.Tensor, origin: Sequence[float], cell: Sequence[float],
+                    shape: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cell of each return on a grid of ``shape`` (h, w) cells of ``cell`` (x, y) metres from
+    ``origin`` (x_min, y_min): (flat index into the N grids, [N, P] long, n * h * w + row * w + column;
+    rows along x, columns along y), and whether the return counts ([N, P] bool: in ``mask`` and on the
+    grid; the index of one that does not is clamped onto the grid, to be masked by the caller). The one
+    definition of "which cell" for ``rasterise_bev`` and the map losses that supervise its cells."""
+    h, w = int(shape[0]), int(shape[1])
+    ix = torch.floor((points[..., 0] - origin[0]) / cell[0]).long()
+    iy = torch.floor((points[..., 1] - origin[1]) / cell[1]).long()
+    inside = mask & (ix >= 0) & (ix < h) & (iy >= 0) & (iy < w)
+    flat = torch.arange(points.shape[0], device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1)
+    return flat, inside
+
+
 def rasterise_bev(points: torch.Tensor, mask: torch.Tensor, extent: Sequence[float], cell: float,
                   ground_z: float) -> torch.Tensor:
     """LiDAR returns in the ego frame (metres) -> a bird's-eye-view raster [N, 3, H, W].
@@ -278,10 +293,7 @@ def rasterise_bev(points: torch.Tensor, mask: torch.Tensor, extent: Sequence[flo
     x0, x1, y0, y1 = extent
     h, w = int(round((x1 - x0) / cell)), int(round((y1 - y0) / cell))
     n, p = points.shape[:2]
-    ix = torch.floor((points[..., 0] - x0) / cell).long()
-    iy = torch.floor((points[..., 1] - y0) / cell).long()
-    inside = mask & (ix >= 0) & (ix < h) & (iy >= 0) & (iy < w)
-    flat = (torch.arange(n, device=points.device)[:, None] * (h * w) + ix.clamp(0, h - 1) * w + iy.clamp(0, w - 1))
+    flat, inside = grid_cell_index(points, mask, (x0, y0), (cell, cell), (h, w))
     height = points[..., 2] - ground_z
     obstacle = inside & (height > 0)
     # one slot per cell and channel, channels last (cell * 3 + channel): a return counts in its
