@@ -11,6 +11,11 @@ received by the ego per linked collaborator per frame) of the untrained model
 in evaluation mode on the same data.
 
     PYTHONPATH=. .venv/bin/python benchmarks/bench_methods.py [--steps 10] [--threads 0]
+
+A method may carry Hydra overrides after a colon, to time an option against the default in the
+same run, e.g. ``--methods a2maml a2maml:method.hazard_map_weight=1.0``; the ratio column is then
+to the first entry. The batches carry random LiDAR hazard flags (10 % of the returns), which only
+the hazard map loss reads.
 """
 from __future__ import annotations
 
@@ -31,8 +36,18 @@ from a2maml import contract as C
 BATCH, AGENTS, HEIGHT, WIDTH, POINTS = 32, 4, 48, 48, 1024
 
 
-def build(name: str):
-    return build_model(compose([f"method={name}", "encoder=small", "preset=quick"]), AGENTS)
+def build(entry: str):
+    """A method of the registry, optionally ``name:override,override`` (Hydra overrides)."""
+    name, _, extra = entry.partition(":")
+    return build_model(compose([f"method={name}", "encoder=small", "preset=quick", *filter(None, extra.split(","))]),
+                       AGENTS)
+
+
+def with_hazard_flags(td, seed: int):
+    """The batch plus random ``C.LIDAR_HAZARD_HIT`` flags on its returns, for the hazard map loss."""
+    mask = td.get(C.LIDAR_MASK)
+    td.set(C.LIDAR_HAZARD_HIT, mask & (torch.rand(mask.shape, generator=torch.Generator().manual_seed(seed)) < 0.1))
+    return td
 
 
 class TrainStep:
@@ -82,7 +97,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     names = args.methods or ["a2maml", *sorted(set(METHODS) - {"a2maml"})]
-    batches = [random_batch(BATCH, AGENTS, HEIGHT, WIDTH, POINTS, seed=i) for i in range(args.warmup + args.steps)]
+    batches = [with_hazard_flags(random_batch(BATCH, AGENTS, HEIGHT, WIDTH, POINTS, seed=i), i)
+               for i in range(args.warmup + args.steps)]
     models, package_kib = {}, {}
     for name in names:
         torch.manual_seed(0)
@@ -101,12 +117,12 @@ def main() -> None:
     load_after = os.getloadavg()[0]
     rows = {name: (sum(p.numel() for p in models[name].parameters()), BATCH / statistics.median(times[name]),
                    package_kib[name]) for name in names}
-    reference = rows.get("a2maml", (0, float("nan"), 0))[1]
+    reference = rows.get("a2maml", rows[names[0]])[1]
     print(f"\nTraining throughput, random_batch {BATCH} x {AGENTS} agents, {HEIGHT}x{WIDTH} RGB, {POINTS} points; "
           f"median step time over {args.repeats} x {args.steps} steps interleaved across methods, after "
           f"{args.warmup} warm-up steps; load average {load_before:.1f} -> {load_after:.1f}; "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}\n")
-    print("| method | parameters | train frames/s | vs a2maml | package KiB/link (untrained, eval) |")
+    print(f"| method | parameters | train frames/s | vs {'a2maml' if 'a2maml' in rows else names[0]} | package KiB/link (untrained, eval) |")
     print("|---|---:|---:|---:|---:|")
     for name, (params, fps, kib) in rows.items():
         print(f"| {name} | {params:,} | {fps:.1f} | {fps / reference:.2f}x | {kib:.3f} |")
