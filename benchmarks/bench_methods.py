@@ -14,8 +14,8 @@ in evaluation mode on the same data.
 
 A method may carry Hydra overrides after a colon, to time an option against the default in the
 same run, e.g. ``--methods a2maml a2maml:method.hazard_map_weight=1.0``; the ratio column is then
-to the first entry. The batches carry random LiDAR hazard flags (10 % of the returns), which only
-the hazard map loss reads.
+to the first entry. The batches carry ``random_batch``'s LiDAR hazard flags, which only the
+hazard map loss reads.
 """
 from __future__ import annotations
 
@@ -42,12 +42,6 @@ def build(entry: str):
     return build_model(compose([f"method={name}", "encoder=small", "preset=quick", *filter(None, extra.split(","))]),
                        AGENTS)
 
-
-def with_hazard_flags(td, seed: int):
-    """The batch plus random ``C.LIDAR_HAZARD_HIT`` flags on its returns, for the hazard map loss."""
-    mask = td.get(C.LIDAR_MASK)
-    td.set(C.LIDAR_HAZARD_HIT, mask & (torch.rand(mask.shape, generator=torch.Generator().manual_seed(seed)) < 0.1))
-    return td
 
 
 class TrainStep:
@@ -97,8 +91,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     names = args.methods or ["a2maml", *sorted(set(METHODS) - {"a2maml"})]
-    batches = [with_hazard_flags(random_batch(BATCH, AGENTS, HEIGHT, WIDTH, POINTS, seed=i), i)
-               for i in range(args.warmup + args.steps)]
+    batches = [random_batch(BATCH, AGENTS, HEIGHT, WIDTH, POINTS, seed=i) for i in range(args.warmup + args.steps)]
     models, package_kib = {}, {}
     for name in names:
         torch.manual_seed(0)

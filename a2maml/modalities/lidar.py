@@ -107,4 +107,8 @@ class Lidar(Modality):
         b, a = avail.shape
         pts = torch.randn(b, a, points, 3, generator=g) * 20
         mask = (torch.rand(b, a, points, generator=g) > 0.3) & avail[..., None]
-        return {POINTS[-1]: pts * mask[..., None], MASK[-1]: mask, C.available_key(self.name)[-1]: avail}
+        # the hazard map loss's diagnostic target: returns within 10 m of the sensor (about 12 %),
+        # a function of the points so the generator's stream stays that of the data alone
+        hit = mask & (pts[..., :2].norm(dim=-1) < 10.0)
+        return {POINTS[-1]: pts * mask[..., None], MASK[-1]: mask, C.available_key(self.name)[-1]: avail,
+                C.LIDAR_HAZARD_HIT[-1]: hit}
