@@ -132,7 +132,7 @@ class HazardMapLoss(LossTerm):
         if C.LIDAR_HAZARD_HIT not in td.keys(include_nested=True):
             raise KeyError(f"method.hazard_map_weight > 0 trains on {C.LIDAR_HAZARD_HIT!r}, which this batch lacks "
                            "(the built-in simulator writes it; a dataset generated before it, or recorded data, "
-                           "cannot use the hazard map loss)")
+                           "cannot use the hazard map loss: train with method.hazard_map_weight=0)")
         feature = td.get(S.feature_key("lidar"))
         rows = (td.get(C.available_key("lidar")) & td.get(C.VALID)).flatten().nonzero().squeeze(1)
         if not len(rows):  # no scan in the batch: nothing to supervise (a zero that keeps the graph)

@@ -260,6 +260,11 @@ def test_converted_data_runs_a2maml_forward_and_the_trainer(recordings, tmp_path
     cfg = compose_config(["data=autocast", f"data.path={out}", "trainer.epochs=1", "trainer.batch_size=4",
                           "trainer.progress=false", "data.progress=false", "trainer.dagger_rounds=3",
                           f"run_dir={tmp_path / 'run'}"])
+    with pytest.raises(KeyError, match="hazard_hit.*method.hazard_map_weight=0"):  # on by default; no hazard truth here
+        run(cfg)
+    cfg = compose_config(["data=autocast", f"data.path={out}", "trainer.epochs=1", "trainer.batch_size=4",
+                          "trainer.progress=false", "data.progress=false", "trainer.dagger_rounds=3",
+                          "method.hazard_map_weight=0", f"run_dir={tmp_path / 'run2'}"])
     assert OmegaConf.to_object(cfg.data).source == "autocast"
     result = run(cfg)
     assert math.isfinite(result["adr"]) and result["dataset"] == str(out)

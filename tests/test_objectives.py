@@ -404,11 +404,18 @@ def test_the_hazard_map_loss_trains_the_lidar_map_and_needs_its_target():
 
 
 def test_the_hazard_map_weight_builds_its_term_only_on_a_map_encoder():
-    assert "hazard_map" not in build("a2maml", 4).objective.terms  # off by default
-    assert "hazard_map" in build("single_agent", 4, ["method.hazard_map_weight=1.0"]).objective.terms
+    import warnings
+
+    for method in ("a2maml", "single_agent", "v2x_vit"):  # on by default for every method on the map encoder
+        assert "hazard_map" in build(method, 4).objective.terms
+    with warnings.catch_warnings():  # off, and silent, where there is no map: blind, the paper preset
+        warnings.simplefilter("error")
+        assert "hazard_map" not in build("blind", 4).objective.terms
+        assert "hazard_map" not in build("a2maml", 4, ["preset=paper"]).objective.terms
+    assert "hazard_map" not in build("a2maml", 4, ["method.hazard_map_weight=0"]).objective.terms
     with pytest.raises(ValueError, match="hazard_map_weight"):
         build("a2maml", 4, ["method.hazard_map_weight=-1"])
-    with pytest.raises(ValueError, match="hazard_map_weight.*encoder/lidar=bev"):
-        build("a2maml", 4, ["method.hazard_map_weight=1.0", "encoder/lidar=pointnet"])
-    with pytest.warns(UserWarning, match="hazard_map_weight=1.0 has no effect on method 'blind'"):
-        build("blind", 4, ["method.hazard_map_weight=1.0"])
+    with pytest.warns(UserWarning, match="hazard_map_weight=1.0 has no effect.*encoder/lidar=bev"):
+        assert "hazard_map" not in build("a2maml", 4, ["method.hazard_map_weight=1.0", "encoder/lidar=pointnet"]).objective.terms
+    with pytest.warns(UserWarning, match="hazard_map_weight=1.0 has no effect on method 'a2maml'"):  # camera only
+        assert "hazard_map" not in build("a2maml", 4, ["encoder.modalities=[rgb]"]).objective.terms

@@ -263,11 +263,13 @@ class Method(nn.Module):
         if map_weight > 0 and lidar_maps:
             self.objective.add("hazard_map", O.HazardMapLoss(lidar_maps[0].map_shape, lidar_maps[0].backbone.extent,
                                                              map_weight))
-        elif map_weight > 0 and any(e.modality == "lidar" for e in encoders):
-            raise ValueError(f"method.hazard_map_weight={map_weight} supervises the cells of a LiDAR map: it needs "
-                             "the map encoder (encoder/lidar=bev), not encoder.lidar.backbone="
-                             f"{next(e for e in encoders if e.modality == 'lidar').settings.backbone!r}")
-        elif map_weight > 0:  # blind, or a camera-only model: nothing to supervise
+        elif map_weight > 0 and any(e.modality == "lidar" for e in encoders):  # on by default: say so, do not refuse
+            warnings.warn(f"method.hazard_map_weight={map_weight} has no effect with encoder.lidar.backbone="
+                          f"{next(e for e in encoders if e.modality == 'lidar').settings.backbone!r}: it supervises the "
+                          "cells of a LiDAR map, which only the map encoder (encoder/lidar=bev) has; set "
+                          "method.hazard_map_weight=0 to silence this")
+        elif map_weight > 0 and encoders:  # a camera-only model: nothing to supervise (blind, which reads no
+            # sensor at all, is sensor-free by construction: the default weight is moot there, no warning)
             warnings.warn(f"method.hazard_map_weight={map_weight} has no effect on method "
                           f"{getattr(cfg, 'name', '?')!r}: it encodes no LiDAR, so there is no map to probe")
         self._register_load_state_dict_pre_hook(_rename_pre_objective_keys)

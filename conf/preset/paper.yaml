@@ -13,6 +13,8 @@ scenario:
 data:
   train_trails: 24
   test_trails: 24
+method:
+  hazard_map_weight: 0.0  # the point transformer gives a vector, no map to supervise (docs/method.md)
 trainer:
   epochs: 200
   batch_size: 32
