@@ -36,6 +36,9 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
     # the validation split (TINY: 1 trail) is evaluated beside the test split, under its own corruption
     assert 0.0 <= metrics["val_adr"] <= 1.0 and "val_auroc" in metrics and "val_accept_rate_clean" in metrics
     assert metrics["val_eir"] != metrics["eir"] or metrics["val_ece"] != metrics["ece"]
+    # and the threshold-dependent ones again at the validation-matched brake rate
+    assert 0.0 < metrics["matched_threshold"] < 1.0 and 0.0 <= metrics["matched_adr"] <= 1.0
+    assert {"matched_eir", "matched_adr_onset", "matched_precision"} <= set(metrics) and "matched_auroc" not in metrics
     from a2maml.metrics import json_metrics
 
     assert metrics == json.loads(json_metrics(result))  # what the run returns, undefined values as null
@@ -172,7 +175,34 @@ def test_zero_collaborators_runs_end_to_end(tmp_path, data_cache):
 
 def test_no_validation_split_means_no_val_metrics(tmp_path, data_cache):
     metrics = run(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.epochs=1"))
-    assert "adr" in metrics and not [k for k in metrics if k.startswith("val_")]
+    assert "adr" in metrics and not [k for k in metrics if k.startswith(("val_", "matched_"))]
+
+
+class _ScoreByIndex(torch.nn.Module):
+    """A stand-in model whose brake logit is the frame index (higher index, surer brake)."""
+
+    def forward(self, td):
+        from a2maml import contract as C
+
+        td.set(C.LOGIT, td.get(C.INDEX).float() - 10.0)
+        return td
+
+
+def test_the_matched_threshold_brakes_on_validation_as_often_as_the_expert():
+    from a2maml import contract as C
+    from a2maml.testing import random_batch
+    from trainers.trainer import evaluate_matched, matched_threshold
+
+    val = random_batch(20, 2, height=8, width=8, points=8, seed=1)
+    val.set(C.LABEL, (torch.arange(20) % 4 == 0).float())  # the expert brakes on 5 of 20 frames
+    model = _ScoreByIndex()
+    threshold = matched_threshold(model, val, None, torch.device("cpu"))
+    probs = torch.sigmoid(torch.arange(20).float() - 10.0)
+    assert int((probs > threshold).sum()) == 5  # the model's 5 surest frames, whichever they are
+    val.set(C.LABEL, torch.zeros(20))
+    assert evaluate_matched(model, val, val, None, torch.device("cpu")) == {}  # one class: no rate to match
+    with pytest.raises(ValueError, match="brake rate is 0.000"):
+        matched_threshold(model, val, None, torch.device("cpu"))
 
 
 def test_class_balance_weights_brake_frames_by_the_label_ratio():

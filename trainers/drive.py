@@ -337,27 +337,16 @@ def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
     if value is not None:
         return value
     from a2maml.data.sources import load_data
-    from a2maml.data.storage import iterate_batches
-    from trainers.trainer import VAL_STREAM
+    from trainers.trainer import matched_threshold
 
     if val is None:
         val = load_data(cfg.data, cfg.scenario).val
     if val is None:
         raise ValueError("eval.drive_threshold=val_rate needs a validation split (data.val_trails > 0)")
-    probs, labels = [], []
-    model.eval()
-    with torch.no_grad():
-        for batch in iterate_batches(val, 256, shuffle=False):
-            batch = corruption(batch, stream=VAL_STREAM) if corruption is not None else batch
-            device = next(model.parameters()).device
-            probs.append(torch.sigmoid(model(batch.to(device)).get(C.LOGIT).float()))
-            labels.append(batch.get(C.LABEL).float())
-    probs, labels = torch.cat(probs).cpu(), torch.cat(labels).cpu()
-    rate = float(labels.mean())
-    if rate <= 0.0 or rate >= 1.0:
-        raise ValueError(f"eval.drive_threshold=val_rate: the validation split's brake rate is {rate:.3f}; "
-                         "it needs frames of both kinds (more data.val_trails, or a fixed threshold)")
-    return float(torch.quantile(probs.double(), 1.0 - rate))
+    try:
+        return matched_threshold(model, val, corruption, next(model.parameters()).device)
+    except ValueError as err:
+        raise ValueError(f"eval.drive_threshold=val_rate: {err}, or a fixed threshold") from None
 
 
 def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,

@@ -9,7 +9,9 @@ Rebuilds the run's model from ``<run>/config.yaml`` and ``<run>/checkpoints/last
 evaluates its test split under the usual test corruption and then each control of
 ``eval.controls`` (a2maml/data/controls.py), writes the metrics as
 ``<prefix>_<metric>`` into ``<run>/controls.json`` (merged with what an earlier call
-wrote there) and prints them beside the run's own test metrics. This is how runs
+wrote there), with the threshold-dependent metrics at the validation-matched brake rate
+(``matched_<metric>``, as training writes them), and prints them beside the run's own test
+metrics. This is how runs
 trained before the controls existed get them; the report reads ``controls.json``
 where ``metrics.json`` lacks the keys.
 
@@ -20,7 +22,6 @@ override makes the checkpoint's fingerprint differ and is refused.
 """
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from pathlib import Path
@@ -34,8 +35,8 @@ from a2maml.runtime import configure_allocator
 from a2maml.metrics import json_metrics, read_metrics
 from trainers.experiment import load_run, run_cli_args
 from trainers.train import fingerprint, format_controls, git_commit
-from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, evaluate_pose_errors, \
-    resolve_device
+from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, evaluate_matched, \
+    evaluate_pose_errors, resolve_device
 
 log = logging.getLogger("a2maml")
 USAGE = ("usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] "
@@ -68,6 +69,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
                                     list(cfg.eval.budget_ranks), stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     metrics.update(evaluate_pose_errors(model, data.test, run.corruption, device, list(cfg.eval.pose_errors),
                                         stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
+    metrics.update(evaluate_matched(model, data.val, data.test, run.corruption, device, bool(cfg.trainer.amp)))
     out_path = run_dir / "controls.json"
     result = read_metrics(out_path.read_text()) if out_path.is_file() else {}
     if result.get("fingerprint") != config_fingerprint:

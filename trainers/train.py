@@ -37,7 +37,7 @@ from a2maml.runtime import check_allocator, configure_allocator
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
-from trainers.trainer import VAL_STREAM, Trainer, check_budgets, class_balance_weight
+from trainers.trainer import VAL_STREAM, Trainer, check_budgets, class_balance_weight, evaluate_matched
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -351,10 +351,15 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     control_metrics = trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed))
     control_metrics.update(trainer.evaluate_budgets(cfg.eval.budgets, cfg.eval.budget_ranks))
     control_metrics.update(trainer.evaluate_pose_errors(cfg.eval.pose_errors))
+    # ADR and co. once more at the validation-matched brake rate, where every method brakes as often
+    # as the expert does on validation (the head's 0.5 is where the class-balanced loss left it)
+    matched = evaluate_matched(trainer.method, data.val, trainer.test_td, trainer.corruption, trainer.device,
+                               bool(cfg.trainer.amp))
     result = {
         **metrics,
         **val,
         **control_metrics,
+        **matched,
         "method": cfg.method.name,
         "scenario": cfg.scenario.name,
         "p": float(cfg.corruption.p),

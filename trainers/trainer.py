@@ -129,11 +129,13 @@ def autocast(device: torch.device, amp: bool):
 @torch.no_grad()
 def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
                     stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
-                    control: Callable[[TensorDictBase], TensorDictBase] | None = None) -> dict:
+                    control: Callable[[TensorDictBase], TensorDictBase] | None = None,
+                    threshold: float = 0.5) -> dict:
     """EvalMetrics of ``method`` on ``td`` under corruption ``stream``, then ``control`` (a
-    sensor-blind control of a2maml/data/controls.py, or None); deterministic."""
+    sensor-blind control of a2maml/data/controls.py, or None), braking above ``threshold``;
+    deterministic."""
     method.eval()
-    metrics = EvalMetrics(method.modalities)
+    metrics = EvalMetrics(method.modalities, threshold=threshold)
     for batch in iterate_batches(td, batch_size, shuffle=False):
         batch = corruption(batch, stream=stream)
         if control is not None:  # on top of the test corruption: the control is the only difference
@@ -143,6 +145,48 @@ def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption, de
             out = method(batch)
         metrics.update(out.to("cpu"))  # the accounting is in the output (C.PACKAGE_BYTES, C.LINK)
     return metrics.compute()
+
+
+MATCHED_PREFIX = "matched"  # test metrics at the validation-matched brake rate: matched_<metric>
+THRESHOLD_METRICS = ("adr", "eir", "precision", "f1", "trail_detect", "detect_lead")  # (prefixes) those that move with it
+
+
+@torch.no_grad()
+def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
+                      batch_size: int = 256, amp: bool = False) -> float:
+    """The brake probability above which ``method`` brakes on the validation frames (their own
+    corruption draws) exactly as often as the expert does there: the (1 - brake rate) quantile of its
+    probabilities (``eval.drive_threshold=val_rate``'s rule, trainers/drive.py). The class-balanced
+    loss moves the head's 0.5 towards braking, by a different amount per method; at this threshold
+    every method brakes at the same rate, so ADR compares detection, not calibration."""
+    method.eval()
+    probs, labels = [], []
+    for batch in iterate_batches(val, batch_size, shuffle=False):
+        batch = (corruption(batch, stream=VAL_STREAM) if corruption is not None else batch).to(device)
+        with autocast(device, amp):
+            probs.append(torch.sigmoid(method(batch).get(C.LOGIT).float()).cpu())
+        labels.append(batch.get(C.LABEL).float().cpu())
+    probs, labels = torch.cat(probs), torch.cat(labels)
+    rate = float(labels.mean())
+    if not 0.0 < rate < 1.0:
+        raise ValueError(f"the validation split's brake rate is {rate:.3f}: the matched threshold needs brake and "
+                         "no-brake frames there (more data.val_trails)")
+    return float(torch.quantile(probs.double(), 1.0 - rate))
+
+
+def evaluate_matched(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption,
+                     device: torch.device, amp: bool = False) -> dict:
+    """The threshold-dependent test metrics at ``matched_threshold`` (``matched_<metric>`` and
+    ``matched_threshold``); {} without a validation split, or where it holds one class only."""
+    if val is None or val.batch_size[0] == 0:
+        return {}
+    labels = val.get(C.LABEL)
+    if bool((labels > 0.5).all()) or not bool((labels > 0.5).any()):
+        return {}
+    threshold = matched_threshold(method, val, corruption, device, amp=amp)
+    metrics = evaluate_method(method, test, corruption, device, TEST_STREAM, amp=amp, threshold=threshold)
+    return {f"{MATCHED_PREFIX}_threshold": threshold,
+            **{f"{MATCHED_PREFIX}_{k}": v for k, v in metrics.items() if k.startswith(THRESHOLD_METRICS)}}
 
 
 def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
