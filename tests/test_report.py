@@ -178,3 +178,16 @@ def test_paired_wins_skip_a_seed_whose_adr_is_undefined():
     stats = aggregate(runs)[("a2maml", "overtaking", 0.3)]
     assert stats["paired_wins_over_single"] == (1, 2)
     assert stats["adr"][0] == 0.75  # the mean over the seeds that define it
+
+
+def test_the_onset_table_shows_adr_at_the_matched_rate_where_the_runs_have_it():
+    from trainers.report import aggregate, onset_table
+
+    base = {"scenario": "overtaking", "p": 0.3, "adr": 0.9, "adr_onset": 0.8, "trail_detect": 0.7, "detect_lead": 1.0}
+    runs = [{**base, "method": "a2maml", "seed": s, "matched_adr": a, "matched_adr_onset": 0.5}
+            for s, a in enumerate((0.6, 0.4))]
+    runs.append({**base, "method": "single_agent", "seed": 0})  # a run from before the matched metrics
+    lines = onset_table(aggregate(runs), ["a2maml", "single_agent"], 0.3)
+    assert "ADR, matched rate" in lines[0]
+    a2maml, single = (next(x for x in lines if x.startswith(f"| {t} ")) for t in ("A2MAML", "Single-Agent"))
+    assert a2maml.rstrip(" |").endswith("50.0±14.1 | 50.0±0.0") and single.endswith("| n/a | n/a |")

@@ -53,6 +53,9 @@ DRIVE_REFERENCES = ("expert", "never_brake", "always_brake")  # need no model: o
 DRIVE_METRICS = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")
 DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
 ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
+# ADR again at the validation-matched brake rate (trainers/trainer.py evaluate_matched): equal brake
+# rates for every method, so the column compares detection, not where the head's 0.5 sits
+MATCHED_METRICS = ["matched_adr", "matched_adr_onset"]
 # eval.budgets (trainers/trainer.py evaluate_budgets): budget<K>_<rank>_<metric>
 BUDGET_KEY = re.compile(rf"budget(\d+)_({'|'.join(BUDGET_RANKS)})_(auroc|adr|package_size_kib)")
 # eval.pose_errors (trainers/trainer.py evaluate_pose_errors): pose_error<sigma>_<metric>
@@ -198,7 +201,7 @@ def aggregate(runs: list[dict]) -> dict:
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
                        "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS,
-                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS, *budget_keys):
+                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS, *MATCHED_METRICS, *budget_keys):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -619,14 +622,16 @@ def onset_table(agg, methods, p) -> list[str]:
             if (m, s, p) in agg and agg[(m, s, p)].get("adr_onset") is not None]
     if not rows:
         return []
-    lines = ["| method | scenario | seeds | ADR | ADR onset | trail detect | detect lead (frames) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| method | scenario | seeds | ADR | ADR onset | trail detect | detect lead (frames) | ADR, matched rate | "
+             "ADR onset, matched rate |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for m, s in rows:
         st = agg[(m, s, p)]
         n = st["n"]
         lines.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[s]} | {n} | {_pm(st['adr'], 100, 1, n)} | "
                      f"{_pm(st['adr_onset'], 100, 1, n)} | {_pm(st['trail_detect'], 100, 1, n)} | "
-                     f"{_pm(st['detect_lead'], 1, 1, n)} |")
+                     f"{_pm(st['detect_lead'], 1, 1, n)} | {_pm(st.get('matched_adr'), 100, 1, n)} | "
+                     f"{_pm(st.get('matched_adr_onset'), 100, 1, n)} |")
     return lines
 
 
@@ -807,7 +812,9 @@ def _per_p_sections(agg: dict, runs: list) -> list[str]:
             "ADR onset = recall on the first 3 frames of every brake episode (before the ego's speed "
             "says it brakes); trail detect = share of braking trails where the model fires within 3 "
             "frames of the expert's first brake or earlier; detect lead = frames by which the "
-            "model's first brake precedes the expert's (negative: later).", onset_table(agg, shown, p))
+            "model's first brake precedes the expert's (negative: later). Matched rate: the same ADRs at "
+            "the threshold where the model brakes on the validation split as often as the expert "
+            "(equal brake rates for every method; docs/closed_loop.md).", onset_table(agg, shown, p))
     return lines
 
 
