@@ -251,10 +251,10 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
     weights and the same losses as before; a batch without the diagnostic is refused by name."""
     import torch.nn.functional as F
 
+    torch.manual_seed(0)  # the map form off in both: it is built after this probe, from the same generator
+    off = build("a2maml", 4, ["method.hazard_map_weight=0"])
     torch.manual_seed(0)
-    off = build("a2maml", 4)
-    torch.manual_seed(0)
-    on = build("a2maml", 4, ["method.hazard_weight=0.5"])
+    on = build("a2maml", 4, ["method.hazard_weight=0.5", "method.hazard_map_weight=0"])
     assert "hazard" not in off.objective.terms and set(on.objective.terms["hazard"].probe) == {"rgb", "lidar"}
     on_state = on.state_dict()
     assert all(torch.equal(v, on_state[k]) for k, v in off.state_dict().items())
