@@ -66,6 +66,24 @@ def test_claims_are_computed_from_the_runs():
     # issue 3: mean 60.0 vs 70.0, but seed 0 wins its pair
     assert ("Left Turn, p = 0.3: A2MAML beats the single-agent reference on mean ADR: **does not hold** "
             "(60.0 vs 70.0; higher on 1 of 2 paired seeds)") in text
+    assert "validation-matched" not in text  # these runs have no matched_adr: no matched claim
+
+
+def test_matched_adr_claims_read_the_matched_metric():
+    """At 0.5 A2MAML loses, at the validation-matched rate it wins: each claim reads its own metric."""
+    from trainers.report import aggregate, check_claims
+
+    def r(method, seed, adr, matched):
+        return {"method": method, "scenario": "red_light", "p": 0.3, "seed": seed, "adr": adr,
+                "matched_adr": matched}
+
+    runs = [r("a2maml", s, 0.40, 0.62) for s in (0, 1)] + [r("single_agent", s, 0.55, 0.50) for s in (0, 1)]
+    text = "\n".join(check_claims(aggregate(runs)))
+    assert "A2MAML has the highest mean ADR of 2 methods: **does not hold**" in text
+    assert ("A2MAML has the highest mean ADR at the validation-matched brake rate of 2 methods: holds "
+            "(A2MAML 62.0, best A2MAML 62.0)") in text
+    assert ("A2MAML beats the single-agent reference on mean ADR at the validation-matched brake rate: holds "
+            "(62.0 vs 50.0)") in text
 
 
 def test_expected_grid_is_the_union_of_launches_sharing_a_directory(tmp_path):
