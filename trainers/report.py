@@ -435,8 +435,10 @@ def check_claims(agg) -> list[str]:
     p = 0.3
     collab = [m for m in PAPER_TABLE1 if m != "single_agent"]
     # ADR at the paper's 0.5 threshold, and at the threshold where each model brakes on validation as
-    # often as the expert (matched_adr; runs from before session 23 lack it and give no line)
-    for metric, how in (("adr", "ADR"), ("matched_adr", "ADR at the validation-matched brake rate")):
+    # often as the expert (matched_adr: a gain there is not a shifted threshold; runs from before
+    # session 23 lack it and give no line)
+    adr_kinds = (("adr", "ADR"), ("matched_adr", "ADR at the validation-matched brake rate"))
+    for metric, how in adr_kinds:
         for s in SCENARIOS:
             adr = {m: _mean(agg, (m, s, p), metric) for m in PAPER_TABLE1 if _mean(agg, (m, s, p), metric) is not None}
             if "a2maml" in adr and len(adr) > 1:
@@ -444,19 +446,14 @@ def check_claims(agg) -> list[str]:
                 lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML has the highest mean {how} of {len(adr)} "
                              f"methods: {verdict(best == 'a2maml')} (A2MAML {adr['a2maml'] * 100:.1f}, best "
                              f"{TITLES.get(best, best)} {adr[best] * 100:.1f})")
-    for s in SCENARIOS:  # the matched operating point: a gain in ADR there is not a shifted threshold
-        a2, single = _mean(agg, ("a2maml", s, p), "matched_adr"), _mean(agg, ("single_agent", s, p), "matched_adr")
-        if a2 is not None and single is not None:
-            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML beats the single-agent reference on mean ADR "
-                         f"at the validation-matched brake rate: {verdict(a2 > single)} ({a2 * 100:.1f} vs "
-                         f"{single * 100:.1f})")
-    for s in SCENARIOS:  # issue 3: the same model with every collaborator masked out
-        a2, single = _mean(agg, ("a2maml", s, p)), _mean(agg, ("single_agent", s, p))
-        if a2 is not None and single is not None:
-            wins = agg[("a2maml", s, p)].get("paired_wins_over_single")
-            paired = f"; higher on {wins[0]} of {wins[1]} paired seeds" if wins else ""
-            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML beats the single-agent reference on mean ADR: "
-                         f"{verdict(a2 > single)} ({a2 * 100:.1f} vs {single * 100:.1f}{paired})")
+    for metric, how in adr_kinds:
+        for s in SCENARIOS:  # issue 3: the same model with every collaborator masked out
+            a2, single = _mean(agg, ("a2maml", s, p), metric), _mean(agg, ("single_agent", s, p), metric)
+            if a2 is not None and single is not None:
+                wins = agg[("a2maml", s, p)].get("paired_wins_over_single") if metric == "adr" else None
+                paired = f"; higher on {wins[0]} of {wins[1]} paired seeds" if wins else ""
+                lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML beats the single-agent reference on mean "
+                             f"{how}: {verdict(a2 > single)} ({a2 * 100:.1f} vs {single * 100:.1f}{paired})")
     ps = {}
     have = [m for m in collab if any(_mean(agg, (m, s, p)) is not None for s in SCENARIOS)]
     common = [s for s in SCENARIOS if all(_mean(agg, (m, s, p), "package_size_kib") is not None for m in have)]
