@@ -81,6 +81,17 @@ def onset_metrics(trail, frame, label, pred, k: int = ONSET_FRAMES) -> dict[str,
             "detect_lead": float(np.mean(leads)) if leads else nan}
 
 
+def rate_matched_threshold(probs: torch.Tensor, labels: torch.Tensor, split: str = "the validation split") -> float:
+    """The brake probability above which a model brakes on these frames exactly as often as the
+    expert does: the (1 - brake rate) quantile of its probabilities (the ``matched_*`` metrics and
+    ``eval.drive_threshold=val_rate``). A ValueError where the frames hold one class only."""
+    rate = float(labels.float().mean())
+    if not 0.0 < rate < 1.0:
+        raise ValueError(f"{split}'s brake rate is {rate:.3f}: the matched threshold needs brake and "
+                         "no-brake frames there (more data.val_trails)")
+    return float(torch.quantile(probs.double(), 1.0 - rate))
+
+
 VISIBILITY_GROUPS = ("ego_sees", "only_collaborators_see", "nobody_sees")
 
 
@@ -88,31 +99,19 @@ class EvalMetrics:
     """Accumulates over batches; ``compute()`` returns plain floats."""
 
     def __init__(self, modalities, threshold: float = 0.5):
-        # imported here: torchmetrics takes about 0.8 s to import (all its domains), which the
-        # closed loop and the report, readers of this module's JSON helpers only, need not pay
-        from torchmetrics.classification import (BinaryAccuracy, BinaryAUROC, BinaryCalibrationError,
-                                                 BinaryF1Score, BinaryPrecision, BinaryRecall)
-
         self.modalities = list(modalities)
         self.threshold = threshold
-        kw = dict(threshold=threshold)
-        self.scores = {
-            "adr": BinaryRecall(**kw),
-            "eir": BinaryAccuracy(**kw),
-            "precision": BinaryPrecision(**kw),
-            "f1": BinaryF1Score(**kw),
-            "auroc": BinaryAUROC(),
-            "ece": BinaryCalibrationError(n_bins=15),
-        }
+        # every scored frame's brake probability, label and visibility group (-1 unknown), kept so
+        # that the threshold-dependent scores can be computed again at any other threshold
+        # (``at_threshold``: the validation-matched brake rate without another forward pass)
+        self.probs, self.targets, self.visibility = [], [], []
         self.bytes_sum = 0.0
         self.links = 0.0
         self.accept = {"clean": [0.0, 0.0], "corrupted": [0.0, 0.0]}  # [accepted, eligible]
         self.frames = 0
         self.rho = {}  # (modality, clean|corrupted) -> [sum, count]
         self.rho_instances = {}  # modality -> lists of (rho, corruption type; -1 clean) of collaborator instances
-        self.by_visibility = {g: [0.0, 0.0] for g in VISIBILITY_GROUPS}  # [detected, brake frames]
-        self.sequence = {"trail": [], "frame": [], "label": [], "pred": []}  # for the onset metrics
-        self.counts = {"brake": 0, "no_brake": 0, "predicted_brake": 0}  # which scores are defined
+        self.sequence = {"trail": [], "frame": []}  # for the onset metrics
 
     @torch.no_grad()
     def update(self, td: TensorDictBase, package_bytes: torch.Tensor | None = None,
@@ -130,20 +129,15 @@ class EvalMetrics:
                              "them (check the inputs for NaN/Inf poses, speeds or sensor values)")
         prob = torch.sigmoid(logit).cpu()
         target = td.get(C.LABEL).long().cpu()
-        for metric in self.scores.values():
-            metric.update(prob, target)
-        brake = int(target.sum())
-        self.counts["brake"] += brake
-        self.counts["no_brake"] += target.numel() - brake
-        self.counts["predicted_brake"] += int((prob > self.threshold).sum())
+        self.probs.append(prob)
+        self.targets.append(target)
         if C.TRAIL_ID in td.keys() and C.FRAME_ID in td.keys():
-            for name, x in (("trail", td.get(C.TRAIL_ID)), ("frame", td.get(C.FRAME_ID)), ("label", target),
-                            ("pred", prob > self.threshold)):
+            for name, x in (("trail", td.get(C.TRAIL_ID)), ("frame", td.get(C.FRAME_ID))):
                 self.sequence[name].append(x.cpu())
         self.bytes_sum += float(package_bytes.sum())
         self.links += float(links.sum())
         self.frames += prob.shape[0]
-        self._update_visibility(td, prob > self.threshold, target.bool(), links)  # torchmetrics' rule
+        self.visibility.append(self._visibility_group(td, links, prob.shape[0]))
         for m in self.modalities:
             sel_key = C.select_key(m)
             if sel_key not in td.keys(include_nested=True):
@@ -177,52 +171,70 @@ class EvalMetrics:
                 rhos.append(rho[eligible].detach().float().cpu())
                 kinds.append(kind[eligible].cpu())
 
-    def _update_visibility(self, td, detected, brake, links) -> None:
-        """The grouping of ``a2maml.data.stats.occlusion_stats``, restricted to the ego's links."""
+    @staticmethod
+    def _visibility_group(td, links, frames: int) -> torch.Tensor:
+        """Each frame's index in VISIBILITY_GROUPS (the grouping of
+        ``a2maml.data.stats.occlusion_stats``, restricted to the ego's links); -1 for real data
+        without visibility flags."""
         if not any(C.hazard_visible_key(m) in td.keys(include_nested=True) for m in C.MODALITIES):
-            return  # real data without visibility flags
+            return torch.full((frames,), -1, dtype=torch.int8)
         seen = sees_hazard(td).cpu()
         ego = seen[:, 0]
         collab = (seen & links.bool().cpu())[:, 1:].any(1)
-        groups = {"ego_sees": ego, "only_collaborators_see": ~ego & collab, "nobody_sees": ~ego & ~collab}
-        for name, group in groups.items():
-            self.by_visibility[name][0] += float((detected & brake & group).sum())
-            self.by_visibility[name][1] += float((brake & group).sum())
+        return torch.where(ego, 0, torch.where(collab, 1, 2)).to(torch.int8)
 
-    def undefined_scores(self) -> set[str]:
-        """The scores this split cannot define, reported as NaN (written as null) instead of the 0
-        torchmetrics returns with a warning: recall (ADR) and F1 without a brake frame, AUROC
-        without both classes, precision without a predicted brake."""
-        n = self.counts
-        out = set()
-        if not n["brake"]:
-            out |= {"adr", "f1", "auroc"}
-        if not n["no_brake"]:
-            out.add("auroc")
-        if not n["predicted_brake"]:
-            out.add("precision")
-        return out
-
-    def compute(self) -> dict[str, float]:
+    def _scored(self) -> tuple[torch.Tensor, torch.Tensor]:
         if not self.frames:
             raise ValueError("no frames were scored: the evaluation split is empty")
-        undefined = self.undefined_scores()
-        out = {name: float("nan") if name in undefined else float(metric.compute())
-               for name, metric in self.scores.items()}
+        return torch.cat(self.probs), torch.cat(self.targets)
+
+    def at_threshold(self, threshold: float | None = None) -> dict[str, float]:
+        """The scores that depend on where the model brakes (prob > ``threshold``; default the
+        one it was built with): ADR, EIR, precision, F1, ADR per visibility group and the onset
+        metrics. A score the split cannot define is NaN, not the 0 torchmetrics returns with a
+        warning: recall (ADR) and F1 without a brake frame, precision without a predicted brake."""
+        threshold = self.threshold if threshold is None else float(threshold)
+        prob, target = self._scored()
+        pred, brake = prob > threshold, target.bool()
+        tp, fp, fn = int((pred & brake).sum()), int((pred & ~brake).sum()), int((~pred & brake).sum())
+        nan = float("nan")
+        out = {"adr": tp / (tp + fn) if tp + fn else nan,
+               "eir": float((pred == brake).float().mean()),
+               "precision": tp / (tp + fp) if tp + fp else nan,
+               "f1": 2 * tp / (2 * tp + fp + fn) if tp + fn else nan}
+        group = torch.cat(self.visibility)
+        brakes = int((brake & (group >= 0)).sum())
+        if brakes:
+            for i, name in enumerate(VISIBILITY_GROUPS):
+                n = int((brake & (group == i)).sum())
+                out[f"adr_{name}"] = int((pred & brake & (group == i)).sum()) / n if n else nan
+                out[f"share_{name}"] = n / brakes
+        if self.sequence["trail"]:
+            out.update(onset_metrics(torch.cat(self.sequence["trail"]).numpy(),
+                                     torch.cat(self.sequence["frame"]).numpy(), target.numpy(), pred.numpy()))
+        return out
+
+    def rate_matched_threshold(self, split: str = "the validation split") -> float:
+        """``rate_matched_threshold`` of the scored frames (``split`` names them in the error)."""
+        return rate_matched_threshold(*self._scored(), split)
+
+    def compute(self) -> dict[str, float]:
+        # imported here: torchmetrics takes about 0.8 s to import (all its domains), which the
+        # closed loop and the report, readers of this module's JSON helpers only, need not pay
+        from torchmetrics.functional.classification import binary_auroc, binary_calibration_error
+
+        prob, target = self._scored()
+        both_classes = bool(target.any()) and not bool(target.all())
+        out = self.at_threshold()
+        out["auroc"] = float(binary_auroc(prob, target)) if both_classes else float("nan")
+        out["ece"] = float(binary_calibration_error(prob, target, n_bins=15))
         out["package_size_kib"] = self.bytes_sum / max(self.links, 1.0) / 1024.0
         out["frames"] = self.frames
         for name, (acc, total) in self.accept.items():
             out[f"accept_rate_{name}"] = acc / total if total else float("nan")
-        brakes = sum(n for _, n in self.by_visibility.values())
-        for name, (hit, n) in self.by_visibility.items():
-            if brakes:
-                out[f"adr_{name}"] = hit / n if n else float("nan")
-                out[f"share_{name}"] = n / brakes
         for (m, name), (total, count) in self.rho.items():
             out[f"rho_{m}_{name}"] = total / count if count else float("nan")
         out.update(self._rho_auroc())
-        if self.sequence["trail"]:
-            out.update(onset_metrics(*(torch.cat(self.sequence[k]).numpy() for k in ("trail", "frame", "label", "pred"))))
         return out
 
     def _rho_auroc(self) -> dict[str, float]:

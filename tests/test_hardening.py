@@ -203,22 +203,26 @@ def test_off_contract_batches_fail_with_the_key_named(change, match):
 
 def test_best_checkpoint_is_chosen_on_validation_when_there_is_one(tiny_cfg, monkeypatch):
     """best.pt follows the validation F1, never the test split's, and the reported val metrics
-    are the final model's (evaluated once, reused)."""
+    are the final model's (evaluated once, reused): the matched-rate metrics too take no pass of
+    their own over either split."""
     import trainers.trainer as T
     from trainers.train import run
 
     calls = []
-    real = T.Trainer.evaluate
+    real = T.score_method
 
-    def spy(self, td=None, batch_size=256, stream=T.TEST_STREAM, control=None):
-        calls.append("val" if td is self.val_td and td is not None else ("test" if control is None else "control"))
-        return real(self, td, batch_size=batch_size, stream=stream, control=control)
+    def spy(method, td, corruption, device, stream=T.TEST_STREAM, batch_size=256, amp=False, control=None,
+            threshold=0.5):
+        calls.append("val" if stream == T.VAL_STREAM else ("test" if control is None else "control"))
+        return real(method, td, corruption, device, stream, batch_size, amp, control, threshold)
 
-    monkeypatch.setattr(T.Trainer, "evaluate", spy)
+    monkeypatch.setattr(T, "score_method", spy)
     tiny_cfg.trainer.eval_every = 1
     result = run(tiny_cfg)
     epochs = tiny_cfg.trainer.epochs
     assert calls.count("val") == epochs  # one per evaluated epoch, none extra at the end
+    assert calls.count("test") == epochs
+    assert "matched_adr" in result and 0.0 < result["matched_threshold"] < 1.0
     last = torch.load(Path(tiny_cfg.run_dir) / "checkpoints" / "last.pt", weights_only=True)
     best = torch.load(Path(tiny_cfg.run_dir) / "checkpoints" / "best.pt", weights_only=True)
     history = json.loads(last["history"])

@@ -49,6 +49,36 @@ def test_adr_eir_and_adr_by_hazard_visibility():
     assert math.isclose(sum(out[f"share_{g}"] for g in ("ego_sees", "only_collaborators_see", "nobody_sees")), 1.0)
 
 
+def test_scores_at_another_threshold_equal_a_pass_at_that_threshold():
+    """``at_threshold`` rescoring the kept probabilities (the matched-rate metrics, without
+    another forward pass) equals scoring the same frames with that threshold from the start,
+    and the validation-matched threshold brakes on exactly the expert's share of frames."""
+    from trainers.trainer import matched_metrics
+
+    g = torch.Generator().manual_seed(3)
+    labels = (torch.rand(40, generator=g) < 0.3).float().tolist()
+    logits = (torch.randn(40, generator=g) * 2).tolist()
+    flags = (torch.rand(3, 40, generator=g) < 0.5).int().tolist()
+    td, links = _frames(labels, logits, *flags)
+    td.set(C.TRAIL_ID, torch.arange(40) // 10)
+    td.set(C.FRAME_ID, torch.arange(40) % 10)
+    at_half = EvalMetrics(["rgb", "lidar"])
+    at_half.update(td, torch.zeros(40, 2), links)
+    for threshold in (0.2, 0.5, 0.83):
+        fresh = EvalMetrics(["rgb", "lidar"], threshold=threshold)
+        fresh.update(td, torch.zeros(40, 2), links)
+        want, got = fresh.compute(), at_half.at_threshold(threshold)
+        assert got.keys() <= want.keys() and {"adr", "eir", "precision", "f1", "adr_onset", "trail_detect"} <= got.keys()
+        for k, v in got.items():
+            assert v == pytest.approx(want[k], nan_ok=True), k
+    matched = matched_metrics(at_half, at_half)
+    rate = sum(labels) / len(labels)
+    probs = torch.sigmoid(torch.tensor(logits))
+    assert float((probs > matched["matched_threshold"]).float().mean()) == pytest.approx(rate, abs=1 / 40)
+    assert matched["matched_adr"] == pytest.approx(at_half.at_threshold(matched["matched_threshold"])["adr"])
+    assert matched_metrics(None, at_half) == {}
+
+
 def test_no_visibility_flags_no_visibility_metrics():
     td, links = _frames([1, 0], [5, -5], [0, 0], [0, 0], [1, 1])
     for m in ("rgb", "lidar"):

@@ -37,7 +37,8 @@ from a2maml.runtime import check_allocator, configure_allocator
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import build_corruption, build_model
 from a2maml.data.sources import load_data
-from trainers.trainer import VAL_STREAM, Trainer, check_budgets, class_balance_weight, evaluate_matched
+from trainers.trainer import VAL_STREAM, Trainer, check_budgets, class_balance_weight, evaluate_matched, \
+    matched_metrics
 
 # absolute, so the app finds its configs from any working directory (console scripts too)
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -353,8 +354,11 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     control_metrics.update(trainer.evaluate_pose_errors(cfg.eval.pose_errors))
     # ADR and co. once more at the validation-matched brake rate, where every method brakes as often
     # as the expert does on validation (the head's 0.5 is where the class-balanced loss left it)
-    matched = evaluate_matched(trainer.method, data.val, trainer.test_td, trainer.corruption, trainer.device,
-                               bool(cfg.trainer.amp))
+    if trainer.last_scores:  # the last epoch scored the final model on both splits: no more passes
+        matched = matched_metrics(trainer.last_scores["val"], trainer.last_scores["test"])
+    else:  # a finished run resumed
+        matched = evaluate_matched(trainer.method, data.val, trainer.test_td, trainer.corruption, trainer.device,
+                                   bool(cfg.trainer.amp))
     result = {
         **metrics,
         **val,

@@ -38,7 +38,7 @@ from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_erro
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
 from a2maml.distributed import adopt_slurm_ddp
-from a2maml.metrics import EvalMetrics
+from a2maml.metrics import EvalMetrics, rate_matched_threshold
 
 HOOKS = ("pre_epoch", "process_optim_batch", "post_loss", "post_optim", "post_steps", "post_epoch")
 
@@ -127,24 +127,33 @@ def autocast(device: torch.device, amp: bool):
 
 
 @torch.no_grad()
-def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
-                    stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
-                    control: Callable[[TensorDictBase], TensorDictBase] | None = None,
-                    threshold: float = 0.5) -> dict:
-    """EvalMetrics of ``method`` on ``td`` under corruption ``stream``, then ``control`` (a
-    sensor-blind control of a2maml/data/controls.py, or None), braking above ``threshold``;
-    deterministic."""
+def score_method(method, td: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
+                 stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
+                 control: Callable[[TensorDictBase], TensorDictBase] | None = None,
+                 threshold: float = 0.5) -> EvalMetrics:
+    """``method`` scored on ``td`` under corruption ``stream`` (none without ``corruption``), then
+    ``control`` (a sensor-blind control of a2maml/data/controls.py, or None), braking above
+    ``threshold``: the filled EvalMetrics, which can score again at another threshold; deterministic."""
     method.eval()
     metrics = EvalMetrics(method.modalities, threshold=threshold)
     for batch in iterate_batches(td, batch_size, shuffle=False):
-        batch = corruption(batch, stream=stream)
+        if corruption is not None:
+            batch = corruption(batch, stream=stream)
         if control is not None:  # on top of the test corruption: the control is the only difference
             batch = control(batch)
         batch = batch.to(device)
         with autocast(device, amp):
             out = method(batch)
         metrics.update(out.to("cpu"))  # the accounting is in the output (C.PACKAGE_BYTES, C.LINK)
-    return metrics.compute()
+    return metrics
+
+
+def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
+                    stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
+                    control: Callable[[TensorDictBase], TensorDictBase] | None = None,
+                    threshold: float = 0.5) -> dict:
+    """The metrics of ``score_method`` as plain floats."""
+    return score_method(method, td, corruption, device, stream, batch_size, amp, control, threshold).compute()
 
 
 MATCHED_PREFIX = "matched"  # test metrics at the validation-matched brake rate: matched_<metric>
@@ -158,7 +167,8 @@ def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption 
     corruption draws) exactly as often as the expert does there: the (1 - brake rate) quantile of its
     probabilities (``eval.drive_threshold=val_rate``'s rule, trainers/drive.py). The class-balanced
     loss moves the head's 0.5 towards braking, by a different amount per method; at this threshold
-    every method brakes at the same rate, so ADR compares detection, not calibration."""
+    every method brakes at the same rate, so ADR compares detection, not calibration. Reads only
+    the logit, so any model that writes one will do."""
     method.eval()
     probs, labels = [], []
     for batch in iterate_batches(val, batch_size, shuffle=False):
@@ -166,27 +176,35 @@ def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption 
         with autocast(device, amp):
             probs.append(torch.sigmoid(method(batch).get(C.LOGIT).float()).cpu())
         labels.append(batch.get(C.LABEL).float().cpu())
-    probs, labels = torch.cat(probs), torch.cat(labels)
-    rate = float(labels.mean())
-    if not 0.0 < rate < 1.0:
-        raise ValueError(f"the validation split's brake rate is {rate:.3f}: the matched threshold needs brake and "
-                         "no-brake frames there (more data.val_trails)")
-    return float(torch.quantile(probs.double(), 1.0 - rate))
+    return rate_matched_threshold(torch.cat(probs), torch.cat(labels))
 
 
-def evaluate_matched(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption,
+def matched_metrics(val: EvalMetrics | None, test: EvalMetrics) -> dict:
+    """The threshold-dependent test metrics (``matched_<metric>``) at the threshold where the model
+    brakes on the validation frames as often as the expert (``matched_threshold``), from two
+    scored splits, no forward pass; {} without validation frames or where they hold one class."""
+    if val is None or not val.frames:
+        return {}
+    labels = torch.cat(val.targets)
+    if bool(labels.all()) or not bool(labels.any()):
+        return {}
+    threshold = val.rate_matched_threshold()
+    return {f"{MATCHED_PREFIX}_threshold": threshold,
+            **{f"{MATCHED_PREFIX}_{k}": v for k, v in test.at_threshold(threshold).items()
+               if k.startswith(THRESHOLD_METRICS)}}
+
+
+def evaluate_matched(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption | None,
                      device: torch.device, amp: bool = False) -> dict:
-    """The threshold-dependent test metrics at ``matched_threshold`` (``matched_<metric>`` and
-    ``matched_threshold``); {} without a validation split, or where it holds one class only."""
+    """``matched_metrics`` of ``method`` on the two splits (a validation and a test pass); {} without
+    a validation split, or where it holds one class only."""
     if val is None or val.batch_size[0] == 0:
         return {}
     labels = val.get(C.LABEL)
     if bool((labels > 0.5).all()) or not bool((labels > 0.5).any()):
         return {}
-    threshold = matched_threshold(method, val, corruption, device, amp=amp)
-    metrics = evaluate_method(method, test, corruption, device, TEST_STREAM, amp=amp, threshold=threshold)
-    return {f"{MATCHED_PREFIX}_threshold": threshold,
-            **{f"{MATCHED_PREFIX}_{k}": v for k, v in metrics.items() if k.startswith(THRESHOLD_METRICS)}}
+    return matched_metrics(score_method(method, val, corruption, device, VAL_STREAM, amp=amp),
+                           score_method(method, test, corruption, device, TEST_STREAM, amp=amp))
 
 
 def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
@@ -277,6 +295,9 @@ class Trainer:
         # without one, on the test split's F1 (reported metrics are the last epoch's either way)
         self.val_td = val
         self.last_val: dict | None = None  # the validation metrics of the model after the last epoch
+        # that model's scored validation and test passes (EvalMetrics): the matched-rate metrics
+        # are computed from them without another forward pass (train.py); None after a resume
+        self.last_scores: dict[str, EvalMetrics] = {}
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.seed = seed
@@ -394,11 +415,16 @@ class Trainer:
         self.train_frames += frames * self.dist.world
         return {k: v / max(steps, 1) for k, v in sums.items()}
 
+    def score(self, td: TensorDictBase | None = None, batch_size: int = 256, stream: int = TEST_STREAM,
+              control: Callable[[TensorDictBase], TensorDictBase] | None = None) -> EvalMetrics:
+        """The corrupted test split (corruption stream 0), or ``td``, scored (``score_method``)."""
+        td = self.test_td if td is None else td
+        return score_method(self.method, td, self.corruption, self.device, stream, batch_size, self.cfg.amp, control)
+
     def evaluate(self, td: TensorDictBase | None = None, batch_size: int = 256, stream: int = TEST_STREAM,
                  control: Callable[[TensorDictBase], TensorDictBase] | None = None) -> dict:
         """Metrics on the corrupted test split (corruption stream 0), or on ``td``; deterministic."""
-        td = self.test_td if td is None else td
-        return evaluate_method(self.method, td, self.corruption, self.device, stream, batch_size, self.cfg.amp, control)
+        return self.score(td, batch_size, stream, control).compute()
 
     def evaluate_controls(self, controls, shuffle_seed: int = 0) -> dict:
         """The test metrics under each sensor-blind control (``<prefix>_<metric>``)."""
@@ -433,15 +459,18 @@ class Trainer:
             record = {"epoch": self.epoch, **losses, "lr": self.scheduler.get_last_lr()[0]}
             is_last = self.epoch + 1 == self.cfg.epochs
             if is_last or (self.epoch + 1) % max(self.cfg.eval_every, 1) == 0:
-                metrics = self.evaluate()
-                record["eval"] = metrics
+                scores = self.score()
+                metrics = record["eval"] = scores.compute()
                 bar.set_postfix(epoch=self.epoch, loss=f"{losses.get('loss_task', 0):.3f}",
                                 adr=f"{metrics['adr']:.3f}", eir=f"{metrics['eir']:.3f}")
-                chooser = metrics
+                chooser, val_scores = metrics, None
                 if self.val_td is not None:
-                    chooser = record["val"] = self.evaluate(self.val_td, stream=VAL_STREAM)
+                    val_scores = self.score(self.val_td, stream=VAL_STREAM)
+                    chooser = record["val"] = val_scores.compute()
                     if is_last:
                         self.last_val = chooser
+                if is_last:
+                    self.last_scores = {"test": scores, "val": val_scores}
                 score = chooser["f1"] if math.isfinite(chooser["f1"]) else -math.inf
                 if score > self.best or not (self.ckpt_dir / "best.pt").exists():
                     self.best = score
