@@ -81,6 +81,12 @@ def onset_metrics(trail, frame, label, pred, k: int = ONSET_FRAMES) -> dict[str,
             "detect_lead": float(np.mean(leads)) if leads else nan}
 
 
+# the test metrics again at the validation-matched brake rate (``matched_<metric>``,
+# trainers/trainer.py matched_metrics): those that move with the threshold, by prefix
+MATCHED_PREFIX = "matched"
+THRESHOLD_METRICS = ("adr", "eir", "precision", "f1", "trail_detect", "detect_lead")
+
+
 def rate_matched_threshold(probs: torch.Tensor, labels: torch.Tensor, split: str = "the validation split") -> float:
     """The brake probability above which a model brakes on these frames exactly as often as the
     expert does: the (1 - brake rate) quantile of its probabilities (the ``matched_*`` metrics and

@@ -209,3 +209,21 @@ def test_the_onset_table_shows_adr_at_the_matched_rate_where_the_runs_have_it():
     assert "ADR, matched rate" in lines[0]
     a2maml, single = (next(x for x in lines if x.startswith(f"| {t} ")) for t in ("A2MAML", "Single-Agent"))
     assert a2maml.rstrip(" |").endswith("50.0±14.1 | 50.0±0.0") and single.endswith("| n/a | n/a |")
+
+
+def test_gather_takes_the_matched_metrics_from_controls_json(tmp_path):
+    """`trainers.evaluate` writes the matched-rate metrics of an older run into controls.json; the
+    report reads them there (not the ones of another config's controls.json, nor over metrics.json)."""
+    from trainers.report import gather
+
+    for seed, fingerprint in ((0, "f0"), (1, "other")):
+        d = tmp_path / "a2maml" / f"seed{seed}"
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({"method": "a2maml", "scenario": "overtaking", "p": 0.3,
+                                                    "seed": seed, "adr": 0.5, "fingerprint": "f0"}))
+        (d / "controls.json").write_text(json.dumps({"fingerprint": fingerprint, "matched_adr": 0.7,
+                                                     "matched_threshold": 0.6, "adr": 0.1}))
+    runs = {r["seed"]: r for r in gather(tmp_path)}
+    assert runs[0]["matched_adr"] == 0.7 and runs[0]["matched_threshold"] == 0.6
+    assert runs[0]["adr"] == 0.5, "controls.json never overrides metrics.json"
+    assert "matched_adr" not in runs[1], "another config's controls are not read"

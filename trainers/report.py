@@ -29,7 +29,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from a2maml.data.controls import CONTROL_PREFIX
-from a2maml.metrics import read_metrics
+from a2maml.metrics import MATCHED_PREFIX, read_metrics
 from a2maml.models.stages import BUDGET_RANKS
 from a2maml.sim.scenarios import SCENARIOS as SCENARIO_CLASSES
 
@@ -55,7 +55,7 @@ DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
 ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
 # ADR again at the validation-matched brake rate (trainers/trainer.py evaluate_matched): equal brake
 # rates for every method, so the column compares detection, not where the head's 0.5 sits
-MATCHED_METRICS = ["matched_adr", "matched_adr_onset"]
+MATCHED_METRICS = [f"{MATCHED_PREFIX}_adr", f"{MATCHED_PREFIX}_adr_onset"]
 # eval.budgets (trainers/trainer.py evaluate_budgets): budget<K>_<rank>_<metric>
 BUDGET_KEY = re.compile(rf"budget(\d+)_({'|'.join(BUDGET_RANKS)})_(auroc|adr|package_size_kib)")
 # eval.pose_errors (trainers/trainer.py evaluate_pose_errors): pose_error<sigma>_<metric>
@@ -100,7 +100,10 @@ def gather(root: Path) -> list[dict]:
             except json.JSONDecodeError:
                 controls = {}
             if controls.get("fingerprint") == m.get("fingerprint"):
-                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error")
+                # what trainers.evaluate adds: the controls, budgets, localisation errors and the
+                # metrics at the validation-matched brake rate
+                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error",
+                                                                                 f"{MATCHED_PREFIX}_")
                 m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
         m.update(drive_metrics(path.parent, m.get("fingerprint")))
         m["_dir"] = str(path.parent)

@@ -38,7 +38,7 @@ from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_erro
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
 from a2maml.distributed import adopt_slurm_ddp
-from a2maml.metrics import EvalMetrics, rate_matched_threshold
+from a2maml.metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics, rate_matched_threshold
 
 HOOKS = ("pre_epoch", "process_optim_batch", "post_loss", "post_optim", "post_steps", "post_epoch")
 
@@ -154,10 +154,6 @@ def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption | N
                     threshold: float = 0.5) -> dict:
     """The metrics of ``score_method`` as plain floats."""
     return score_method(method, td, corruption, device, stream, batch_size, amp, control, threshold).compute()
-
-
-MATCHED_PREFIX = "matched"  # test metrics at the validation-matched brake rate: matched_<metric>
-THRESHOLD_METRICS = ("adr", "eir", "precision", "f1", "trail_detect", "detect_lead")  # (prefixes) those that move with it
 
 
 @torch.no_grad()
