@@ -141,6 +141,8 @@ def test_uncertainty_checks_are_computed_from_the_runs():
     runs = [r("a2maml", s, 0.80 + 0.01 * s, 0.7, accept_rate_clean=0.9, accept_rate_corrupted=0.4,
               sensors_ego_auroc=0.70, **rho) for s in range(4)]
     runs += [r("single_agent", s, 0.70, 0.7 - 0.1 * (s == 3)) for s in range(4)]  # ADR ties on seeds 0-2
+    for run in runs:  # at equal brake rates A2MAML is above on 3 of 4 seeds
+        run["matched_adr"] = 0.6 + 0.1 * (run["method"] == "a2maml" and run["seed"] < 3)
     runs += [r("blind", s, 0.60, 0.5) for s in range(4)]
     runs += [r("a2maml", 0, 0.75, 0.6, p=0.7), r("a2maml_wo_selection", 0, 0.70, 0.6, p=0.7),
              r("a2maml_oracle", 0, 0.78, 0.6, p=0.7)]
@@ -151,6 +153,8 @@ def test_uncertainty_checks_are_computed_from_the_runs():
     assert "accepts corrupted at most half as often as clean: **holds** (0.400 vs 0.900)" in text
     assert "above Single-Agent on >= 3 of 4 paired seeds: **does not hold** (AUROC 4/4, ADR 1/4)" in text
     assert "above Sensor-blind on >= 3 of 4 paired seeds: **holds** (AUROC 4/4, ADR 4/4)" in text
+    assert ("above Single-Agent on >= 3 of 4 paired seeds: **does not hold** (AUROC 4/4, ADR 1/4); the same with "
+            "ADR at the validation-matched brake rate: **holds** (AUROC 4/4, matched ADR 3/4)") in text
     assert "lowers its AUROC: **holds** (0.815 -> 0.700)" in text
     assert "at p = 0.7, AUROC above w/o selection: **holds** (0.750 vs 0.700); oracle selection 0.780 (gap +0.030)" in text
     table = "\n".join(uncertainty_table(agg))

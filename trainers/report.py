@@ -414,6 +414,13 @@ def uncertainty_checks(runs: list[dict], agg, method: str = "a2maml", p: float =
                 ok = all(n and w >= math.ceil(0.75 * n) for w, n in wins)
                 parts.append(f"AUROC and ADR above {TITLES.get(ref, ref)} on >= 3 of 4 paired seeds: {verdict(ok)} "
                              f"(AUROC {wins[0][0]}/{wins[0][1]}, ADR {wins[1][0]}/{wins[1][1]})")
+                # the same check at equal brake rates: ADR at 0.5 moves with where each model's
+                # threshold sits (the class-balanced loss), the matched rate does not
+                w, n = paired_wins(runs, method, ref, s, p, "matched_adr")
+                if n:
+                    ok = wins[0][1] and wins[0][0] >= math.ceil(0.75 * wins[0][1]) and w >= math.ceil(0.75 * n)
+                    parts.append(f"the same with ADR at the validation-matched brake rate: {verdict(ok)} "
+                                 f"(AUROC {wins[0][0]}/{wins[0][1]}, matched ADR {w}/{n})")
         mine, ego = mean(method, s, "auroc"), mean(method, s, "sensors_ego_auroc")
         if mine is not None and ego is not None:
             parts.append(f"blacking out the collaborators' sensors lowers its AUROC: {verdict(ego < mine - 0.01)} "
