@@ -125,6 +125,10 @@ def test_eval_drive_after_training_and_on_a_skip_done_hit(tmp_path, data_cache, 
     assert drive["fingerprint"] == metrics["fingerprint"] and drive["model_trails"] == 2 and drive["frames"] == 12
     assert {"model_collision_rate", "expert_collision_rate", "expert_success_rate"} <= set(drive)
     assert drive["expert_success_rate"] == 1.0 and drive["expert_progress"] == 1.0
+    # the model-free rows come with the model's pass: the report's reference rows need no extra drive
+    # (12 frames: too short for always_brake's success to be 0 on every trail, test_never_brake_... checks that)
+    assert drive["always_brake_progress"] < 1.0 and drive["always_brake_false_brake_rate"] == 1.0
+    assert 0.0 <= drive["never_brake_collision_rate"] <= 1.0 and not drive["never_brake_false_brake_rate"] > 0
     # skip_done with the same drive settings: nothing is driven again
     monkeypatch.setattr(D, "drive_run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("drove again")))
     run(compose_config([*args, "skip_done=true"]))

@@ -51,7 +51,8 @@ from a2maml.sim.scenarios import check_config
 from trainers.experiment import cli_int, load_run, run_cli_args, run_config, typed
 from trainers.trainer import TEST_STREAM, CheckpointError
 
-POLICIES = ("model", "expert", "never_brake", "always_brake")
+REFERENCES = ("expert", "never_brake", "always_brake")  # model-free policies: the reference rows
+POLICIES = ("model", *REFERENCES)
 DRIVE_FRAMES = EvalConfig.drive_frames  # 10 s: every conflict of a trail falls inside it
 SUCCESS_PROGRESS = 0.8  # a trail is finished when the ego drove 80 % of the expert's distance on it
 USAGE = ("usage: python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake] "
@@ -399,9 +400,13 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         logs = reference_logs(scenario, sim_cfg, seeds, policy, cache)
     metrics = {f"{policy}_{k}": v for k, v in summarize(logs, expert_logs).items()}
     metrics.update(extra)
-    # the expert's row comes with every pass (it is the progress reference), so every drive.json
-    # carries the reference the report shows beside the model rows
-    metrics.update({f"expert_{k}": v for k, v in summarize(expert_logs, expert_logs).items()})
+    # every pass carries the three model-free rows (the expert is the progress reference; never
+    # and always braking show the trails are dangerous and solvable), so every drive.json holds
+    # the references the report shows beside the model rows; cached per scenario, so cheap
+    for ref in REFERENCES:
+        ref_logs = expert_logs if ref == "expert" else logs if ref == policy else reference_logs(
+            scenario, sim_cfg, seeds, ref, cache)
+        metrics.update({f"{ref}_{k}": v for k, v in summarize(ref_logs, expert_logs).items()})
     out = run_dir if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / ("drive.json" if split == "test" else f"drive_{split}.json")

@@ -32,6 +32,7 @@ from a2maml.data.controls import CONTROL_PREFIX
 from a2maml.metrics import MATCHED_PREFIX, read_metrics
 from a2maml.models.stages import BUDGET_RANKS
 from a2maml.sim.scenarios import SCENARIOS as SCENARIO_CLASSES
+from trainers.drive import POLICIES as DRIVE_POLICIES, REFERENCES as DRIVE_REFERENCES  # refs: one row per scenario
 
 SCENARIOS = list(SCENARIO_CLASSES)  # the tables' column order: the registry's
 SCENARIO_TITLES = {name: cls.title for name, cls in SCENARIO_CLASSES.items()}
@@ -48,8 +49,6 @@ ORACLES = ["a2maml_oracle"]
 RHO_METRICS = ["rho_auroc_rgb", "rho_auroc_rgb_gaussian_noise", "rho_auroc_rgb_motion_blur", "rho_auroc_rgb_blackout",
                "rho_auroc_lidar", "rho_auroc_lidar_ray_drop", "rho_auroc_lidar_blackout"]
 # Closed loop (trainers/drive.py, docs/closed_loop.md): drive.json's <policy>_<metric>
-DRIVE_POLICIES = ("model", "expert", "never_brake", "always_brake")
-DRIVE_REFERENCES = ("expert", "never_brake", "always_brake")  # need no model: one row per scenario
 DRIVE_METRICS = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")
 DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
 ONSET_METRICS = ["adr_onset", "trail_detect", "detect_lead"]
