@@ -92,6 +92,8 @@ def test_dagger_adds_driven_frames_and_a_resumed_run_reads_them(tmp_path, data_c
     assert straight["fingerprint"] != plain["fingerprint"]
     meta = json.loads((tmp_path / "straight" / "dagger" / "round0" / "meta.json").read_text())
     assert meta["dagger"]["frames"] == straight["dagger_frames"] and meta["dagger"]["epoch"] == 2
+    # the round's driving is a phase of fit in the time profile; without rounds it is 0
+    assert 0 < straight["seconds_dagger"] < straight["seconds_fit"] and plain["seconds_dagger"] == 0.0
     a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "plain" / "checkpoints" / "last.pt", weights_only=True)["model"]
     assert any(not torch.equal(a[k], b[k]) for k in a), "the driven frames changed nothing"

@@ -304,6 +304,11 @@ def test_an_epoch_reports_the_mean_of_its_step_losses_and_a_positive_throughput(
     mean = sum(s["loss_task"] for s in seen) / len(seen)
     assert history[0]["loss_task"] == pytest.approx(mean, rel=1e-6)
     assert result["train_frames_per_s"] > 0
+    # the time profile: every phase measured, the parts of fit within it, all within the wall time
+    t = {k.removeprefix("seconds_"): v for k, v in result.items() if k.startswith("seconds_")}
+    assert set(t) == {"data", "fit", "controls", "train_steps", "eval_passes", "dagger"}
+    assert t["train_steps"] > 0 and t["eval_passes"] > 0 and t["dagger"] == 0.0
+    assert t["train_steps"] + t["eval_passes"] <= t["fit"] and t["data"] + t["fit"] + t["controls"] <= result["wall_seconds"]
     # budget 0: the tokens only (a float per modality and link), far below the accepted features
     assert 0.0 <= result["budget0_rho_adr"] <= 1.0
     assert 0 < result["budget0_rho_package_size_kib"] < 0.1 * result["package_size_kib"]

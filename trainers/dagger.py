@@ -71,6 +71,7 @@ class DaggerAggregation:
         self.sim_cfg = dataclasses.replace(sim_cfg, episode_length=int(frames))
         self.store, self.fingerprint = Path(store), fingerprint
         self.applied: set[int] = set()
+        self.seconds = 0.0  # driving and labelling in this process (the run's time profile)
 
     def __call__(self, trainer) -> None:
         for r, epoch in enumerate(self.at):
@@ -110,6 +111,7 @@ class DaggerAggregation:
         stats = {"round": r, "epoch": epoch, "frames": n, "brake_share": float(frames.get(C.LABEL).mean()),
                  "collision_rate": sum(x.collided for x in logs) / len(logs), "threshold": cut,
                  "seconds": round(time.perf_counter() - started, 1)}
+        self.seconds += time.perf_counter() - started
         if trainer.dist.main:
             target = DatasetDir(path)
             staging = target.begin()

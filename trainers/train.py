@@ -308,6 +308,7 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     torch.manual_seed(cfg.seed)
 
     data = load_data(cfg.data, cfg.scenario)
+    seconds = {"data": time.perf_counter() - started}  # where a run's time goes (docs/benchmarks.md)
     num_agents = data.train.get(C.AGENTS).batch_size[1]
     weight = class_balance_weight(data.train) if cfg.trainer.class_balance else None
     model = build_model(cfg, num_agents, brake_weight=weight)
@@ -337,7 +338,10 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     for hook, fns in (trainer_hooks or {}).items():
         for fn in fns:
             trainer.register_op(hook, fn)
+    fit_started = time.perf_counter()
     metrics = trainer.fit(resume=bool(cfg.resume))
+    seconds["fit"] = time.perf_counter() - fit_started
+    controls_started = time.perf_counter()
     if dagger is not None:  # a finished run resumed: its stored rounds, for the counts below
         dagger(trainer)
     # The validation split (data.val_trails > 0) is where choices between variants are made;
@@ -359,6 +363,8 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
     else:  # a finished run resumed
         matched = evaluate_matched(trainer.method, data.val, trainer.test_td, trainer.corruption, trainer.device,
                                    bool(cfg.trainer.amp))
+    seconds.update(controls=time.perf_counter() - controls_started, train_steps=trainer.train_seconds,
+                   eval_passes=trainer.eval_seconds, dagger=dagger.seconds if dagger is not None else 0.0)
     result = {
         **metrics,
         **val,
@@ -372,6 +378,9 @@ def _run(cfg: DictConfig, run_dir: Path, trainer_hooks: dict | None) -> dict:
         "epochs": int(cfg.trainer.epochs),
         "train_frames_per_s": trainer.throughput(),
         "wall_seconds": time.perf_counter() - started,
+        # phases of wall_seconds: data (load or generate), fit (= train_steps + eval_passes + dagger
+        # + the rest), controls (the controls' and matched-rate passes); a resumed run counts this process
+        **{f"seconds_{k}": v for k, v in seconds.items()},
         "dataset": str(data.path),
         "train_split_frames": int(data.train.batch_size[0]),  # after data.balance ("frames": the test split's)
         "dagger_frames": int(trainer.train_td.batch_size[0] - data.train.batch_size[0]),  # driven and labelled

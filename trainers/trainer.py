@@ -321,6 +321,7 @@ class Trainer:
         self.history: list[dict] = []
         self.train_seconds = 0.0
         self.train_frames = 0
+        self.eval_seconds = 0.0  # scoring passes inside fit, this process only (the run's time profile)
 
     # ---------------------------------------------------------------- hooks
     def register_op(self, hook: str, fn: Callable) -> None:
@@ -455,6 +456,7 @@ class Trainer:
             record = {"epoch": self.epoch, **losses, "lr": self.scheduler.get_last_lr()[0]}
             is_last = self.epoch + 1 == self.cfg.epochs
             if is_last or (self.epoch + 1) % max(self.cfg.eval_every, 1) == 0:
+                scored = time.perf_counter()
                 scores = self.score()
                 metrics = record["eval"] = scores.compute()
                 bar.set_postfix(epoch=self.epoch, loss=f"{losses.get('loss_task', 0):.3f}",
@@ -467,6 +469,7 @@ class Trainer:
                         self.last_val = chooser
                 if is_last:
                     self.last_scores = {"test": scores, "val": val_scores}
+                self.eval_seconds += time.perf_counter() - scored
                 score = chooser["f1"] if math.isfinite(chooser["f1"]) else -math.inf
                 if score > self.best or not (self.ckpt_dir / "best.pt").exists():
                     self.best = score
