@@ -185,8 +185,13 @@ def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
     assert "*Coopernaut (CARLA)*" in table
     text = "\n".join(closed_loop_checks(agg))
     assert ("Left Turn, p = 0.3: A2MAML has the lowest collision rate of 3 methods: **does not hold** "
-            "(A2MAML 15.0 %, lowest V2X-ViT 5.0 %)") in text
+            "(A2MAML 15.0 %, lowest of the others V2X-ViT 5.0 %)") in text
     assert "at least 35 points above the single agent's: holds (85.0 vs 45.0 %)" in text
+    # a tie holds, and says so
+    tied = [{**r(m, 0, 0.10, 0.5), "scenario": "overtaking"} for m in ("a2maml", "single_agent")]
+    text = "\n".join(closed_loop_checks(aggregate(tied)))
+    assert ("Overtaking, p = 0.3: A2MAML has the lowest collision rate of 2 methods: holds (A2MAML 10.0 %, lowest of "
+            "the others Single-Agent 10.0 %, tied)") in text
 
 
 def test_paired_wins_skip_a_seed_whose_adr_is_undefined():

@@ -561,10 +561,11 @@ def closed_loop_checks(agg, p: float = 0.3) -> list[str]:
         coll = {m: agg[(m, s, p)]["model_collision_rate"][0] for m in PAPER_TABLE1
                 if (m, s, p) in agg and agg[(m, s, p)].get("model_collision_rate") is not None}
         if "a2maml" in coll and len(coll) > 1:
-            low = min(coll, key=coll.get)
+            low = min((m for m in coll if m != "a2maml"), key=coll.get)  # the best of the others: a tie is named
+            tie = ", tied" if coll["a2maml"] == coll[low] else ""
             lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML has the lowest collision rate of {len(coll)} "
                          f"methods: {verdict(coll['a2maml'] <= coll[low])} (A2MAML {coll['a2maml'] * 100:.1f} %, "
-                         f"lowest {TITLES.get(low, low)} {coll[low] * 100:.1f} %)")
+                         f"lowest of the others {TITLES.get(low, low)} {coll[low] * 100:.1f} %{tie})")
         succ = {m: agg[(m, s, p)]["model_success_rate"][0] for m in ("a2maml", "single_agent")
                 if (m, s, p) in agg and agg[(m, s, p)].get("model_success_rate") is not None}
         if len(succ) == 2:
