@@ -125,9 +125,9 @@ hydra:
     - hydra.sweep.dir=/work/sweep_dag26
     - hydra.mode=MULTIRUN
     task:
-    - seed=0,1
+    - seed=0
     - scenario=left_turn,overtaking,red_light
-    - method=a2maml,single_agent,blind
+    - method=v2vnet,when2com,who2com,v2x_vit
     - corruption.p=0.3
     - loop=dagger
     - trainer.num_threads=1
@@ -168,12 +168,12 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/wt26
+    cwd: /work/wt26b
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/wt26/conf
+    - path: /work/wt26b/conf
       schema: file
       provider: main
     - path: ''
