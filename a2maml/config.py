@@ -101,9 +101,14 @@ class EvalConfig:
     drive_trails: int = 48
     drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
     # brake when the model's brake probability exceeds this: a probability ("0.5" = the head's
-    # literal decision) or "val_rate" (the expert's brake rate on the validation split; trainers/drive.py),
-    # chosen on the validation trails (docs/closed_loop.md: higher success in all 6 runs compared)
+    # literal decision), "val_rate" (the expert's brake rate on the validation split; trainers/drive.py),
+    # chosen on the validation trails (docs/closed_loop.md: higher success in all 6 runs compared),
+    # or "val_drive": of the thresholds that brake drive_select_factors times as often as the
+    # expert on the validation frames, the one that finishes the most of drive_select_trails
+    # validation trails driven in closed loop (docs/closed_loop.md, "Choosing the brake threshold")
     drive_threshold: str = "val_rate"
+    drive_select_trails: int = 24
+    drive_select_factors: list[float] = field(default_factory=lambda: [0.5, 0.7, 1.0])
 
 
 SCHEMAS = {

@@ -87,15 +87,20 @@ MATCHED_PREFIX = "matched"
 THRESHOLD_METRICS = ("adr", "eir", "precision", "f1", "trail_detect", "detect_lead")
 
 
-def rate_matched_threshold(probs: torch.Tensor, labels: torch.Tensor, split: str = "the validation split") -> float:
+def rate_matched_threshold(probs: torch.Tensor, labels: torch.Tensor, split: str = "the validation split",
+                           factor: float = 1.0) -> float:
     """The brake probability above which a model brakes on these frames exactly as often as the
     expert does: the (1 - brake rate) quantile of its probabilities (the ``matched_*`` metrics and
-    ``eval.drive_threshold=val_rate``). A ValueError where the frames hold one class only."""
+    ``eval.drive_threshold=val_rate``). ``factor``: brake ``factor`` times as often as the expert
+    (the candidates of ``eval.drive_threshold=val_drive``; a rate above 1 brakes on every frame).
+    A ValueError where the frames hold one class only."""
     rate = float(labels.float().mean())
     if not 0.0 < rate < 1.0:
         raise ValueError(f"{split}'s brake rate is {rate:.3f}: the matched threshold needs brake and "
                          "no-brake frames there (more data.val_trails)")
-    return float(torch.quantile(probs.double(), 1.0 - rate))
+    if not factor > 0.0:
+        raise ValueError(f"a brake-rate factor must be > 0, got {factor!r}")
+    return float(torch.quantile(probs.double(), max(0.0, 1.0 - factor * rate)))
 
 
 VISIBILITY_GROUPS = ("ego_sees", "only_collaborators_see", "nobody_sees")

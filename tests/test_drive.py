@@ -141,6 +141,12 @@ def test_eval_drive_after_training_and_on_a_skip_done_hit(tmp_path, data_cache, 
 @pytest.mark.parametrize("override, message", [
     ("eval.drive_trails=0", "eval.drive_trails must be an integer >= 1"),
     ("eval.drive_frames=0", "eval.drive_frames must be an integer >= 1"),
+    ("eval.drive_select_trails=0", "eval.drive_select_trails must be an integer >= 1"),
+    ("eval.drive_select_factors=[]", "eval.drive_select_factors must be a non-empty list"),
+    ("eval.drive_select_factors=[1.0,-0.5]", "eval.drive_select_factors must be a non-empty list"),
+    ("eval.drive_threshold=val_median", "eval.drive_threshold must be a probability"),
+    # a DAgger round takes a fixed rule: a closed-loop choice each round would cost more than the round
+    ("trainer.dagger_threshold=val_drive", "trainer.dagger_threshold must be a probability in \\(0, 1\\) or one of \\['val_rate'\\]"),
 ])
 def test_eval_drive_settings_are_checked_before_training(tmp_path, data_cache, override, message):
     with pytest.raises(ValueError, match=message):
@@ -191,6 +197,40 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
     assert (run_dir / "drive_val.json").is_file() and val_drive["model_threshold"] == 0.5
     with pytest.raises(SystemExit, match="split must be one of"):
         drive_run(run_dir, "model", trails=2, frames=12, split="train")
+
+    # val_drive: candidates brake f times as often as the expert on the validation frames; the one
+    # that finishes the most validation trails in closed loop drives, and drive.json records the choice
+    from a2maml.metrics import rate_matched_threshold
+
+    cuts = {f: rate_matched_threshold(probs, labels, factor=f) for f in (0.5, 1.0, 2.0)}
+    assert cuts[1.0] == pytest.approx(cut) and cuts[0.5] >= cuts[1.0] >= cuts[2.0]
+    assert abs(float((probs > cuts[0.5]).float().mean()) - 0.5 * float(labels.mean())) <= 1.5 / len(labels)
+    chosen = drive_run(run_dir, "model", trails=2, frames=12, threshold="val_drive",
+                       overrides=("eval.drive_select_trails=2", "eval.drive_select_factors=[0.5,1.0,2.0]"))
+    assert chosen["model_threshold_rule"] == "val_drive" and chosen["select_trails"] == 2
+    factor = chosen["model_threshold_factor"]
+    assert chosen["model_threshold"] == pytest.approx(chosen[f"select_f{factor:g}_threshold"])
+    for f in (0.5, 1.0, 2.0):
+        assert chosen[f"select_f{f:g}_threshold"] == pytest.approx(cuts[f], abs=1e-6)
+        assert chosen[f"select_f{f:g}_success_rate"] <= chosen[f"select_f{factor:g}_success_rate"]
+    again = drive_run(run_dir, "model", trails=2, frames=12, threshold="val_rate")
+    assert not any(k.startswith("select_") for k in again) and "model_threshold_factor" not in again
+
+
+def test_val_drive_chooses_the_most_finished_trails_then_the_fewer_collisions_then_the_factor_nearest_1():
+    from trainers.drive import best_factor, check_select_factors
+
+    def row(success, collision):
+        return {"success_rate": success, "collision_rate": collision}
+
+    assert best_factor({0.5: row(0.6, 0.1), 0.7: row(0.5, 0.0), 1.0: row(0.4, 0.0)}) == 0.5
+    assert best_factor({0.5: row(0.5, 0.1), 0.7: row(0.5, 0.0), 1.0: row(0.4, 0.0)}) == 0.7
+    assert best_factor({0.5: row(0.5, 0.0), 0.7: row(0.5, 0.0), 1.0: row(0.5, 0.0)}) == 1.0
+    assert best_factor({0.5: row(0.5, 0.0), 1.8: row(0.5, 0.0)}) == 1.8  # |log 1.8| < |log 0.5|
+    assert check_select_factors([1, 0.5]) == [1.0, 0.5]
+    for bad in ([], [0.0], ["a"], "0.5", [float("nan")]):
+        with pytest.raises(ValueError, match="eval.drive_select_factors must be a non-empty list"):
+            check_select_factors(bad)
 
 
 def test_a_trace_follows_each_trail_frame_by_frame_and_ends_where_it_collided():

@@ -77,6 +77,10 @@ def test_scores_at_another_threshold_equal_a_pass_at_that_threshold():
     assert float((probs > matched["matched_threshold"]).float().mean()) == pytest.approx(rate, abs=1 / 40)
     assert matched["matched_adr"] == pytest.approx(at_half.at_threshold(matched["matched_threshold"])["adr"])
     assert matched_metrics(None, at_half) == {}
+    one_class = EvalMetrics(["rgb", "lidar"])  # validation frames without a brake: no rate to match
+    td0, links0 = _frames([0.0] * 4, logits[:4], *(f[:4] for f in flags))
+    one_class.update(td0, torch.zeros(4, 2), links0)
+    assert matched_metrics(one_class, at_half) == {}
 
 
 def test_no_visibility_flags_no_visibility_metrics():

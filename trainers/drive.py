@@ -56,7 +56,7 @@ POLICIES = ("model", *REFERENCES)
 DRIVE_FRAMES = EvalConfig.drive_frames  # 10 s: every conflict of a trail falls inside it
 SUCCESS_PROGRESS = 0.8  # a trail is finished when the ego drove 80 % of the expert's distance on it
 USAGE = ("usage: python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake] "
-         "[trails=<n>] [frames=<n>] [out=<dir>] [threshold=val_rate|<probability>] [split=test|val] "
+         "[trails=<n>] [frames=<n>] [out=<dir>] [threshold=val_rate|val_drive|<probability>] [split=test|val] "
          "[workers=<processes, default 1>]")
 
 
@@ -310,19 +310,44 @@ def summarize(logs: list[TrailLog], expert_logs: list[TrailLog]) -> dict[str, fl
     }
 
 
-THRESHOLD_RULES = ("val_rate",)  # or a probability in (0, 1), e.g. "0.5"
+THRESHOLD_RULES = ("val_rate", "val_drive")  # or a probability in (0, 1), e.g. "0.5"
+# a DAgger round drives with its model of that epoch: a closed-loop selection each round would
+# cost more than the round itself, so it takes a fixed rule
+DAGGER_THRESHOLD_RULES = ("val_rate",)
 SPLITS = ("test", "val")
+SELECT_KEYS = ("select_", "model_threshold_factor")  # what a val_drive pass records of its choice
 
 
-def check_threshold_rule(rule, name: str = "eval.drive_threshold") -> float | None:
-    """A brake rule's probability, or None for a rule of THRESHOLD_RULES; a clear error otherwise."""
+def check_threshold_rule(rule, name: str = "eval.drive_threshold", rules=THRESHOLD_RULES) -> float | None:
+    """A brake rule's probability, or None for a named rule of ``rules``; a clear error otherwise."""
     try:
         value = float(rule)
     except (TypeError, ValueError):
         value = None
-    if (value is None and rule not in THRESHOLD_RULES) or (value is not None and not 0.0 < value < 1.0):
-        raise ValueError(f"{name} must be a probability in (0, 1) or one of {list(THRESHOLD_RULES)}, got {rule!r}")
+    if (value is None and rule not in rules) or (value is not None and not 0.0 < value < 1.0):
+        raise ValueError(f"{name} must be a probability in (0, 1) or one of {list(rules)}, got {rule!r}")
     return value
+
+
+def check_select_factors(factors, name: str = "eval.drive_select_factors") -> list[float]:
+    """``val_drive``'s brake-rate factors: a non-empty list of numbers > 0, or a ValueError naming it."""
+    try:
+        values = [float(f) for f in factors]
+    except (TypeError, ValueError):
+        values = []
+    if not values or not all(math.isfinite(v) and v > 0 for v in values) or isinstance(factors, (str, bytes)):
+        raise ValueError(f"{name} must be a non-empty list of brake-rate factors > 0, got {factors!r}")
+    return values
+
+
+def _validation_split(cfg, val, rule: str):
+    if val is None:
+        from a2maml.data.sources import load_data
+
+        val = load_data(cfg.data, cfg.scenario).val
+    if val is None:
+        raise ValueError(f"eval.drive_threshold={rule} needs a validation split (data.val_trails > 0)")
+    return val
 
 
 def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
@@ -333,21 +358,67 @@ def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
     corruption draws) exactly as often as the expert does there, i.e. the (1 - brake rate)
     quantile of its brake probabilities. The class-balanced loss moves the 0.5 boundary towards
     braking; matching the expert's rate undoes that shift without looking at the test split.
-    ``val``: the validation split when the caller holds it (else it is loaded from ``cfg``)."""
+    ``val``: the validation split when the caller holds it (else it is loaded from ``cfg``).
+    ``val_drive`` needs the simulator: ``select_threshold``."""
     value = check_threshold_rule(rule)
     if value is not None:
         return value
-    from a2maml.data.sources import load_data
+    if rule == "val_drive":
+        return select_threshold(cfg, model, corruption, val)[0]
     from trainers.trainer import matched_threshold
 
-    if val is None:
-        val = load_data(cfg.data, cfg.scenario).val
-    if val is None:
-        raise ValueError("eval.drive_threshold=val_rate needs a validation split (data.val_trails > 0)")
+    val = _validation_split(cfg, val, rule)
     try:
         return matched_threshold(model, val, corruption, next(model.parameters()).device)
     except ValueError as err:
         raise ValueError(f"eval.drive_threshold=val_rate: {err}, or a fixed threshold") from None
+
+
+def select_threshold(cfg, model, corruption, val=None, frames: int | None = None) -> tuple[float, dict]:
+    """``eval.drive_threshold=val_drive``: the brake threshold chosen in closed loop on validation
+    trails. Each factor f of ``eval.drive_select_factors`` gives a candidate, the threshold at which
+    the model brakes on the validation frames f times as often as the expert does there (f = 1 is
+    ``val_rate``'s); the model drives the first ``eval.drive_select_trails`` validation trails
+    (``eval.drive_frames`` steps, the validation corruption stream) with each, and the candidate
+    with the highest success rate wins, ties to the fewer collisions, then to the factor nearest 1.
+    Open-loop rate matching leaves a closed-loop ego that brakes too often (docs/closed_loop.md);
+    this trades a few collisions for finished trails where the model's collisions are rare, on
+    validation trails only. Returns the threshold and what ``drive.json`` records of the choice
+    (``select_f<factor>_*``: each candidate's threshold, success, collision and progress)."""
+    from trainers.trainer import VAL_STREAM, validation_probs
+    from a2maml.metrics import rate_matched_threshold
+
+    factors = check_select_factors(cfg.eval.drive_select_factors)
+    trails = int(cfg.eval.drive_select_trails)
+    if trails < 1:
+        raise ValueError(f"eval.drive_select_trails must be an integer >= 1, got {trails!r}")
+    val = _validation_split(cfg, val, "val_drive")
+    probs, labels = validation_probs(model, val, corruption, next(model.parameters()).device)
+    try:
+        cuts = [rate_matched_threshold(probs, labels, factor=f) for f in factors]
+    except ValueError as err:
+        raise ValueError(f"eval.drive_threshold=val_drive: {err}, or a fixed threshold") from None
+    sim_cfg = typed(cfg.scenario.sim, SimConfig)
+    sim_cfg.episode_length = int(cfg.eval.drive_frames if frames is None else frames)
+    check_config(cfg.scenario.name, sim_cfg)
+    scenario = cfg.scenario.name
+    seeds = [trail_seed(int(cfg.data.seed), "val", k) for k in range(trails)]
+    expert_logs = reference_logs(scenario, sim_cfg, seeds, "expert", cfg.data.get("cache_dir"))
+    record, rows = {}, {}
+    for f, cut in zip(factors, cuts):
+        logs = drive(scenario, sim_cfg, seeds, "model", model, corruption, threshold=cut, stream=VAL_STREAM)
+        rows[f] = summarize(logs, expert_logs)
+        record.update({f"select_f{f:g}_threshold": cut,
+                       **{f"select_f{f:g}_{k}": rows[f][k] for k in ("success_rate", "collision_rate", "progress")}})
+    factor = best_factor(rows)
+    record.update({"select_trails": trails, "model_threshold_factor": factor})
+    return cuts[factors.index(factor)], record
+
+
+def best_factor(rows: dict[float, dict]) -> float:
+    """``val_drive``'s choice among candidates (brake-rate factor -> ``summarize`` row): the highest
+    success rate, ties to the fewer collisions, then to the factor nearest 1 (``val_rate``'s)."""
+    return max(rows, key=lambda f: (rows[f]["success_rate"], -rows[f]["collision_rate"], -abs(math.log(f))))
 
 
 def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,
@@ -391,11 +462,14 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     if policy == "model":
         rule = str(cfg.eval.drive_threshold if threshold is None else threshold)
         try:
-            cut = brake_threshold(rule, cfg, model, corruption)
+            if rule == "val_drive":  # chosen in closed loop on validation trails, recorded beside the rows
+                cut, extra = select_threshold(cfg, model, corruption, frames=frames)
+            else:
+                cut = brake_threshold(rule, cfg, model, corruption)
         except ValueError as err:
             raise SystemExit(f"a2maml-drive: {err}") from err
         logs = drive_sharded(workers, scenario, sim_cfg, seeds, policy, model, corruption, threshold=cut)
-        extra = {"model_threshold": cut, "model_threshold_rule": rule}
+        extra.update({"model_threshold": cut, "model_threshold_rule": rule})
     else:
         logs = reference_logs(scenario, sim_cfg, seeds, policy, cache)
     metrics = {f"{policy}_{k}": v for k, v in summarize(logs, expert_logs).items()}
@@ -411,6 +485,8 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     out.mkdir(parents=True, exist_ok=True)
     path = out / ("drive.json" if split == "test" else f"drive_{split}.json")
     result = read_metrics(path.read_text()) if path.is_file() else {}
+    if policy == "model":  # a new model pass replaces the record of an earlier pass's threshold choice
+        result = {k: v for k, v in result.items() if not k.startswith(SELECT_KEYS)}
     result.update(metrics)
     if policy == "model":  # which trained model drove: a retrained run invalidates the model rows
         from trainers.train import fingerprint

@@ -156,19 +156,21 @@ def check_run_config(cfg: DictConfig) -> None:
              ("data.test_trails", d.test_trails >= 1, "an integer >= 1"),
              ("data.val_trails", d.val_trails >= 0, ">= 0 (0 = no validation split)"),
              ("eval.drive_trails", cfg.eval.drive_trails >= 1, "an integer >= 1"),
-             ("eval.drive_frames", cfg.eval.drive_frames >= 1, "an integer >= 1")]
+             ("eval.drive_frames", cfg.eval.drive_frames >= 1, "an integer >= 1"),
+             ("eval.drive_select_trails", cfg.eval.drive_select_trails >= 1, "an integer >= 1")]
     for name, ok, need in rules:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
     check_allocator(t.allocator)
-    from trainers.drive import check_threshold_rule
+    from trainers.drive import DAGGER_THRESHOLD_RULES, check_select_factors, check_threshold_rule
 
     check_threshold_rule(str(cfg.eval.drive_threshold), "eval.drive_threshold")
+    check_select_factors(cfg.eval.drive_select_factors)
     if t.dagger_rounds:
         from trainers.dagger import check_dagger
 
         rounds = check_dagger(t.dagger_rounds, t.epochs, t.dagger_trails, t.dagger_frames)
-        check_threshold_rule(str(t.dagger_threshold), "trainer.dagger_threshold")
+        check_threshold_rule(str(t.dagger_threshold), "trainer.dagger_threshold", DAGGER_THRESHOLD_RULES)
         if rounds and d.source == "sim" and str(t.dagger_threshold) == "val_rate" and d.val_trails < 1:
             raise ValueError("trainer.dagger_threshold=val_rate needs a validation split (data.val_trails > 0)")
     if cfg.eval.drive and d.source != "sim":

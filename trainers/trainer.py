@@ -157,14 +157,10 @@ def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption | N
 
 
 @torch.no_grad()
-def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
-                      batch_size: int = 256, amp: bool = False) -> float:
-    """The brake probability above which ``method`` brakes on the validation frames (their own
-    corruption draws) exactly as often as the expert does there: the (1 - brake rate) quantile of its
-    probabilities (``eval.drive_threshold=val_rate``'s rule, trainers/drive.py). The class-balanced
-    loss moves the head's 0.5 towards braking, by a different amount per method; at this threshold
-    every method brakes at the same rate, so ADR compares detection, not calibration. Reads only
-    the logit, so any model that writes one will do."""
+def validation_probs(method, val: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
+                     batch_size: int = 256, amp: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """``method``'s brake probabilities on the validation frames (their own corruption draws) and
+    the frames' labels. Reads only the logit, so any model that writes one will do."""
     method.eval()
     probs, labels = [], []
     for batch in iterate_batches(val, batch_size, shuffle=False):
@@ -172,7 +168,17 @@ def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption 
         with autocast(device, amp):
             probs.append(torch.sigmoid(method(batch).get(C.LOGIT).float()).cpu())
         labels.append(batch.get(C.LABEL).float().cpu())
-    return rate_matched_threshold(torch.cat(probs), torch.cat(labels))
+    return torch.cat(probs), torch.cat(labels)
+
+
+def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
+                      batch_size: int = 256, amp: bool = False) -> float:
+    """The brake probability above which ``method`` brakes on the validation frames (their own
+    corruption draws) exactly as often as the expert does there: the (1 - brake rate) quantile of its
+    probabilities (``eval.drive_threshold=val_rate``'s rule, trainers/drive.py). The class-balanced
+    loss moves the head's 0.5 towards braking, by a different amount per method; at this threshold
+    every method brakes at the same rate, so ADR compares detection, not calibration."""
+    return rate_matched_threshold(*validation_probs(method, val, corruption, device, batch_size, amp))
 
 
 def matched_metrics(val: EvalMetrics | None, test: EvalMetrics) -> dict:
@@ -181,10 +187,10 @@ def matched_metrics(val: EvalMetrics | None, test: EvalMetrics) -> dict:
     scored splits, no forward pass; {} without validation frames or where they hold one class."""
     if val is None or not val.frames:
         return {}
-    labels = torch.cat(val.targets)
-    if bool(labels.all()) or not bool(labels.any()):
+    try:
+        threshold = val.rate_matched_threshold()
+    except ValueError:  # the validation frames hold one class: there is no brake rate to match
         return {}
-    threshold = val.rate_matched_threshold()
     return {f"{MATCHED_PREFIX}_threshold": threshold,
             **{f"{MATCHED_PREFIX}_{k}": v for k, v in test.at_threshold(threshold).items()
                if k.startswith(THRESHOLD_METRICS)}}

@@ -1,0 +1,86 @@
+"""Held-out check of ``eval.drive_threshold=val_drive`` against ``val_rate`` (docs/closed_loop.md).
+
+    python benchmarks/drive_threshold.py RUN_DIR [RUN_DIR ...] [--select-trails 24] [--check-trails 40]
+                                         [--test-trails 48] [--factors 0.5 0.7 1.0] [--out FILE.json]
+
+For each trained run: every candidate threshold of ``val_drive`` (the model brakes f times as
+often as the expert on the validation frames, f in ``--factors``; f = 1 is ``val_rate``) drives
+the validation trails 0 .. select+check-1 (validation corruption stream) and the test trails. The
+choice is made as ``val_drive`` makes it, on the first ``--select-trails`` validation trails
+(``trainers.drive.best_factor``); the next ``--check-trails`` validation trails, which the choice
+never saw, say whether it generalises, and the test rows are reported beside. Prints one markdown
+row per run and writes every candidate's rows to ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from a2maml.data.generate import trail_seed  # noqa: E402
+from a2maml.data.sources import load_data  # noqa: E402
+from a2maml.metrics import rate_matched_threshold  # noqa: E402
+from a2maml.sim import SimConfig  # noqa: E402
+from trainers.drive import best_factor, drive, reference_logs, summarize  # noqa: E402
+from trainers.experiment import load_run, typed  # noqa: E402
+from trainers.trainer import TEST_STREAM, VAL_STREAM, validation_probs  # noqa: E402
+
+KEYS = ("success_rate", "collision_rate", "progress", "false_brake_rate")
+
+
+def check_run(run_dir: Path, factors, select: int, check: int, test: int, frames: int = 100) -> dict:
+    run = load_run(run_dir, "last.pt", ())
+    cfg, model, corruption = run.cfg, run.model, run.corruption
+    val = load_data(cfg.data, cfg.scenario).val
+    probs, labels = validation_probs(model, val, corruption, next(model.parameters()).device)
+    cuts = {f: rate_matched_threshold(probs, labels, factor=f) for f in factors}
+    sim_cfg = typed(cfg.scenario.sim, SimConfig)
+    sim_cfg.episode_length = frames
+    scenario, seed, cache = cfg.scenario.name, int(cfg.data.seed), cfg.data.get("cache_dir")
+    val_seeds = [trail_seed(seed, "val", k) for k in range(select + check)]
+    test_seeds = [trail_seed(seed, "test", k) for k in range(test)]
+    val_expert = reference_logs(scenario, sim_cfg, val_seeds, "expert", cache)
+    test_expert = reference_logs(scenario, sim_cfg, test_seeds, "expert", cache)
+    rows = {}
+    for f, cut in cuts.items():
+        v = drive(scenario, sim_cfg, val_seeds, "model", model, corruption, threshold=cut, stream=VAL_STREAM)
+        t = drive(scenario, sim_cfg, test_seeds, "model", model, corruption, threshold=cut, stream=TEST_STREAM)
+        rows[f] = {"threshold": cut, "select": summarize(v[:select], val_expert[:select]),
+                   "check": summarize(v[select:], val_expert[select:]), "test": summarize(t, test_expert)}
+    chosen = best_factor({f: r["select"] for f, r in rows.items()})
+    return {"run": str(run_dir), "method": cfg.method.name, "scenario": scenario, "seed": int(cfg.seed),
+            "chosen_factor": chosen, "rows": {f"{f:g}": r for f, r in rows.items()}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--factors", nargs="+", type=float, default=[0.5, 0.7, 1.0])
+    ap.add_argument("--select-trails", type=int, default=24)
+    ap.add_argument("--check-trails", type=int, default=40)
+    ap.add_argument("--test-trails", type=int, default=48)
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    if 1.0 not in args.factors:
+        ap.error("--factors must include 1.0 (val_rate, the reference)")
+    results = []
+    print("| run | chosen f | check success val_rate -> val_drive | check collision | test success | test collision |")
+    print("|---|---|---|---|---|---|")
+    for run_dir in args.runs:
+        r = check_run(run_dir, args.factors, args.select_trails, args.check_trails, args.test_trails)
+        results.append(r)
+        base, pick = r["rows"]["1"], r["rows"][f"{r['chosen_factor']:g}"]
+        print(f"| {r['method']} {r['scenario']} s{r['seed']} | {r['chosen_factor']:g} "
+              f"| {base['check']['success_rate']:.2f} -> {pick['check']['success_rate']:.2f} "
+              f"| {base['check']['collision_rate']:.2f} -> {pick['check']['collision_rate']:.2f} "
+              f"| {base['test']['success_rate']:.2f} -> {pick['test']['success_rate']:.2f} "
+              f"| {base['test']['collision_rate']:.2f} -> {pick['test']['collision_rate']:.2f} |", flush=True)
+        if args.out:
+            args.out.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
