@@ -170,6 +170,14 @@ def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
                                                      "expert_collision_rate": 0.0, "frames": 100}))
     assert drive_metrics(tmp_path, "abc") == {"model_collision_rate": 0.25, "expert_collision_rate": 0.0}
     assert drive_metrics(tmp_path, "other") == {"expert_collision_rate": 0.0}  # a retrained run: no stale row
+    from trainers.report import DRIVE_RULE, drive_rules
+
+    (tmp_path / "drive.json").write_text(json.dumps({"fingerprint": "abc", "model_collision_rate": 0.25,
+                                                     "model_threshold_rule": "val_drive"}))
+    assert drive_metrics(tmp_path, "abc")[DRIVE_RULE] == "val_drive" and DRIVE_RULE not in drive_metrics(tmp_path, "x")
+    mixed = [{"p": 0.3, DRIVE_RULE: "val_rate"}, {"p": 0.3, DRIVE_RULE: "val_rate"}, {"p": 0.3, DRIVE_RULE: "val_drive"},
+             {"p": 0.5, DRIVE_RULE: "0.5"}, {"p": 0.3}]
+    assert drive_rules(mixed, 0.3) == "`val_drive` (1 run), `val_rate` (2 runs)" and drive_rules(mixed, 0.7) == ""
 
     def r(method, seed, coll, succ):
         return {"method": method, "scenario": "left_turn", "p": 0.3, "seed": seed, "adr": 0.5,

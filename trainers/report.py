@@ -48,6 +48,7 @@ ORACLES = ["a2maml_oracle"]
 # the uncertainty token's separation of corrupted from clean collaborator sensors (a2maml/metrics.py)
 RHO_METRICS = ["rho_auroc_rgb", "rho_auroc_rgb_gaussian_noise", "rho_auroc_rgb_motion_blur", "rho_auroc_rgb_blackout",
                "rho_auroc_lidar", "rho_auroc_lidar_ray_drop", "rho_auroc_lidar_blackout"]
+DRIVE_RULE = "drive_threshold_rule"  # a run's eval.drive_threshold, from its drive.json
 # Closed loop (trainers/drive.py, docs/closed_loop.md): drive.json's <policy>_<metric>
 DRIVE_METRICS = ("collision_rate", "success_rate", "goal_rate", "progress", "false_brake_rate", "brake_margin")
 DRIVE_KEYS = [f"{pol}_{m}" for pol in DRIVE_POLICIES for m in DRIVE_METRICS]
@@ -122,8 +123,21 @@ def drive_metrics(run_dir: Path, fingerprint: str | None) -> dict:
         return {}
     keep = [k for k in DRIVE_KEYS if k in drive and isinstance(drive[k], (int, float))]
     if drive.get("fingerprint") != fingerprint:
-        keep = [k for k in keep if not k.startswith("model_")]
-    return {k: float(drive[k]) for k in keep}
+        return {k: float(drive[k]) for k in keep if not k.startswith("model_")}
+    out = {k: float(drive[k]) for k in keep}
+    if isinstance(drive.get("model_threshold_rule"), str):  # the brake rule the model drove with
+        out[DRIVE_RULE] = drive["model_threshold_rule"]
+    return out
+
+
+def drive_rules(runs: list[dict], p: float) -> str:
+    """Which brake rules (``eval.drive_threshold``) the model rows of one p drove with, e.g.
+    "val_rate (12 runs)"; the model rows of a table should not mix rules unnoticed."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        if DRIVE_RULE in r and round(float(r["p"]), 3) == p:
+            counts[r[DRIVE_RULE]] = counts.get(r[DRIVE_RULE], 0) + 1
+    return ", ".join(f"`{rule}` ({n} run{'s' if n > 1 else ''})" for rule, n in sorted(counts.items()))
 
 
 def _sweeper_params(hydra_cfg) -> dict:
@@ -805,7 +819,9 @@ def _per_p_sections(agg: dict, runs: list) -> list[str]:
             "and at least 80 % of the expert's distance), progress = distance / the expert's. The rows "
             "in italics need no model; Coopernaut's rows are its CARLA closed-loop figures "
             "(success / collision % from its project page), another world than ours: a reference for "
-            "the size of a collaboration gain, not a comparison.", closed_loop_table(agg, shown, p))
+            "the size of a collaboration gain, not a comparison."
+            + (f" Brake threshold (eval.drive_threshold): {drive_rules(runs, p)}." if drive_rules(runs, p) else ""),
+            closed_loop_table(agg, shown, p))
         checks = closed_loop_checks(agg, p) if loop else []
         lines += loop + (["Claims, closed loop:", "", *checks, ""] if checks else [])
         lines += _section(
