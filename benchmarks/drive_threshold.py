@@ -1,7 +1,7 @@
 """Held-out check of ``eval.drive_threshold=val_drive`` against ``val_rate`` (docs/closed_loop.md).
 
     python benchmarks/drive_threshold.py RUN_DIR [RUN_DIR ...] [--select-trails 24] [--check-trails 40]
-                                         [--test-trails 48] [--factors 0.5 0.7 1.0] [--out FILE.json]
+                                         [--test-trails 48] [--factors 0.5 0.7 1.0] [--frames 100] [--out FILE.json]
 
 For each trained run: every candidate threshold of ``val_drive`` (the model brakes f times as
 often as the expert on the validation frames, f in ``--factors``; f = 1 is ``val_rate``) drives
@@ -31,9 +31,19 @@ from trainers.trainer import TEST_STREAM, VAL_STREAM, validation_probs  # noqa: 
 KEYS = ("success_rate", "collision_rate", "progress", "false_brake_rate")
 
 
-def check_run(run_dir: Path, factors, select: int, check: int, test: int, frames: int = 100) -> dict:
+def check_run(run_dir: Path, factors=None, select: int | None = None, check: int = 40, test: int | None = None,
+              frames: int | None = None) -> dict:
+    """Every candidate's rows on the selection, check and test trails; unset arguments take the run's
+    ``eval`` settings (``drive_select_factors``, ``drive_select_trails``, ``drive_trails``, ``drive_frames``),
+    so the selection rows are those ``select_threshold`` computes for the run."""
     run = load_run(run_dir, "last.pt", ())
     cfg, model, corruption = run.cfg, run.model, run.corruption
+    factors = [float(f) for f in (cfg.eval.drive_select_factors if factors is None else factors)]
+    if 1.0 not in factors:
+        raise ValueError("the factors must include 1.0 (val_rate, the reference)")
+    select = int(cfg.eval.drive_select_trails if select is None else select)
+    test = int(cfg.eval.drive_trails if test is None else test)
+    frames = int(cfg.eval.drive_frames if frames is None else frames)
     val = load_data(cfg.data, cfg.scenario).val
     probs, labels = validation_probs(model, val, corruption, next(model.parameters()).device)
     cuts = {f: rate_matched_threshold(probs, labels, factor=f) for f in factors}
@@ -46,10 +56,14 @@ def check_run(run_dir: Path, factors, select: int, check: int, test: int, frames
     test_expert = reference_logs(scenario, sim_cfg, test_seeds, "expert", cache)
     rows = {}
     for f, cut in cuts.items():
-        v = drive(scenario, sim_cfg, val_seeds, "model", model, corruption, threshold=cut, stream=VAL_STREAM)
+        # the selection trails in one batch of their own, exactly as select_threshold drives them
+        # (a batch of other size could move a probability near the threshold by float rounding)
+        v = drive(scenario, sim_cfg, val_seeds[:select], "model", model, corruption, threshold=cut, stream=VAL_STREAM)
+        c = drive(scenario, sim_cfg, val_seeds[select:], "model", model, corruption, threshold=cut, stream=VAL_STREAM,
+                  first_trail=select)
         t = drive(scenario, sim_cfg, test_seeds, "model", model, corruption, threshold=cut, stream=TEST_STREAM)
-        rows[f] = {"threshold": cut, "select": summarize(v[:select], val_expert[:select]),
-                   "check": summarize(v[select:], val_expert[select:]), "test": summarize(t, test_expert)}
+        rows[f] = {"threshold": cut, "select": summarize(v, val_expert[:select]),
+                   "check": summarize(c, val_expert[select:]), "test": summarize(t, test_expert)}
     chosen = best_factor({f: r["select"] for f, r in rows.items()})
     return {"run": str(run_dir), "method": cfg.method.name, "scenario": scenario, "seed": int(cfg.seed),
             "chosen_factor": chosen, "rows": {f"{f:g}": r for f, r in rows.items()}}
@@ -58,19 +72,20 @@ def check_run(run_dir: Path, factors, select: int, check: int, test: int, frames
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
-    ap.add_argument("--factors", nargs="+", type=float, default=[0.5, 0.7, 1.0])
-    ap.add_argument("--select-trails", type=int, default=24)
+    ap.add_argument("--factors", nargs="+", type=float, help="default: the run's eval.drive_select_factors")
+    ap.add_argument("--select-trails", type=int, help="default: the run's eval.drive_select_trails")
     ap.add_argument("--check-trails", type=int, default=40)
-    ap.add_argument("--test-trails", type=int, default=48)
+    ap.add_argument("--test-trails", type=int, help="default: the run's eval.drive_trails")
+    ap.add_argument("--frames", type=int, help="default: the run's eval.drive_frames")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
-    if 1.0 not in args.factors:
+    if args.factors is not None and 1.0 not in args.factors:
         ap.error("--factors must include 1.0 (val_rate, the reference)")
     results = []
     print("| run | chosen f | check success val_rate -> val_drive | check collision | test success | test collision |")
     print("|---|---|---|---|---|---|")
     for run_dir in args.runs:
-        r = check_run(run_dir, args.factors, args.select_trails, args.check_trails, args.test_trails)
+        r = check_run(run_dir, args.factors, args.select_trails, args.check_trails, args.test_trails, args.frames)
         results.append(r)
         base, pick = r["rows"]["1"], r["rows"][f"{r['chosen_factor']:g}"]
         print(f"| {r['method']} {r['scenario']} s{r['seed']} | {r['chosen_factor']:g} "

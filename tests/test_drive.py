@@ -136,6 +136,17 @@ def test_eval_drive_after_training_and_on_a_skip_done_hit(tmp_path, data_cache, 
     # other drive settings on a finished run: driven (and the checkpoint fingerprint still matches)
     run(compose_config([*args, "skip_done=true", "eval.drive_trails=3"]))
     assert json.loads((run_dir / "drive.json").read_text())["model_trails"] == 3
+    # val_drive on a finished run, then other selection settings: each drives with this config's
+    # settings (not those stored with the run), the same settings again do not
+    vd = [*args, "skip_done=true", "eval.drive_trails=3", "eval.drive_threshold=val_drive", "eval.drive_select_trails=1"]
+    run(compose_config([*vd, "eval.drive_select_factors=[1.0]"]))
+    stored = json.loads((run_dir / "drive.json").read_text())
+    assert stored["model_threshold_rule"] == "val_drive" and stored["select_trails"] == 1 and stored["select_factors"] == "1"
+    run(compose_config([*vd, "eval.drive_select_factors=[0.5,1.0]"]))
+    stored = json.loads((run_dir / "drive.json").read_text())
+    assert stored["select_factors"] == "0.5,1" and "select_f0.5_success_rate" in stored
+    monkeypatch.setattr(D, "drive_run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("drove again")))
+    run(compose_config([*vd, "eval.drive_select_factors=[0.5,1.0]"]))
 
 
 @pytest.mark.parametrize("override, message", [
@@ -152,6 +163,13 @@ def test_eval_drive_settings_are_checked_before_training(tmp_path, data_cache, o
     with pytest.raises(ValueError, match=message):
         run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / 'r'}", "eval.drive=true",
                             override]))
+
+
+def test_eval_drive_with_a_validation_rule_needs_a_validation_split(tmp_path, data_cache):
+    for rule in ("val_rate", "val_drive"):
+        with pytest.raises(ValueError, match=f"eval.drive_threshold={rule} needs a validation split"):
+            run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={tmp_path / rule}", "eval.drive=true",
+                                "trainer.dagger_rounds=0", "data.val_trails=0", f"eval.drive_threshold={rule}"]))
 
 
 def test_eval_drive_refuses_recorded_data():
@@ -213,8 +231,22 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
     for f in (0.5, 1.0, 2.0):
         assert chosen[f"select_f{f:g}_threshold"] == pytest.approx(cuts[f], abs=1e-6)
         assert chosen[f"select_f{f:g}_success_rate"] <= chosen[f"select_f{factor:g}_success_rate"]
+    # the selection rows are the first validation trails driven under the validation corruption stream
+    from trainers.drive import reference_logs
+    from trainers.experiment import typed
+
+    sim_cfg = typed(r.cfg.scenario.sim, SimConfig)
+    sim_cfg.episode_length = 12
+    seeds = [trail_seed(int(r.cfg.data.seed), "val", k) for k in range(2)]
+    logs = drive(r.cfg.scenario.name, sim_cfg, seeds, "model", r.model, r.corruption, threshold=cuts[1.0],
+                 stream=VAL_STREAM)
+    rows = summarize(logs, reference_logs(r.cfg.scenario.name, sim_cfg, seeds, "expert", None))
+    for k in ("success_rate", "collision_rate", "progress"):
+        assert chosen[f"select_f1_{k}"] == pytest.approx(rows[k]), k
     again = drive_run(run_dir, "model", trails=2, frames=12, threshold="val_rate")
     assert not any(k.startswith("select_") for k in again) and "model_threshold_factor" not in again
+    with pytest.raises(ValueError, match="val_drive needs the run's config"):
+        brake_threshold("val_drive", None, r.model, r.corruption, val=val)
 
 
 def test_val_drive_chooses_the_most_finished_trails_then_the_fewer_collisions_then_the_factor_nearest_1():

@@ -49,7 +49,7 @@ from a2maml.data.storage import config_hash
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.scenarios import check_config
 from trainers.experiment import cli_int, load_run, run_cli_args, run_config, typed
-from trainers.trainer import TEST_STREAM, CheckpointError
+from trainers.trainer import TEST_STREAM, VAL_STREAM, CheckpointError
 
 REFERENCES = ("expert", "never_brake", "always_brake")  # model-free policies: the reference rows
 POLICIES = ("model", *REFERENCES)
@@ -228,7 +228,7 @@ def _drive_shard(bounds: tuple[int, int]) -> list[TrailLog]:
     torch.set_num_threads(1)
     a, b = bounds
     return drive(c["scenario"], c["sim_cfg"], c["seeds"][a:b], c["policy"], c["model"], c["corruption"],
-                 threshold=c["threshold"], first_trail=a)
+                 threshold=c["threshold"], stream=c["stream"], first_trail=a)
 
 
 def check_workers(workers) -> None:
@@ -238,7 +238,7 @@ def check_workers(workers) -> None:
 
 
 def drive_sharded(workers: int, scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: str, model=None,
-                  corruption=None, threshold: float = 0.5) -> list[TrailLog]:
+                  corruption=None, threshold: float = 0.5, stream: int = TEST_STREAM) -> list[TrailLog]:
     """``drive`` over ``workers`` contiguous shards of the trails, each in a forked process of one
     torch thread (the simulators step one trail at a time, two thirds of a drive: docs/benchmarks.md),
     logs in trail order. Every trail keeps its index, so its corruption draws are the ones of
@@ -247,13 +247,13 @@ def drive_sharded(workers: int, scenario: str, sim_cfg: SimConfig, seeds: list[i
     check_workers(workers)
     workers = min(workers, len(seeds))
     if workers <= 1:
-        return drive(scenario, sim_cfg, seeds, policy, model, corruption, threshold=threshold)
+        return drive(scenario, sim_cfg, seeds, policy, model, corruption, threshold=threshold, stream=stream)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     cuts = np.linspace(0, len(seeds), workers + 1).round().astype(int).tolist()
     _SHARD_CONTEXT.update(scenario=scenario, sim_cfg=sim_cfg, seeds=list(seeds), policy=policy, model=model,
-                          corruption=corruption, threshold=threshold)
+                          corruption=corruption, threshold=threshold, stream=stream)
     try:
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
             shards = list(pool.map(_drive_shard, list(zip(cuts[:-1], cuts[1:]))))
@@ -364,6 +364,9 @@ def brake_threshold(rule: str, cfg, model, corruption, val=None) -> float:
     if value is not None:
         return value
     if rule == "val_drive":
+        if cfg is None:  # a DAgger round (trainer.dagger_threshold takes DAGGER_THRESHOLD_RULES only)
+            raise ValueError(f"the brake rule val_drive needs the run's config; here use one of "
+                             f"{list(DAGGER_THRESHOLD_RULES)} or a probability")
         return select_threshold(cfg, model, corruption, val)[0]
     from trainers.trainer import matched_threshold
 
@@ -385,7 +388,7 @@ def select_threshold(cfg, model, corruption, val=None, frames: int | None = None
     this trades a few collisions for finished trails where the model's collisions are rare, on
     validation trails only. Returns the threshold and what ``drive.json`` records of the choice
     (``select_f<factor>_*``: each candidate's threshold, success, collision and progress)."""
-    from trainers.trainer import VAL_STREAM, validation_probs
+    from trainers.trainer import validation_probs
     from a2maml.metrics import rate_matched_threshold
 
     factors = check_select_factors(cfg.eval.drive_select_factors)
@@ -411,7 +414,8 @@ def select_threshold(cfg, model, corruption, val=None, frames: int | None = None
         record.update({f"select_f{f:g}_threshold": cut,
                        **{f"select_f{f:g}_{k}": rows[f][k] for k in ("success_rate", "collision_rate", "progress")}})
     factor = best_factor(rows)
-    record.update({"select_trails": trails, "model_threshold_factor": factor})
+    record.update({"select_trails": trails, "select_factors": ",".join(f"{f:g}" for f in factors),
+                   "model_threshold_factor": factor})
     return cuts[factors.index(factor)], record
 
 
@@ -468,7 +472,10 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
                 cut = brake_threshold(rule, cfg, model, corruption)
         except ValueError as err:
             raise SystemExit(f"a2maml-drive: {err}") from err
-        logs = drive_sharded(workers, scenario, sim_cfg, seeds, policy, model, corruption, threshold=cut)
+        # the validation trails under the validation split's corruption stream (as val_rate and
+        # val_drive score them), the test trails under the test split's
+        logs = drive_sharded(workers, scenario, sim_cfg, seeds, policy, model, corruption, threshold=cut,
+                             stream=VAL_STREAM if split == "val" else TEST_STREAM)
         extra.update({"model_threshold": cut, "model_threshold_rule": rule})
     else:
         logs = reference_logs(scenario, sim_cfg, seeds, policy, cache)

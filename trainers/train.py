@@ -162,7 +162,7 @@ def check_run_config(cfg: DictConfig) -> None:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
     check_allocator(t.allocator)
-    from trainers.drive import DAGGER_THRESHOLD_RULES, check_select_factors, check_threshold_rule
+    from trainers.drive import DAGGER_THRESHOLD_RULES, THRESHOLD_RULES, check_select_factors, check_threshold_rule
 
     check_threshold_rule(str(cfg.eval.drive_threshold), "eval.drive_threshold")
     check_select_factors(cfg.eval.drive_select_factors)
@@ -173,6 +173,8 @@ def check_run_config(cfg: DictConfig) -> None:
         check_threshold_rule(str(t.dagger_threshold), "trainer.dagger_threshold", DAGGER_THRESHOLD_RULES)
         if rounds and d.source == "sim" and str(t.dagger_threshold) == "val_rate" and d.val_trails < 1:
             raise ValueError("trainer.dagger_threshold=val_rate needs a validation split (data.val_trails > 0)")
+    if cfg.eval.drive and d.source == "sim" and str(cfg.eval.drive_threshold) in THRESHOLD_RULES and d.val_trails < 1:
+        raise ValueError(f"eval.drive_threshold={cfg.eval.drive_threshold} needs a validation split (data.val_trails > 0)")
     if cfg.eval.drive and d.source != "sim":
         raise ValueError(f"eval.drive=true needs the built-in simulator (data.source=sim), got data.source="
                          f"{d.source!r}: recorded data cannot be driven in closed loop")
@@ -415,16 +417,23 @@ def closed_loop(cfg: DictConfig, run_dir: Path) -> dict | None:
 
     path = run_dir / "drive.json"
     trails, frames = int(cfg.eval.drive_trails), int(cfg.eval.drive_frames)
+    rule, select_trails = str(cfg.eval.drive_threshold), int(cfg.eval.drive_select_trails)
+    select_factors = ",".join(f"{float(f):g}" for f in cfg.eval.drive_select_factors)
     if path.is_file():
         try:
             stored = json.loads(path.read_text())
         except json.JSONDecodeError:
             stored = {}
         if (stored.get("fingerprint") == fingerprint(cfg) and stored.get("model_trails") == trails
-                and stored.get("frames") == frames and stored.get("model_threshold_rule") == str(cfg.eval.drive_threshold)):
+                and stored.get("frames") == frames and stored.get("model_threshold_rule") == rule
+                and (rule != "val_drive" or (stored.get("select_trails") == select_trails
+                                             and stored.get("select_factors") == select_factors))):
             return stored
     started = time.perf_counter()
-    result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=str(cfg.eval.drive_threshold))
+    # this config's evaluation settings, not those stored with the run (a skip_done hit may bring others)
+    result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=rule,
+                       overrides=(f"eval.drive_select_trails={select_trails}",
+                                  f"eval.drive_select_factors=[{select_factors}]"))
     log.info("closed loop (%d trails x %d frames, %.1f s): collision %.3f, success %.3f, progress %.2f -> %s",
              trails, frames, time.perf_counter() - started, result["model_collision_rate"],
              result["model_success_rate"], result["model_progress"], path)
