@@ -105,10 +105,12 @@ class EvalConfig:
     # chosen on the validation trails (docs/closed_loop.md: higher success in all 6 runs compared),
     # or "val_drive": of the thresholds that brake drive_select_factors times as often as the
     # expert on the validation frames, the one that finishes the most of drive_select_trails
-    # validation trails driven in closed loop (docs/closed_loop.md, "Choosing the brake threshold")
+    # validation trails driven in closed loop; with drive_select_objective=safe_success among
+    # those that collide there no more than val_rate's (docs/closed_loop.md, "val_drive")
     drive_threshold: str = "val_rate"
     drive_select_trails: int = 24
-    drive_select_factors: list[float] = field(default_factory=lambda: [0.5, 0.7, 1.0])
+    drive_select_factors: list[float] = field(default_factory=lambda: [0.5, 0.7, 0.85, 1.0])
+    drive_select_objective: str = "safe_success"  # or "success": every candidate, whatever it collides
 
 
 SCHEMAS = {

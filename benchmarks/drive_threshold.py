@@ -6,8 +6,8 @@
 For each trained run: every candidate threshold of ``val_drive`` (the model brakes f times as
 often as the expert on the validation frames, f in ``--factors``; f = 1 is ``val_rate``) drives
 the validation trails 0 .. select+check-1 (validation corruption stream) and the test trails. The
-choice is made as ``val_drive`` makes it, on the first ``--select-trails`` validation trails
-(``trainers.drive.best_factor``); the next ``--check-trails`` validation trails, which the choice
+choice is made as ``val_drive`` makes it, under each ``eval.drive_select_objective``, on the first
+``--select-trails`` validation trails (``trainers.drive.best_factor``); the next ``--check-trails`` validation trails, which the choice
 never saw, say whether it generalises, and the test rows are reported beside. Prints one markdown
 row per run and writes every candidate's rows to ``--out``.
 """
@@ -24,7 +24,7 @@ from a2maml.data.generate import trail_seed  # noqa: E402
 from a2maml.data.sources import load_data  # noqa: E402
 from a2maml.metrics import rate_matched_threshold  # noqa: E402
 from a2maml.sim import SimConfig  # noqa: E402
-from trainers.drive import best_factor, drive, reference_logs, summarize  # noqa: E402
+from trainers.drive import SELECT_OBJECTIVES, best_factor, drive, reference_logs, summarize  # noqa: E402
 from trainers.experiment import load_run, typed  # noqa: E402
 from trainers.trainer import TEST_STREAM, VAL_STREAM, validation_probs  # noqa: E402
 
@@ -64,7 +64,7 @@ def check_run(run_dir: Path, factors=None, select: int | None = None, check: int
         t = drive(scenario, sim_cfg, test_seeds, "model", model, corruption, threshold=cut, stream=TEST_STREAM)
         rows[f] = {"threshold": cut, "select": summarize(v, val_expert[:select]),
                    "check": summarize(c, val_expert[select:]), "test": summarize(t, test_expert)}
-    chosen = best_factor({f: r["select"] for f, r in rows.items()})
+    chosen = {o: best_factor({f: r["select"] for f, r in rows.items()}, o) for o in SELECT_OBJECTIVES}
     return {"run": str(run_dir), "method": cfg.method.name, "scenario": scenario, "seed": int(cfg.seed),
             "chosen_factor": chosen, "rows": {f"{f:g}": r for f, r in rows.items()}}
 
@@ -82,17 +82,19 @@ def main() -> None:
     if args.factors is not None and 1.0 not in args.factors:
         ap.error("--factors must include 1.0 (val_rate, the reference)")
     results = []
-    print("| run | chosen f | check success val_rate -> val_drive | check collision | test success | test collision |")
-    print("|---|---|---|---|---|---|")
+    print("| run | objective | chosen f | check success val_rate -> val_drive | check collision | test success | test collision |")
+    print("|---|---|---|---|---|---|---|")
     for run_dir in args.runs:
         r = check_run(run_dir, args.factors, args.select_trails, args.check_trails, args.test_trails, args.frames)
         results.append(r)
-        base, pick = r["rows"]["1"], r["rows"][f"{r['chosen_factor']:g}"]
-        print(f"| {r['method']} {r['scenario']} s{r['seed']} | {r['chosen_factor']:g} "
-              f"| {base['check']['success_rate']:.2f} -> {pick['check']['success_rate']:.2f} "
-              f"| {base['check']['collision_rate']:.2f} -> {pick['check']['collision_rate']:.2f} "
-              f"| {base['test']['success_rate']:.2f} -> {pick['test']['success_rate']:.2f} "
-              f"| {base['test']['collision_rate']:.2f} -> {pick['test']['collision_rate']:.2f} |", flush=True)
+        base = r["rows"]["1"]
+        for objective, factor in r["chosen_factor"].items():
+            pick = r["rows"][f"{factor:g}"]
+            print(f"| {r['method']} {r['scenario']} s{r['seed']} | {objective} | {factor:g} "
+                  f"| {base['check']['success_rate']:.2f} -> {pick['check']['success_rate']:.2f} "
+                  f"| {base['check']['collision_rate']:.2f} -> {pick['check']['collision_rate']:.2f} "
+                  f"| {base['test']['success_rate']:.2f} -> {pick['test']['success_rate']:.2f} "
+                  f"| {base['test']['collision_rate']:.2f} -> {pick['test']['collision_rate']:.2f} |", flush=True)
         if args.out:
             args.out.write_text(json.dumps(results, indent=1))
 

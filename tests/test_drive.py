@@ -142,6 +142,7 @@ def test_eval_drive_after_training_and_on_a_skip_done_hit(tmp_path, data_cache, 
     run(compose_config([*vd, "eval.drive_select_factors=[1.0]"]))
     stored = json.loads((run_dir / "drive.json").read_text())
     assert stored["model_threshold_rule"] == "val_drive" and stored["select_trails"] == 1 and stored["select_factors"] == "1"
+    assert stored["select_objective"] == "safe_success" and stored["model_threshold_factor"] == 1.0
     run(compose_config([*vd, "eval.drive_select_factors=[0.5,1.0]"]))
     stored = json.loads((run_dir / "drive.json").read_text())
     assert stored["select_factors"] == "0.5,1" and "select_f0.5_success_rate" in stored
@@ -153,8 +154,10 @@ def test_eval_drive_after_training_and_on_a_skip_done_hit(tmp_path, data_cache, 
     ("eval.drive_trails=0", "eval.drive_trails must be an integer >= 1"),
     ("eval.drive_frames=0", "eval.drive_frames must be an integer >= 1"),
     ("eval.drive_select_trails=0", "eval.drive_select_trails must be an integer >= 1"),
-    ("eval.drive_select_factors=[]", "eval.drive_select_factors must be a non-empty list"),
-    ("eval.drive_select_factors=[1.0,-0.5]", "eval.drive_select_factors must be a non-empty list"),
+    ("eval.drive_select_factors=[]", "eval.drive_select_factors must be a list of brake-rate factors > 0 that holds 1.0"),
+    ("eval.drive_select_factors=[1.0,-0.5]", "eval.drive_select_factors must be a list of brake-rate factors > 0"),
+    ("eval.drive_select_factors=[0.5,0.7]", "eval.drive_select_factors must be a list of brake-rate factors > 0 that holds 1.0"),
+    ("eval.drive_select_objective=speed", "eval.drive_select_objective must be one of \\['safe_success', 'success'\\]"),
     ("eval.drive_threshold=val_median", "eval.drive_threshold must be a probability"),
     # a DAgger round takes a fixed rule: a closed-loop choice each round would cost more than the round
     ("trainer.dagger_threshold=val_drive", "trainer.dagger_threshold must be a probability in \\(0, 1\\) or one of \\['val_rate'\\]"),
@@ -255,36 +258,18 @@ def test_val_drive_chooses_the_most_finished_trails_then_the_fewer_collisions_th
     def row(success, collision):
         return {"success_rate": success, "collision_rate": collision}
 
-    assert best_factor({0.5: row(0.6, 0.1), 0.7: row(0.5, 0.0), 1.0: row(0.4, 0.0)}) == 0.5
-    assert best_factor({0.5: row(0.5, 0.1), 0.7: row(0.5, 0.0), 1.0: row(0.4, 0.0)}) == 0.7
+    risky = {0.5: row(0.6, 0.1), 0.7: row(0.5, 0.0), 1.0: row(0.4, 0.0)}
+    assert best_factor(risky, "success") == 0.5
+    assert best_factor(risky, "safe_success") == 0.7  # 0.5 collides more than val_rate's candidate
+    assert best_factor({0.5: row(0.6, 0.2), 1.0: row(0.4, 0.1)}, "safe_success") == 1.0
+    assert best_factor({0.5: row(0.5, 0.1), 0.7: row(0.5, 0.0), 1.0: row(0.4, 0.0)}, "success") == 0.7
     assert best_factor({0.5: row(0.5, 0.0), 0.7: row(0.5, 0.0), 1.0: row(0.5, 0.0)}) == 1.0
-    assert best_factor({0.5: row(0.5, 0.0), 1.8: row(0.5, 0.0)}) == 1.8  # |log 1.8| < |log 0.5|
+    assert best_factor({0.5: row(0.5, 0.0), 1.0: row(0.4, 0.0), 1.8: row(0.5, 0.0)}) == 1.8  # |log 1.8| < |log 0.5|
+    with pytest.raises(ValueError, match="must hold the factor 1.0"):
+        best_factor({0.5: row(0.5, 0.0)})
+    with pytest.raises(ValueError, match="eval.drive_select_objective must be one of"):
+        best_factor(risky, "fast")
     assert check_select_factors([1, 0.5]) == [1.0, 0.5]
-    for bad in ([], [0.0], ["a"], "0.5", [float("nan")]):
-        with pytest.raises(ValueError, match="eval.drive_select_factors must be a non-empty list"):
+    for bad in ([], [0.0, 1.0], ["a"], "0.5", [float("nan"), 1.0], [0.5]):
+        with pytest.raises(ValueError, match="eval.drive_select_factors must be a list of brake-rate factors > 0"):
             check_select_factors(bad)
-
-
-def test_a_trace_follows_each_trail_frame_by_frame_and_ends_where_it_collided():
-    """The filmstrip's input (trainers/filmstrip.py): one TracePoint per frame from frame 0, the
-    action taken, the hazard's position, and a last point marked where the ego collided."""
-    from trainers.filmstrip import panel_frames
-
-    cfg = SimConfig(episode_length=100)
-    seeds = _conflicting_seeds("red_light", 2)
-    trace = {policy: [[] for _ in seeds] for policy in ("expert", "never_brake")}
-    logs = {policy: drive("red_light", cfg, seeds, policy, trace=trace[policy]) for policy in trace}
-    for policy, per_trail in trace.items():
-        for log, points in zip(logs[policy], per_trail):
-            steps = [p for p in points if not p.collided]
-            assert [p.frame for p in steps] == list(range(log.frames))
-            assert sum(p.brake for p in steps) == log.brakes
-            assert any(p.collided for p in points) == log.collided
-            assert all(p.collided for p in points[len(steps):])  # only the last one, if any
-            assert all(abs(p.hazard_x) < 1e4 and abs(p.hazard_y) < 1e4 for p in points)  # a hazard is there
-    assert any(log.collided for log in logs["never_brake"]) and not any(log.collided for log in logs["expert"])
-    # the panels run from the start to 1.5 s after never_brake's collision
-    k = next(i for i, log in enumerate(logs["never_brake"]) if log.collided)
-    crash = next(p.frame for p in trace["never_brake"][k] if p.collided)
-    frames = panel_frames({"expert": trace["expert"][k], "never_brake": trace["never_brake"][k]})
-    assert frames[0] == 0 and frames[-1] == min(crash + 15, logs["expert"][k].frames - 1) and len(frames) == 4

@@ -329,15 +329,26 @@ def check_threshold_rule(rule, name: str = "eval.drive_threshold", rules=THRESHO
     return value
 
 
+SELECT_OBJECTIVES = ("safe_success", "success")  # eval.drive_select_objective (best_factor)
+
+
 def check_select_factors(factors, name: str = "eval.drive_select_factors") -> list[float]:
-    """``val_drive``'s brake-rate factors: a non-empty list of numbers > 0, or a ValueError naming it."""
+    """``val_drive``'s brake-rate factors: a list of numbers > 0 that holds 1.0 (``val_rate``'s
+    candidate, the reference of ``safe_success``), or a ValueError naming it."""
     try:
         values = [float(f) for f in factors]
     except (TypeError, ValueError):
         values = []
-    if not values or not all(math.isfinite(v) and v > 0 for v in values) or isinstance(factors, (str, bytes)):
-        raise ValueError(f"{name} must be a non-empty list of brake-rate factors > 0, got {factors!r}")
+    if (not values or not all(math.isfinite(v) and v > 0 for v in values) or isinstance(factors, (str, bytes))
+            or 1.0 not in values):
+        raise ValueError(f"{name} must be a list of brake-rate factors > 0 that holds 1.0 (val_rate's), got {factors!r}")
     return values
+
+
+def check_select_objective(objective, name: str = "eval.drive_select_objective") -> str:
+    if objective not in SELECT_OBJECTIVES:
+        raise ValueError(f"{name} must be one of {list(SELECT_OBJECTIVES)}, got {objective!r}")
+    return str(objective)
 
 
 def _validation_split(cfg, val, rule: str):
@@ -383,10 +394,10 @@ def select_threshold(cfg, model, corruption, val=None, frames: int | None = None
     the model brakes on the validation frames f times as often as the expert does there (f = 1 is
     ``val_rate``'s); the model drives the first ``eval.drive_select_trails`` validation trails
     (``eval.drive_frames`` steps, the validation corruption stream) with each, and the candidate
-    with the highest success rate wins, ties to the fewer collisions, then to the factor nearest 1.
+    that ``best_factor`` ranks first under ``eval.drive_select_objective`` wins (the most finished
+    trails; with ``safe_success``, the default, among those colliding no more than ``val_rate``'s).
     Open-loop rate matching leaves a closed-loop ego that brakes too often (docs/closed_loop.md);
-    this trades a few collisions for finished trails where the model's collisions are rare, on
-    validation trails only. Returns the threshold and what ``drive.json`` records of the choice
+    this looks for a threshold that finishes more trails, on validation trails only. Returns the threshold and what ``drive.json`` records of the choice
     (``select_f<factor>_*``: each candidate's threshold, success, collision and progress)."""
     from trainers.trainer import validation_probs
     from a2maml.metrics import rate_matched_threshold
@@ -413,16 +424,24 @@ def select_threshold(cfg, model, corruption, val=None, frames: int | None = None
         rows[f] = summarize(logs, expert_logs)
         record.update({f"select_f{f:g}_threshold": cut,
                        **{f"select_f{f:g}_{k}": rows[f][k] for k in ("success_rate", "collision_rate", "progress")}})
-    factor = best_factor(rows)
+    objective = check_select_objective(cfg.eval.drive_select_objective)
+    factor = best_factor(rows, objective)
     record.update({"select_trails": trails, "select_factors": ",".join(f"{f:g}" for f in factors),
-                   "model_threshold_factor": factor})
+                   "select_objective": objective, "model_threshold_factor": factor})
     return cuts[factors.index(factor)], record
 
 
-def best_factor(rows: dict[float, dict]) -> float:
-    """``val_drive``'s choice among candidates (brake-rate factor -> ``summarize`` row): the highest
-    success rate, ties to the fewer collisions, then to the factor nearest 1 (``val_rate``'s)."""
-    return max(rows, key=lambda f: (rows[f]["success_rate"], -rows[f]["collision_rate"], -abs(math.log(f))))
+def best_factor(rows: dict[float, dict], objective: str = "safe_success") -> float:
+    """``val_drive``'s choice among candidates (brake-rate factor -> ``summarize`` row, 1.0 among
+    them): the highest success rate, ties to the fewer collisions, then to the factor nearest 1
+    (``val_rate``'s). ``safe_success`` considers only the candidates that collide no more often than
+    ``val_rate``'s: a lower threshold finishes more trails by braking less, and part of what it stops
+    braking for are real hazards (docs/closed_loop.md); ``success`` considers every candidate."""
+    check_select_objective(objective)
+    if 1.0 not in rows:
+        raise ValueError("val_drive's candidates must hold the factor 1.0 (val_rate's)")
+    allowed = [f for f in rows if objective == "success" or rows[f]["collision_rate"] <= rows[1.0]["collision_rate"]]
+    return max(allowed, key=lambda f: (rows[f]["success_rate"], -rows[f]["collision_rate"], -abs(math.log(f))))
 
 
 def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,

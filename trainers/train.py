@@ -162,10 +162,12 @@ def check_run_config(cfg: DictConfig) -> None:
         if not ok:
             raise ValueError(f"{name} must be {need}, got {OmegaConf.select(cfg, name)!r}")
     check_allocator(t.allocator)
-    from trainers.drive import DAGGER_THRESHOLD_RULES, THRESHOLD_RULES, check_select_factors, check_threshold_rule
+    from trainers.drive import (DAGGER_THRESHOLD_RULES, THRESHOLD_RULES, check_select_factors,
+                                check_select_objective, check_threshold_rule)
 
     check_threshold_rule(str(cfg.eval.drive_threshold), "eval.drive_threshold")
     check_select_factors(cfg.eval.drive_select_factors)
+    check_select_objective(cfg.eval.drive_select_objective)
     if t.dagger_rounds:
         from trainers.dagger import check_dagger
 
@@ -419,6 +421,7 @@ def closed_loop(cfg: DictConfig, run_dir: Path) -> dict | None:
     trails, frames = int(cfg.eval.drive_trails), int(cfg.eval.drive_frames)
     rule, select_trails = str(cfg.eval.drive_threshold), int(cfg.eval.drive_select_trails)
     select_factors = ",".join(f"{float(f):g}" for f in cfg.eval.drive_select_factors)
+    objective = str(cfg.eval.drive_select_objective)
     if path.is_file():
         try:
             stored = json.loads(path.read_text())
@@ -427,13 +430,15 @@ def closed_loop(cfg: DictConfig, run_dir: Path) -> dict | None:
         if (stored.get("fingerprint") == fingerprint(cfg) and stored.get("model_trails") == trails
                 and stored.get("frames") == frames and stored.get("model_threshold_rule") == rule
                 and (rule != "val_drive" or (stored.get("select_trails") == select_trails
-                                             and stored.get("select_factors") == select_factors))):
+                                             and stored.get("select_factors") == select_factors
+                                             and stored.get("select_objective") == objective))):
             return stored
     started = time.perf_counter()
     # this config's evaluation settings, not those stored with the run (a skip_done hit may bring others)
     result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=rule,
                        overrides=(f"eval.drive_select_trails={select_trails}",
-                                  f"eval.drive_select_factors=[{select_factors}]"))
+                                  f"eval.drive_select_factors=[{select_factors}]",
+                                  f"eval.drive_select_objective={objective}"))
     log.info("closed loop (%d trails x %d frames, %.1f s): collision %.3f, success %.3f, progress %.2f -> %s",
              trails, frames, time.perf_counter() - started, result["model_collision_rate"],
              result["model_success_rate"], result["model_progress"], path)
