@@ -59,6 +59,13 @@ def test_a_tiny_run_drives_deterministically_and_writes_its_files(tmp_path, data
     drive_run(run_dir, "expert", trails=2, frames=12)
     stored = json.loads((run_dir / "drive.json").read_text())
     assert "model_progress" in stored and stored["expert_collision_rate"] == 0.0  # policies add up in one file
+    # a reference pass defaults to the trails the drive after training takes (eval.drive_trails), and
+    # one on other trails than the model rows' drops those rows: one drive.json, one set of trails
+    drive_run(run_dir, "never_brake", frames=12, out=tmp_path / "refs", overrides=("eval.drive_trails=1",))
+    assert json.loads((tmp_path / "refs" / "drive.json").read_text())["never_brake_trails"] == 1
+    drive_run(run_dir, "never_brake", trails=1, frames=12, out=tmp_path / "again")
+    refs = json.loads((tmp_path / "again" / "drive.json").read_text())
+    assert refs["never_brake_trails"] == refs["expert_trails"] == 1 and not any(k.startswith("model_") for k in refs)
     rows = (run_dir / "drive_model.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("trail,seed,frames")
     # the trails driven in two forked processes: every trail keeps its index and its corruption draws

@@ -1,7 +1,7 @@
 """Closed-loop driving (issue 16): a trained model brakes the ego on the run's held-out test trails.
 
     python -m trainers.drive run=<run dir> [policy=model|expert|never_brake|always_brake]
-                             [trails=<n, default the run's data.test_trails>] [frames=100] [out=<dir, default the run dir>]
+                             [trails=<n, default the run's eval.drive_trails>] [frames=100] [out=<dir, default the run dir>]
                              [workers=<n, default 1: processes that drive shards of the trails>]
 
 The test trails of the run's scenario (the seeds of its test split) are replayed in the built-in
@@ -468,7 +468,9 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     sim_cfg = typed(cfg.scenario.sim, SimConfig)
     sim_cfg.episode_length = int(frames)
     check_config(cfg.scenario.name, sim_cfg)
-    n = int(cfg.data.test_trails) if trails is None else int(trails)
+    # the drive after training's own default, so that a later pass of another policy lands on the
+    # same trails as the model rows already in drive.json
+    n = int(cfg.eval.drive_trails) if trails is None else int(trails)
     if n < 1:
         raise SystemExit(f"a2maml-drive: trails must be >= 1, got {n}")
     if split not in SPLITS:
@@ -513,6 +515,12 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     result = read_metrics(path.read_text()) if path.is_file() else {}
     if policy == "model":  # a new model pass replaces the record of an earlier pass's threshold choice
         result = {k: v for k, v in result.items() if not k.startswith(SELECT_KEYS)}
+    elif result.get("model_trails") not in (None, n) or result.get("frames") not in (None, int(frames)):
+        # this pass rewrites the reference rows on other trails than the model's: one drive.json holds
+        # one set of trails, so the model rows go (drive the model again on these trails to get them back)
+        print(f"a2maml-drive: {path} held model rows on {result.get('model_trails')} trails x {result.get('frames')} "
+              f"frames; this {policy} pass drives {n} x {frames}, so they are dropped", file=sys.stderr)
+        result = {k: v for k, v in result.items() if not k.startswith(("model_", "fingerprint", *SELECT_KEYS))}
     result.update(metrics)
     if policy == "model":  # which trained model drove: a retrained run invalidates the model rows
         from trainers.train import fingerprint
