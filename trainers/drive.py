@@ -346,6 +346,7 @@ def check_select_factors(factors, name: str = "eval.drive_select_factors") -> li
 
 
 def check_select_objective(objective, name: str = "eval.drive_select_objective") -> str:
+    """``val_drive``'s objective, one of SELECT_OBJECTIVES, or a ValueError naming the key."""
     if objective not in SELECT_OBJECTIVES:
         raise ValueError(f"{name} must be one of {list(SELECT_OBJECTIVES)}, got {objective!r}")
     return str(objective)
