@@ -22,11 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from a2maml.data.generate import trail_seed  # noqa: E402
 from a2maml.data.sources import load_data  # noqa: E402
-from a2maml.metrics import rate_matched_threshold  # noqa: E402
 from a2maml.sim import SimConfig  # noqa: E402
-from trainers.drive import SELECT_OBJECTIVES, best_factor, drive, reference_logs, summarize  # noqa: E402
+from trainers.drive import (SELECT_OBJECTIVES, best_factor, candidate_thresholds, drive,  # noqa: E402
+                            reference_logs, summarize)
 from trainers.experiment import load_run, typed  # noqa: E402
-from trainers.trainer import TEST_STREAM, VAL_STREAM, validation_probs  # noqa: E402
+from trainers.trainer import TEST_STREAM, VAL_STREAM  # noqa: E402
 
 KEYS = ("success_rate", "collision_rate", "progress", "false_brake_rate")
 
@@ -45,8 +45,7 @@ def check_run(run_dir: Path, factors=None, select: int | None = None, check: int
     test = int(cfg.eval.drive_trails if test is None else test)
     frames = int(cfg.eval.drive_frames if frames is None else frames)
     val = load_data(cfg.data, cfg.scenario).val
-    probs, labels = validation_probs(model, val, corruption, next(model.parameters()).device)
-    cuts = {f: rate_matched_threshold(probs, labels, factor=f) for f in factors}
+    cuts = dict(zip(factors, candidate_thresholds(model, val, corruption, factors)))
     sim_cfg = typed(cfg.scenario.sim, SimConfig)
     sim_cfg.episode_length = frames
     scenario, seed, cache = cfg.scenario.name, int(cfg.data.seed), cfg.data.get("cache_dir")

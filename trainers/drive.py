@@ -398,21 +398,15 @@ def select_threshold(cfg, model, corruption, val=None, frames: int | None = None
     that ``best_factor`` ranks first under ``eval.drive_select_objective`` wins (the most finished
     trails; with ``safe_success``, the default, among those colliding no more than ``val_rate``'s).
     Open-loop rate matching leaves a closed-loop ego that brakes too often (docs/closed_loop.md);
-    this looks for a threshold that finishes more trails, on validation trails only. Returns the threshold and what ``drive.json`` records of the choice
-    (``select_f<factor>_*``: each candidate's threshold, success, collision and progress)."""
-    from trainers.trainer import validation_probs
-    from a2maml.metrics import rate_matched_threshold
-
+    this looks for a threshold that finishes more trails, on validation trails only. Returns the
+    threshold and what ``drive.json`` records of the choice (``select_f<factor>_*``: each
+    candidate's threshold, success, collision and progress)."""
     factors = check_select_factors(cfg.eval.drive_select_factors)
+    objective = check_select_objective(cfg.eval.drive_select_objective)  # before the drives, not after
     trails = int(cfg.eval.drive_select_trails)
     if trails < 1:
         raise ValueError(f"eval.drive_select_trails must be an integer >= 1, got {trails!r}")
-    val = _validation_split(cfg, val, "val_drive")
-    probs, labels = validation_probs(model, val, corruption, next(model.parameters()).device)
-    try:
-        cuts = [rate_matched_threshold(probs, labels, factor=f) for f in factors]
-    except ValueError as err:
-        raise ValueError(f"eval.drive_threshold=val_drive: {err}, or a fixed threshold") from None
+    cuts = candidate_thresholds(model, _validation_split(cfg, val, "val_drive"), corruption, factors)
     sim_cfg = typed(cfg.scenario.sim, SimConfig)
     sim_cfg.episode_length = int(cfg.eval.drive_frames if frames is None else frames)
     check_config(cfg.scenario.name, sim_cfg)
@@ -425,11 +419,23 @@ def select_threshold(cfg, model, corruption, val=None, frames: int | None = None
         rows[f] = summarize(logs, expert_logs)
         record.update({f"select_f{f:g}_threshold": cut,
                        **{f"select_f{f:g}_{k}": rows[f][k] for k in ("success_rate", "collision_rate", "progress")}})
-    objective = check_select_objective(cfg.eval.drive_select_objective)
     factor = best_factor(rows, objective)
     record.update({"select_trails": trails, "select_factors": ",".join(f"{f:g}" for f in factors),
                    "select_objective": objective, "model_threshold_factor": factor})
     return cuts[factors.index(factor)], record
+
+
+def candidate_thresholds(model, val, corruption, factors) -> list[float]:
+    """``val_drive``'s candidates: per factor f, the threshold at which ``model`` brakes on the
+    validation frames (their own corruption draws) f times as often as the expert does there."""
+    from a2maml.metrics import rate_matched_threshold
+    from trainers.trainer import validation_probs
+
+    probs, labels = validation_probs(model, val, corruption, next(model.parameters()).device)
+    try:
+        return [rate_matched_threshold(probs, labels, factor=f) for f in factors]
+    except ValueError as err:
+        raise ValueError(f"eval.drive_threshold=val_drive: {err}, or a fixed threshold") from None
 
 
 def best_factor(rows: dict[float, dict], objective: str = "safe_success") -> float:
