@@ -200,6 +200,15 @@ def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
     text = "\n".join(closed_loop_checks(aggregate(tied)))
     assert ("Overtaking, p = 0.3: A2MAML has the lowest collision rate of 2 methods: holds (A2MAML 10.0 %, lowest of "
             "the others Single-Agent 10.0 %, tied)") in text
+    assert "each ablation" not in text  # no ablation drove: no Table-2 line
+    # Table 2 in closed loop: a line only once every ablation drove; a tie with one ablation does not hold
+    abl = [r("a2maml", 0, 0.10, 0.9), r("a2maml_wo_selection", 0, 0.20, 0.8), r("a2maml_wo_bayesian", 0, 0.30, 0.7)]
+    assert "each ablation" not in "\n".join(closed_loop_checks(aggregate(abl)))
+    text = "\n".join(closed_loop_checks(aggregate(abl + [r("a2maml_wo_both", 0, 0.40, 0.6)])))
+    assert ("Left Turn, p = 0.3: full A2MAML collides less often than each ablation: holds (collision % A2MAML 10.0, "
+            "w/o Active selection 20.0, w/o Bayesian fusion 30.0, w/o both 40.0)") in text
+    text = "\n".join(closed_loop_checks(aggregate(abl + [r("a2maml_wo_both", 0, 0.10, 0.6)])))
+    assert "full A2MAML collides less often than each ablation: **does not hold**" in text
 
 
 def test_paired_wins_skip_a_seed_whose_adr_is_undefined():

@@ -566,7 +566,8 @@ def closed_loop_table(agg, methods, p) -> list[str]:
 
 def closed_loop_checks(agg, p: float = 0.3) -> list[str]:
     """Issue 16's claims: A2MAML has the lowest collision rate of the paper's methods; its success
-    is at least 35 points above the single agent's (Coopernaut's gain over no V2V)."""
+    is at least 35 points above the single agent's (Coopernaut's gain over no V2V); and Table 2's
+    in closed loop: full A2MAML collides less often than each of its ablations."""
     def verdict(ok):
         return "holds" if ok else "**does not hold**"
 
@@ -587,6 +588,13 @@ def closed_loop_checks(agg, p: float = 0.3) -> list[str]:
             lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML's closed-loop success is at least 35 points above "
                          f"the single agent's: {verdict(gain >= 0.35)} ({succ['a2maml'] * 100:.1f} vs "
                          f"{succ['single_agent'] * 100:.1f} %)")
+    for s in SCENARIOS:  # Table 2 in closed loop: every ablation must have driven, or the line is left out
+        coll = {m: agg.get((m, s, p), {}).get("model_collision_rate") for m in TABLE2}
+        if all(v is not None for v in coll.values()):
+            worst_gap = min(coll[m][0] - coll["a2maml"][0] for m in TABLE2[1:])
+            lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: full A2MAML collides less often than each ablation: "
+                         f"{verdict(worst_gap > 0)} (collision % "
+                         + ", ".join(f"{TITLES[m]} {v[0] * 100:.1f}" for m, v in coll.items()) + ")")
     return lines
 
 
