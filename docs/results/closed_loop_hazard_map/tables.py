@@ -11,8 +11,10 @@ from pathlib import Path
 
 root = Path(__file__).resolve().parent / "runs"
 SC = ("overtaking", "left_turn", "red_light")
-NAMES = {"single_agent": "single agent", "a2maml": "A2MAML", "blind": "sensor-blind", "who2com": "Who2com",
-         "when2com": "When2com", "v2vnet": "V2VNet", "v2x_vit": "V2X-ViT"}
+NAMES = {"single_agent": "single agent", "a2maml": "A2MAML", "who2com": "Who2com", "when2com": "When2com",
+         "v2vnet": "V2VNet", "v2x_vit": "V2X-ViT", "a2maml_wo_selection": "A2MAML w/o selection",
+         "a2maml_wo_bayesian": "A2MAML w/o Bayesian fusion", "a2maml_wo_both": "A2MAML w/o both",
+         "blind": "sensor-blind"}  # the table's row order
 rows = collections.defaultdict(list)
 refs = collections.defaultdict(list)
 for f in glob.glob(f"{root}/*/*/p0.3/seed*/drive.json"):
@@ -29,7 +31,9 @@ for ref in ("expert", "never_brake", "always_brake"):
         v = set((round(c * 100), round(x * 100)) for c, x in refs[(ref, s)])
         cells.append(" or ".join(f"{c} / {x}" for c, x in sorted(v)))
     print(f"| {ref.replace('_', ' ')} (no model) | " + " | ".join(cells) + " |")
-for m in ("single_agent", "a2maml", "who2com", "when2com", "v2vnet", "v2x_vit", "blind"):
+for m in NAMES:
+    if not any((m, s) in rows for s in SC):  # an ablation not driven yet
+        continue
     cells = []
     for s in SC:
         r = rows.get((m, s), [])
