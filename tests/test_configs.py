@@ -230,3 +230,18 @@ def test_scenario_sim_lookout_off_keeps_the_fingerprint_of_runs_without_the_key(
         assert fingerprint(compose_config(off)) == without_key(off)
     on = ["scenario=left_turn", "scenario.sim.lookout=true"]
     assert fingerprint(compose_config(on)) != without_key(on)
+
+
+def test_encoder_rgb_u_hidden_at_zero_keeps_the_fingerprint_of_runs_without_the_key():
+    """encoder.rgb.u_hidden came in session 29: 0 (the linear head) hashes as a run directory
+    without the key; a hidden layer is a different result."""
+    from trainers.train import fingerprint
+
+    def without_key(overrides):
+        cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
+        del cfg.encoder.rgb["u_hidden"]
+        return fingerprint(cfg)
+
+    assert fingerprint(compose_config([])) == without_key([])
+    on = ["encoder.rgb.u_hidden=64"]
+    assert fingerprint(compose_config(on)) != without_key(on)

@@ -485,3 +485,23 @@ def test_u_stats_is_built_into_the_model_and_refused_where_it_cannot_apply():
     assert torch.isfinite(out.get(C.LOGIT)).all()
     with pytest.raises(ValueError, match="encoder.rgb.u_stats"):
         build("a2maml", 3, ["encoder/rgb=resnet18", "encoder.feature_dim=512", "encoder.rgb.u_stats=true"])
+
+
+def test_u_hidden_puts_a_relu_layer_in_u_only_and_refuses_a_negative_width():
+    """encoder.rgb.u_hidden: u's head gets one hidden ReLU layer (u can then be non-monotone in the
+    image statistics); f's head and the backbone are untouched; 0 is the linear head of earlier runs."""
+    linear = build("a2maml", 3, [])
+    hidden = build("a2maml", 3, ["encoder.rgb.u_hidden=32"])
+    enc_l, enc_h = (next(m for m in mdl.modules() if isinstance(m, S.GaussianEncoder) and m.modality == "rgb")
+                    for mdl in (linear, hidden))
+    assert isinstance(enc_l.head.log_var, torch.nn.Linear)
+    first, act, last = enc_h.head.log_var
+    assert isinstance(act, torch.nn.ReLU) and first.out_features == 32 == last.in_features
+    assert first.in_features == enc_l.head.log_var.in_features and last.out_features == enc_l.head.log_var.out_features
+    assert enc_h.head.mean.weight.shape == enc_l.head.mean.weight.shape
+    out = hidden(random_batch(batch=3, agents=3))
+    assert torch.isfinite(out.get(C.LOGIT)).all()
+    u = out.get(C.log_var_key("rgb"))
+    assert (u.abs() <= enc_h.bound).all()
+    with pytest.raises(ValueError, match="encoder.rgb.u_hidden"):
+        build("a2maml", 3, ["encoder.rgb.u_hidden=-1"])

@@ -58,7 +58,7 @@ _NOT_RESULTS = ("trainer.progress", "trainer.device", "trainer.num_threads", "tr
 # keys added after runs were published, with the value that reproduces those runs: at that value
 # a key is left out of the fingerprint, so earlier runs (whose config.yaml lacks it) keep theirs
 # and skip_done / resume / evaluation still find them; any other value is a different result
-_ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False,
+_ADDED_KEYS = {"method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False, "encoder.rgb.u_hidden": 0,
                "method.selection_supervision_balanced": False, "method.clean_pass_sources": "all",
                "method.selection_target": "corrupted", "method.selection_error_threshold": 1.0,
                "corruption.message_p": 0.0, "scenario.sim.lookout": False,

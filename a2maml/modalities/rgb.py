@@ -22,6 +22,7 @@ class CameraEncoderConfig:
     widths: list[int] = field(default_factory=lambda: [16, 32, 64])  # small_cnn's conv widths
     weights_path: str | None = None  # resnet18: a local torchvision state_dict file (ImageNet weights)
     u_stats: bool = False  # small_cnn: u also reads each block's spatial mean and std (docs/method.md)
+    u_hidden: int = 0  # width of a hidden ReLU layer in u's head; 0 = linear (docs/method.md, session 29)
 
 
 @register_modality
@@ -38,7 +39,8 @@ class Camera(Modality):
             raise ValueError(f"{C.RGB_PIXELS}: expected 3 colour channels [B, A, 3, H, W], got {tuple(pixels.shape)}")
 
     def backbone_kwargs(self, cfg, norm):
-        return dict(widths=cfg.widths, weights_path=cfg.weights_path, norm=norm, u_stats=cfg.u_stats)
+        return dict(widths=cfg.widths, weights_path=cfg.weights_path, norm=norm, u_stats=cfg.u_stats,
+                    u_hidden=cfg.u_hidden)
 
     def prepare(self, td, cfg, ego_frame, rows=None):
         x = td.get(C.RGB_PIXELS).flatten(0, 1)

@@ -63,7 +63,8 @@ class SmallCNN(nn.Module):
 
     name = "small_cnn"
 
-    def __init__(self, widths: Sequence[int] = (16, 32, 64), norm: str = "batch", u_stats: bool = False, **_):
+    def __init__(self, widths: Sequence[int] = (16, 32, 64), norm: str = "batch", u_stats: bool = False,
+                 u_hidden: int = 0, **_):
         super().__init__()
         layers, c_in = [], 3
         for c_out in widths:
@@ -73,6 +74,7 @@ class SmallCNN(nn.Module):
         self.out_dim = c_in
         self.u_stats = u_stats
         self.stats_dim = 2 * sum(widths) if u_stats else 0
+        self.u_hidden = u_hidden  # read by GaussianHead
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x = pixels.contiguous(memory_format=torch.channels_last)
@@ -97,7 +99,7 @@ class ResNet18(nn.Module):
 
     name = "resnet18"
 
-    def __init__(self, weights_path: str | None = None, u_stats: bool = False, **_):
+    def __init__(self, weights_path: str | None = None, u_stats: bool = False, u_hidden: int = 0, **_):
         super().__init__()
         from torchvision.models import resnet18
 
@@ -112,6 +114,7 @@ class ResNet18(nn.Module):
         self.net = net
         self.out_dim = 512
         self.stats_dim = 0
+        self.u_hidden = u_hidden  # read by GaussianHead
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.net(pixels)
@@ -374,13 +377,19 @@ class GaussianHead(nn.Module):
     u is kept in [-bound, bound] by ``bound * tanh(raw / bound)`` (identity near 0),
     so exp(-u) never overflows; see docs/method.md for why u needs a bound.
     A backbone with ``stats_dim`` > 0 appends image statistics after its ``in_dim`` feature:
-    f reads the feature only, u the feature and the statistics.
+    f reads the feature only, u the feature and the statistics. ``hidden`` > 0 puts one ReLU layer
+    of that width in u's head: a linear u must rank every corruption along one direction of the
+    statistics, while noise raises the fine scales' energy, blackout removes it and blur lowers it
+    a little, so "far from a clean image" is not linear in them (docs/method.md, session 29).
     """
 
-    def __init__(self, in_dim: int, feature_dim: int, bound: float, stats_dim: int = 0):
+    def __init__(self, in_dim: int, feature_dim: int, bound: float, stats_dim: int = 0, hidden: int = 0):
         super().__init__()
+        if not isinstance(hidden, int) or isinstance(hidden, bool) or hidden < 0:
+            raise ValueError(f"encoder.rgb.u_hidden must be an integer >= 0 (0 = a linear u head), got {hidden!r}")
         self.mean = nn.Linear(in_dim, feature_dim)
-        self.log_var = nn.Linear(in_dim + stats_dim, feature_dim)
+        self.log_var = nn.Linear(in_dim + stats_dim, feature_dim) if hidden == 0 else nn.Sequential(
+            nn.Linear(in_dim + stats_dim, hidden), nn.ReLU(), nn.Linear(hidden, feature_dim))
         self.in_dim = in_dim
         self.bound = bound
 

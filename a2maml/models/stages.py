@@ -96,7 +96,8 @@ class GaussianEncoder(Stage):
             self.map_shape = self.head.shape  # (C, h, w): f and u are maps, flattened to C*h*w
             feature_dim = self.head.out_features
         else:
-            self.head = GaussianHead(backbone.out_dim, feature_dim, bound, getattr(backbone, "stats_dim", 0))
+            self.head = GaussianHead(backbone.out_dim, feature_dim, bound, getattr(backbone, "stats_dim", 0),
+                                     getattr(backbone, "u_hidden", 0))
             self.map_shape = None
         self.bound = bound
         self.sample = sample

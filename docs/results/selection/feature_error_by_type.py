@@ -28,13 +28,17 @@ for e in encs:
     have = (cor.get(C.available_key(m)) & cor.get(C.VALID))
     have_c = (clean_td.get(C.available_key(m)) & clean_td.get(C.VALID))
     sp = clean_spread(fc, have_c)
-    err = ((f - fc) ** 2 / sp).mean(-1)
+    err = ((f - fc) ** 2 / sp).flatten(2).mean(-1)  # per source [B, A]: vectors and maps alike
     kind = cor.get(C.corruption_type_key(m)).long()
-    u = a.get(C.log_var_key(m)).mean(-1)
+    u = a.get(C.log_var_key(m)).flatten(2).mean(-1)  # rho, the token
     print(m, "spread", float(sp))
     for k in [-1] + list(range(len(CORRUPTION_TYPES[m]))):
         sel = have_c & (kind == k)
         if sel.sum() == 0: continue
         x = err[sel]; name = "clean" if k < 0 else CORRUPTION_TYPES[m][k]
         q = torch.quantile(x, torch.tensor([0.1, 0.5, 0.9]))
-        print(f"  {name:15s} n={int(sel.sum()):5d} err q10/50/90 {q[0]:.3f} {q[1]:.3f} {q[2]:.3f}  rho {float(u[sel].mean()):.2f}  frac<1 {float((x<1).float().mean()):.2f}")
+        # does the token follow the error it is trained on? Spearman's rank correlation within the type
+        rank = lambda v: v.argsort().argsort().float()
+        r = float(torch.corrcoef(torch.stack([rank(x), rank(u[sel])]))[0, 1]) if k >= 0 and sel.sum() > 2 else float("nan")
+        print(f"  {name:15s} n={int(sel.sum()):5d} err q10/50/90 {q[0]:.3f} {q[1]:.3f} {q[2]:.3f}  rho {float(u[sel].mean()):.2f}"
+              f"  frac<1 {float((x<1).float().mean()):.2f}  spearman(err, rho) {r:+.2f}")
