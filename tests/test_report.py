@@ -253,3 +253,21 @@ def test_gather_takes_the_matched_metrics_from_controls_json(tmp_path):
     assert runs[0]["matched_adr"] == 0.7 and runs[0]["matched_threshold"] == 0.6
     assert runs[0]["adr"] == 0.5, "controls.json never overrides metrics.json"
     assert "matched_adr" not in runs[1], "another config's controls are not read"
+
+
+def test_the_noise_figure_adds_the_closed_loop_row_once_the_runs_drove(tmp_path):
+    """fig_noise.png: ADR against p; a second row of closed-loop collision rates only when runs
+    drove; no figure with a single p (a single agent at one p beside them changes neither)."""
+    from trainers.report import aggregate, noise_figure
+
+    def r(method, p, seed, drove):
+        run = {"method": method, "scenario": "overtaking", "p": p, "seed": seed, "adr": 0.6 - p / 2}
+        return {**run, "model_collision_rate": p / 4} if drove else run
+
+    grid = [(m, p, s) for m in ("a2maml", "v2x_vit") for p in (0.3, 0.7) for s in (0, 1)]
+    assert noise_figure(aggregate([r(m, 0.3, s, True) for m, _, s in grid]), tmp_path / "one.png") == []
+    assert not (tmp_path / "one.png").exists()
+    assert noise_figure(aggregate([r(*g, False) for g in grid]), tmp_path / "open.png") == ["adr"]
+    runs = [r(*g, True) for g in grid] + [r("single_agent", 0.3, 0, True)]
+    assert noise_figure(aggregate(runs), tmp_path / "drove.png") == ["adr", "model_collision_rate"]
+    assert (tmp_path / "open.png").stat().st_size > 0 and (tmp_path / "drove.png").stat().st_size > 0

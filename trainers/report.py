@@ -10,7 +10,8 @@ std), and writes into ``--out`` (default: the directory itself):
   its ``metrics.json`` lacks), and the list of runs that are missing or failed
   (expected grid from Hydra's ``multirun.yaml``);
 * ``table1.tex``, ``table2.tex``;
-* ``fig_noise.png``: ADR against p per scenario, with error bars (Figure 4);
+* ``fig_noise.png``: ADR against p per scenario, with error bars (Figure 4), and the closed-loop
+  collision rate under it once the runs drove; the single agent dashed where it has two p or more;
 * ``fig_selection.png``: a qualitative example like Figure 3 from an A2MAML run.
 * ``fig_filmstrip_<scenario>.png``: every method driving one test trail (runs with checkpoints).
 
@@ -286,32 +287,47 @@ def latex_table(agg, methods, p, caption) -> str:
         *rows, r"\bottomrule\end{tabular}\end{table*}", ""])
 
 
-def noise_figure(agg, path: Path, methods=("a2maml", "v2x_vit")) -> bool:
+NOISE_ROWS = (("adr", "ADR (%)"), ("model_collision_rate", "closed-loop collision (%)"))
+
+
+def noise_figure(agg, path: Path, methods=("a2maml", "v2x_vit"), reference="single_agent") -> list[str]:
+    """Figure 4: per scenario, each metric of ``NOISE_ROWS`` that the runs have (ADR; the closed-loop
+    collision rate once they drove) against p, mean +- std over seeds, with the single agent dashed
+    as the reference where it was run at two p or more. Returns the metrics drawn ([] = no figure:
+    fewer than two p)."""
     ps = sorted({k[2] for k in agg if k[0] in methods})
     if len(ps) < 2:
-        return False
+        return []
+    drawn = [(m, label) for m, label in NOISE_ROWS
+             if any(agg.get((k, s, p), {}).get(m) for k in methods for s in SCENARIOS for p in ps)]
+    if not drawn:
+        return []
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
-    for ax, s in zip(axes, SCENARIOS):
-        for m in methods:
-            pts = [(p, agg[(m, s, p)]["adr"]) for p in ps if (m, s, p) in agg and agg[(m, s, p)]["adr"]]
-            if pts:
+    fig, axes = plt.subplots(len(drawn), 3, figsize=(12, 3.4 * len(drawn)), squeeze=False)
+    lines = [*methods, reference]
+    for (metric, label), row in zip(drawn, axes):
+        for ax, s in zip(row, SCENARIOS):
+            for m in lines:
+                pts = [(p, agg[(m, s, p)][metric]) for p in ps if agg.get((m, s, p), {}).get(metric)]
+                if len(pts) < (2 if m == reference else 1):
+                    continue
+                style = dict(linestyle="--", color="0.5") if m == reference else {}
                 ax.errorbar([p for p, _ in pts], [a[0] * 100 for _, a in pts], yerr=[a[1] * 100 for _, a in pts],
-                            marker="o", capsize=3, label=TITLES.get(m, m))
-        ax.set_title(SCENARIO_TITLES[s])
-        ax.set_xlabel("corruption probability p")
-        ax.set_ylabel("ADR (%)")
-        ax.set_xticks(ps)
-        ax.grid(alpha=0.3)
-    axes[0].legend()
+                            marker="o", capsize=3, label=TITLES.get(m, m), **style)
+            ax.set_title(SCENARIO_TITLES[s])
+            ax.set_xlabel("corruption probability p")
+            ax.set_ylabel(label)
+            ax.set_xticks(ps)
+            ax.grid(alpha=0.3)
+        row[0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return True
+    return [m for m, _ in drawn]
 
 
 def _mean(agg, key, metric="adr"):
@@ -900,8 +916,10 @@ def _diagnostic_sections(agg: dict) -> list[str]:
 def _figure_sections(out: Path, runs: list, agg: dict, qualitative: bool) -> list[str]:
     """The noise figure and, with ``qualitative``, the selection and uncertainty figures of an A2MAML run."""
     lines = []
-    if noise_figure(agg, out / "fig_noise.png"):
-        lines += ["## ADR against corruption probability", "", "![noise](fig_noise.png)", ""]
+    drawn = noise_figure(agg, out / "fig_noise.png")
+    if drawn:
+        title = "ADR" + (" and closed-loop collisions" if "model_collision_rate" in drawn else "")
+        lines += [f"## {title} against corruption probability", "", "![noise](fig_noise.png)", ""]
     if qualitative:
         a2 = [r for r in runs if r["method"] == "a2maml"]
         if a2:
