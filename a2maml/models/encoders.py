@@ -380,7 +380,9 @@ class GaussianHead(nn.Module):
     f reads the feature only, u the feature and the statistics. ``hidden`` > 0 puts one ReLU layer
     of that width in u's head: a linear u must rank every corruption along one direction of the
     statistics, while noise raises the fine scales' energy, blackout removes it and blur lowers it
-    a little, so "far from a clean image" is not linear in them (docs/method.md, session 29).
+    a little, so "far from a clean image" need not be linear in them. Tried for motion blur at p = 0.7,
+    it did not help: the linear head was not the limit, the data term's weight was (docs/method.md,
+    session 29); kept as an option, off.
     """
 
     def __init__(self, in_dim: int, feature_dim: int, bound: float, stats_dim: int = 0, hidden: int = 0):
