@@ -1,10 +1,10 @@
 """Per corruption type, how far the corruption moves a trained run's features (session 16): eval mode, the first
 512 test frames, (f - f_clean)^2 / the clean spread per source, quantiles, and the mean token.
 
-    python docs/results/selection/feature_error_by_type.py <run dir>
+    python benchmarks/diagnostics/feature_error_by_type.py <run dir>
 """
 import sys, torch
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3]))
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[2]))
 from a2maml import contract as C
 from a2maml.models import stages as S
 from a2maml.data.sources import load_data

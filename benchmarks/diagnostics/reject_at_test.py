@@ -1,6 +1,6 @@
 """Test-time rejection on trained runs (session 16): does rejecting corrupted sources help or hurt?
 
-    python docs/results/selection/reject_at_test.py <run dir> [<run dir> ...]
+    python benchmarks/diagnostics/reject_at_test.py <run dir> [<run dir> ...]
 
 Each run (a finished training run with its checkpoints/last.pt, e.g. an a2maml_wo_selection run of
 a sweep) is evaluated on its test split, under its own test corruption, with its own selection
@@ -9,7 +9,7 @@ stage and then with a stage that rejects the collaborator modalities of the name
 run paths as given) and prints one line per run.
 """
 import sys, json, torch
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3]))
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[2]))
 from a2maml import contract as C
 from a2maml.models import stages as S
 from a2maml.data.sources import load_data

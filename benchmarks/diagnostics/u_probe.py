@@ -1,6 +1,6 @@
 """Is motion blur visible in what the camera's u reads? (session 29, issue 15)
 
-    python docs/results/selection/u_probe.py <run dir> [--train-mode] [hidden ...]
+    python benchmarks/diagnostics/u_probe.py <run dir> [--train-mode] [hidden ...]
 
 For a trained run, the camera encoder is frozen in eval mode and u's head is refitted from
 scratch as a probe on what it reads (the pooled feature and, with u_stats, each block's spatial
@@ -14,7 +14,7 @@ run's trainer.batch_size frames, corrupted and clean passes apart, as feature_nl
 does), scored as before in eval mode. Prints one line per probe.
 """
 import sys, torch
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3]))
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[2]))
 from torchmetrics.functional.classification import binary_auroc
 from a2maml import contract as C
 from a2maml.models import stages as S
