@@ -38,7 +38,7 @@ class DataConfig:
     path: Optional[str] = None  # explicit dataset directory (required for autocast: the converted directory)
     progress: bool = True  # a progress bar while generating
     # which stored frames train and score: none = all; kinematics = as many brake as no-brake frames
-    # per (ego speed, zone distance) cell, so the ego's motion alone predicts nothing (issue 11)
+    # per (ego speed, zone distance) cell, so the ego's motion alone predicts nothing
     balance: BalanceConfig = field(default_factory=BalanceConfig)
 
 
@@ -88,7 +88,7 @@ class EvalConfig:
     shuffle_seed: int = 0  # seed of shuffle_meta's donor frames (the same for every run and method)
     # closed-loop driving after training (trainers/drive.py, docs/closed_loop.md): the run's model
     # brakes the ego on drive_trails test trails of drive_frames steps; writes drive.json
-    # a binding bandwidth budget (issue 15): the test metrics again with at most K collaborators
+    # a binding bandwidth budget: the test metrics again with at most K collaborators
     # per modality and frame, ranked by each of budget_ranks (models.stages.BUDGET_RANKS), written
     # as budget<K>_<rank>_<metric>; methods without a selection stage are skipped
     budgets: list[int] = field(default_factory=list)
@@ -130,7 +130,7 @@ MAX_DIRNAME = 120  # characters of a run directory's override part; file systems
 def short_dirname(overrides: str, world_size=1) -> str:
     """A run directory's override part (Hydra's ``job.override_dirname``), cut to MAX_DIRNAME
     characters with a hash of the whole, so many overrides never make a name the file system
-    refuses (issue 13: the README's examples at test size did) and two cut names never collide.
+    refuses and two cut names never collide.
     A DDP run (``WORLD_SIZE`` > 1) trains differently from the one-process run of its config, so
     it gets its own directory (``ddp<N>``) instead of replacing that run's results."""
     overrides = str(overrides or "")

@@ -1,5 +1,5 @@
-"""One process's place in a distributed run, from torchrun's or SLURM's environment (issue 17,
-docs/cluster.md).
+"""One process's place in a distributed run, from torchrun's or SLURM's environment
+(docs/cluster.md).
 
 Under ``srun -n N python -m trainers.train`` every SLURM task is one DDP rank, as under
 ``torchrun --nproc_per_node=N``: ``slurm_ddp_env`` translates SLURM's task variables into the

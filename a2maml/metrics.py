@@ -16,8 +16,8 @@
   sensors (methods that compute rho): whether u tells broken sensors apart.
 * rho_auroc_<m> / rho_auroc_<m>_<type> - AUROC of rho for telling corrupted from clean
   collaborator instances (linked, holding m), over all corruptions and per corruption type
-  (issue 15): 1 = every broken sensor gets a higher token than every clean one.
-* adr_onset, trail_detect, detect_lead - onset metrics (issue 16), see ``onset_metrics``:
+  1 = every broken sensor gets a higher token than every clean one.
+* adr_onset, trail_detect, detect_lead - onset metrics, see ``onset_metrics``:
   frame-level ADR is dominated by frames deep inside a brake episode, where the ego's own
   slowing says "braking"; these look at the start of each episode.
 """
@@ -133,7 +133,7 @@ class EvalMetrics:
         links = td.get(C.LINK) if links is None else links
         logit = td.get(C.LOGIT).float()
         if not bool(torch.isfinite(logit).all()):
-            # a NaN or Inf prediction is a broken model or input, never a score (issue 12, M12):
+            # a NaN or Inf prediction is a broken model or input, never a score:
             # torchmetrics would rank NaN logits as AUROC 1.0
             bad = int((~torch.isfinite(logit)).sum())
             raise ValueError(f"the model predicted {bad} non-finite logit(s) of {logit.numel()}; refusing to score "

@@ -1,4 +1,4 @@
-"""The training objective as modules (issue 14): each term reads named keys of the batch after a
+"""The training objective as modules: each term reads named keys of the batch after a
 method's pipeline and writes its ``loss_*`` entries (TorchRL's LossModule convention; the trainer
 sums them). A method builds its terms once, with every weight fixed at construction, so the batch
 flows one way: storage -> corruption -> pipeline -> objective and metrics.
@@ -9,7 +9,7 @@ flows one way: storage -> corruption -> pipeline -> objective and metrics.
                                   (not in the paper; method.hazard_map_weight)
     Eq8Uncertainty                Eq. 8's uncertainty term, made well-posed: u + exp(-u) - 1
     EvidenceUncertainty           a per-source information bottleneck (uncertainty_objective=evidence)
-    FeatureNLLUncertainty         u predicts how far corruption moved f (the default, issue 15)
+    FeatureNLLUncertainty         u predicts how far corruption moved f (the default)
     CommunicationLoss             the bandwidth price of what the policy accepts (not in the paper)
     SelectionSupervisionLoss      pi_theta learns the oracle's choice from the tokens (not in the paper)
 
@@ -210,7 +210,7 @@ class EvidenceUncertainty(_Uncertainty):
 
 
 class FeatureNLLUncertainty(_Uncertainty):
-    """``feature_nll`` (the default; issue 15): lambda x mean of eq.feature_nll, the Gaussian NLL
+    """``feature_nll`` (the default): lambda x mean of eq.feature_nll, the Gaussian NLL
     under u of the feature the same encoders give the uncorrupted input (``C.CLEAN``, the trainer's
     copy taken before the corruption), relative to the clean features' spread (``clean_spread``).
     The encoders are the method's own (held by reference, not registered twice); their clean pass

@@ -4,7 +4,7 @@ A training step on the quick preset allocates and frees tensors of several MB hu
 (the BEV encoder's activations and gradients at 64 x 48 cells for 128 clouds are 19 MB each). With
 glibc's defaults a block that large is taken from the kernel with mmap and given back on free, so
 every step touches fresh pages and pays a page fault per 4 KiB, which on this project's VM costs
-about a sixth of the step (docs/benchmarks.md, session 19). ``trainer.allocator=reuse`` (the
+about a sixth of the step (docs/benchmarks.md). ``trainer.allocator=reuse`` (the
 default) tells glibc to serve such blocks from its heap and keep freed memory for the next step:
 the same numbers, computed in the memory the last step used. ``system`` leaves glibc's defaults.
 PyTorch's CPU performance guide reaches the same end by preloading jemalloc or tcmalloc; this needs

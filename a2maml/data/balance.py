@@ -1,6 +1,6 @@
 """Kinematic balancing: frames chosen so that the ego's own motion carries no label information.
 
-Issue 11. The label is the expert's brake decision; it depends on where the ego is and how fast
+The label is the expert's brake decision; it depends on where the ego is and how fast
 it drives (the expert brakes only within reach of a commit zone, and waits at a stop line). So
 even with a behaviour policy that is not the expert, the ego's speed and its distance to the
 decision point predict the label without any sensor (measured: a small classifier on the ego's

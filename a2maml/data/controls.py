@@ -1,9 +1,9 @@
 """Sensor-blind controls: test-time interventions that tell whether a model uses its sensors.
 
-Issue 11: with every sensor blacked out at test time, trained models scored
-the same AUROC as with their sensors, so the benchmark could be solved from
-what every agent broadcasts besides sensors (pose, speed, which sensors it
-carries). A result counts only if such a control is clearly below it
+A model can score well without its sensors when the labels are predictable
+from what every agent broadcasts besides them (pose, speed, which sensors it
+carries): it then scores the same AUROC with every sensor blacked out at test
+time. A result counts only if such a control is clearly below it
 (docs/results/README.md). Three interventions, each applied to a test batch
 after the usual test corruption, so that the control is the only difference
 to the reported metrics:

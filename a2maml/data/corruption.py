@@ -73,7 +73,7 @@ class CorruptionConfig:
             bad = [t for t in self.types(m) if t not in allowed]
             if bad:
                 raise ValueError(f"corruption.{m}_types: unknown {bad}; choose from {list(allowed)}")
-        # [lo, hi] ranges: exactly two numbers, ordered, inside what the corruption can do (issue 12)
+        # [lo, hi] ranges: exactly two numbers, ordered, inside what the corruption can do
         for name, low, high in (("noise_std", 0.0, None), ("blur_length", 1, None), ("drop_fraction", 0.0, 1.0)):
             rng = list(getattr(self, name))
             if len(rng) != 2:

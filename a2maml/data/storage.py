@@ -76,7 +76,7 @@ class SplitWriter:
         # template: one frame with batch [] (its "agents" group with batch [A])
         need = num_frames * sum(t.numel() * t.element_size() for t in template.values(True, True))
         free = shutil.disk_usage(directory.parent).free
-        if need > free:  # a full disk mid-write kills the process with SIGBUS, without a message (issue 12, D16)
+        if need > free:  # a full disk mid-write kills the process with SIGBUS, without a message
             raise DatasetError(f"{directory}: the split needs {need / 2**20:.0f} MiB but {directory.parent} has "
                                f"{free / 2**20:.0f} MiB free; free space or set data.cache_dir elsewhere")
         self.directory = directory
@@ -130,7 +130,7 @@ class DatasetDir:
 
     def remove_stale_staging(self) -> list[Path]:
         """Delete staging directories of this dataset left by killed writers (their pid is gone),
-        which would otherwise fill the disk (issue 12, D15). A live writer's staging is kept."""
+        which would otherwise fill the disk. A live writer's staging is kept."""
         removed = []
         for stale in self.path.parent.glob(self.path.name + ".partial-*"):
             pid = stale.name.rsplit("-", 1)[-1]
@@ -192,7 +192,7 @@ def open_dataset(path: str | os.PathLike, expected_hash: str | None = None,
     (files missing, of the wrong size, or, with ``verify="checksums"`` and digests in
     meta.json, of other contents), holds anything but tensors, or, given
     ``expected_hash``, was made with another config. ``verify="sizes"`` skips the digests
-    (they read every byte: about 1 s per GB); datasets written before session 5 have none.
+    (they read every byte: about 1 s per GB); a meta.json without digests gets the size check only.
     """
     if verify not in ("checksums", "sizes"):
         raise ValueError(f"verify must be 'checksums' or 'sizes', got {verify!r}")
@@ -215,7 +215,7 @@ def open_dataset(path: str | os.PathLike, expected_hash: str | None = None,
             raise DatasetError(
                 f"{split_dir} is damaged: missing files {missing[:5]}, wrong sizes {wrong[:5]}"
             )
-        if verify == "checksums" and "digests" in info:  # a same-size overwrite (issue 12, D9)
+        if verify == "checksums" and "digests" in info:  # catches a same-size overwrite
             digests = _file_digests(split_dir)
             changed = sorted(k for k, v in info["digests"].items() if digests.get(k) != v)
             if changed:
@@ -223,7 +223,7 @@ def open_dataset(path: str | os.PathLike, expected_hash: str | None = None,
                                    "checksums; regenerate it (delete the directory)")
         try:
             # allow_pickle=False: a dataset is data, never code. tensordict would otherwise
-            # unpickle a non-tensor sidecar found in the directory (issue 12, probe S5)
+            # unpickle a non-tensor sidecar found in the directory
             td = TensorDict.load_memmap(str(split_dir), allow_pickle=False)
         except Exception as err:  # tensordict raises assorted errors on bad metadata
             raise DatasetError(f"cannot load {split_dir}: {err}") from err
@@ -232,7 +232,7 @@ def open_dataset(path: str | os.PathLike, expected_hash: str | None = None,
         keys = td.keys(True, True, is_leaf=lambda cls: not issubclass(cls, TensorDictBase))
         strangers = [".".join(k) if isinstance(k, tuple) else k for k in keys
                      if not isinstance(td.get(k), torch.Tensor)]
-        if strangers:  # a dataset holds tensors only (issue 12)
+        if strangers:  # a dataset holds tensors only
             raise DatasetError(f"{split_dir} holds non-tensor entries {strangers[:5]}; refusing it")
         if td.batch_size[0] != info["frames"]:
             raise DatasetError(

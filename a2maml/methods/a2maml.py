@@ -31,20 +31,21 @@ class A2MAMLConfig(MethodConfig):
     comm_weight: float  # lambda_c: cost per expected KiB received per link (not in the paper)
     ego_skip: bool  # also give the head the ego's own features (not in the paper)
     pose_embedding: bool  # add a learned embedding of each agent's pose to its features (not in the paper)
-    selection_oracle: bool  # diagnostic: select by the ground-truth corruption flags (a2maml_oracle, issue 15)
+    selection_oracle: bool  # diagnostic: select by the ground-truth corruption flags (method=a2maml_oracle)
     policy_warmup_epochs: int  # training epochs that accept every eligible modality before pi_theta decides
-    # weight of the policy's supervision by the corruption flags (not in the paper; 0 = off). The one
-    # field with a default: run directories from before session 13 lack it (trainers.train._ADDED_KEYS)
+    # The fields below have defaults: they are absent from run directories written before each key
+    # existed (trainers.train._ADDED_KEYS), and each default reproduces those runs' behaviour.
+    # weight of the policy's supervision by the corruption flags (not in the paper; 0 = off)
     selection_supervision: float = 0.0
-    # feature_nll's clean pass: "own" BatchNorm statistics (sessions 7-12) or the training pass's
-    # "shared" ones (objectives.SharedBatchStats); a default for the same reason (_ADDED_KEYS)
+    # feature_nll's clean pass: its "own" BatchNorm statistics or the training pass's "shared"
+    # ones (objectives.SharedBatchStats)
     clean_pass_norm: str = "own"
-    # the supervision's two classes (clean, corrupted) weigh half each, whatever p (session 15; _ADDED_KEYS)
+    # the supervision's two classes (clean, corrupted) weigh half each, whatever p
     selection_supervision_balanced: bool = False
-    # feature_nll's clean pass encodes every source ("all") or those whose target it gives ("needed"; _ADDED_KEYS)
+    # feature_nll's clean pass encodes every source ("all") or those whose target it gives ("needed")
     clean_pass_sources: str = "all"
     # what the selection supervision teaches to reject: the corruption flags ("corrupted") or a feature
-    # moved by the corruption beyond selection_error_threshold x the clean spread ("feature_error"; _ADDED_KEYS)
+    # moved by the corruption beyond selection_error_threshold x the clean spread ("feature_error")
     selection_target: str = "corrupted"
     selection_error_threshold: float = 1.0
 

@@ -148,7 +148,7 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str], encoded: Seque
             raise ValueError(f"batch lacks {key}; see docs/data.md")
     b, a = agents.batch_size
     # the contract's shapes and dtypes (docs/data.md), so a wrong input fails here with its key
-    # named rather than deep inside a convolution (issue 12, M9)
+    # named rather than deep inside a convolution
     expect = {C.VALID: (torch.bool, 2), C.IN_RANGE: (torch.bool, 2), C.POSE: ("float", 3), C.SPEED: ("float", 2),
               **{C.available_key(m): (torch.bool, 2) for m in modalities}}
     if C.DELAY in td.keys(include_nested=True):  # optional (absent = no latency)
@@ -183,8 +183,8 @@ PLAUSIBLE = {C.POSE: 1.0e4, C.SPEED: 1.0e3, C.DELAY: 1.0e3}
 def drop_broken_messages(td: TensorDictBase) -> TensorDictBase:
     """A collaborator whose broadcast pose, speed or delay is NaN, Inf or beyond ``PLAUSIBLE`` is a
     faulty message: its link is dropped for that frame (``in_range`` False) and the values zeroed,
-    so one bad packet, even in a padded slot, cannot turn the ego's whole batch into NaN (issue 12,
-    M3-M5). The ego's own pose or speed broken is an input error. Other inputs are untouched."""
+    so one bad packet, even in a padded slot, cannot turn the ego's whole batch into NaN.
+    The ego's own pose or speed broken is an input error. Other inputs are untouched."""
     keys = [k for k in (C.POSE, C.SPEED, C.DELAY) if k in td.keys(include_nested=True)]
     ok = torch.ones_like(td.get(C.VALID))
     for k in keys:
@@ -208,8 +208,8 @@ def drop_broken_messages(td: TensorDictBase) -> TensorDictBase:
 def selection_budget(method: nn.Module, budget: int, rank: str = "policy"):
     """Evaluate ``method`` with at most ``budget`` collaborators per modality and frame, kept in the
     order ``rank`` gives (stages.BUDGET_RANKS; eq.budget_top_k): a binding bandwidth budget, under
-    which choosing the right sources matters even where the fusion down-weights broken ones
-    (issue 15). Only methods with a selection stage can be budgeted (ValueError otherwise)."""
+    which choosing the right sources matters even where the fusion down-weights broken ones.
+    Only methods with a selection stage can be budgeted (ValueError otherwise)."""
     if rank not in S.BUDGET_RANKS:
         raise ValueError(f"unknown budget rank {rank!r}; choose from {list(S.BUDGET_RANKS)}")
     if int(budget) < 0:
@@ -276,7 +276,7 @@ class Method(nn.Module):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         """The pipeline, then the accounting as its last step, so the batch flows one way
-        (storage -> corruption -> forward -> objective and metrics; issue 14)."""
+        (storage -> corruption -> forward -> objective and metrics)."""
         validate_batch(td, self.modalities, self.encoded)
         td = self.pipeline(drop_broken_messages(td))
         td.set(C.PACKAGE_BYTES, self.package_bytes(td).float())
@@ -301,7 +301,7 @@ class Method(nn.Module):
         return collaborator_links(td)
 
 
-# checkpoints written before the objective was a module (session 10) kept these parameters on the method
+# checkpoints that hold these parameters on the method itself, not on its objective module: renamed on load
 _OLD_OBJECTIVE_KEYS = {"hazard_probe.": "objective.terms.hazard.probe.",
                        "evidence_weight.": "objective.terms.uncertainty.readout.",
                        "evidence_bias": "objective.terms.uncertainty.bias"}

@@ -1,7 +1,7 @@
 """Sensor-blind control (``blind``): everything a collaborative method gets except the sensors.
 
-Issue 11: trained models scored the same AUROC with every sensor blacked out,
-so the labels were predictable from what agents broadcast besides sensors.
+A benchmark whose labels are predictable from what agents broadcast besides
+sensors can be solved without them (a2maml.data.controls).
 This method makes that predictability a number in every table: it reads
 every agent's pose, speed and sensor availability flags (and which agents
 are valid and in range, as a mask), never a pixel or a LiDAR return, and

@@ -1,4 +1,4 @@
-"""A sensor modality as one registered unit (issue 14).
+"""A sensor modality as one registered unit.
 
 A ``Modality`` holds everything the library knows about one sensor kind, so no stage, check,
 corruption or test helper branches on a modality's name:

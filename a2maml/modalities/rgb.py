@@ -22,7 +22,7 @@ class CameraEncoderConfig:
     widths: list[int] = field(default_factory=lambda: [16, 32, 64])  # small_cnn's conv widths
     weights_path: str | None = None  # resnet18: a local torchvision state_dict file (ImageNet weights)
     u_stats: bool = False  # small_cnn: u also reads each block's spatial mean and std (docs/method.md)
-    u_hidden: int = 0  # width of a hidden ReLU layer in u's head; 0 = linear (docs/method.md, session 29)
+    u_hidden: int = 0  # width of a hidden ReLU layer in u's head; 0 = linear (docs/method.md)
 
 
 @register_modality

@@ -11,7 +11,7 @@ Two sizes per modality:
   point sampling, kNN grouping, vector attention; 2048 -> 512 -> 128 points,
   widths 32, 64, 128).
 
-* Spatial LiDAR (``encoder/lidar=bev``, issue 15): returns rasterised on one
+* Spatial LiDAR (``encoder/lidar=bev``): returns rasterised on one
   ego-centred bird's-eye-view grid and a small CNN; f and u are then maps on that grid
   (``GaussianMapHead``), flattened to [N, C*h*w] in the batch (``map_shape`` says how).
 
@@ -33,7 +33,7 @@ NORMS = ("batch", "group")
 def conv_norm(channels: int, norm: str) -> nn.Module:
     """``batch``: BatchNorm (statistics of the batch while training); ``group``: GroupNorm, which
     normalises each instance on its own, so a sensor's feature does not depend on what else is
-    in the batch (the feature_nll objective compares a clean and a corrupted pass, issue 15)."""
+    in the batch (the feature_nll objective compares a clean and a corrupted pass)."""
     if norm == "batch":
         return nn.BatchNorm2d(channels)
     if norm == "group":
@@ -319,7 +319,7 @@ def rasterise_bev(points: torch.Tensor, mask: torch.Tensor, extent: Sequence[flo
 
 @_register(LIDAR_BACKBONES)
 class BEVNet(nn.Module):
-    """Spatial LiDAR encoder on one ego-centred bird's-eye-view grid (issue 15).
+    """Spatial LiDAR encoder on one ego-centred bird's-eye-view grid.
 
     Every agent's returns, already in the ego frame, are rasterised on the same grid
     (``rasterise_bev``), and a small strided CNN turns the raster into a map of
@@ -380,9 +380,9 @@ class GaussianHead(nn.Module):
     f reads the feature only, u the feature and the statistics. ``hidden`` > 0 puts one ReLU layer
     of that width in u's head: a linear u must rank every corruption along one direction of the
     statistics, while noise raises the fine scales' energy, blackout removes it and blur lowers it
-    a little, so "far from a clean image" need not be linear in them. Tried for motion blur at p = 0.7,
-    it did not help: the linear head was not the limit, the data term's weight was (docs/method.md,
-    session 29); kept as an option, off.
+    a little, so "far from a clean image" need not be linear in them. Measured for motion blur at p = 0.7,
+    it does not help: the linear head is not the limit, the data term's weight is (docs/method.md);
+    an option, off by default.
     """
 
     def __init__(self, in_dim: int, feature_dim: int, bound: float, stats_dim: int = 0, hidden: int = 0):

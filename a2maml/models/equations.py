@@ -1,4 +1,4 @@
-"""The paper's equations as pure tensor functions (issue 14): no keys, no modules, no state.
+"""The paper's equations as pure tensor functions: no keys, no modules, no state.
 
 The stages in ``stages.py`` only route TensorDict keys to these and back, so each equation can
 be read as a few lines of tensors and tested against a hand computation (tests/test_equations.py).
@@ -36,7 +36,7 @@ def select(logits: torch.Tensor, tau: float, training: bool) -> torch.Tensor:
 
 
 def budget_top_k(select: torch.Tensor, score: torch.Tensor, k: int) -> torch.Tensor:
-    """A bandwidth budget on a selection (issue 15, evaluation only): per frame and modality, of
+    """A bandwidth budget on a selection (evaluation only): per frame and modality, of
     the collaborators Z accepts (agents 1.., [B, A, M]) keep the ``k`` with the highest ``score``;
     the ego's row is its own data and is kept as it is. Per modality, so every ranking spends the
     same bytes (a LiDAR map weighs far more than a camera vector) and scores are only compared
@@ -56,7 +56,7 @@ def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, b
 
     f, u [B, A, M, D]; z [B, A, M, 1] (0/1 decisions, straight-through values allowed), or
     z [B, A, M, D] when modalities of different sizes are laid side by side along D (M = 1).
-    With f and u maps flattened to D, this is the per-cell fusion of issue 15.
+    With f and u maps flattened to D, this is the per-cell fusion of spatial maps (docs/method.md).
     Returns (fused feature [B, M, D], fused log-variance -log sum_i z_i w_i [B, M, D], present
     [B, M]). The max of -u over the chosen agents is subtracted before exp (no overflow);
     where no agent is chosen the feature is 0, the log-variance ``bound`` and present False.
@@ -97,7 +97,7 @@ def selection_supervision(prob: torch.Tensor, corrupted: torch.Tensor, weight: t
 
 
 def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: torch.Tensor | float = 1.0) -> torch.Tensor:
-    """The feature_nll uncertainty objective (issue 15; not in the paper), per source, mean over D:
+    """The feature_nll uncertainty objective (not in the paper), per source, mean over D:
 
         mean_d [ stopgrad((f - f_clean)^2 / scale) * exp(-u) + u ]
 

@@ -227,7 +227,7 @@ def _with_ego(select: torch.Tensor, td: TensorDictBase, modalities: Sequence[str
 
 
 # How a bandwidth budget ranks the collaborator modalities a selection accepted (evaluation only,
-# ``eval.budgets``; issue 15): the policy's accept probability, the lowest uncertainty token, a
+# ``eval.budgets``): the policy's accept probability, the lowest uncertainty token, a
 # random order (a fixed hash of frame, agent and modality: the control), or clean first by the
 # ground-truth corruption flags (the oracle: a diagnostic that reads them, never a result)
 BUDGET_RANKS = ("policy", "rho", "random", "oracle")
@@ -322,7 +322,7 @@ class EgoOnly(_SelectionBase):
 class OracleSelection(_SelectionBase):
     """Diagnostic only, never a competitor: accept exactly the eligible collaborator modalities
     whose ground-truth corruption flag is False. The upper bound of what selection can give
-    (``method=a2maml_oracle``, issue 15); it reads a diagnostic key by design. Frames without
+    (``method=a2maml_oracle``); it reads a diagnostic key by design. Frames without
     flags (no corruption applied) count as clean."""
 
     def __init__(self, modalities: Sequence[str]):
@@ -463,7 +463,7 @@ class ModalityFusion(Stage):
         self.modalities = list(modalities)
         self.ego_skip = ego_skip
         m = len(self.modalities)
-        # a fused map is read out to a vector after the fusion, never pooled before it (issue 15)
+        # a fused map is read out to a vector after the fusion, never pooled before it
         layout = layout or {m_: (feature_dim,) for m_ in self.modalities}
         self.readouts = nn.ModuleList([MapReadout(layout[m_], feature_dim) for m_ in self.modalities])
         width = feature_dim * (2 if ego_skip else 1)

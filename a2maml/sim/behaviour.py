@@ -3,8 +3,8 @@
 The expert labels every frame from the state of the world (``info["expert_brake"]``),
 but it does not have to be the one driving. If it were, the ego's own speed would carry
 its label: once the expert brakes, the ego slows down, and every model reads the ego's
-speed (issue 11: on the sessions-1-4 data the ego's speed alone ranked the labels at
-AUROC 0.86). So, as imitation-learning data collection does (DAgger-style: the learner's
+speed (measured: with the expert driving every trail, the ego's speed alone ranks the
+labels at AUROC 0.86). So, as imitation-learning data collection does (DAgger-style: the learner's
 or a random policy drives, the expert labels), a trail is driven either by the expert
 (a share ``expert_share`` of the trails, so the benchmark keeps the expert's own
 trajectories with their near-misses) or by a random segment policy that ignores the
@@ -28,7 +28,7 @@ _STREAM = 0xBE4A  # a random stream apart from the trail layout's, from the same
 class BehaviourConfig:
     """The behaviour policy of data generation (docs/simulator.md, "Behaviour policy")."""
 
-    expert_share: float = 0.3  # fraction of trails the expert drives (1.0 = sessions 1-4: always)
+    expert_share: float = 0.3  # fraction of trails the expert drives (1.0 = every trail)
     brake_prob: float = 0.3  # random policy: probability that a segment brakes
     segment_min: int = 3  # random policy: shortest segment (frames)
     segment_max: int = 8  # random policy: longest segment (frames)

@@ -48,18 +48,18 @@ class SimConfig:
     episode_length: int = 40  # observations per trail (frames 0 .. episode_length-1)
     dt: float = 0.1  # seconds per frame
     # fraction of trails whose hazard is on a conflicting course; the others have a harmless
-    # one or none, half and half. 0.5 since issue 11 (0.75 before): with 3 trails in 4
-    # conflicting, being near the conflict zone alone predicted the label (sensor-blind
-    # AUROC 0.75-0.84 on the behaviour-policy data), so the sensors were not needed
+    # one or none, half and half. At 0.75 (3 trails in 4 conflicting), being near the conflict
+    # zone alone predicts the label (sensor-blind AUROC 0.75-0.84 on the behaviour-policy data),
+    # so the sensors are not needed
     hazard_prob: float = 0.5
     p_missing_rgb: float = 0.25  # per collaborator; never together with a missing LiDAR
     p_missing_lidar: float = 0.25
     expert_horizon: float = 3.0  # seconds the expert looks ahead
-    # what the expert reacts to: "all" = the whole scene, omniscient (default since session 6);
-    # "fleet" = only vehicles some connected agent's sensor has seen so far in the trail (the
-    # session 4-5 default). With fleet labels, where the collaborators stand tells when a brake
-    # is possible at all: the sensor-blind control scored 0.765 test AUROC in left turn, above
-    # the single agent (0.684); with all, 0.61 vs 0.70 (docs/simulator.md, issue 11)
+    # what the expert reacts to: "all" = the whole scene, omniscient (the default);
+    # "fleet" = only vehicles some connected agent's sensor has seen so far in the trail.
+    # With fleet labels, where the collaborators stand tells when a brake is possible at all:
+    # the sensor-blind control scores 0.765 test AUROC in left turn, above the single agent
+    # (0.684); with all, 0.61 vs 0.70 (docs/simulator.md)
     expert_knows: str = "all"
     # who drives the ego while recording (the expert labels every frame either way):
     # the expert on a share of trails, a random segment policy on the rest (behaviour.py)
@@ -75,7 +75,7 @@ class SimConfig:
     start_extra: float = 0.0
     # the scenario's lookout collaborator slot, where it has one (left turn: a car that has crossed
     # the box northbound, 35-80 m up the road, whose sensors see the hazard's approach that the
-    # truck and the buildings hide from everyone else). Off by default: a session-18 probe raised
+    # truck and the buildings hide from everyone else). Off by default: in a probe it raised
     # the left-turn collaboration gain only from about 0 to +0.015 (docs/simulator.md)
     lookout: bool = False
     # the lookout fills one of the trail's collaborator places in every trail, before the random
@@ -127,7 +127,7 @@ class SimConfig:
             v = getattr(self, name)
             if not v > 0:
                 bad(name, f"must be > 0, got {v!r}")
-        if not isinstance(self.episode_length, int) or self.episode_length < 2:  # 1 step = 2 frames (issue 12, C28)
+        if not isinstance(self.episode_length, int) or self.episode_length < 2:  # 1 step = 2 frames
             bad("episode_length", f"must be an integer >= 2 (a trail is a reset and at least one step), "
                 f"got {self.episode_length!r}")
         if not isinstance(self.record_every, int) or isinstance(self.record_every, bool) or self.record_every < 1:

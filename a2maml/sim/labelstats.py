@@ -25,8 +25,8 @@ the expert labels every frame) and prints one markdown row per scenario:
 * braking from the first frame (trails without an onset), collisions of the behaviour policy
   and of the expert where it drove.
 
-A benchmark that needs the sensors keeps the three AUROCs near 0.5 (issue 11 asks
-<= 0.65 for speed and <= 0.6 for the metadata, tests check both with a margin).
+A benchmark that needs the sensors keeps the three AUROCs near 0.5 (the project's bound:
+<= 0.65 for speed and <= 0.6 for the metadata; tests check both with a margin).
 """
 from __future__ import annotations
 

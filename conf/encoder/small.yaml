@@ -1,10 +1,10 @@
-# CPU default encoders: small CNN (RGB) and the spatial BEV encoder (LiDAR; issue 15, docs/method.md).
+# CPU default encoders: small CNN (RGB) and the spatial BEV encoder (LiDAR; docs/method.md).
 # Each modality's backbone is a group of its own: encoder/rgb=<backbone>, encoder/lidar=<backbone>
 # (conf/encoder/<modality>/<backbone>.yaml, schema: the modality unit's config, a2maml/modalities).
 defaults:
   - encoder_schema
   - rgb: small_cnn
-  - lidar: bev            # f and u maps on one ego-centred grid (chosen on validation, docs/method.md); pointnet: the earlier vector encoder
+  - lidar: bev            # f and u maps on one ego-centred grid (chosen on validation, docs/method.md); pointnet: a vector encoder
   - _self_
 
 modalities: [rgb, lidar]

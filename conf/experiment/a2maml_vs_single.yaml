@@ -1,5 +1,5 @@
 # @package _global_
-# Issue check: A2MAML against the same model with every collaborator masked out,
+# Collaboration check: A2MAML against the same model with every collaborator masked out,
 # 3 scenarios x 4 seeds at p = 0.3.
 #   python -m trainers.train +experiment=a2maml_vs_single [hydra/launcher=joblib trainer.num_threads=1]
 hydra:

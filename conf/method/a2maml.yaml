@@ -13,7 +13,7 @@ policy_per_modality: true  # separate pi_theta weights per modality (u scales di
 gumbel_tau: 1.0            # Gumbel-softmax temperature of Eq. 4
 sample_features: false     # train on f + exp(u/2) * eps, the "stochastic estimate" (off: see docs/method.md)
 uncertainty_weight: 0.01   # lambda of Eq. 8 (regulariser u + exp(-u) - 1, see docs/method.md)
-uncertainty_objective: feature_nll  # feature_nll: u predicts how far corruption moved f (issue 15); eq8: u + exp(-u) - 1; evidence: per-source bottleneck (docs/method.md)
+uncertainty_objective: feature_nll  # feature_nll: u predicts how far corruption moved f; eq8: u + exp(-u) - 1; evidence: per-source bottleneck (docs/method.md)
 comm_weight: 0.001         # bandwidth term: lambda_c x expected KiB received per link (selection only; chosen on validation with the BEV maps, docs/method.md)
 ego_skip: true             # the head also sees the ego's own features next to the fused ones (docs/method.md)
 pose_embedding: false      # add a learned embedding of each agent's pose to its features before fusion (not in the paper; docs/method.md)

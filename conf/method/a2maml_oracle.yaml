@@ -1,4 +1,4 @@
-# Diagnostic only, never a competitor (issue 15): A2MAML whose selection reads the ground-truth
+# Diagnostic only, never a competitor: A2MAML whose selection reads the ground-truth
 # corruption flags (accepts exactly the clean collaborator modalities). The upper bound of what
 # selection can give; the report marks it as an oracle.
 defaults:

@@ -1,4 +1,4 @@
-# Sensor-blind control (issue 11): the shared head over an agent-level fusion of what every
+# Sensor-blind control (a2maml/data/controls.py): the shared head over an agent-level fusion of what every
 # agent broadcasts besides sensors (pose, speed, sensor availability flags; valid & in range as
 # the attention mask). No encoders: no pixel, no LiDAR return is read. V2X-ViT's attention stack
 # and sizes, so v2x_vit minus blind is what V2X-ViT's sensors are worth (docs/methods.md).

@@ -1,8 +1,8 @@
 # @package _global_
 # CPU scale (default): small camera and encoders, 384 training trails of which every 4th
 # frame is stored (3,840 frames, seen 4 times): consecutive 10 Hz frames are near copies, and
-# with 96 trails x 40 frames (sessions 2-4) no model learnt to use its sensors on the
-# issue-11 benchmark (single agent 0.626 AUROC with and without them, overtaking seed 0;
+# with 96 trails x 40 frames no model learns to use its sensors
+# (single agent 0.626 AUROC with and without them, overtaking seed 0;
 # 384 x 10: 0.656 with, 0.585 without). About 1 min per run on one core (docs/benchmarks.md).
 data:
   train_trails: 384

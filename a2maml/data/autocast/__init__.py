@@ -5,7 +5,7 @@ conventions and the LiDAR preprocessing), ``layout`` (files and episodes), ``fra
 frame into the contract), ``converter`` (the resumable conversion); this package re-exports them.
 
 Reads the layout that AutoCastSim's data logger writes and Coopernaut reads
-(docs/autocast.md, /work/shared/docs/autocastsim-format.md)::
+(docs/autocast.md)::
 
     <root>/{Train,Val}/<trace_id>/episode_<trace_id:05d>/
         measurements/<frame>.json   <actorId>_LIDAR/<frame>.npy   <actorId>_RGB/<frame>.png  ...

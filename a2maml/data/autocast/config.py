@@ -82,7 +82,7 @@ def validate_config(cfg: AutocastConfig) -> None:
     def bad(name, msg):
         raise ValueError(f"autocast config {name}: {msg}")
 
-    for name in ("root", "out"):  # Hydra's mandatory "???" reaches here as a string (issue 12, A4)
+    for name in ("root", "out"):  # Hydra's mandatory "???" reaches here as a string
         if getattr(cfg, name) in (None, "", "???"):
             bad(name, f"is required: {name}=<directory> (root: the AutoCastSim recordings, out: where to write)")
     if cfg.on_error not in ("skip", "raise"):

@@ -48,7 +48,7 @@ def _speed(entry: dict[str, Any], where: str = "measurement") -> float:
             speed = float(math.sqrt(sum(float(vec.get(k, 0.0)) ** 2 for k in ("x", "y", "z", "vx", "vy", "vz"))))
         else:
             speed = 0.0
-    if not math.isfinite(speed):  # JSON's Infinity / NaN (issue 12, M13): never stored
+    if not math.isfinite(speed):  # JSON's Infinity / NaN: never stored
         raise AutocastError(f"{where}: speed {speed} is not finite", "nonfinite_measurement")
     return speed
 
@@ -122,7 +122,7 @@ def convert_frame(ep: Episode, frame: int, cfg: AutocastConfig, stats: Counter) 
         brake = float(meas["brake"])
     except (TypeError, ValueError):
         raise AutocastError(f"{where}: brake {meas['brake']!r} is not a number", "bad_measurement") from None
-    if not math.isfinite(brake):  # NaN > threshold is False: it would become label 0 silently (issue 12, A6)
+    if not math.isfinite(brake):  # NaN > threshold is False: it would become label 0 silently
         raise AutocastError(f"{where}: brake {brake} is not finite", "nonfinite_measurement")
     agents = select_agents(meas, ep, cfg, where)
     a, (h, w), p = 1 + cfg.max_collaborators, cfg.image_size, cfg.lidar.npoints

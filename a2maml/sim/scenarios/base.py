@@ -145,7 +145,7 @@ class Scenario:
     def sample(self, rng: np.random.Generator, cfg: SimConfig, mode: str | None = None) -> Trail:
         """Draw one trail. All randomness comes from ``rng``.
 
-        Order matters for the benchmark (issue 11): the collaborators are placed
+        Order matters for the benchmark: the collaborators are placed
         *before* the hazard, by slots that do not know the trail's hazard mode, so
         that what they broadcast (pose, speed, which slots exist) has the same
         distribution in trails with a conflicting hazard, a harmless one or none.
@@ -240,7 +240,7 @@ class Scenario:
     def _slot_time(b: Builder, t_conf: float) -> float:
         """When a collaborator that drives in the hazard's lane passes the conflict point:
         anywhere in a window around the ego's arrival, drawn the same way whatever the
-        trail's hazard mode, so its pose and speed say nothing about the hazard (issue 11)."""
+        trail's hazard mode, so its pose and speed say nothing about the hazard."""
         if not np.isfinite(t_conf):
             return float(b.rng.uniform(0.0, b.t[-1]))
         return float(t_conf + b.rng.uniform(*SLOT_WINDOW))

@@ -1,4 +1,4 @@
-# Spatial LiDAR encoder (issue 15; docs/method.md "Spatial fusion"): returns in the ego frame
+# Spatial LiDAR encoder (docs/method.md "Spatial fusion"): returns in the ego frame
 # rasterised on one ego-centred grid covering the three scenarios' hazard zones (hazards 18-96 m
 # ahead, up to 44 m to the side on brake frames) and encoded by a small CNN into f and u maps.
 backbone: bev
