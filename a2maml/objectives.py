@@ -70,7 +70,7 @@ class HazardProbeLoss(LossTerm):
         self.weight = weight
         self.probe = nn.ModuleDict({m: nn.Linear(d, 1) for m, d in feature_sizes.items()})
         mods = list(feature_sizes)
-        self.in_keys = [k for m in mods for k in (S.feature_key(m), C.available_key(m), C.hazard_visible_key(m))]
+        self.in_keys = [k for m in mods for k in (C.feature_key(m), C.available_key(m), C.hazard_visible_key(m))]
         self.in_keys += [C.VALID]
         self.out_keys = ["loss_hazard"]
 
@@ -84,7 +84,7 @@ class HazardProbeLoss(LossTerm):
             use = (td.get(C.available_key(m)) & td.get(C.VALID)).float()
             if C.corrupted_key(m) in td.keys(include_nested=True):
                 use = use * (~td.get(C.corrupted_key(m))).float()
-            logit = probe(td.get(S.feature_key(m)).float()).squeeze(-1)  # [B, A]
+            logit = probe(td.get(C.feature_key(m)).float()).squeeze(-1)  # [B, A]
             bce = F.binary_cross_entropy_with_logits(logit, td.get(key).float(), reduction="none")
             total = total + (bce * use).sum()
             count = count + use.sum()
@@ -122,7 +122,7 @@ class HazardMapLoss(LossTerm):
         self.map_shape = tuple(int(v) for v in map_shape)  # (C, h, w)
         self.extent = tuple(float(v) for v in extent)
         self.probe = nn.Conv2d(self.map_shape[0], 1, 1)
-        self.in_keys = [S.feature_key("lidar"), C.LIDAR_POINTS, C.LIDAR_MASK, C.POSE, C.available_key("lidar"),
+        self.in_keys = [C.feature_key("lidar"), C.LIDAR_POINTS, C.LIDAR_MASK, C.POSE, C.available_key("lidar"),
                         C.VALID, C.LIDAR_HAZARD_HIT]
         self.out_keys = ["loss_hazard_map"]
 
@@ -133,7 +133,7 @@ class HazardMapLoss(LossTerm):
             raise KeyError(f"method.hazard_map_weight > 0 trains on {C.LIDAR_HAZARD_HIT!r}, which this batch lacks "
                            "(the built-in simulator writes it; a dataset generated before it, or recorded data, "
                            "cannot use the hazard map loss: train with method.hazard_map_weight=0)")
-        feature = td.get(S.feature_key("lidar"))
+        feature = td.get(C.feature_key("lidar"))
         rows = (td.get(C.available_key("lidar")) & td.get(C.VALID)).flatten().nonzero().squeeze(1)
         if not len(rows):  # no scan in the batch: nothing to supervise (a zero that keeps the graph)
             return TensorDict({"loss_hazard_map": feature.sum() * 0.0}, batch_size=[])
@@ -155,13 +155,13 @@ class _Uncertainty(LossTerm):
         super().__init__()
         self.modalities = list(modalities)
         self.weight = weight
-        self.in_keys = [k for m in self.modalities for k in (S.feature_key(m), S.log_var_key(m), C.available_key(m))]
+        self.in_keys = [k for m in self.modalities for k in (C.feature_key(m), C.log_var_key(m), C.available_key(m))]
         self.in_keys += [C.VALID]
         self.out_keys = ["loss_uncertainty"]
 
     def features(self, td):
-        return ([td.get(S.feature_key(m)).float() for m in self.modalities],  # [B, A, D_m] each
-                [td.get(S.log_var_key(m)).float() for m in self.modalities])
+        return ([td.get(C.feature_key(m)).float() for m in self.modalities],  # [B, A, D_m] each
+                [td.get(C.log_var_key(m)).float() for m in self.modalities])
 
     def per_source(self, td, fs, us, avail) -> torch.Tensor:
         raise NotImplementedError
@@ -253,7 +253,7 @@ class FeatureNLLUncertainty(_Uncertainty):
             if self.training:
                 raise KeyError(f"method.uncertainty_objective=feature_nll trains on the batch's clean sensor copy "
                                f"{C.CLEAN!r} (trainers.trainer.clean_sensor_copy), which this batch lacks")
-            return [td.get(S.feature_key(m)).detach() for m in self.modalities]
+            return [td.get(C.feature_key(m)).detach() for m in self.modalities]
         agents = td.get(C.AGENTS).copy()  # shallow: only the sensor subtrees are replaced
         agents.update(td.get(C.CLEAN))
         if only is not None:
@@ -267,7 +267,7 @@ class FeatureNLLUncertainty(_Uncertainty):
         with torch.no_grad(), (self._stats.replay() if self._stats is not None and self.training else nullcontext()):
             for encoder in self._encoders:
                 clean = encoder(clean)
-        return [clean.get(S.feature_key(m)) for m in self.modalities]
+        return [clean.get(C.feature_key(m)) for m in self.modalities]
 
     def per_source(self, td, fs, us, avail, out):
         have = [avail[..., i] > 0 for i in range(len(fs))]
@@ -354,14 +354,14 @@ class CommunicationLoss(LossTerm):
         self.weight = weight
         self.register_buffer("bytes_per_modality", bytes_per_modality.float(), persistent=False)
         self.active = True
-        self.in_keys = [S.accept_prob_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities]
+        self.in_keys = [C.accept_prob_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities]
         self.in_keys += [C.VALID, C.IN_RANGE]
         self.out_keys = ["loss_communication"]
 
     def expected_kib_per_link(self, td: TensorDictBase) -> torch.Tensor:
         link = S.collaborator_links(td)
         eligible = S.eligible(td, self.modalities) & link[..., None]  # [B, A, M]
-        prob = S.stack_keys(td, [S.accept_prob_key(m) for m in self.modalities])
+        prob = S.stack_keys(td, [C.accept_prob_key(m) for m in self.modalities])
         kib = (prob * eligible * self.bytes_per_modality.to(prob.device)).sum(-1) / 1024
         return kib.sum() / link.sum().clamp_min(1)
 
@@ -401,7 +401,7 @@ class SelectionSupervisionLoss(LossTerm):
         self.balanced = balanced  # clean and corrupted sources weigh half each (eq.selection_supervision)
         self.target, self.error_threshold = target, float(error_threshold)
         self._policy = (policy,)  # a tuple: not a submodule (it lives in the pipeline)
-        self.in_keys = [k for m in self.modalities for k in (S.rho_key(m), C.available_key(m))]
+        self.in_keys = [k for m in self.modalities for k in (C.rho_key(m), C.available_key(m))]
         self.in_keys += [C.VALID, C.IN_RANGE]
         if target == "feature_error":
             self.in_keys += [C.feature_error_key(m) for m in self.modalities]
@@ -415,7 +415,7 @@ class SelectionSupervisionLoss(LossTerm):
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         links = S.eligible(td, self.modalities) & S.collaborator_links(td)[..., None]  # [B, A, M]
-        rho = S.stack_keys(td, [S.rho_key(m) for m in self.modalities]).detach()
+        rho = S.stack_keys(td, [C.rho_key(m) for m in self.modalities]).detach()
         prob = self._policy[0].logits(rho).softmax(-1)[..., 1]  # Eq. 3 on the tokens, as the forward pass
         loss = eq.selection_supervision(prob, self.rejected(td), links.to(prob.dtype), balanced=self.balanced)
         return TensorDict({"loss_selection": self.weight * loss}, batch_size=[])

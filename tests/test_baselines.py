@@ -26,7 +26,7 @@ TRAINED_AGENTS = 4
 # the vector LiDAR encoder, for the tests whose hand computations assume D values per modality
 # (the map encoder, the default, is covered for every method in tests/test_spatial.py)
 VECTOR = "encoder/lidar=pointnet"
-FUSED = (S.FUSED, "embedding")
+FUSED = (C.FUSED, "embedding")
 SIZES = dict(height=16, width=16, points=64)  # random_batch image/point sizes (small_cnn pools globally)
 SIZES_RGB = (3, 3, SIZES["height"], SIZES["width"])  # [frames, C, H, W] of one agent slot
 
@@ -321,7 +321,7 @@ def test_bandwidth_term_prices_the_expected_package_and_trains_the_policy():
     losses["loss_communication"].backward()
     assert policy.w2.grad is not None and policy.w2.grad.abs().sum() > 0
     for m in model.modalities:  # hard probabilities: the expectation is the package itself
-        out.set(S.accept_prob_key(m), out.get(S.select_key(m)).detach())
+        out.set(C.accept_prob_key(m), out.get(C.select_key(m)).detach())
     links = model.links(out)
     tokens = len(model.modalities) * 4
     package = (model.package_bytes(out).sum() - tokens * links.sum()) / links.sum() / 1024
@@ -342,14 +342,14 @@ def test_selection_supervision_is_the_bce_towards_the_clean_sources_and_trains_o
     td = batch(frames=8, seed=5)
     model = build("a2maml", TRAINED_AGENTS, "method.selection_supervision=0.5")
     out = run(model, td, True)
-    flags = {m: torch.rand(out.get(S.accept_prob_key(m)).shape, generator=torch.Generator().manual_seed(1)) < 0.4
+    flags = {m: torch.rand(out.get(C.accept_prob_key(m)).shape, generator=torch.Generator().manual_seed(1)) < 0.4
              for m in model.modalities}
     for m, f in flags.items():
         out.set(C.corrupted_key(m), f)
     loss = model.losses(out)["loss_selection"]
     links = S.eligible(out, model.modalities) & S.collaborator_links(out)[..., None]
     assert links[:, 0].sum() == 0 and links.sum() > 0
-    prob = torch.stack([out.get(S.accept_prob_key(m)) for m in model.modalities], 2)[links]
+    prob = torch.stack([out.get(C.accept_prob_key(m)) for m in model.modalities], 2)[links]
     target = (~torch.stack([flags[m] for m in model.modalities], 2))[links].float()
     expected = -(target * prob.log() + (1 - target) * (1 - prob).log()).mean()
     torch.testing.assert_close(loss, 0.5 * expected)
@@ -382,8 +382,8 @@ def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part()
     losses = model.losses(out)
     assert set(losses.keys()) >= {"loss_task", "loss_evidence", "loss_uncertainty"}
     avail = S.eligible_sources(out, model.modalities)
-    f = torch.stack([out.get(S.feature_key(m)) for m in model.modalities], 2)[avail]
-    u = torch.stack([out.get(S.log_var_key(m)) for m in model.modalities], 2)[avail]
+    f = torch.stack([out.get(C.feature_key(m)) for m in model.modalities], 2)[avail]
+    u = torch.stack([out.get(C.log_var_key(m)) for m in model.modalities], 2)[avail]
     kl = (0.5 * (f ** 2 + u.exp() - u - 1)).mean(-1).mean()
     torch.testing.assert_close(losses["loss_uncertainty"], model.cfg.uncertainty_weight * kl)
     sum(losses.values()).backward()
@@ -391,8 +391,8 @@ def test_evidence_objective_is_the_per_source_bottleneck_and_trains_every_part()
     log_var_grads = [p.grad for n, p in model.named_parameters() if ".head.log_var." in n]
     assert log_var_grads and all(g is not None and g.abs().sum() > 0 for g in log_var_grads)
     for m in model.modalities:  # at the prior the bottleneck costs nothing
-        out.set(S.feature_key(m), torch.zeros_like(out.get(S.feature_key(m))))
-        out.set(S.log_var_key(m), torch.zeros_like(out.get(S.log_var_key(m))))
+        out.set(C.feature_key(m), torch.zeros_like(out.get(C.feature_key(m))))
+        out.set(C.log_var_key(m), torch.zeros_like(out.get(C.log_var_key(m))))
     assert model.losses(out)["loss_uncertainty"].item() == 0.0
     with pytest.raises(ValueError, match="uncertainty_objective"):
         build("a2maml", TRAINED_AGENTS, "method.uncertainty_objective=kl")
@@ -424,13 +424,13 @@ def test_v2x_vit_encodes_delay_times_its_scale():
     torch.manual_seed(0)
     fusion = V2XViTFusion(16, 1, 2, 32, 0.0, 50.0, 10.0, 10.0).eval()
     td = batch(frames=3, agents=3)
-    td.set(S.AGENT_EMBEDDING, torch.randn(3, 3, 16))
+    td.set(C.AGENT_EMBEDDING, torch.randn(3, 3, 16))
     delay = torch.tensor([[0.0, 0.1, 0.25], [0.0, 0.3, 0.05], [0.0, 0.2, 0.2]])
 
     def fused(d, scale):
         fusion.delay_scale = scale
         with torch.no_grad():
-            return fusion(td.clone().set(C.DELAY, d)).get(S.FUSED_EMBEDDING)
+            return fusion(td.clone().set(C.DELAY, d)).get(C.FUSED_EMBEDDING)
 
     torch.testing.assert_close(fused(delay, 10.0), fused(delay * 10.0, 1.0))
     assert not torch.allclose(fused(delay, 10.0), fused(torch.zeros_like(delay), 10.0), atol=1e-4)

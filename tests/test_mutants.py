@@ -26,11 +26,11 @@ def _agents_td(b=2, a=3):
 def test_rho_is_the_mean_of_u_not_its_max():  # M03
     td = _agents_td()
     u = torch.tensor([[0.0, 0.0, 3.0, 1.0]]).expand(2, 3, 4).clone()
-    td.set(S.log_var_key("rgb"), u)
-    td.set(S.log_var_key("lidar"), -u)
+    td.set(C.log_var_key("rgb"), u)
+    td.set(C.log_var_key("lidar"), -u)
     S.UncertaintyToken(["rgb", "lidar"])(td)
-    assert torch.equal(td.get(S.rho_key("rgb")), torch.full((2, 3), 1.0))
-    assert torch.equal(td.get(S.rho_key("lidar")), torch.full((2, 3), -1.0))
+    assert torch.equal(td.get(C.rho_key("rgb")), torch.full((2, 3), 1.0))
+    assert torch.equal(td.get(C.rho_key("lidar")), torch.full((2, 3), -1.0))
 
 
 @pytest.mark.parametrize("bias,accepts", [((0.0, 5.0), True), ((5.0, 0.0), False)])
@@ -41,10 +41,10 @@ def test_the_policy_at_evaluation_accepts_exactly_when_the_accept_logit_wins(bia
         policy.b2.copy_(torch.tensor([bias, bias]))
     td = _agents_td()
     for m in ("rgb", "lidar"):
-        td.set(S.rho_key(m), torch.randn(2, 3))
+        td.set(C.rho_key(m), torch.randn(2, 3))
     policy(td)
     for m in ("rgb", "lidar"):
-        z = td.get(S.select_key(m))
+        z = td.get(C.select_key(m))
         assert torch.equal(z[:, 0], torch.ones(2))  # the ego keeps its own sensors
         assert torch.equal(z[:, 1:], torch.full((2, 2), float(accepts)))
 
@@ -64,7 +64,7 @@ def test_the_eq8_uncertainty_loss_is_eq8_made_well_posed():  # M10
     model = build("a2maml", overrides=["method.uncertainty_objective=eq8", "encoder/lidar=pointnet"]).train()
     td = random_batch(batch=4, height=24, width=24, points=128)
     out = model(td)
-    f = S.stack_keys(out, [S.log_var_key(m) for m in model.modalities])
+    f = S.stack_keys(out, [C.log_var_key(m) for m in model.modalities])
     avail = S.eligible_sources(out, model.modalities).float()
     want = model.cfg.uncertainty_weight * ((f + torch.exp(-f) - 1).mean(-1) * avail).sum() / avail.sum()
     torch.testing.assert_close(model.losses(out)["loss_uncertainty"], want)
@@ -77,7 +77,7 @@ def test_the_default_feature_nll_loss_on_an_uncorrupted_batch_is_the_mean_log_va
     assert model.cfg.uncertainty_objective == "feature_nll"
     out = model(random_batch(batch=4, height=24, width=24, points=128))
     avail = S.eligible_sources(out, model.modalities).float()
-    mean_u = torch.stack([out.get(S.log_var_key(m)).mean(-1) for m in model.modalities], -1)
+    mean_u = torch.stack([out.get(C.log_var_key(m)).mean(-1) for m in model.modalities], -1)
     want = model.cfg.uncertainty_weight * (mean_u * avail).sum() / avail.sum()
     torch.testing.assert_close(model.losses(out)["loss_uncertainty"], want)
 

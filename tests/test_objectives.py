@@ -304,7 +304,7 @@ def test_the_feature_error_selection_target_rejects_sources_whose_feature_moved_
     assert torch.equal(rejected[..., mods.index("rgb")], error > term.error_threshold)
     assert not torch.equal(rejected[..., mods.index("rgb")] & have, flags & have)  # not the flags
     links = S.eligible(out, mods) & S.collaborator_links(out)[..., None]
-    rho = S.stack_keys(out, [S.rho_key(m) for m in mods]).detach()
+    rho = S.stack_keys(out, [C.rho_key(m) for m in mods]).detach()
     prob = model.policy.logits(rho).softmax(-1)[..., 1]
     by_hand = 1.0 * eq.selection_supervision(prob, rejected, links.float())
     torch.testing.assert_close(term(out)["loss_selection"], by_hand)
@@ -395,7 +395,7 @@ def test_the_hazard_map_loss_trains_the_lidar_map_and_needs_its_target():
     hit[1, 0, 0] = True
     td.set(C.LIDAR_HAZARD_HIT, hit)
     term(td)["loss_hazard_map"].backward()
-    grad = td.get(S.feature_key("lidar")).grad
+    grad = td.get(C.feature_key("lidar")).grad
     assert grad[0].abs().sum() > 0 and grad[1, 0].abs().sum() > 0
     assert grad[1, 1].abs().sum() == 0  # frame 1's collaborator has no LiDAR: not supervised
     del td[C.LIDAR_HAZARD_HIT]

@@ -394,7 +394,7 @@ def test_a_budget_caps_the_collaborators_each_ranking_keeps(rank):
     """methods.base.selection_budget: at most K collaborators per modality reach the fusion, the
     package shrinks to match, the ranking decides which, and leaving the context restores it."""
     from a2maml.methods.base import selection_budget
-    from a2maml.models.stages import select_key
+    from a2maml.contract import select_key
 
     model = build("a2maml_wo_selection", 4).eval()
     td = random_batch(batch=6, agents=4, p_missing=0.0, clean_copy=False)

@@ -231,17 +231,17 @@ def test_pose_embedding_adds_a_linear_code_of_each_agents_pose():
     td = _fusion_input(b=2, a=3, d=5)
     td[C.POSE] = torch.tensor([[0.0, 0.0, 0.0], [25.0, -5.0, 1.0], [-10.0, 40.0, -2.0]]).expand(2, 3, 3).clone()
     stage = S.PoseEmbedding(MODS, feature_dim=5)
-    before = {m: td[S.feature_key(m)].clone() for m in MODS}
+    before = {m: td[C.feature_key(m)].clone() for m in MODS}
     stage(td)
     for m in MODS:  # zero-initialised: the identity until trained
-        assert torch.equal(td[S.feature_key(m)], before[m])
+        assert torch.equal(td[C.feature_key(m)], before[m])
     with torch.no_grad():
         stage.weight.normal_()
     out = stage(td.clone())
     x, y, yaw = 25.0, -5.0, torch.tensor(1.0)
     code = torch.tensor([x / 50, y / 50, torch.sin(yaw), torch.cos(yaw)])
     for i, m in enumerate(MODS):
-        torch.testing.assert_close(out[S.feature_key(m)][:, 1] - td[S.feature_key(m)][:, 1],
+        torch.testing.assert_close(out[C.feature_key(m)][:, 1] - td[C.feature_key(m)][:, 1],
                                    (code @ stage.weight[i]).expand(2, 5))
 
 
@@ -271,7 +271,7 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
         use = (out.get(C.available_key(m)) & out.get(C.VALID)).float()
         if m == "lidar":
             use[:, 1] = 0.0
-        logit = on.objective.terms["hazard"].probe[m](out.get(S.feature_key(m))).squeeze(-1)
+        logit = on.objective.terms["hazard"].probe[m](out.get(C.feature_key(m))).squeeze(-1)
         total += (F.binary_cross_entropy_with_logits(logit, seen[m].float(), reduction="none") * use).sum()
         count += use.sum()
     assert float(got) == pytest.approx(0.5 * float(total / count), rel=1e-5)

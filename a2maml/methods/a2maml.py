@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
+from .. import contract as C
 from .. import objectives as O
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, build_encoders, feature_layout, register_method
@@ -131,7 +132,7 @@ class A2MAML(Method):
         link = self.links(td).float()
         if not self.cfg.communicate:
             return torch.zeros_like(link)
-        accepted = S.stack_keys(td, [S.select_key(m) for m in self.modalities]).detach()  # [B, A, M]
+        accepted = S.stack_keys(td, [C.select_key(m) for m in self.modalities]).detach()  # [B, A, M]
         received = (accepted * self._bytes_per_modality().to(accepted.device)).sum(2)
         tokens = len(self.modalities) * bpv if self.uses_tokens else 0
         return link * (tokens + received)

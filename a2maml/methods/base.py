@@ -122,7 +122,7 @@ def agent_level_stages(cfg, enc: EncoderConfig, collaboration, head_in: int) -> 
     return [*encoders,
             S.AgentEmbedding(list(enc.modalities), enc.feature_dim, cfg.fusion_dim, feature_layout(encoders)),
             collaboration,
-            S.PredictionHead(head_in, cfg.head_hidden, cfg.head_dropout, in_key=(S.FUSED, "embedding"),
+            S.PredictionHead(head_in, cfg.head_hidden, cfg.head_dropout, in_key=(C.FUSED, "embedding"),
                              ego_speed=cfg.head_ego_speed)]
 
 

@@ -58,13 +58,13 @@ class MetadataTokens(S.Stage):
         self.pose_scale, self.speed_scale = pose_scale, speed_scale
         self.net = nn.Sequential(nn.Linear(5 + len(self.modalities), dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
         self.in_keys = [C.POSE, C.SPEED, *[C.available_key(m) for m in self.modalities]]
-        self.out_keys = [S.AGENT_EMBEDDING]
+        self.out_keys = [C.AGENT_EMBEDDING]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         pose, speed = td.get(C.POSE).float(), td.get(C.SPEED).float()
         avail = S.stack_keys(td, [C.available_key(m) for m in self.modalities]).float()  # [B, A, M]
         meta = pose_speed_code(pose, speed, self.pose_scale, self.speed_scale)
-        td.set(S.AGENT_EMBEDDING, self.net(torch.nan_to_num(torch.cat([meta, avail], dim=-1))))
+        td.set(C.AGENT_EMBEDDING, self.net(torch.nan_to_num(torch.cat([meta, avail], dim=-1))))
         return td
 
 
@@ -75,11 +75,11 @@ class MetadataAttention(S.Stage):
         super().__init__()
         self.layers = nn.ModuleList(V2XViTLayer(dim, heads, ffn_dim, dropout) for _ in range(layers))
         self.norm = nn.LayerNorm(dim)
-        self.in_keys = [S.AGENT_EMBEDDING, C.VALID, C.IN_RANGE]
-        self.out_keys = [S.FUSED_EMBEDDING]
+        self.in_keys = [C.AGENT_EMBEDDING, C.VALID, C.IN_RANGE]
+        self.out_keys = [C.FUSED_EMBEDDING]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        td.set(S.FUSED_EMBEDDING, attend_to_ego(self.layers, self.norm, td, td.get(S.AGENT_EMBEDDING)))
+        td.set(C.FUSED_EMBEDDING, attend_to_ego(self.layers, self.norm, td, td.get(C.AGENT_EMBEDDING)))
         return td
 
 
@@ -87,7 +87,7 @@ class Blind(Method):
     def __init__(self, cfg: BlindConfig, enc: EncoderConfig, num_agents: int, brake_weight=None):
         stages = [MetadataTokens(enc.modalities, cfg.fusion_dim, cfg.pose_scale, cfg.speed_scale),
                   MetadataAttention(cfg.fusion_dim, cfg.layers, cfg.heads, cfg.ffn_dim, cfg.dropout),
-                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=S.FUSED_EMBEDDING,
+                  S.PredictionHead(cfg.fusion_dim, cfg.head_hidden, cfg.head_dropout, in_key=C.FUSED_EMBEDDING,
                                    ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages, brake_weight=brake_weight)
 

@@ -15,7 +15,6 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from .. import contract as C
-from ..models import stages as S
 from .base import Method
 
 LINK_WEIGHT = (C.AGENTS, "link_weight")  # float [B, A]: weight of each agent's message in the fusion
@@ -34,7 +33,7 @@ def write_selection(td: TensorDictBase, modalities: Sequence[str], used: torch.T
     agent_used = used.clone()
     agent_used[:, 0] = True
     for m in modalities:  # M <= 2 key writes, no compute loop
-        td.set(S.select_key(m), (agent_used & td.get(C.available_key(m))).float())
+        td.set(C.select_key(m), (agent_used & td.get(C.available_key(m))).float())
 
 
 class Handshake(nn.Module):

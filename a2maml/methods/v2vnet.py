@@ -78,8 +78,8 @@ class V2VGraphFusion(S.Stage):
         self.edge = nn.Linear(2 * embed_dim + 4, embed_dim)  # [h_i, h_j, T(pose_j -> i)] -> E
         self.gru = nn.GRUCell(2 * embed_dim, embed_dim)
         self.embed_dim = embed_dim
-        self.in_keys = [S.AGENT_EMBEDDING, C.POSE, C.VALID, C.IN_RANGE]
-        self.out_keys = [S.FUSED_EMBEDDING]
+        self.in_keys = [C.AGENT_EMBEDDING, C.POSE, C.VALID, C.IN_RANGE]
+        self.out_keys = [C.FUSED_EMBEDDING]
 
     def _aggregate(self, messages: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
         """messages [B, i, j, E], edge [B, i, j] -> [B, i, E]; nodes without neighbours get 0."""
@@ -90,7 +90,7 @@ class V2VGraphFusion(S.Stage):
         return torch.where(edge.any(2)[..., None], masked, torch.zeros_like(masked))
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        h = td.get(S.AGENT_EMBEDDING)
+        h = td.get(C.AGENT_EMBEDDING)
         b, a, e = h.shape
         if self.compress is not None:
             h = self.decompress(self.compress(h))
@@ -106,7 +106,7 @@ class V2VGraphFusion(S.Stage):
             aggregated = self._aggregate(messages, edge)
             h = self.gru(torch.cat([aggregated, h], dim=-1).reshape(b * a, 2 * e), h.reshape(b * a, e)).view(b, a, e)
             h = h * node[..., None]  # absent agents hold no state
-        td.set(S.FUSED_EMBEDDING, h[:, 0])
+        td.set(C.FUSED_EMBEDDING, h[:, 0])
         return td
 
 

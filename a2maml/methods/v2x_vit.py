@@ -153,19 +153,19 @@ class V2XViTFusion(S.Stage):
         self.delay = nn.Linear(dim, dim)
         self.layers = nn.ModuleList(V2XViTLayer(dim, heads, ffn_dim, dropout) for _ in range(layers))
         self.norm = nn.LayerNorm(dim)
-        self.in_keys = [S.AGENT_EMBEDDING, C.POSE, C.SPEED, C.VALID, C.IN_RANGE]
-        self.optional_in_keys = [C.DELAY]
-        self.out_keys = [S.FUSED_EMBEDDING]
+        self.in_keys = [C.AGENT_EMBEDDING, C.POSE, C.SPEED, C.VALID, C.IN_RANGE]
+        # also reads C.DELAY where the batch holds it (zero delay otherwise)
+        self.out_keys = [C.FUSED_EMBEDDING]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        x = td.get(S.AGENT_EMBEDDING)
+        x = td.get(C.AGENT_EMBEDDING)
         b, a, _ = x.shape
         pose, speed = td.get(C.POSE).to(x.dtype), td.get(C.SPEED).to(x.dtype)
         prior = pose_speed_code(pose, speed, self.pose_scale, self.speed_scale)
         delay = td.get(C.DELAY, None)
         delay = torch.zeros(b, a, dtype=x.dtype, device=x.device) if delay is None else delay.to(x.dtype)
         x = x + self.prior(prior) + self.delay(sinusoidal_encoding(delay * self.delay_scale, self.dim))
-        td.set(S.FUSED_EMBEDDING, attend_to_ego(self.layers, self.norm, td, x))
+        td.set(C.FUSED_EMBEDDING, attend_to_ego(self.layers, self.norm, td, x))
         return td
 
 

@@ -52,11 +52,11 @@ class When2comFusion(S.Stage):
         self.handshake = Handshake(embed_dim, query_dim, key_dim, hidden)
         self.threshold, self.ego_bias = threshold, ego_bias
         self.out_dim = embed_dim
-        self.in_keys = [S.AGENT_EMBEDDING, C.VALID, C.IN_RANGE] + [C.available_key(m) for m in self.modalities]
-        self.out_keys = [S.FUSED_EMBEDDING, LINK_WEIGHT, LINK_USED] + [S.select_key(m) for m in self.modalities]
+        self.in_keys = [C.AGENT_EMBEDDING, C.VALID, C.IN_RANGE] + [C.available_key(m) for m in self.modalities]
+        self.out_keys = [C.FUSED_EMBEDDING, LINK_WEIGHT, LINK_USED] + [C.select_key(m) for m in self.modalities]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        embedding = td.get(S.AGENT_EMBEDDING)
+        embedding = td.get(C.AGENT_EMBEDDING)
         link = collaborator_links(td)
         participants = link.clone()
         participants[:, 0] = True  # the ego scores its own key
@@ -70,7 +70,7 @@ class When2comFusion(S.Stage):
         else:
             weight = weight * (weight > self.threshold)
             used = link & (weight > 0)
-        td.set(S.FUSED_EMBEDDING, torch.einsum("ba,bae->be", weight, embedding))
+        td.set(C.FUSED_EMBEDDING, torch.einsum("ba,bae->be", weight, embedding))
         td.set(LINK_WEIGHT, weight)
         td.set(LINK_USED, used)
         write_selection(td, self.modalities, used)

@@ -51,11 +51,11 @@ class Who2comFusion(S.Stage):
         self.modalities = list(modalities)
         self.handshake = Handshake(embed_dim, query_dim, key_dim, hidden)
         self.out_dim = 2 * embed_dim
-        self.in_keys = [S.AGENT_EMBEDDING, C.VALID, C.IN_RANGE] + [C.available_key(m) for m in self.modalities]
-        self.out_keys = [S.FUSED_EMBEDDING, LINK_WEIGHT, LINK_USED] + [S.select_key(m) for m in self.modalities]
+        self.in_keys = [C.AGENT_EMBEDDING, C.VALID, C.IN_RANGE] + [C.available_key(m) for m in self.modalities]
+        self.out_keys = [C.FUSED_EMBEDDING, LINK_WEIGHT, LINK_USED] + [C.select_key(m) for m in self.modalities]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        embedding = td.get(S.AGENT_EMBEDDING)
+        embedding = td.get(C.AGENT_EMBEDDING)
         link = collaborator_links(td)
         scores = self.handshake(embedding)
         if self.training:
@@ -66,7 +66,7 @@ class Who2comFusion(S.Stage):
             weight = torch.nn.functional.one_hot(best, link.shape[1]).to(embedding.dtype) * link
             used = weight > 0
         support = torch.einsum("ba,bae->be", weight, embedding)
-        td.set(S.FUSED_EMBEDDING, torch.cat([embedding[:, 0], support], dim=-1))
+        td.set(C.FUSED_EMBEDDING, torch.cat([embedding[:, 0], support], dim=-1))
         td.set(LINK_WEIGHT, weight)
         td.set(LINK_USED, used)
         write_selection(td, self.modalities, used)

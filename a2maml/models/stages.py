@@ -31,10 +31,6 @@ from ..modalities.lidar import to_ego_frame  # noqa: F401  (re-exported: the sta
 from . import equations as eq
 from .encoders import GaussianHead, GaussianMapHead
 
-# the keys the stages write are part of the data contract (a2maml/contract.py, docs/data.md)
-from ..contract import (AGENT_EMBEDDING, FUSED, FUSED_EMBEDDING, LOGIT, accept_prob_key, feature_key,  # noqa: E402,F401
-                        fused_key, log_var_key, rho_key, select_key)
-
 
 def stack_keys(td: TensorDictBase, keys, dim: int = 2) -> torch.Tensor:
     """The modality axis in: one key per modality -> a tensor with M at ``dim``
@@ -107,7 +103,7 @@ class GaussianEncoder(Stage):
         self.ego_frame = ego_frame
         raw = self.unit.raw_keys() + ([C.POSE] if ego_frame else [])
         self.in_keys = raw + [C.available_key(modality), C.VALID]
-        self.out_keys = [feature_key(modality), log_var_key(modality)]
+        self.out_keys = [C.feature_key(modality), C.log_var_key(modality)]
 
     def _prepare(self, td: TensorDictBase, rows: torch.Tensor | None = None):
         """Flattened inputs [B*A, ...] (or of ``rows`` only), a mask or None, and a per-instance
@@ -154,8 +150,8 @@ class UncertaintyToken(Stage):
     def __init__(self, modalities: Sequence[str]):
         super().__init__()
         self.modalities = list(modalities)
-        self.in_keys = [log_var_key(m) for m in self.modalities]
-        self.out_keys = [rho_key(m) for m in self.modalities]
+        self.in_keys = [C.log_var_key(m) for m in self.modalities]
+        self.out_keys = [C.rho_key(m) for m in self.modalities]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         for k_in, k_out in zip(self.in_keys, self.out_keys):  # M <= 2 key renames, no compute loop
@@ -178,8 +174,8 @@ class PoseEmbedding(Stage):
         self.modalities = list(modalities)
         self.scale = scale
         self.weight = nn.Parameter(torch.zeros(len(self.modalities), 4, feature_dim))
-        self.in_keys = [feature_key(m) for m in self.modalities] + [C.POSE]
-        self.out_keys = [feature_key(m) for m in self.modalities]
+        self.in_keys = [C.feature_key(m) for m in self.modalities] + [C.POSE]
+        self.out_keys = [C.feature_key(m) for m in self.modalities]
 
     def forward(self, td):
         pose = td.get(C.POSE).float()
@@ -237,23 +233,23 @@ class _SelectionBase(Stage):
     def __init__(self, modalities: Sequence[str]):
         super().__init__()
         self.modalities = list(modalities)
-        self.in_keys = [rho_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities] + [
+        self.in_keys = [C.rho_key(m) for m in self.modalities] + [C.available_key(m) for m in self.modalities] + [
             C.VALID, C.IN_RANGE]
-        self.out_keys = [select_key(m) for m in self.modalities] + [accept_prob_key(m) for m in self.modalities]
+        self.out_keys = [C.select_key(m) for m in self.modalities] + [C.accept_prob_key(m) for m in self.modalities]
         self.budget: int | None = None  # set by methods.base.selection_budget for one evaluation
         self.budget_rank = "policy"
 
     def _write(self, td, select, prob):
         if self.budget is not None and not self.training:
             select = eq.budget_top_k(select, self._budget_score(td, prob), self.budget)
-        unstack_keys(td, [select_key(m) for m in self.modalities], select)
-        return unstack_keys(td, [accept_prob_key(m) for m in self.modalities], prob)
+        unstack_keys(td, [C.select_key(m) for m in self.modalities], select)
+        return unstack_keys(td, [C.accept_prob_key(m) for m in self.modalities], prob)
 
     def _budget_score(self, td, prob):
         if self.budget_rank == "policy":
             return prob
         if self.budget_rank == "rho":
-            return -stack_keys(td, [rho_key(m) for m in self.modalities])
+            return -stack_keys(td, [C.rho_key(m) for m in self.modalities])
         b, a, m = prob.shape
         if self.budget_rank == "random":
             index = td.get(C.INDEX) if C.INDEX in td.keys() else torch.arange(b)
@@ -293,7 +289,7 @@ class SelectionPolicy(_SelectionBase):
         return eq.pairwise_logits(rho, self.w1[g], self.b1[g], self.w2[g], self.b2[g])
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        rho = stack_keys(td, [rho_key(m) for m in self.modalities])
+        rho = stack_keys(td, [C.rho_key(m) for m in self.modalities])
         logits = self.logits(rho)
         prob = logits.softmax(-1)[..., 1]
         if self.training and self.accept_all_while_training:  # warm-up (A2MAML.set_epoch)
@@ -328,14 +324,11 @@ class OracleSelection(_SelectionBase):
     def __init__(self, modalities: Sequence[str]):
         super().__init__(modalities)
         self.in_keys = self.in_keys + [C.corrupted_key(m) for m in self.modalities]
-        self.optional_in_keys = [C.MESSAGE_FAULT]  # written only where messages are faulted
+        # also reads C.MESSAGE_FAULT where the batch holds it (written only where messages are faulted)
 
     def forward(self, td):
         z = (eligible(td, self.modalities) & ~corrupted_sources(td, self.modalities)).float()
         return self._write(td, _with_ego(z, td, self.modalities), z)
-
-
-SELECTORS = {"policy": SelectionPolicy, "all": AcceptAll, "ego_only": EgoOnly, "oracle": OracleSelection}
 
 
 # ------------------------------------------------------------ Eq. 6-7: aggregation
@@ -357,17 +350,17 @@ class BayesianAggregation(Stage):
         super().__init__()
         self.modalities = list(modalities)
         self.bound = bound
-        self.in_keys = [k for m in self.modalities for k in (feature_key(m), log_var_key(m), select_key(m))]
-        self.out_keys = [fused_key(m, leaf) for m in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_LOG_VAR, C.FUSED_PRESENT)]
+        self.in_keys = [k for m in self.modalities for k in (C.feature_key(m), C.log_var_key(m), C.select_key(m))]
+        self.out_keys = [C.fused_key(m, leaf) for m in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_LOG_VAR, C.FUSED_PRESENT)]
 
     def forward(self, td):
         # modalities side by side along D (their sizes may differ: a vector and a map), so one
         # elementwise call fuses every channel of every cell of every modality at once
-        fs = [td.get(feature_key(m)) for m in self.modalities]  # [B, A, D_m] each
+        fs = [td.get(C.feature_key(m)) for m in self.modalities]  # [B, A, D_m] each
         sizes = [f.shape[-1] for f in fs]
         f = torch.cat(fs, -1)[:, :, None]  # [B, A, 1, sum D_m]
-        u = torch.cat([td.get(log_var_key(m)) for m in self.modalities], -1)[:, :, None]
-        select = stack_keys(td, [select_key(m) for m in self.modalities])  # [B, A, M]
+        u = torch.cat([td.get(C.log_var_key(m)) for m in self.modalities], -1)[:, :, None]
+        select = stack_keys(td, [C.select_key(m) for m in self.modalities])  # [B, A, M]
         # each modality's decision over its D_m elements: views expanded then one copy (repeat_interleave
         # builds an index and gathers, several times slower at one decision)
         z = torch.cat([s[..., None].expand(*s.shape, d) for s, d in zip(select.unbind(-1), sizes)], -1)[:, :, None]
@@ -375,9 +368,9 @@ class BayesianAggregation(Stage):
         present = (select.detach() > 0).any(dim=1)  # [B, M]
         for m, fm, um, pm in zip(self.modalities, fused[:, 0].split(sizes, -1), fused_u[:, 0].split(sizes, -1),
                                  present.unbind(1)):  # M <= a few key writes, no compute
-            td.set(fused_key(m, C.FUSED_FEATURE), fm)
-            td.set(fused_key(m, C.FUSED_LOG_VAR), um)
-            td.set(fused_key(m, C.FUSED_PRESENT), pm)
+            td.set(C.fused_key(m, C.FUSED_FEATURE), fm)
+            td.set(C.fused_key(m, C.FUSED_LOG_VAR), um)
+            td.set(C.fused_key(m, C.FUSED_PRESENT), pm)
         return td
 
 
@@ -397,11 +390,11 @@ class ConcatAggregation(Stage):
         self.weight = nn.ParameterList(
             [nn.Parameter(torch.randn(num_agents * c, c) / (num_agents * c) ** 0.5) for c in self.channels])
         self.bias = nn.ParameterList([nn.Parameter(torch.zeros(c)) for c in self.channels])
-        self.in_keys = [k for m_ in self.modalities for k in (feature_key(m_), select_key(m_))]
-        self.out_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_PRESENT)]
+        self.in_keys = [k for m_ in self.modalities for k in (C.feature_key(m_), C.select_key(m_))]
+        self.out_keys = [C.fused_key(m_, leaf) for m_ in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_PRESENT)]
 
     def forward(self, td):
-        z = stack_keys(td, [select_key(m) for m in self.modalities])  # [B, A, M]
+        z = stack_keys(td, [C.select_key(m) for m in self.modalities])  # [B, A, M]
         b, a = z.shape[:2]
         if a != self.num_agents:
             raise ValueError(
@@ -409,11 +402,11 @@ class ConcatAggregation(Stage):
                 "concatenation fixes the number of collaborators (use Bayesian fusion for any number)")
         for i, m in enumerate(self.modalities):  # per modality: the projections differ in size
             c = self.channels[i]
-            f = (z[:, :, i, None] * td.get(feature_key(m))).view(b, a, c, -1)  # [B, A, C, cells]
+            f = (z[:, :, i, None] * td.get(C.feature_key(m))).view(b, a, c, -1)  # [B, A, C, cells]
             x = f.permute(0, 3, 1, 2).reshape(b, -1, a * c)  # [B, cells, A*C], slot order
             fused = (x @ self.weight[i] + self.bias[i]).transpose(1, 2).reshape(b, -1)  # [B, C*cells]
-            td.set(fused_key(m, C.FUSED_FEATURE), fused)
-            td.set(fused_key(m, C.FUSED_PRESENT), (z[:, :, i] > 0).any(dim=1))
+            td.set(C.fused_key(m, C.FUSED_FEATURE), fused)
+            td.set(C.fused_key(m, C.FUSED_PRESENT), (z[:, :, i] > 0).any(dim=1))
         return td
 
 
@@ -470,23 +463,23 @@ class ModalityFusion(Stage):
         self.weight = nn.Parameter(torch.randn(m, width, proj_dim) / width ** 0.5)
         self.bias = nn.Parameter(torch.zeros(m, proj_dim))
         self.out_dim = m * (proj_dim + 1)
-        self.in_keys = [fused_key(m_, leaf) for m_ in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_PRESENT)]
+        self.in_keys = [C.fused_key(m_, leaf) for m_ in self.modalities for leaf in (C.FUSED_FEATURE, C.FUSED_PRESENT)]
         if ego_skip:
-            self.in_keys += [feature_key(m_) for m_ in self.modalities]
-        self.out_keys = [FUSED_EMBEDDING]
+            self.in_keys += [C.feature_key(m_) for m_ in self.modalities]
+        self.out_keys = [C.FUSED_EMBEDDING]
 
     def forward(self, td):
-        f = [td.get(fused_key(m, C.FUSED_FEATURE)) for m in self.modalities]
+        f = [td.get(C.fused_key(m, C.FUSED_FEATURE)) for m in self.modalities]
         if self.ego_skip:  # the fused and the ego's own feature through the readouts in one batch of 2B
-            ego = [td.get(feature_key(m))[:, 0] for m in self.modalities]
+            ego = [td.get(C.feature_key(m))[:, 0] for m in self.modalities]
             fused, own = read_out(self.readouts, [torch.cat(pair) for pair in zip(f, ego)], dim=1).chunk(2)
             f = torch.cat([fused, own], dim=-1)  # [B, M, 2D]
         else:
             f = read_out(self.readouts, f, dim=1)  # [B, M, D]
-        present = stack_keys(td, [fused_key(m, C.FUSED_PRESENT) for m in self.modalities], dim=1)
+        present = stack_keys(td, [C.fused_key(m, C.FUSED_PRESENT) for m in self.modalities], dim=1)
         proj = torch.relu(torch.einsum("bmd,mdp->bmp", f, self.weight) + self.bias)
         proj = proj * present[..., None]
-        td.set(FUSED_EMBEDDING, torch.cat([proj.flatten(1), present.float()], dim=1))
+        td.set(C.FUSED_EMBEDDING, torch.cat([proj.flatten(1), present.float()], dim=1))
         return td
 
 
@@ -500,7 +493,7 @@ class PredictionHead(Stage):
 
     SPEED_SCALE = 10.0  # m/s -> network units
 
-    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=FUSED_EMBEDDING,
+    def __init__(self, in_dim: int, hidden: int = 128, dropout: float = 0.0, in_key=C.FUSED_EMBEDDING,
                  ego_speed: bool = True):
         super().__init__()
         self.ego_speed = ego_speed
@@ -510,14 +503,14 @@ class PredictionHead(Stage):
             nn.Linear(hidden, 1),
         )
         self.in_keys = [in_key, C.SPEED] if ego_speed else [in_key]
-        self.out_keys = [LOGIT]
+        self.out_keys = [C.LOGIT]
 
     def forward(self, td):
         x = td.get(self.in_keys[0])
         if self.ego_speed:
             speed = td.get(C.SPEED)[:, :1].float() / self.SPEED_SCALE
             x = torch.cat([x, torch.nan_to_num(speed)], dim=-1)
-        td.set(LOGIT, self.net(x).squeeze(-1))
+        td.set(C.LOGIT, self.net(x).squeeze(-1))
         return td
 
 
@@ -539,12 +532,12 @@ class AgentEmbedding(Stage):
         self.proj = nn.Sequential(nn.Linear(m * (feature_dim + 1), embed_dim), nn.ReLU(inplace=True),
                                   nn.Linear(embed_dim, embed_dim))
         self.embed_dim = embed_dim
-        self.in_keys = [feature_key(m_) for m_ in self.modalities] + [C.available_key(m_) for m_ in self.modalities]
-        self.out_keys = [AGENT_EMBEDDING]
+        self.in_keys = [C.feature_key(m_) for m_ in self.modalities] + [C.available_key(m_) for m_ in self.modalities]
+        self.out_keys = [C.AGENT_EMBEDDING]
 
     def forward(self, td):
-        f = read_out(self.readouts, [td.get(feature_key(m)) for m in self.modalities], dim=2)  # [B, A, M, D]
+        f = read_out(self.readouts, [td.get(C.feature_key(m)) for m in self.modalities], dim=2)  # [B, A, M, D]
         avail = stack_keys(td, [C.available_key(m) for m in self.modalities]).float()
         x = torch.cat([f * avail[..., None], avail[..., None]], dim=-1).flatten(2)
-        td.set(AGENT_EMBEDDING, self.proj(x))
+        td.set(C.AGENT_EMBEDDING, self.proj(x))
         return td

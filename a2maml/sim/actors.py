@@ -9,7 +9,6 @@ from .geometry import Path, boxes_overlap
 
 # roles (also the colour key of the top-down map)
 EGO, COLLABORATOR, HAZARD, OCCLUDER, BACKGROUND, BUILDING = range(6)
-ROLE_NAMES = ("ego", "collaborator", "hazard", "occluder", "background", "building")
 
 # (length, width, height) ranges in metres, loosely after CARLA blueprints
 VEHICLE_TYPES: dict[str, tuple[tuple[float, float], ...]] = {
