@@ -26,7 +26,7 @@ from .. import contract as C
 from ..sim import SimConfig
 from ..sim.behaviour import BehaviourPolicy
 from ..sim.scenarios import SCENARIOS, check_config
-from .storage import SPLIT_IDS, DatasetDir, SplitWriter, config_hash, open_dataset
+from .storage import FORMAT_VERSION, SPLIT_IDS, DatasetDir, SplitWriter, config_hash, open_dataset
 
 SCENARIO_IDS = {name: cls.id for name, cls in SCENARIOS.items()}  # stored with every frame (C.SCENARIO)
 INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "lidar_hazard_hit", "zone_distance")
@@ -207,7 +207,7 @@ def generate_dataset(
     env = make_torchrl_env(scenario, sim)
     steps = sim.episode_length
     meta: dict[str, Any] = {
-        "format": 1,
+        "format": FORMAT_VERSION,
         "config": gen_cfg,
         "config_hash": config_hash(gen_cfg),
         "splits": {},

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from ... import contract as C
-from ..storage import DatasetDir, DatasetError, SplitWriter, config_hash, read_meta
+from ..storage import FORMAT_VERSION, DatasetDir, DatasetError, SplitWriter, config_hash, read_meta
 from .carla import carla_matrix, contract_pose, preprocess_lidar, relative_matrix
 from .config import AutocastConfig, AutocastError, LidarPrepConfig, as_config, content_config, validate_config
 from .frames import convert_frame, empty_frame, frames_to_td
@@ -206,7 +206,7 @@ class Converter:
         target = DatasetDir(self.out)
         staging = target.begin()
         meta: dict[str, Any] = {
-            "format": 1, "source": "autocast", "config": dataclasses.asdict(cfg), "content_config": self.content,
+            "format": FORMAT_VERSION, "source": "autocast", "config": dataclasses.asdict(cfg), "content_config": self.content,
             "config_hash": self.hash, "splits": {}, "skipped": {}, "skipped_total": 0, "examples": [],
             "notes": {"hazard_visible": "all False (no ground truth in the recordings)",
                       "hazard_present": "copy of the label" if cfg.hazard_present == "label" else "all False",
