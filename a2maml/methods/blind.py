@@ -35,18 +35,13 @@ from torch import nn
 
 from .. import contract as C
 from ..models import stages as S
-from .base import EncoderConfig, Method, MethodConfig, register_method
-from .v2x_vit import V2XViTLayer, attend_to_ego, pose_speed_code
+from .base import EncoderConfig, Method, register_method
+from .v2x_vit import AttentionStackConfig, V2XViTLayer, attend_to_ego, pose_speed_code
 
 
 @dataclass
-class BlindConfig(MethodConfig):
-    layers: int
-    heads: int
-    dropout: float
-    ffn_dim: int
-    pose_scale: float  # metres -> network units
-    speed_scale: float  # m/s -> network units
+class BlindConfig(AttentionStackConfig):
+    """V2X-ViT's attention stack over what agents broadcast; no delay encoding (no sensor message)."""
 
 
 class MetadataTokens(S.Stage):

@@ -43,13 +43,19 @@ NUM_TYPES = 2
 
 
 @dataclass
-class V2XViTConfig(MethodConfig):
+class AttentionStackConfig(MethodConfig):
+    """The agent-level attention stack that V2X-ViT and the sensor-blind control share."""
+
     layers: int
     heads: int
     dropout: float
     ffn_dim: int
     pose_scale: float  # metres -> network units
     speed_scale: float  # m/s -> network units
+
+
+@dataclass
+class V2XViTConfig(AttentionStackConfig):
     delay_scale: float  # seconds -> the sinusoid's time unit (V2X-ViT counts 100 ms steps)
 
 
