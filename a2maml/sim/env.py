@@ -72,7 +72,7 @@ class DrivingEnv(gym.Env):
 
 
 def register_envs() -> list[str]:
-    """Register the three env ids with Gymnasium (idempotent). Returns the ids."""
+    """Register the three env ids with Gymnasium (idempotent; ``import a2maml.sim`` calls it). Returns the ids."""
     for env_id, scenario in ENV_IDS.items():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point="a2maml.sim.env:DrivingEnv", kwargs={"scenario": scenario})
