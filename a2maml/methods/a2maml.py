@@ -35,7 +35,8 @@ class A2MAMLConfig(MethodConfig):
     selection_oracle: bool  # diagnostic: select by the ground-truth corruption flags (method=a2maml_oracle)
     policy_warmup_epochs: int  # training epochs that accept every eligible modality before pi_theta decides
     # The fields below have defaults: they are absent from run directories written before each key
-    # existed (trainers.train._ADDED_KEYS), and each default reproduces those runs' behaviour.
+    # existed, and each default reproduces those runs' behaviour (at that value the run fingerprint
+    # leaves the key out).
     # weight of the policy's supervision by the corruption flags (not in the paper; 0 = off)
     selection_supervision: float = 0.0
     # feature_nll's clean pass: its "own" BatchNorm statistics or the training pass's "shared"
