@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
 
+from . import distributed
 from .data.balance import BalanceConfig
 from .data.controls import CONTROLS
 from .data.corruption import CorruptionConfig
@@ -145,16 +147,17 @@ def short_dirname(overrides: str, world_size=1) -> str:
 
 
 def register_configs() -> None:
-    from omegaconf import OmegaConf
-
     if not OmegaConf.has_resolver("a2maml.dirname"):
         OmegaConf.register_new_resolver("a2maml.dirname", short_dirname)
     if not OmegaConf.has_resolver("a2maml.world_size"):  # torchrun's WORLD_SIZE or a SLURM step's tasks
-        from a2maml.distributed import world_size
-
-        OmegaConf.register_new_resolver("a2maml.world_size", lambda: world_size())
+        OmegaConf.register_new_resolver("a2maml.world_size", lambda: distributed.world_size())
     cs = ConfigStore.instance()
     for group, node in SCHEMAS.items():
         cs.store(group=group, name=f"{group}_schema", node=node)
     for name, entry in METHODS.items():
         cs.store(group="method", name=f"{name}_schema", node=entry.config_cls)
+
+
+def typed(node, schema):
+    """A config node as its dataclass; a stored config.yaml (plain yaml) is checked against the schema too."""
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), node))

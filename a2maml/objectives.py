@@ -32,6 +32,7 @@ from . import contract as C
 from .models import equations as eq
 from .models.encoders import grid_cell_index
 from .models import stages as S
+from .modalities.lidar import to_ego_frame
 
 
 class LossTerm(TensorDictModuleBase):
@@ -127,8 +128,6 @@ class HazardMapLoss(LossTerm):
         self.out_keys = ["loss_hazard_map"]
 
     def forward(self, td: TensorDictBase) -> TensorDict:
-        from .modalities.lidar import to_ego_frame
-
         if C.LIDAR_HAZARD_HIT not in td.keys(include_nested=True):
             raise KeyError(f"method.hazard_map_weight > 0 trains on {C.LIDAR_HAZARD_HIT!r}, which this batch lacks "
                            "(the built-in simulator writes it; a dataset generated before it, or recorded data, "

@@ -43,7 +43,7 @@ def configure_allocator(mode) -> bool:
     if not isinstance(mode, str):
         from omegaconf import OmegaConf
 
-        from .config import TrainerConfig
+        from .config import TrainerConfig  # deferred: config imports hydra, the allocator must not need it
         mode = OmegaConf.select(mode, "trainer.allocator", default=TrainerConfig.allocator)
     if check_allocator(mode) == "system":
         return False

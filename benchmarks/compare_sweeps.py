@@ -4,7 +4,7 @@ A refactor that claims "no behaviour change" runs the same sweep before and afte
 
     python benchmarks/compare_sweeps.py <before sweep dir> <after sweep dir>
 
-(docs/testing.md). Undefined values (NaN, or null in files written since session 10) count as
+(docs/testing.md). Undefined values (NaN, or null in files written by json_metrics) count as
 equal. Exit status 1 when a run differs or is missing after.
 """
 from __future__ import annotations

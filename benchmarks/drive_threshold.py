@@ -7,7 +7,7 @@ For each trained run: every candidate threshold of ``val_drive`` (the model brak
 often as the expert on the validation frames, f in ``--factors``; f = 1 is ``val_rate``) drives
 the validation trails 0 .. select+check-1 (validation corruption stream) and the test trails. The
 choice is made as ``val_drive`` makes it, under each ``eval.drive_select_objective``, on the first
-``--select-trails`` validation trails (``trainers.drive.best_factor``); the next ``--check-trails`` validation trails, which the choice
+``--select-trails`` validation trails (``a2maml.closed_loop.thresholds.best_factor``); the next ``--check-trails`` validation trails, which the choice
 never saw, say whether it generalises, and the test rows are reported beside. Prints one markdown
 row per run and writes every candidate's rows to ``--out``.
 """
@@ -23,10 +23,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from a2maml.data.generate import trail_seed  # noqa: E402
 from a2maml.data.sources import load_data  # noqa: E402
 from a2maml.sim import SimConfig  # noqa: E402
-from trainers.drive import (SELECT_OBJECTIVES, best_factor, candidate_thresholds, drive,  # noqa: E402
-                            reference_logs, summarize)
-from trainers.experiment import load_run, typed  # noqa: E402
-from trainers.trainer import TEST_STREAM, VAL_STREAM  # noqa: E402
+from a2maml.closed_loop.driver import drive, summarize  # noqa: E402
+from a2maml.closed_loop.references import reference_logs  # noqa: E402
+from a2maml.closed_loop.thresholds import SELECT_OBJECTIVES, best_factor, candidate_thresholds  # noqa: E402
+from a2maml.config import typed  # noqa: E402
+from a2maml.evaluation import TEST_STREAM, VAL_STREAM  # noqa: E402
+from trainers.experiment import load_run  # noqa: E402
 
 KEYS = ("success_rate", "collision_rate", "progress", "false_brake_rate")
 

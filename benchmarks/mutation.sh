@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Mutation testing of the core (issue 13) with mutmut 3: every mutant of the modules listed in
+# Mutation testing of the core with mutmut 3: every mutant of the modules listed in
 # pyproject.toml's [tool.mutmut] runs the fast tests that reach the mutated function.
 #   pip install -e ".[test,mutation]" && bash benchmarks/mutation.sh [max children, default 2] [mutant names]
 # e.g. one module: bash benchmarks/mutation.sh 1 "a2maml.models.equations*"
@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 children=${1:-2}
 names=("${@:2}")
 # one OpenMP thread: mutmut forks a child per mutant from a process that has imported torch, and a
-# child forked while torch's thread pool exists can hang (session 9: a "timed out" mutant sat asleep at 0 % CPU)
+# child forked while torch's thread pool exists can hang (a "timed out" mutant once sat asleep at 0 % CPU)
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 start=$(date +%s)
 mutmut run --max-children "$children" ${names[@]+"${names[@]}"} || true   # exits non-zero when mutants survive

@@ -1,4 +1,4 @@
-"""A mutation score of the whole core from a random sample of its mutants (issue 13).
+"""A mutation score of the whole core from a random sample of its mutants.
 
 The full set (about 6,000 mutants of the modules in pyproject.toml's [tool.mutmut]) takes days on
 2 cores; a uniform random sample of n mutants gives the score with a binomial confidence interval
@@ -69,7 +69,7 @@ def main() -> None:
         return
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     # a fresh test map: mutmut 3.10's incremental stats forgot every test after other commands
-    # (print-time-estimates) in session 10, and a mutant without tests is reported as "no tests"
+    # (print-time-estimates), and a mutant without tests is reported as "no tests"
     stats = Path("mutants") / "mutmut-stats.json"
     if stats.is_file():
         stats.unlink()

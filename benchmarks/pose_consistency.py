@@ -13,7 +13,7 @@ gives. The check scores each (frame, collaborator) pair from two observations:
 
 It prints the AUROC of the score for mis-posed against correct pairs, over all pairs and over
 the pairs where either observation holds any return (the rest carry no evidence either way).
-Results of session 18 are in docs/method.md ("A source that is confident and wrong").
+Its results are in docs/method.md ("A source that is confident and wrong").
 """
 from __future__ import annotations
 

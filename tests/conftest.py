@@ -31,7 +31,7 @@ TINY = ["data.balance.mode=none", "scenario.sim.hazard_prob=0.8", "data.train_tr
 
 @pytest.fixture(scope="session")
 def data_cache(tmp_path_factory):
-    """One dataset cache for the whole session (tiny datasets are generated once)."""
+    """One dataset cache for the whole test run (tiny datasets are generated once)."""
     return tmp_path_factory.mktemp("a2maml_cache")
 
 

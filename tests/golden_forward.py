@@ -1,4 +1,4 @@
-"""Golden forward passes (issue 14: refactors must not change behaviour).
+"""Golden forward passes (refactors must not change behaviour).
 
 For every registered method: built at seed 0 from its yaml (small encoders), evaluated in eval
 mode on a fixed random batch; its logits, its training losses and the package bytes are pinned

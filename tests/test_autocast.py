@@ -440,7 +440,7 @@ def test_resume_with_another_config_is_refused(recordings, tmp_path):
 @pytest.mark.parametrize("field", ["brake", "collaborator_velocity", "ego_velocity", "transform"])
 def test_non_finite_measurements_are_skipped_never_stored(recordings, tmp_path, field):
     """JSON's NaN / Infinity in a brake, a speed or a pose skips that frame with its reason
-    (issue 12, M13 / A6): `brake: NaN` used to become label 0 and `Infinity` a stored speed."""
+   : `brake: NaN` used to become label 0 and `Infinity` a stored speed."""
     path = recordings / "Val" / "12" / "episode_00012" / "measurements" / "31001.json"
     meas = json.loads(path.read_text())
     if field == "brake":
@@ -460,7 +460,7 @@ def test_non_finite_measurements_are_skipped_never_stored(recordings, tmp_path, 
 
 
 def test_the_converter_requires_out_and_root(recordings, tmp_path, monkeypatch):
-    """Without out= the dataset used to be written into a folder named '???' (issue 12, A4)."""
+    """Without out= the dataset used to be written into a folder named '???'."""
     monkeypatch.chdir(tmp_path)
     cfg = AC.as_config(compose([f"root={recordings}", "image_size=[16,16]", "lidar.npoints=32", "progress=false"]))
     with pytest.raises(ValueError, match="out: is required"):

@@ -1,4 +1,4 @@
-"""Kinematic balancing (issue 11): the ego's speed and zone distance carry no label information."""
+"""Kinematic balancing: the ego's speed and zone distance carry no label information."""
 from __future__ import annotations
 
 import pytest
@@ -62,7 +62,7 @@ def test_bad_balance_settings_are_refused(field, value):
 
 def test_simulated_frames_carry_the_zone_distance_and_balancing_removes_the_speed_prior(tmp_path):
     """On generated left-turn trails (the behaviour policy of data generation), balancing leaves a
-    50/50 label that the ego's speed does not rank (issue 11 asks <= 0.65; checked with a margin)."""
+    50/50 label that the ego's speed does not rank (the benchmark requires <= 0.65; checked with a margin)."""
     from a2maml.data.generate import ensure_dataset
     from a2maml.sim.config import CameraConfig, LidarConfig, SimConfig
     from a2maml.sim.labelstats import auroc

@@ -1,4 +1,4 @@
-"""Cluster runs (issue 17): SLURM tasks as DDP ranks, threads per CPU, job.json and the report's
+"""Cluster runs: SLURM tasks as DDP ranks, threads per CPU, job.json and the report's
 list of failed jobs; and, where a one-node SLURM can be started here, the submitit launcher and
 srun end to end (slow)."""
 from __future__ import annotations
@@ -84,7 +84,8 @@ def test_job_json_records_a_finished_and_a_failed_run(tmp_path, data_cache):
 
 
 def test_the_report_says_why_a_run_has_no_metrics(tmp_path):
-    from trainers.report import describe_job, unfinished_jobs
+    from a2maml.identity import RunKey
+    from trainers.report.gather import describe_job, unfinished_jobs
 
     def job(name, seed, status, **extra):
         d = tmp_path / name
@@ -101,12 +102,12 @@ def test_the_report_says_why_a_run_has_no_metrics(tmp_path):
     (tmp_path / "torn").mkdir()
     (tmp_path / "torn" / "job.json").write_text('{"method": ')  # a half-written record is skipped, not a crash
     jobs = unfinished_jobs(tmp_path)
-    assert set(jobs) == {("blind", "overtaking", 0.3, 1), ("blind", "overtaking", 0.3, 2)}
-    failed = describe_job(jobs[("blind", "overtaking", 0.3, 1)])
+    assert set(jobs) == {RunKey("blind", "overtaking", 0.3, 1), RunKey("blind", "overtaking", 0.3, 2)}
+    failed = describe_job(jobs[RunKey("blind", "overtaking", 0.3, 1)])
     assert failed.startswith("**failed** (ValueError: trainer.lr must be > 0")
     assert str(tmp_path / "failed" / "train.log") in failed and "/sweep/.submitit/6_1/6_1_0_log.err" in failed
     assert "/sweep/.submitit/6_1/6_1_0_log.out" in failed
-    killed = describe_job(jobs[("blind", "overtaking", 0.3, 2)])
+    killed = describe_job(jobs[RunKey("blind", "overtaking", 0.3, 2)])
     assert killed.startswith("**unfinished**") and "SLURM job 99" in killed and "node07" in killed
     assert describe_job(None).startswith("never started")
 
@@ -164,7 +165,7 @@ def local_slurm():
 
 @pytest.mark.slow
 def test_submitit_sweep_on_a_local_slurm_with_a_failed_job(tmp_path, data_cache, local_slurm):
-    """issue 17: a 4-job multirun (2 methods x 2 seeds) through hydra/launcher=slurm completes and
+    """A 4-job multirun (2 methods x 2 seeds) through hydra/launcher=slurm completes and
     reports; a job given a bad override is listed as failed with its log."""
     sweep = tmp_path / "sweep"
     launcher = ["hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=2",

@@ -5,7 +5,7 @@ model is rebuilt with the same seed; its signature (parameter shapes and values,
 outputs in training and evaluation mode with the same noise, the loss terms and their gradients,
 the package size)
 must differ from the default model's. A field that is not passed on, or reaches its module under
-a constructor default instead of the config's value, fails here (issue 13: the mutation sample
+a constructor default instead of the config's value, fails here (the mutation sample
 found the blind baseline's dropout and three LiDAR settings dropped on the way, unnoticed).
 Fields without an effect on the model by design are listed with the reason.
 """

@@ -89,7 +89,7 @@ def test_long_override_lists_give_short_distinct_run_directory_names():
     ("single_agent", ["method.selection=false", "method.communicate=false"]),
 ])
 def test_ablations_are_a2maml_plus_their_documented_delta(variant, delta):
-    """Issue 14: the ablation and single-agent yamls are deltas of conf/method/a2maml.yaml, so a
+    """The ablation and single-agent yamls are deltas of conf/method/a2maml.yaml, so a
     change to A2MAML's defaults reaches them (they were full copies)."""
     from tests.conftest import compose_config
 
@@ -141,8 +141,9 @@ def test_every_backbone_config_composes_into_its_modality_schema_and_builds(moda
 
 def test_a_run_directory_of_the_flat_encoder_keys_builds_the_same_model():
     """Runs written before the per-modality groups stored flat keys (``lidar_bev_widths``, ...):
-    trainers.experiment.legacy_encoder turns them into today's node with the same values."""
-    from trainers.experiment import legacy_encoder, typed
+    a2maml.compat.legacy_encoder turns them into today's node with the same values."""
+    from a2maml.compat import legacy_encoder
+    from a2maml.config import typed
     from a2maml.methods import EncoderConfig
 
     flat = OmegaConf.create({
@@ -176,17 +177,17 @@ def test_a_composed_config_survives_the_pickling_of_a_sweeps_workers():
 
 
 def test_an_added_key_at_its_earlier_value_or_without_effect_keeps_the_fingerprint():
-    """method.selection_supervision and method.clean_pass_norm came in session 13: at 0 (the earlier behaviour), or on a
+    """method.selection_supervision and method.clean_pass_norm were added after runs were published: at 0 (the earlier behaviour), or on a
     variant without a learned policy (nothing to supervise), a run keeps the fingerprint it had
     without the key, so published runs still resume, skip and evaluate; on A2MAML it is a new result."""
-    from trainers.train import fingerprint
+    from a2maml.identity import fingerprint
 
-    def without_key(overrides):  # the config as a run directory of an earlier session stores it
+    def without_key(overrides):  # the config as an older run directory stores it
         cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
         del cfg.method["selection_supervision"], cfg.method["clean_pass_norm"]
         return fingerprint(cfg)
 
-    earlier = ["method.clean_pass_norm=own", "encoder.rgb.u_stats=false"]  # the defaults of session 13 (15 changed them)
+    earlier = ["method.clean_pass_norm=own", "encoder.rgb.u_stats=false"]  # their published defaults (a2maml/compat.py)
     for method in ("single_agent", "a2maml_wo_selection", "a2maml_wo_both", "a2maml_oracle"):
         run = [f"method={method}", *earlier]
         assert fingerprint(compose_config(run)) == without_key(run), method
@@ -200,9 +201,9 @@ def test_an_added_key_at_its_earlier_value_or_without_effect_keeps_the_fingerpri
 
 
 def test_encoder_rgb_u_stats_at_its_earlier_value_keeps_the_fingerprint():
-    """encoder.rgb.u_stats came in session 15 (a key three levels deep): false, the earlier model,
+    """encoder.rgb.u_stats was added later (a key three levels deep): false, the earlier model,
     hashes as a run directory without the key does; true is a different result."""
-    from trainers.train import fingerprint
+    from a2maml.identity import fingerprint
 
     def without_key(overrides):
         cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
@@ -216,9 +217,9 @@ def test_encoder_rgb_u_stats_at_its_earlier_value_keeps_the_fingerprint():
 
 
 def test_scenario_sim_lookout_off_keeps_the_fingerprint_of_runs_without_the_key():
-    """scenario.sim.lookout came in session 18: off (the default, the same trails as before), a run
-    hashes as a run directory of an earlier session, which lacks the key; on is a new result."""
-    from trainers.train import fingerprint
+    """scenario.sim.lookout was added later: off (the default, the same trails as before), a run
+    hashes as an older run directory, which lacks the key; on is a new result."""
+    from a2maml.identity import fingerprint
 
     def without_key(overrides):
         cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
@@ -233,9 +234,9 @@ def test_scenario_sim_lookout_off_keeps_the_fingerprint_of_runs_without_the_key(
 
 
 def test_encoder_rgb_u_hidden_at_zero_keeps_the_fingerprint_of_runs_without_the_key():
-    """encoder.rgb.u_hidden came in session 29: 0 (the linear head) hashes as a run directory
+    """encoder.rgb.u_hidden was added later: 0 (the linear head) hashes as a run directory
     without the key; a hidden layer is a different result."""
-    from trainers.train import fingerprint
+    from a2maml.identity import fingerprint
 
     def without_key(overrides):
         cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))

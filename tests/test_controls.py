@@ -1,4 +1,4 @@
-"""Sensor-blind controls (issue 11): the three test-time transforms, the ``blind`` method, their
+"""Sensor-blind controls: the three test-time transforms, the ``blind`` method, their
 metrics in every run, the standalone evaluation of a finished run, and the report's table."""
 from __future__ import annotations
 
@@ -214,7 +214,7 @@ def test_unknown_control_fails_before_training(tmp_path, data_cache):
 
 
 def test_eval_group_is_not_in_the_fingerprint():
-    from trainers.train import fingerprint
+    from a2maml.identity import fingerprint
 
     assert fingerprint(compose_config(["eval.controls=[none]"])) == fingerprint(compose_config([]))
 
@@ -303,8 +303,10 @@ def test_report_has_the_sensor_blind_controls_table(tmp_path):
 
 
 def test_report_checks_whether_the_benchmark_needs_the_sensors(tmp_path):
-    """Issue 11's validity checks: each verdict follows its threshold on the runs' mean AUROC."""
-    from trainers.report import aggregate, benchmark_checks, gather
+    """The benchmark's validity checks: each verdict follows its threshold on the runs' mean AUROC."""
+    from trainers.report.aggregate import aggregate
+    from trainers.report.claims import benchmark_checks
+    from trainers.report.gather import gather
 
     ego = lambda a: {f"{p}_{k}": v for p in ("sensors_none", "sensors_ego", "shuffle_meta")
                      for k, v in (("auroc", a), ("adr", 0.5))}

@@ -13,14 +13,15 @@ from a2maml.data.storage import DatasetError
 from a2maml.sim import SimConfig
 from a2maml.sim.behaviour import BehaviourConfig
 from tests.conftest import TINY, compose_config
-from trainers.drive import drive
-from trainers.train import check_run_config, run
+from a2maml.closed_loop.driver import drive
+from trainers.checks import check_run_config
+from trainers.train import run
 
 SMALL = dict(episode_length=30, camera=dict(height=24, width=24), lidar=dict(channels=8, azimuth_steps=32))
 
 
 def small_sim(**kw) -> SimConfig:
-    from trainers.experiment import typed
+    from a2maml.config import typed
 
     return typed({**SMALL, **kw}, SimConfig)
 
@@ -82,7 +83,7 @@ def _cfg(tmp_path, data_cache, *extra, name="run"):
 
 
 def test_dagger_adds_driven_frames_and_a_resumed_run_reads_them(tmp_path, data_cache):
-    import trainers.dagger as G
+    import a2maml.closed_loop.dagger as G
 
     extra = ["trainer.epochs=4", "trainer.dagger_rounds=1"]  # one round, before epoch ceil(4 / 2) = 2
     straight = run(_cfg(tmp_path, data_cache, *extra, name="straight"))
@@ -140,7 +141,7 @@ def test_resume_without_the_driven_frames_is_refused(tmp_path, data_cache):
 def test_the_main_job_trains_open_loop_and_the_driving_experiments_use_dagger():
     """loop=open (the default) neither aggregates nor drives; loop=dagger, which the three paper
     experiments select, does both; a run's results do not depend on how the values were set."""
-    from trainers.train import fingerprint
+    from a2maml.identity import fingerprint
 
     main = compose_config([])
     assert main.trainer.dagger_rounds == 0 and not main.eval.drive
@@ -158,7 +159,7 @@ def test_the_main_job_trains_open_loop_and_the_driving_experiments_use_dagger():
     (3, 4, [1, 2, 3]), (3, 200, [50, 100, 150]), (1, 3, [2]), (3, 2, [1]), (2, 1, []), (0, 10, []), (1, 2, [1]),
 ])
 def test_rounds_are_spread_over_training(rounds, epochs, at):
-    from trainers.dagger import dagger_epochs
+    from a2maml.closed_loop.dagger import dagger_epochs
 
     assert dagger_epochs(rounds, epochs) == at
 
@@ -186,7 +187,7 @@ def test_dagger_needs_a_validation_split_and_is_skipped_on_recorded_data(tmp_pat
 
 def test_frames_of_another_layout_are_refused():
     from a2maml.testing import random_batch
-    from trainers.dagger import append_frames
+    from a2maml.closed_loop.dagger import append_frames
 
     train = random_batch(4)
     other = train.exclude(C.ZONE_DISTANCE) if C.ZONE_DISTANCE in train.keys() else train.exclude(C.LABEL)

@@ -103,7 +103,7 @@ def test_explicit_data_path_made_with_another_config_is_refused(tmp_path):
     with pytest.raises(DatasetError, match="another config"):
         load_data(other.data, other.scenario)
     with pytest.raises(TypeError, match=r"load_data\(cfg.data, cfg.scenario\)"):
-        load_data(cfg)  # the root config: the loader takes its own sections (issue 14)
+        load_data(cfg)  # the root config: the loader takes its own sections
     with pytest.raises(ValueError, match="scenario section"):
         load_data(cfg.data)
 

@@ -1,4 +1,4 @@
-"""Closed-loop driving (issue 16): reference policies on real trails, a tiny model run end to
+"""Closed-loop driving: reference policies on real trails, a tiny model run end to
 end (deterministic), and clear errors."""
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import pytest
 from a2maml.data.generate import trail_seed
 from a2maml.sim import SimConfig
 from tests.conftest import TINY, compose_config
-from trainers.drive import drive, drive_run, summarize
+from a2maml.closed_loop.driver import drive, summarize
+from trainers.drive import drive_run
 from trainers.train import run
 
 
@@ -105,7 +106,7 @@ def test_drive_errors_are_clear(tmp_path, data_cache):
 def test_reference_passes_are_driven_once_and_cached(tmp_path, monkeypatch):
     """A model-free pass is the same for every run of a scenario: the second call reads the cache
     (driving would fail here), a torn cache file is driven again, another config has its own file."""
-    import trainers.drive as D
+    import a2maml.closed_loop.references as D
 
     cfg = SimConfig(episode_length=12)
     seeds = [trail_seed(0, "test", k) for k in range(2)]
@@ -183,7 +184,7 @@ def test_eval_drive_with_a_validation_rule_needs_a_validation_split(tmp_path, da
 
 
 def test_eval_drive_refuses_recorded_data():
-    from trainers.train import check_run_config
+    from trainers.checks import check_run_config
 
     cfg = compose_config(["data=autocast", "data.path=/nonexistent", "eval.drive=true"])
     with pytest.raises(ValueError, match="eval.drive=true needs the built-in simulator"):
@@ -196,9 +197,9 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
     from a2maml import contract as C
     from a2maml.data.sources import load_data
     from a2maml.data.storage import iterate_batches
-    from trainers.drive import brake_threshold
+    from a2maml.closed_loop.thresholds import brake_threshold
     from trainers.experiment import load_run
-    from trainers.trainer import VAL_STREAM
+    from a2maml.evaluation import VAL_STREAM
 
     run_dir = tmp_path / "run"
     run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "method=single_agent",
@@ -242,8 +243,8 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
         assert chosen[f"select_f{f:g}_threshold"] == pytest.approx(cuts[f], abs=1e-6)
         assert chosen[f"select_f{f:g}_success_rate"] <= chosen[f"select_f{factor:g}_success_rate"]
     # the selection rows are the first validation trails driven under the validation corruption stream
-    from trainers.drive import reference_logs
-    from trainers.experiment import typed
+    from a2maml.closed_loop.references import reference_logs
+    from a2maml.config import typed
 
     sim_cfg = typed(r.cfg.scenario.sim, SimConfig)
     sim_cfg.episode_length = 12
@@ -260,7 +261,7 @@ def test_the_brake_threshold_is_a_probability_or_the_validation_brake_rate(tmp_p
 
 
 def test_val_drive_chooses_the_most_finished_trails_then_the_fewer_collisions_then_the_factor_nearest_1():
-    from trainers.drive import best_factor, check_select_factors
+    from a2maml.closed_loop.thresholds import best_factor, check_select_factors
 
     def row(success, collision):
         return {"success_rate": success, "collision_rate": collision}

@@ -1,4 +1,4 @@
-"""The paper's equations (a2maml/models/equations.py) against hand computations (issue 14)."""
+"""The paper's equations (a2maml/models/equations.py) against hand computations."""
 from __future__ import annotations
 
 import math

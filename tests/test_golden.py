@@ -1,5 +1,5 @@
 """Every method's forward pass, losses and package size on a fixed batch equal the pinned
-golden values (tests/golden_forward.py): a refactor that changes behaviour fails here (issue 14)."""
+golden values (tests/golden_forward.py): a refactor that changes behaviour fails here."""
 from __future__ import annotations
 
 import json

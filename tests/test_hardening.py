@@ -1,4 +1,4 @@
-"""Hardening (issue 12): no code runs from a dataset, no NaN is scored, one faulty message
+"""Hardening: no code runs from a dataset, no NaN is scored, one faulty message
 cannot poison a batch."""
 from __future__ import annotations
 
@@ -111,7 +111,8 @@ def test_run_settings_that_cannot_train_are_refused_before_anything_runs(tmp_pat
 
 
 def test_a_finished_run_of_another_config_is_never_overwritten(tmp_path):
-    from trainers.train import fingerprint, refuse_foreign_run
+    from a2maml.identity import fingerprint
+    from trainers.run_dir import refuse_foreign_run
     from tests.conftest import TINY, compose_config
 
     cfg = compose_config(TINY)
@@ -138,7 +139,7 @@ def test_staging_left_by_a_killed_writer_is_removed(tmp_path):
 
 
 def test_a_truncated_metrics_json_is_named_not_a_traceback(tmp_path):
-    from trainers.train import finished_run
+    from trainers.run_dir import finished_run
 
     (tmp_path / "metrics.json").write_text('{"adr": 0.5')
     with pytest.raises(ValueError, match="metrics.json is not valid JSON"):
@@ -148,7 +149,7 @@ def test_a_truncated_metrics_json_is_named_not_a_traceback(tmp_path):
 def test_a_second_process_in_the_same_run_dir_is_refused(tmp_path):
     import fcntl
 
-    from trainers.train import run_dir_lock
+    from trainers.run_dir import run_dir_lock
 
     with run_dir_lock(tmp_path):
         with open(tmp_path / ".run.lock", "w") as other:  # what a second process would try
@@ -272,7 +273,7 @@ def test_fuzz_bad_values_in_any_input_key_give_finite_logits_or_a_clear_error(me
 
 
 def test_a_same_size_overwrite_of_a_data_file_is_detected(tmp_path):
-    """meta.json holds a checksum per file (issue 12, D9): labels overwritten with 7.0, same size."""
+    """meta.json holds a checksum per file: labels overwritten with 7.0, same size."""
     sim = SimConfig(episode_length=6)
     sim.camera.height = sim.camera.width = 12
     path, _ = ensure_dataset(tmp_path / "cache", "overtaking", sim, {"train": 1, "test": 1}, seed=0, progress=False)
@@ -318,7 +319,7 @@ def test_meta_json_of_the_wrong_shape_is_a_dataset_error(tmp_path):
 
 
 def test_a_checkpoint_that_cannot_be_written_names_the_path_and_leaves_no_temp_file(tmp_path, monkeypatch):
-    import trainers.trainer as T
+    import trainers.checkpoint as T
 
     def full_disk(obj, f):
         Path(f).write_bytes(b"partial")

@@ -158,9 +158,9 @@ def test_a_mis_posed_collaborator_moves_its_lidar_raster_in_the_ego_frame():
 
 def test_message_faults_off_keep_the_fingerprint_and_on_make_a_new_one():
     from tests.test_configs import compose_config
-    from trainers.train import fingerprint
+    from a2maml.identity import fingerprint
 
-    def without(overrides):  # a run directory from before session 17 lacks the keys
+    def without(overrides):  # a run directory from before the message faults lacks the keys
         cfg = OmegaConf.create(OmegaConf.to_container(compose_config(overrides), resolve=True))
         for key in ("message_p", "message_types", "pose_std_m", "pose_std_deg"):
             del cfg.corruption[key]
@@ -202,7 +202,7 @@ def test_the_messages_corruption_option_adds_faulty_messages_to_the_default_sens
 
 
 def test_the_mutual_observation_check_flags_a_pose_that_both_lidars_contradict():
-    """benchmarks/pose_consistency.py (the session-18 measurement in docs/method.md): a collaborator
+    """benchmarks/pose_consistency.py (the measurement in docs/method.md): a collaborator
     8 m ahead that the ego's LiDAR sees as obstacle returns, and whose LiDAR sees the ego's body,
     scores lower (more consistent) with its true pose than with one 6 m off onto free road; with no
     return near either place the pair has no evidence."""

@@ -53,7 +53,7 @@ def test_scores_at_another_threshold_equal_a_pass_at_that_threshold():
     """``at_threshold`` rescoring the kept probabilities (the matched-rate metrics, without
     another forward pass) equals scoring the same frames with that threshold from the start,
     and the validation-matched threshold brakes on exactly the expert's share of frames."""
-    from trainers.trainer import matched_metrics
+    from a2maml.evaluation import matched_metrics
 
     g = torch.Generator().manual_seed(3)
     labels = (torch.rand(40, generator=g) < 0.3).float().tolist()
@@ -93,7 +93,7 @@ def test_no_visibility_flags_no_visibility_metrics():
 
 
 def test_onset_metrics_on_crafted_trails():
-    """Issue 16: adr_onset, trail_detect and detect_lead by hand (k = 3 stored frames)."""
+    """The onset metrics: adr_onset, trail_detect and detect_lead by hand (k = 3 stored frames)."""
     from a2maml.metrics import onset_metrics
 
     # trail 0: episode at frames 2-6, the model fires from frame 4 (onset frames 2, 3, 4: 1 hit)

@@ -1,4 +1,4 @@
-"""Value checks that catch the plausible bugs no test caught (issue 13; the mutants of
+"""Value checks that catch the plausible bugs no test caught (the mutants of
 ../shared/docs/test-audit.md, M03-M23): each test names the mutant it kills."""
 from __future__ import annotations
 
@@ -84,7 +84,7 @@ def test_the_default_feature_nll_loss_on_an_uncorrupted_batch_is_the_mean_log_va
 
 def test_evaluation_runs_the_model_in_eval_mode():  # M17
     from a2maml.data.corruption import CorruptionConfig, SensorCorruption
-    from trainers.trainer import evaluate_method
+    from a2maml.evaluation import evaluate_method
 
     model = build("a2maml").train()
     modes = []

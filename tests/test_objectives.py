@@ -1,4 +1,4 @@
-"""The objective as modules (a2maml/objectives.py, issue 14): each loss term reads only the keys it
+"""The objective as modules (a2maml/objectives.py): each loss term reads only the keys it
 declares, the weights are fixed at construction, and checkpoints written before the objective was a
 module still load."""
 from __future__ import annotations
@@ -71,7 +71,7 @@ def test_the_bandwidth_term_is_off_while_the_policy_warms_up():
 
 @pytest.mark.parametrize("objective", ["evidence", "feature_nll"])
 def test_a_checkpoint_written_before_the_objective_was_a_module_still_loads(objective):
-    """Before session 10 the hazard probe and the evidence read-out were the method's own
+    """Older run directories hold the hazard probe and the evidence read-out as the method's own
     parameters (``hazard_probe.*``, ``evidence_weight.*``, ``evidence_bias``)."""
     overrides = [f"method.uncertainty_objective={objective}", "method.hazard_weight=0.3"]
     torch.manual_seed(0)
@@ -96,7 +96,7 @@ def test_a_checkpoint_written_before_the_objective_was_a_module_still_loads(obje
 def test_every_method_runs_on_the_keys_its_stages_declare(method):
     """The pipeline on ``td.select(*pipeline.in_keys)`` (what its stages declare and no earlier
     stage writes) gives the same outputs as on the whole batch: a stage that read an undeclared
-    key would fail or differ here (issue 14)."""
+    key would fail or differ here."""
     torch.manual_seed(0)
     model = build(method, 4).eval()
     td = _batch()

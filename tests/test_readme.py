@@ -1,5 +1,5 @@
 """Every command in the README's bash blocks, run in a tiny form from a fresh working directory
-(issue 13): each must exit 0, and none may overwrite a file another one wrote.
+(the documented commands must work as written): each must exit 0, and none may overwrite a file another one wrote.
 
 The tiny form appends the test sizes (tests/conftest.py's TINY) as Hydra overrides, cuts the
 experiment sweeps to one job per method list entry of overtaking seed 0, and gives the

@@ -46,7 +46,8 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
 
 
 def test_claims_are_computed_from_the_runs():
-    from trainers.report import aggregate, check_claims
+    from trainers.report.aggregate import aggregate
+    from trainers.report.claims import check_claims
 
     def r(method, scenario, p, seed, adr, ps=0.5):
         return {"method": method, "scenario": scenario, "p": p, "seed": seed, "adr": adr,
@@ -63,7 +64,7 @@ def test_claims_are_computed_from_the_runs():
     assert "Lowest package size among the collaborative methods: holds" in text  # single agent sends nothing
     assert "falls less from p = 0.3 to 0.7 for A2MAML than for V2X-ViT: holds" in text
     assert "ablation" not in text  # no ablation runs, no ablation claim
-    # issue 3: mean 60.0 vs 70.0, but seed 0 wins its pair
+    # the single-agent reference: mean 60.0 vs 70.0, but seed 0 wins its pair
     assert ("Left Turn, p = 0.3: A2MAML beats the single-agent reference on mean ADR: **does not hold** "
             "(60.0 vs 70.0; higher on 1 of 2 paired seeds)") in text
     assert "validation-matched" not in text  # these runs have no matched_adr: no matched claim
@@ -71,7 +72,8 @@ def test_claims_are_computed_from_the_runs():
 
 def test_matched_adr_claims_read_the_matched_metric():
     """At 0.5 A2MAML loses, at the validation-matched rate it wins: each claim reads its own metric."""
-    from trainers.report import aggregate, check_claims
+    from trainers.report.aggregate import aggregate
+    from trainers.report.claims import check_claims
 
     def r(method, seed, adr, matched):
         return {"method": method, "scenario": "red_light", "p": 0.3, "seed": seed, "adr": adr,
@@ -91,7 +93,7 @@ def test_expected_grid_is_the_union_of_launches_sharing_a_directory(tmp_path):
     the jobs' .hydra/hydra.yaml keep theirs; the grid is the union."""
     from omegaconf import OmegaConf
 
-    from trainers.report import expected_grid
+    from trainers.report.gather import expected_grid
 
     def job(subdir, params, method, p):
         d = tmp_path / subdir / ".hydra"
@@ -112,7 +114,7 @@ def test_a_single_valued_override_narrows_the_expected_grid(tmp_path):
     """`+experiment=table1 seed=0`: the grid has one seed, not the experiment's four."""
     from omegaconf import OmegaConf
 
-    from trainers.report import expected_grid
+    from trainers.report.gather import expected_grid
 
     d = tmp_path / "a" / ".hydra"
     d.mkdir(parents=True)
@@ -127,9 +129,11 @@ def test_a_single_valued_override_narrows_the_expected_grid(tmp_path):
 
 
 def test_uncertainty_checks_are_computed_from_the_runs():
-    """Issue 15's checks: rho AUROC thresholds, acceptance ratio, paired wins, the collaborators'
+    """The uncertainty checks: rho AUROC thresholds, acceptance ratio, paired wins, the collaborators'
     control and the p = 0.7 comparison, each read off crafted runs."""
-    from trainers.report import aggregate, uncertainty_checks, uncertainty_table
+    from trainers.report.aggregate import aggregate
+    from trainers.report.claims import uncertainty_checks
+    from trainers.report.tables import uncertainty_table
 
     rho = {"rho_auroc_rgb": 0.95, "rho_auroc_lidar": 0.99, "rho_auroc_rgb_motion_blur": 0.7,
            "rho_auroc_lidar_blackout": 1.0}
@@ -164,13 +168,17 @@ def test_uncertainty_checks_are_computed_from_the_runs():
 def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
     """drive.json's model rows count only for the model that drove (same fingerprint); the
     reference rows always; the claims read the means."""
-    from trainers.report import aggregate, closed_loop_checks, closed_loop_table, drive_metrics
+    from trainers.report.aggregate import aggregate
+    from trainers.report.claims import closed_loop_checks
+    from trainers.report.tables import closed_loop_table
+    from trainers.report.gather import drive_metrics
 
     (tmp_path / "drive.json").write_text(json.dumps({"fingerprint": "abc", "model_collision_rate": 0.25,
                                                      "expert_collision_rate": 0.0, "frames": 100}))
     assert drive_metrics(tmp_path, "abc") == {"model_collision_rate": 0.25, "expert_collision_rate": 0.0}
     assert drive_metrics(tmp_path, "other") == {"expert_collision_rate": 0.0}  # a retrained run: no stale row
-    from trainers.report import DRIVE_RULE, drive_rules
+    from trainers.report.paper import DRIVE_RULE
+    from trainers.report.aggregate import drive_rules
 
     (tmp_path / "drive.json").write_text(json.dumps({"fingerprint": "abc", "model_collision_rate": 0.25,
                                                      "model_threshold_rule": "val_drive"}))
@@ -213,7 +221,7 @@ def test_closed_loop_rows_and_claims_are_computed_from_the_runs(tmp_path):
 
 def test_paired_wins_skip_a_seed_whose_adr_is_undefined():
     # a seed without brake frames scores ADR NaN (a2maml/metrics.py): it is neither a win nor a loss
-    from trainers.report import aggregate
+    from trainers.report.aggregate import aggregate
 
     nan = float("nan")
     rows = [(m, seed, adr) for m, adrs in (("a2maml", (0.8, 0.7, nan)), ("single_agent", (0.6, 0.9, 0.5)))
@@ -225,7 +233,8 @@ def test_paired_wins_skip_a_seed_whose_adr_is_undefined():
 
 
 def test_the_onset_table_shows_adr_at_the_matched_rate_where_the_runs_have_it():
-    from trainers.report import aggregate, onset_table
+    from trainers.report.aggregate import aggregate
+    from trainers.report.tables import onset_table
 
     base = {"scenario": "overtaking", "p": 0.3, "adr": 0.9, "adr_onset": 0.8, "trail_detect": 0.7, "detect_lead": 1.0}
     runs = [{**base, "method": "a2maml", "seed": s, "matched_adr": a, "matched_adr_onset": 0.5}
@@ -240,7 +249,7 @@ def test_the_onset_table_shows_adr_at_the_matched_rate_where_the_runs_have_it():
 def test_gather_takes_the_matched_metrics_from_controls_json(tmp_path):
     """`trainers.evaluate` writes the matched-rate metrics of an older run into controls.json; the
     report reads them there (not the ones of another config's controls.json, nor over metrics.json)."""
-    from trainers.report import gather
+    from trainers.report.gather import gather
 
     for seed, fingerprint in ((0, "f0"), (1, "other")):
         d = tmp_path / "a2maml" / f"seed{seed}"
@@ -258,7 +267,8 @@ def test_gather_takes_the_matched_metrics_from_controls_json(tmp_path):
 def test_the_noise_figure_adds_the_closed_loop_row_once_the_runs_drove(tmp_path):
     """fig_noise.png: ADR against p; a second row of closed-loop collision rates only when runs
     drove; no figure with a single p (a single agent at one p beside them changes neither)."""
-    from trainers.report import aggregate, noise_figure
+    from trainers.report.aggregate import aggregate
+    from trainers.report.figures import noise_figure
 
     def r(method, p, seed, drove):
         run = {"method": method, "scenario": "overtaking", "p": p, "seed": seed, "adr": 0.6 - p / 2}

@@ -11,7 +11,8 @@ from omegaconf import OmegaConf
 
 from a2maml.runtime import configure_allocator
 from tests.conftest import compose_config
-from trainers.train import check_run_config, fingerprint
+from trainers.checks import check_run_config
+from a2maml.identity import fingerprint
 
 
 def _glibc():

@@ -375,7 +375,7 @@ def test_hazard_pose_features_are_the_hazard_in_the_ego_frame():
     assert seen == {"none", "hazard"}
 
 
-# --- issue 11: a benchmark that needs the sensors --------------------------------------
+# --- a benchmark that needs the sensors -----------------------------------------------
 def _collaborators(trail):
     return [(a.kind, a.s0, a.speed, a.length, a.has_rgb, a.has_lidar, a.path.pose(np.array([a.s0]))[0][0])
             for a in (trail.actors[i] for i in trail.collaborators)]
@@ -443,7 +443,7 @@ def test_the_left_turn_lookout_always_fills_a_place_in_every_trail_whatever_the_
 
 @pytest.mark.parametrize("name", NAMES)
 def test_collaborator_metadata_does_not_predict_the_hazard(name):
-    """Statistical check over many trails (issue 11 asks <= 0.6; 0.57 leaves room for the
+    """Statistical check over many trails (the benchmark requires <= 0.6; 0.57 leaves room for the
     noise of 200 + 200 trails): a classifier of hazard_present from the collaborators'
     broadcast metadata, fit on some trails, scores no better than chance on others."""
     from a2maml.sim.labelstats import metadata_hazard_auroc
@@ -452,7 +452,7 @@ def test_collaborator_metadata_does_not_predict_the_hazard(name):
 
 
 def test_speed_alone_does_not_rank_the_labels():
-    """Behaviour-policy data: the ego's speed is no proxy for the label (issue 11 asks <= 0.65,
+    """Behaviour-policy data: the ego's speed is no proxy for the label (the benchmark requires <= 0.65,
     here 0.62 on 16 trails per scenario), while the expert driving every trail makes it one."""
     from a2maml.sim.labelstats import auroc, roll
 
@@ -518,7 +518,7 @@ def test_the_scenario_registry_is_the_one_source_of_names_ids_titles_and_env_ids
     from a2maml.data.generate import SCENARIO_IDS
     from a2maml.sim.env import ENV_IDS
     from a2maml.sim.scenarios import Scenario, register_scenario, scenario_class
-    from trainers.report import SCENARIO_TITLES
+    from trainers.report.paper import SCENARIO_TITLES
 
     assert list(SCENARIOS) == ["overtaking", "left_turn", "red_light"]  # the tables' column order
     assert SCENARIO_IDS == {"overtaking": 0, "left_turn": 1, "red_light": 2}  # ids stored in every dataset

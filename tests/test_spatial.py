@@ -1,4 +1,4 @@
-"""Spatial (BEV) fusion and the feature_nll uncertainty objective (issue 15)."""
+"""Spatial (BEV) fusion and the feature_nll uncertainty objective."""
 from __future__ import annotations
 
 import math
@@ -419,7 +419,7 @@ def test_a_budget_caps_the_collaborators_each_ranking_keeps(rank):
 
 def test_budgets_are_checked_and_only_put_on_methods_that_select():
     from a2maml.methods.base import selection_budget
-    from trainers.trainer import check_budgets, evaluate_budgets
+    from a2maml.evaluation import check_budgets, evaluate_budgets
 
     with pytest.raises(ValueError, match="unknown eval.budget_ranks \\['best'\\]"):
         check_budgets([1], ["best"])
@@ -436,7 +436,7 @@ def test_a_budget_above_the_fleet_is_the_plain_evaluation_under_the_same_stream(
     """With more slots than collaborators the budget changes nothing: the metrics equal those of
     evaluate_method under the same corruption stream (here not the test stream's)."""
     from a2maml.data.corruption import CorruptionConfig, SensorCorruption
-    from trainers.trainer import evaluate_budgets, evaluate_method
+    from a2maml.evaluation import evaluate_budgets, evaluate_method
 
     torch.manual_seed(0)
     model = build("a2maml", 4).eval()

@@ -287,7 +287,7 @@ def test_hazard_loss_is_the_masked_bce_of_a_probe_and_off_changes_nothing():
 
 def test_a_rho_budget_keeps_the_collaborators_with_the_lowest_tokens():
     """eval.budget_ranks=rho ranks accepted collaborators by -rho: the most certain first (a sampled
-    mutmut survivor flipped the sign, session 10)."""
+    mutmut survivor flipped the sign)."""
     from tensordict import TensorDict
 
     from a2maml.models.stages import AcceptAll

@@ -13,8 +13,9 @@ from omegaconf import OmegaConf
 
 from a2maml import contract as C
 from tests.conftest import TINY, compose_config
-from trainers.train import fingerprint, run
-from trainers.trainer import CheckpointError, load_checkpoint
+from a2maml.identity import fingerprint
+from trainers.train import run
+from trainers.checkpoint import CheckpointError, load_checkpoint
 
 
 def _cfg(tmp_path, data_cache, *extra, name="run"):
@@ -191,7 +192,7 @@ class _ScoreByIndex(torch.nn.Module):
 def test_the_matched_threshold_brakes_on_validation_as_often_as_the_expert():
     from a2maml import contract as C
     from a2maml.testing import random_batch
-    from trainers.trainer import evaluate_matched, matched_threshold
+    from a2maml.evaluation import evaluate_matched, matched_threshold
 
     val = random_batch(20, 2, height=8, width=8, points=8, seed=1)
     val.set(C.LABEL, (torch.arange(20) % 4 == 0).float())  # the expert brakes on 5 of 20 frames
@@ -242,7 +243,7 @@ def test_class_balance_changes_training_end_to_end(tmp_path, data_cache):
 
 
 def test_compiled_training_gives_the_eager_result(tmp_path, data_cache):
-    """trainer.compile=true traces the training step with torch.compile (issue 12: the key was
+    """trainer.compile=true traces the training step with torch.compile (the key was
     accepted and never read); the "eager" backend runs the traced graph op by op, so the run must
     give the uncompiled run's numbers."""
     eager = run(_cfg(tmp_path, data_cache, "method=single_agent", "trainer.epochs=1", name="eager"))
@@ -253,10 +254,10 @@ def test_compiled_training_gives_the_eager_result(tmp_path, data_cache):
 
 
 def test_a_finished_run_is_rebuilt_from_its_directory_in_two_lines(tmp_path, data_cache):
-    """trainers.experiment.load_run (issue 14): the model of config.yaml with the last checkpoint's
+    """trainers.experiment.load_run: the model of config.yaml with the last checkpoint's
     weights gives the run's own test metrics; another config's checkpoint is refused."""
     from trainers.experiment import load_run
-    from trainers.trainer import TEST_STREAM, evaluate_method
+    from a2maml.evaluation import TEST_STREAM, evaluate_method
 
     result = run(_cfg(tmp_path, data_cache, "method=single_agent", "trainer.epochs=1"))
     rebuilt = load_run(tmp_path / "run")

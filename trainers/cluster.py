@@ -1,4 +1,4 @@
-"""What a training job leaves about itself for whoever reads the sweep (issue 17, docs/cluster.md):
+"""What a training job leaves about itself for whoever reads the sweep (docs/cluster.md):
 ``job.json`` in every run directory, written at start and rewritten at the end, names the run's
 sweep coordinates, its host and SLURM job, its status and where its logs are, so
 ``trainers.report`` can list a failed or killed job with its log. The distributed environment

@@ -14,7 +14,6 @@ is printed and stored in ``<out>/meta.json``.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import hydra
 from hydra.core.config_store import ConfigStore
@@ -22,9 +21,8 @@ from omegaconf import DictConfig
 
 from a2maml.data.autocast import AutocastConfig, AutocastError, convert
 from a2maml.data.storage import DatasetError
-
-# absolute, so the app finds its configs from any working directory (console scripts too)
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from trainers import experiment
+from trainers.experiment import CONF_DIR
 
 
 def register_configs() -> None:
@@ -36,14 +34,7 @@ register_configs()
 
 def compose(overrides=()) -> DictConfig:
     """conf/autocast.yaml with overrides, outside a Hydra app (tests, notebooks)."""
-    from pathlib import Path
-
-    from hydra import compose as _compose
-    from hydra import initialize_config_dir
-
-    conf = str(Path(__file__).resolve().parents[1] / "conf")
-    with initialize_config_dir(config_dir=conf, version_base="1.3"):
-        return _compose("autocast", overrides=list(overrides))
+    return experiment.compose(overrides, config_name="autocast")
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="autocast")

@@ -29,14 +29,16 @@ from pathlib import Path
 import torch
 
 from a2maml.data.controls import check_controls, check_pose_errors
-from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
-from a2maml.runtime import configure_allocator
+from a2maml.evaluation import TEST_STREAM, evaluate_budgets, evaluate_controls, evaluate_matched, \
+    evaluate_pose_errors
+from a2maml.identity import coordinates, fingerprint, git_commit
 from a2maml.metrics import json_metrics, read_metrics
-from trainers.experiment import load_run, run_cli_args
-from trainers.train import fingerprint, format_controls, git_commit
-from trainers.trainer import TEST_STREAM, CheckpointError, evaluate_budgets, evaluate_controls, evaluate_matched, \
-    evaluate_pose_errors, resolve_device
+from a2maml.runtime import configure_allocator
+from trainers.checkpoint import CheckpointError
+from trainers.cli import format_controls, run_cli_args
+from trainers.devices import resolve_device
+from trainers.experiment import load_run
 
 log = logging.getLogger("a2maml")
 USAGE = ("usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] "
@@ -55,7 +57,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     if threads > 0:
         torch.set_num_threads(threads)
     configure_allocator(cfg)
-    data = load_data(cfg.data, cfg.scenario)
+    data = run.data()
     stored_path = run_dir / "metrics.json"
     stored = read_metrics(stored_path.read_text()) if stored_path.is_file() else {}
     if stored.get("dataset") and stored["dataset"] != str(data.path):
@@ -80,10 +82,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
         "budgets": sorted(set(result.get("budgets", [])) | {int(b) for b in cfg.eval.budgets}),
         "pose_errors": sorted(set(result.get("pose_errors", [])) | set(pose_errors)),
         "shuffle_seed": int(cfg.eval.shuffle_seed),
-        "method": cfg.method.name,
-        "scenario": cfg.scenario.name,
-        "p": float(cfg.corruption.p),
-        "seed": int(cfg.seed),
+        **coordinates(cfg),
         "epoch": int(ckpt["epoch"]),
         "checkpoint": str(ckpt_path.relative_to(run_dir)),
         "dataset": str(data.path),

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 
 import hydra
-from pathlib import Path
 from omegaconf import DictConfig
 
 from a2maml.config import register_configs
@@ -17,9 +16,7 @@ from a2maml.data.sources import load_data
 from a2maml.data.stats import occlusion_stats, onset_stats
 from a2maml.data.storage import read_meta
 from a2maml.runtime import configure_allocator
-
-# absolute, so the app finds its configs from any working directory (console scripts too)
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from trainers.experiment import CONF_DIR
 
 register_configs()
 

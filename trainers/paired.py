@@ -31,11 +31,12 @@ import numpy as np
 import torch
 
 from a2maml import contract as C
-from a2maml.data.sources import load_data
 from a2maml.data.storage import iterate_batches
+from a2maml.evaluation import TEST_STREAM, VAL_STREAM
 from a2maml.metrics import read_metrics
-from trainers.experiment import cli_int, load_run, run_cli_args
-from trainers.trainer import TEST_STREAM, VAL_STREAM, CheckpointError
+from trainers.checkpoint import CheckpointError
+from trainers.cli import cli_int, run_cli_args
+from trainers.experiment import load_run
 
 log = logging.getLogger("a2maml")
 USAGE = ("usage: python -m trainers.paired sweep=<dir> a=<method> b=<method> [resamples=1000] [seed=0] "
@@ -65,7 +66,7 @@ def frame_probabilities(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray
     the trainer scores it (the run's corruption under the split's stream, batches of 256,
     evaluation mode). The model and data are loaded once for both splits."""
     run = load_run(run_dir)
-    data = load_data(run.cfg.data, run.cfg.scenario)
+    data = run.data()
     scored = {}
     for split, stream in STREAMS.items():
         td = getattr(data, split, None)

@@ -77,7 +77,7 @@ def selection_figure(run_dir: Path, path: Path) -> Path:
 
 
 def uncertainty_figure(run_dir: Path, path: Path) -> Path | None:
-    """Issue 15's pictures from a trained run: the distribution of rho for clean sensors and each
+    """The uncertainty pictures of a trained run: the distribution of rho for clean sensors and each
     corruption type (per modality), and for one frame the ego's, one collaborator's and the fused
     LiDAR u maps (mean over channels) on the ego-centred grid. None if the run has no LiDAR map."""
     import matplotlib

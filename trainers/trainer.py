@@ -19,68 +19,26 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 import warnings
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import torch
-import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from a2maml import contract as C
-from a2maml.data.controls import CONTROL_PREFIX, check_controls, check_pose_errors, make_control, pose_error, \
-    pose_error_prefix
 from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
-from a2maml.distributed import adopt_slurm_ddp
-from a2maml.metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics, rate_matched_threshold
+from a2maml.evaluation import TEST_STREAM, VAL_STREAM, autocast, evaluate_budgets, evaluate_controls, \
+    evaluate_pose_errors, score_method
+from a2maml.metrics import EvalMetrics
+from trainers.checkpoint import atomic_save, load_checkpoint
+from trainers.devices import init_distributed, resolve_device
 
 HOOKS = ("pre_epoch", "process_optim_batch", "post_loss", "post_optim", "post_steps", "post_epoch")
-
-
-TEST_STREAM = 0  # corruption stream of the test split; training epoch e uses 1 + e
-VAL_STREAM = 0x7FFFFFFF  # the validation split's: no training epoch reaches it
-
-
-class CheckpointError(RuntimeError):
-    pass
-
-
-@dataclass
-class DistInfo:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: torch.device) -> DistInfo:
-    """Join the process group torchrun (or a multi-task SLURM step) describes in the environment
-    (no-op for one process)."""
-    adopt_slurm_ddp()
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    if name == "auto":
-        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"trainer.device={name} but CUDA is not available on this machine")
-    return device
 
 
 def class_balance_weight(train: TensorDictBase) -> torch.Tensor:
@@ -92,180 +50,6 @@ def class_balance_weight(train: TensorDictBase) -> torch.Tensor:
                       f"{label.numel()}, so there is nothing to balance; brake frames keep weight 1")
         return torch.tensor(1.0)
     return torch.tensor((label.numel() - pos) / pos)
-
-
-def atomic_save(obj, path: Path) -> None:
-    """torch.save through a temporary file and a rename: a failed save leaves the previous file.
-    A failure (a full disk shows up as torch's "unexpected pos" error) names the path and the
-    free space, and removes the partial temporary file (issue 12, T12)."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        torch.save(obj, tmp)
-    except (OSError, RuntimeError) as err:
-        tmp.unlink(missing_ok=True)
-        free = shutil.disk_usage(path.parent).free
-        raise OSError(f"cannot write checkpoint {path} ({free / 2**20:.1f} MiB free on its disk; full?): {err}") from err
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path, fingerprint: str) -> dict:
-    """Load a checkpoint with weights_only=True and refuse one made with another config."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise CheckpointError(f"cannot load checkpoint {path}: {err}") from err
-    if ckpt.get("fingerprint") != fingerprint:
-        raise CheckpointError(
-            f"checkpoint {path} was made with another config (fingerprint {ckpt.get('fingerprint')}, "
-            f"this run {fingerprint}); refusing to load it. Start a fresh run directory or restore the config.")
-    return ckpt
-
-
-def autocast(device: torch.device, amp: bool):
-    """bf16 autocast on GPU when ``amp``; a no-op elsewhere."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(amp) and device.type == "cuda")
-
-
-@torch.no_grad()
-def score_method(method, td: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
-                 stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
-                 control: Callable[[TensorDictBase], TensorDictBase] | None = None,
-                 threshold: float = 0.5) -> EvalMetrics:
-    """``method`` scored on ``td`` under corruption ``stream`` (none without ``corruption``), then
-    ``control`` (a sensor-blind control of a2maml/data/controls.py, or None), braking above
-    ``threshold``: the filled EvalMetrics, which can score again at another threshold; deterministic."""
-    method.eval()
-    metrics = EvalMetrics(method.modalities, threshold=threshold)
-    for batch in iterate_batches(td, batch_size, shuffle=False):
-        if corruption is not None:
-            batch = corruption(batch, stream=stream)
-        if control is not None:  # on top of the test corruption: the control is the only difference
-            batch = control(batch)
-        batch = batch.to(device)
-        with autocast(device, amp):
-            out = method(batch)
-        metrics.update(out.to("cpu"))  # the accounting is in the output (C.PACKAGE_BYTES, C.LINK)
-    return metrics
-
-
-def evaluate_method(method, td: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
-                    stream: int = TEST_STREAM, batch_size: int = 256, amp: bool = False,
-                    control: Callable[[TensorDictBase], TensorDictBase] | None = None,
-                    threshold: float = 0.5) -> dict:
-    """The metrics of ``score_method`` as plain floats."""
-    return score_method(method, td, corruption, device, stream, batch_size, amp, control, threshold).compute()
-
-
-@torch.no_grad()
-def validation_probs(method, val: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
-                     batch_size: int = 256, amp: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-    """``method``'s brake probabilities on the validation frames (their own corruption draws) and
-    the frames' labels. Reads only the logit, so any model that writes one will do."""
-    method.eval()
-    probs, labels = [], []
-    for batch in iterate_batches(val, batch_size, shuffle=False):
-        batch = (corruption(batch, stream=VAL_STREAM) if corruption is not None else batch).to(device)
-        with autocast(device, amp):
-            probs.append(torch.sigmoid(method(batch).get(C.LOGIT).float()).cpu())
-        labels.append(batch.get(C.LABEL).float().cpu())
-    return torch.cat(probs), torch.cat(labels)
-
-
-def matched_threshold(method, val: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
-                      batch_size: int = 256, amp: bool = False) -> float:
-    """The brake probability above which ``method`` brakes on the validation frames (their own
-    corruption draws) exactly as often as the expert does there: the (1 - brake rate) quantile of its
-    probabilities (``eval.drive_threshold=val_rate``'s rule, trainers/drive.py). The class-balanced
-    loss moves the head's 0.5 towards braking, by a different amount per method; at this threshold
-    every method brakes at the same rate, so ADR compares detection, not calibration."""
-    return rate_matched_threshold(*validation_probs(method, val, corruption, device, batch_size, amp))
-
-
-def matched_metrics(val: EvalMetrics | None, test: EvalMetrics) -> dict:
-    """The threshold-dependent test metrics (``matched_<metric>``) at the threshold where the model
-    brakes on the validation frames as often as the expert (``matched_threshold``), from two
-    scored splits, no forward pass; {} without validation frames or where they hold one class."""
-    if val is None or not val.frames:
-        return {}
-    try:
-        threshold = val.rate_matched_threshold()
-    except ValueError:  # the validation frames hold one class: there is no brake rate to match
-        return {}
-    return {f"{MATCHED_PREFIX}_threshold": threshold,
-            **{f"{MATCHED_PREFIX}_{k}": v for k, v in test.at_threshold(threshold).items()
-               if k.startswith(THRESHOLD_METRICS)}}
-
-
-def evaluate_matched(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption | None,
-                     device: torch.device, amp: bool = False) -> dict:
-    """``matched_metrics`` of ``method`` on the two splits (a validation and a test pass); {} without
-    a validation split, or where it holds one class only."""
-    if val is None or val.batch_size[0] == 0:
-        return {}
-    labels = val.get(C.LABEL)
-    if bool((labels > 0.5).all()) or not bool((labels > 0.5).any()):
-        return {}
-    return matched_metrics(score_method(method, val, corruption, device, VAL_STREAM, amp=amp),
-                           score_method(method, test, corruption, device, TEST_STREAM, amp=amp))
-
-
-def evaluate_controls(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
-                      controls, shuffle_seed: int = 0, stream: int = TEST_STREAM, amp: bool = False) -> dict:
-    """The metrics of ``evaluate_method`` under each control, keyed ``<prefix>_<metric>``
-    (``sensors_none_auroc``, ``sensors_ego_adr``, ``shuffle_meta_auroc``, ...)."""
-    out = {}
-    for name in check_controls(controls):
-        metrics = evaluate_method(method, td, corruption, device, stream, amp=amp,
-                                  control=make_control(name, td, shuffle_seed))
-        out.update({f"{CONTROL_PREFIX[name]}_{k}": v for k, v in metrics.items()})
-    return out
-
-
-def evaluate_pose_errors(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
-                         sigmas, stream: int = TEST_STREAM, amp: bool = False) -> dict:
-    """The metrics of ``evaluate_method`` with every collaborator's pose off by a localisation error
-    of std sigma (m and deg) on top of the test corruption, for each sigma of ``sigmas``, keyed
-    ``pose_error<sigma>_<metric>`` (a2maml.data.controls.pose_error; the draws are a function of
-    the corruption seed, so every method meets the same errors)."""
-    out = {}
-    for sigma in check_pose_errors(sigmas):
-        metrics = evaluate_method(method, td, corruption, device, stream, amp=amp,
-                                  control=pose_error(sigma, int(corruption.config.seed)))
-        out.update({f"{pose_error_prefix(sigma)}_{k}": v for k, v in metrics.items()})
-    return out
-
-
-def check_budgets(budgets, ranks) -> tuple[list[int], list[str]]:
-    """``eval.budgets`` and ``eval.budget_ranks`` checked before anything is trained."""
-    from a2maml.models.stages import BUDGET_RANKS
-
-    budgets, ranks = [int(b) for b in budgets], [str(r) for r in ranks]
-    if any(b < 0 for b in budgets):
-        raise ValueError(f"eval.budgets must be numbers of collaborator modalities >= 0, got {budgets}")
-    unknown = [r for r in ranks if r not in BUDGET_RANKS]
-    if unknown:
-        raise ValueError(f"unknown eval.budget_ranks {unknown}; choose from {list(BUDGET_RANKS)}")
-    return budgets, ranks
-
-
-def evaluate_budgets(method, td: TensorDictBase, corruption: SensorCorruption, device: torch.device,
-                     budgets, ranks, stream: int = TEST_STREAM, amp: bool = False) -> dict:
-    """The metrics of ``evaluate_method`` with at most K collaborators per modality and frame, for
-    each K of ``budgets`` and each ranking of ``ranks``, keyed ``budget<K>_<rank>_<metric>``
-    ({} for a method without a selection stage: nothing to budget)."""
-    from a2maml.methods.base import has_selection_stage, selection_budget
-
-    budgets, ranks = check_budgets(budgets, ranks)
-    inner = method.module if hasattr(method, "module") else method
-    if not budgets or not has_selection_stage(inner):
-        return {}
-    out = {}
-    for k in budgets:
-        for rank in ranks:
-            with selection_budget(inner, k, rank):
-                metrics = evaluate_method(method, td, corruption, device, stream, amp=amp)
-            out.update({f"budget{k}_{rank}_{name}": v for name, v in metrics.items()})
-    return out
 
 
 def clean_sensor_copy(batch: TensorDictBase) -> TensorDictBase:
@@ -293,7 +77,7 @@ class Trainer:
                  corruption: SensorCorruption, cfg, run_dir: Path, seed: int, fingerprint: str,
                  logger=None, val: TensorDictBase | None = None):
         self.cfg = cfg
-        # best.pt is chosen on the validation split when there is one, never on test (issue 12);
+        # best.pt is chosen on the validation split when there is one, never on test (test metrics are reported, not chosen on);
         # without one, on the test split's F1 (reported metrics are the last epoch's either way)
         self.val_td = val
         self.last_val: dict | None = None  # the validation metrics of the model after the last epoch

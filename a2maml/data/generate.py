@@ -22,8 +22,11 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from tqdm.auto import tqdm
 
+from .. import __version__, filelock
 from .. import contract as C
+from .. import sim as sim_pkg
 from ..sim import SimConfig
+from ..sim.env import DrivingEnv
 from ..sim.behaviour import BehaviourPolicy
 from ..sim.scenarios import SCENARIOS, check_config
 from .storage import FORMAT_VERSION, SPLIT_IDS, DatasetDir, SplitWriter, config_hash, open_dataset
@@ -50,8 +53,6 @@ def simulator_code_hash() -> str:
     """Hash of the simulator's and this module's source: a code change also invalidates cached data."""
     import hashlib
 
-    from .. import sim as sim_pkg
-
     digest = hashlib.sha256()
     root = Path(sim_pkg.__file__).parent
     sources = [p for p in root.rglob("*.py") if p.relative_to(root).as_posix() not in NOT_GENERATION]
@@ -62,8 +63,6 @@ def simulator_code_hash() -> str:
 
 def generation_config(scenario: str, sim: SimConfig, trails: dict[str, int], seed: int) -> dict[str, Any]:
     """Everything that determines the frames; its hash names the dataset directory."""
-    from .. import __version__
-
     return {
         "scenario": scenario,
         "sim": dataclasses.asdict(sim),
@@ -90,7 +89,6 @@ def make_torchrl_env(scenario: str, sim: SimConfig):
     """The scenario's gymnasium env behind TorchRL's GymWrapper, reading the expert's info."""
     from torchrl.data import Composite, Unbounded
     from torchrl.envs import GymWrapper
-    from ..sim.env import DrivingEnv
 
     _NumpyInfoReader = _numpy_info_reader_cls()
 
@@ -279,26 +277,18 @@ def ensure_dataset(
 
 @contextlib.contextmanager
 def generation_lock(path: Path):
-    """An exclusive advisory lock on ``<path>.lock`` (POSIX flock; a no-op where fcntl is absent).
+    """An exclusive advisory lock on ``<path>.lock`` (a2maml.filelock; a no-op where flock is absent).
 
     Without it, two workers of a joblib sweep that need the same missing dataset
     would write into the same staging directory.
     """
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - Windows
+    if not filelock.LOCKS:  # pragma: no cover - Windows
         yield
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(path.name + ".lock"), "w") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX)
-        except OSError as err:  # some cluster file systems (Lustre, NFS) refuse flock
-            warnings.warn(f"cannot lock {handle.name} ({err}); parallel workers may generate this dataset "
-                          "twice (each in its own staging directory, so the result stays whole)", stacklevel=3)
-            yield
-            return
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    lock = path.with_name(path.name + ".lock")
+    with filelock.exclusive_lock(lock) as held:
+        if not held:  # some cluster file systems (Lustre, NFS) refuse flock
+            warnings.warn(f"cannot lock {lock}; parallel workers may generate this dataset twice (each in its "
+                          "own staging directory, so the result stays whole)", stacklevel=3)
+        yield

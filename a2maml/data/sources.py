@@ -35,8 +35,8 @@ def _splits(path: Path, splits: dict, want_val: bool = False) -> Data:
 
 
 def load_sim(data: DictConfig, scenario: DictConfig) -> Data:
-    from ..sim import SimConfig
-    from .generate import ensure_dataset, generation_config
+    from ..sim import SimConfig  # deferred: recorded data loads without the simulator (gymnasium)
+    from .generate import ensure_dataset, generation_config  # deferred: and without torchrl
 
     if scenario is None:
         raise ValueError("data.source=sim generates the scenario's trails: load_data needs the scenario section")

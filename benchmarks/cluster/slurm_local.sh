@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # A one-node SLURM cluster on this machine, so the path a user takes to their university's cluster
-# (hydra/launcher=slurm, srun DDP) can be run and tested as it is (issue 17, docs/cluster.md).
+# (hydra/launcher=slurm, srun DDP) can be run and tested as it is (docs/cluster.md).
 #
 #   benchmarks/cluster/slurm_local.sh start    # install slurm-wlm + munge if missing, configure, start, wait idle
 #   benchmarks/cluster/slurm_local.sh status   # daemons and sinfo; exit 0 only when the node is up

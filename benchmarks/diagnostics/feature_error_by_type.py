@@ -1,4 +1,4 @@
-"""Per corruption type, how far the corruption moves a trained run's features (session 16): eval mode, the first
+"""Per corruption type, how far the corruption moves a trained run's features: eval mode, the first
 512 test frames, (f - f_clean)^2 / the clean spread per source, quantiles, and the mean token.
 
     python benchmarks/diagnostics/feature_error_by_type.py <run dir>

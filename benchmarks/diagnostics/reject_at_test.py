@@ -1,4 +1,4 @@
-"""Test-time rejection on trained runs (session 16): does rejecting corrupted sources help or hurt?
+"""Test-time rejection on trained runs: does rejecting corrupted sources help or hurt?
 
     python benchmarks/diagnostics/reject_at_test.py <run dir> [<run dir> ...]
 

@@ -1,4 +1,4 @@
-"""Is motion blur visible in what the camera's u reads? (session 29, issue 15)
+"""Is motion blur visible in what the camera's u reads?
 
     python benchmarks/diagnostics/u_probe.py <run dir> [--train-mode] [hidden ...]
 

@@ -1,0 +1,4 @@
+"""``python -m trainers.report``."""
+from trainers.report import main
+
+main()

@@ -1,0 +1,73 @@
+"""Aggregation over seeds: mean and std per (method, scenario, p), and paired comparisons by seed."""
+from __future__ import annotations
+
+import math
+import statistics
+from collections import defaultdict
+
+from a2maml.identity import RunKey, grouped_p
+from trainers.report.paper import BUDGET_KEY, CONTROL_METRICS, DRIVE_KEYS, DRIVE_RULE, MATCHED_METRICS, \
+    ONSET_METRICS, POSE_ERROR_KEY, RHO_METRICS, SCENARIOS
+
+
+def has_runs(agg, method: str, p: float) -> bool:
+    """Whether the method has runs at probability p in any scenario."""
+    return any((method, s, p) in agg for s in SCENARIOS)
+
+
+def aggregate(runs: list[dict]) -> dict:
+    groups = defaultdict(list)
+    for r in runs:
+        groups[RunKey.of(r).group].append(r)
+    budget_keys = sorted({k for r in runs for k in r if BUDGET_KEY.fullmatch(k) or POSE_ERROR_KEY.fullmatch(k)})
+    out = {}
+    for key, rs in groups.items():
+        stats = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
+        for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
+                       "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
+                       "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS,
+                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS, *MATCHED_METRICS, *budget_keys):
+            vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
+            stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
+        out[key] = stats
+    for (m, s, p), stats in out.items():  # seed-by-seed against the single agent (same seeds, same init)
+        if m != "single_agent" and ("single_agent", s, p) in out:
+            mine = {r["seed"]: r["adr"] for r in groups[(m, s, p)]}
+            ref = {r["seed"]: r["adr"] for r in groups[("single_agent", s, p)]}
+            # a seed whose ADR is undefined (no brake frame on its split: NaN) is no win and no loss
+            both = sorted(k for k in set(mine) & set(ref) if not (math.isnan(mine[k]) or math.isnan(ref[k])))
+            if both:
+                stats["paired_wins_over_single"] = (sum(mine[k] > ref[k] for k in both), len(both))
+    return out
+
+
+def mean_of(agg, key, metric="adr"):
+    st = agg.get(key)
+    return st[metric][0] if st and st.get(metric) else None
+
+
+def clearly_above_blind(agg, method: str, scenario: str, p: float) -> bool:
+    """Mean AUROC above the blind method's by more than the two seed stds together (one seed: any margin)."""
+    mine, blind = (agg.get((m, scenario, p), {}).get("auroc") for m in (method, "blind"))
+    return bool(mine and blind) and mine[0] - blind[0] > mine[1] + blind[1]
+
+
+def paired_wins(runs: list[dict], method: str, ref: str, scenario: str, p: float, metric: str) -> tuple[int, int]:
+    """(seeds where ``method``'s metric beats ``ref``'s, seeds both have), same seed = same init and data."""
+    def by_seed(m):
+        return {int(r["seed"]): float(r[metric]) for r in runs if r["method"] == m and r["scenario"] == scenario
+                and grouped_p(r["p"]) == p and metric in r and not math.isnan(float(r[metric]))}
+
+    mine, theirs = by_seed(method), by_seed(ref)
+    both = sorted(set(mine) & set(theirs))
+    return sum(mine[k] > theirs[k] for k in both), len(both)
+
+
+def drive_rules(runs: list[dict], p: float) -> str:
+    """Which brake rules (``eval.drive_threshold``) the model rows of one p drove with, e.g.
+    "val_rate (12 runs)"; the model rows of a table should not mix rules unnoticed."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        if DRIVE_RULE in r and grouped_p(r["p"]) == p:
+            counts[r[DRIVE_RULE]] = counts.get(r[DRIVE_RULE], 0) + 1
+    return ", ".join(f"`{rule}` ({n} run{'s' if n > 1 else ''})" for rule, n in sorted(counts.items()))
