@@ -87,3 +87,29 @@ def test_every_results_folder_is_indexed_and_says_how_it_was_made():
         readme = folder / "README.md"
         assert readme.is_file(), f"{folder.name}/ has no README.md"
         assert "python -m trainers." in readme.read_text(), f"{folder.name}/README.md gives no command"
+
+
+def test_readme_headline_table_is_the_reports():
+    from trainers.report import headline
+
+    table = headline.headline_table(RESULTS)
+    assert table, "no published runs under docs/results/{table1,table2,noise_sweep}/runs"
+    assert headline.embedded((ROOT / "README.md").read_text()) == table, (
+        "README's headline table differs from the published runs: "
+        "python -m trainers.report --headline docs/results --readme README.md")
+
+
+def test_headline_control_is_the_strongest_and_blind_stands_in_across_p():
+    from trainers.report.headline import embed, embedded, strongest_blind
+
+    agg = {("blind", "overtaking", 0.3): {"n": 2, "auroc": (0.58, 0.01)},
+           ("a2maml", "overtaking", 0.3): {"n": 2, "auroc": (0.85, 0.01), "sensors_none_auroc": (0.60, 0.0)},
+           ("a2maml", "overtaking", 0.7): {"n": 2, "auroc": (0.74, 0.01), "sensors_none_auroc": (0.50, 0.0)}}
+    assert strongest_blind(agg, "overtaking", 0.3) == 0.60  # the method's own blackout is stronger here
+    assert strongest_blind(agg, "overtaking", 0.7) == 0.58  # blind reads no sensor: its p = 0.3 runs stand in
+    assert strongest_blind(agg, "left_turn", 0.3) is None
+    text = "a\n<!-- headline: python -m trainers.report --headline docs/results -->\nold\n<!-- /headline -->\nz\n"
+    assert embedded(embed(text, ["| x |", "| y |"])) == ["| x |", "| y |"]
+    assert embed(text, ["| x |"]).startswith("a\n") and embed(text, ["| x |"]).endswith("z\n")
+    with pytest.raises(ValueError, match="markers"):
+        embed("no markers", ["| x |"])

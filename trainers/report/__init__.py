@@ -17,12 +17,16 @@ std), and writes into ``--out`` (default: the directory itself):
 
 A hand-written ``NOTES.md`` in the output directory (why a claim holds or not)
 is copied into ``results.md`` under the computed claims.
+
+``a2maml-report --headline docs/results [--readme README.md]`` prints the README's headline table
+from the published folders (or rewrites the README's copy of it): trainers/report/headline.py.
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from trainers.report import headline
 from trainers.report.document import report
 
 __all__ = ["main", "report"]
@@ -33,7 +37,28 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("root", type=Path)
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--no-qualitative", action="store_true")
+    parser.add_argument("--headline", action="store_true",
+                        help="root is a results folder (docs/results): print the README's headline table")
+    parser.add_argument("--readme", type=Path, default=None, help="with --headline: rewrite this README's table")
     args = parser.parse_args(argv)
     if not args.root.is_dir():
         raise SystemExit(f"a2maml-report: {args.root} is not a directory")
+    if args.headline:
+        return _headline(args.root, args.readme)
+    if args.readme is not None:
+        raise SystemExit("a2maml-report: --readme goes with --headline")
     print(report(args.root, args.out, qualitative=not args.no_qualitative))
+
+
+def _headline(results: Path, readme: Path | None) -> None:
+    table = headline.headline_table(results)
+    if not table:
+        raise SystemExit(f"a2maml-report: no runs under {results}/{{{','.join(headline.FOLDERS)}}}/runs")
+    if readme is None:
+        print("\n".join(table))
+        return
+    try:
+        readme.write_text(headline.embed(readme.read_text(), table))
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"a2maml-report: cannot update {readme}: {err}") from None
+    print(f"{readme}: headline table rewritten ({len(table) - 2} rows)")
