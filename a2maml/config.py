@@ -62,7 +62,7 @@ class TrainerConfig:
     compile: bool = False  # torch.compile the training step (forward + loss); evaluation runs eagerly
     compile_backend: str = "inductor"  # any of torch.compiler.list_backends(); "eager" only traces (tests)
     class_balance: bool = False  # BCE weights brake frames by n_no_brake / n_brake of the train split (docs/method.md)
-    # DAgger-style aggregation (trainers/dagger.py, docs/closed_loop.md): in each of dagger_rounds
+    # DAgger-style aggregation (a2maml/closed_loop/dagger.py, docs/closed_loop.md): in each of dagger_rounds
     # rounds, spread evenly over training (trainers.dagger.dagger_epochs: before epochs 1, 2, 3 of 4),
     # the model being trained drives dagger_trails new simulator trails of dagger_frames steps, the
     # omniscient expert labels every frame it visits, and those frames join the training set for
@@ -88,8 +88,6 @@ class EvalConfig:
 
     controls: list[str] = field(default_factory=lambda: list(CONTROLS))  # subset of none | ego | shuffle_meta
     shuffle_seed: int = 0  # seed of shuffle_meta's donor frames (the same for every run and method)
-    # closed-loop driving after training (trainers/drive.py, docs/closed_loop.md): the run's model
-    # brakes the ego on drive_trails test trails of drive_frames steps; writes drive.json
     # a binding bandwidth budget: the test metrics again with at most K collaborators
     # per modality and frame, ranked by each of budget_ranks (models.stages.BUDGET_RANKS), written
     # as budget<K>_<rank>_<metric>; methods without a selection stage are skipped
@@ -99,11 +97,13 @@ class EvalConfig:
     # collaborator's pose off by N(0, sigma) m in x, y and N(0, sigma) deg in yaw, for each sigma,
     # written as pose_error<sigma>_<metric> (docs/corruption.md "Faults in the messages")
     pose_errors: list[float] = field(default_factory=list)
+    # closed-loop driving after training (a2maml/closed_loop, docs/closed_loop.md): the run's model
+    # brakes the ego on drive_trails test trails of drive_frames steps; writes drive.json
     drive: bool = False
     drive_trails: int = 48
     drive_frames: int = 100  # 10 s: every conflict of a trail falls inside it (recorded trails hold 40 frames)
     # brake when the model's brake probability exceeds this: a probability ("0.5" = the head's
-    # literal decision), "val_rate" (the expert's brake rate on the validation split; trainers/drive.py),
+    # literal decision), "val_rate" (the expert's brake rate on the validation split; a2maml/closed_loop/thresholds.py),
     # chosen on the validation trails (docs/closed_loop.md: higher success in all 6 runs compared),
     # or "val_drive": of the thresholds that brake drive_select_factors times as often as the
     # expert on the validation frames, the one that finishes the most of drive_select_trails

@@ -82,7 +82,7 @@ def onset_metrics(trail, frame, label, pred, k: int = ONSET_FRAMES) -> dict[str,
 
 
 # the test metrics again at the validation-matched brake rate (``matched_<metric>``,
-# trainers/trainer.py matched_metrics): those that move with the threshold, by prefix
+# a2maml/evaluation.py matched_metrics): those that move with the threshold, by prefix
 MATCHED_PREFIX = "matched"
 THRESHOLD_METRICS = ("adr", "eir", "precision", "f1", "trail_detect", "detect_lead")
 

@@ -23,7 +23,7 @@ hydra:
   run:
     # the overrides that are not in the path already name a sub-directory, so the README's
     # examples (main job, ablation, paper preset, ...) never share a run directory;
-    # a run directory holding another config's finished run is refused (trainers/train.py)
+    # a run directory holding another config's finished run is refused (trainers/run_dir.py)
     # (cut to 120 characters plus a hash of the whole, and ddp<N> for a DDP run: a2maml.config.short_dirname)
     dir: outputs/${method.name}/${scenario.name}/p${corruption.p}/seed${seed}/${a2maml.dirname:${hydra:job.override_dirname},${a2maml.world_size:}}
   sweep:

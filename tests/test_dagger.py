@@ -1,4 +1,4 @@
-"""DAgger-style aggregation (trainers/dagger.py): recorded frames, the training hook, resume, errors."""
+"""DAgger-style aggregation (a2maml/closed_loop/dagger.py): recorded frames, the training hook, resume, errors."""
 from __future__ import annotations
 
 import dataclasses
@@ -182,7 +182,8 @@ def test_dagger_needs_a_validation_split_and_is_skipped_on_recorded_data(tmp_pat
     check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.dagger_threshold=0.5"))
     check_run_config(_cfg(tmp_path, data_cache, "data.val_trails=0", "trainer.dagger_rounds=0"))
     # recorded data cannot be driven: the rounds are not applied (tests/test_autocast.py), not refused
-    check_run_config(compose_config(["data=autocast", "data.path=/nonexistent", "trainer.dagger_rounds=3"]))
+    check_run_config(compose_config(["data=autocast", "data.path=/nonexistent", "trainer.dagger_rounds=3",
+                                     "method.hazard_map_weight=0"]))
 
 
 def test_frames_of_another_layout_are_refused():

@@ -113,3 +113,40 @@ def test_headline_control_is_the_strongest_and_blind_stands_in_across_p():
     assert embed(text, ["| x |"]).startswith("a\n") and embed(text, ["| x |"]).endswith("z\n")
     with pytest.raises(ValueError, match="markers"):
         embed("no markers", ["| x |"])
+
+
+PATH_REF = re.compile(r"\b((?:trainers|a2maml|benchmarks|tests|conf)/[A-Za-z0-9_/.-]+\.(?:py|yaml|sh|md))\b")
+DOTTED_REF = re.compile(r"(?<![\w./-])((?:trainers|a2maml)(?:\.[A-Za-z_][A-Za-z0-9_]*)+)")
+
+
+def _resolves(dotted: str) -> bool:
+    """Whether ``dotted`` names a module, or an attribute of one (a function, class, constant)."""
+    import importlib
+
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        for name in parts[cut:]:
+            if not hasattr(obj, name):
+                return False
+            obj = getattr(obj, name)
+        return True
+    return False
+
+
+def test_every_file_and_module_the_docs_and_comments_name_exists():
+    missing = []
+    for path in tracked_text_files():
+        if "runs" in path.relative_to(ROOT).parts or path == Path(__file__) or not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        missing += [f"{path.relative_to(ROOT)}: {ref}" for ref in sorted(set(PATH_REF.findall(text)))
+                    if not (ROOT / ref).exists()]
+        if path.suffix == ".md":
+            refs = {r.removesuffix(".py") for r in DOTTED_REF.findall(text) if not r.endswith((".yaml", ".md"))}
+            refs -= {"a2maml"}
+            missing += [f"{path.relative_to(ROOT)}: {ref}" for ref in sorted(refs) if not _resolves(ref)]
+    assert not missing, "names of files or modules that do not exist:\n" + "\n".join(missing)

@@ -12,7 +12,7 @@ Determinism: the data order of epoch e is a permutation seeded by
 (seed, e); training corruption uses stream 1 + e (test: stream 0); the torch
 RNG state (Gumbel and feature noise) is saved with each checkpoint. A run
 resumed from epoch e's checkpoint therefore ends bit-identical to an
-uninterrupted run (tests/test_trainer.py).
+uninterrupted run (tests/test_training.py).
 """
 from __future__ import annotations
 

@@ -36,7 +36,7 @@ INFO_KEYS = ("expert_brake", "hazard_present", "hazard_visible", "lidar_hazard_h
 
 
 # the seed streams of trails: the stored splits, and "dagger", the trails a model drives while it
-# trains (trainers/dagger.py), which no stored split holds
+# trains (a2maml/closed_loop/dagger.py), which no stored split holds
 TRAIL_STREAMS = {**SPLIT_IDS, "dagger": max(SPLIT_IDS.values()) + 1}
 
 

@@ -4,53 +4,60 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 from pathlib import Path
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from a2maml.data.controls import CONTROL_PREFIX
 from a2maml.identity import RunKey
-from a2maml.metrics import MATCHED_PREFIX, read_metrics
+from a2maml.metrics import MATCHED_PREFIX
+from a2maml.results import COORDINATES, ResultFileError, read_json, read_result
 from trainers.report.paper import DRIVE_KEYS, DRIVE_RULE
 
 
-def gather(root: Path) -> list[dict]:
+def gather(root: Path, problems: list | None = None) -> list[dict]:
     """Every run's metrics.json; control keys it lacks come from the run's controls.json (written by
-    ``python -m trainers.evaluate`` for runs trained before the controls) when its fingerprint matches."""
+    ``python -m trainers.evaluate`` for runs trained before the controls) when its fingerprint matches.
+    A result file that cannot be used (torn, not a JSON object, a non-finite number, a value of the
+    wrong type, not a regular file) is left out and appended to ``problems`` as (path, reason); the
+    run's other files and the other runs are read as usual."""
+    problems = [] if problems is None else problems
     runs = []
     for path in sorted(root.rglob("metrics.json")):
         try:
-            m = read_metrics(path.read_text())
-        except json.JSONDecodeError:
+            m = read_result(path, required=COORDINATES)
+        except ResultFileError as err:
+            problems.append((path, str(err)))
             continue
-        extra = path.with_name("controls.json")
-        if extra.is_file():
-            try:
-                controls = read_metrics(extra.read_text())
-            except json.JSONDecodeError:
-                controls = {}
-            if controls.get("fingerprint") == m.get("fingerprint"):
-                # what trainers.evaluate adds: the controls, budgets, localisation errors and the
-                # metrics at the validation-matched brake rate
-                prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error",
-                                                                                 f"{MATCHED_PREFIX}_")
-                m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
-        m.update(drive_metrics(path.parent, m.get("fingerprint")))
+        controls = _optional(path.with_name("controls.json"), problems)
+        if controls.get("fingerprint") == m.get("fingerprint"):
+            # what trainers.evaluate adds: the controls, budgets, localisation errors and the
+            # metrics at the validation-matched brake rate
+            prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error",
+                                                                             f"{MATCHED_PREFIX}_")
+            m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
+        m.update(drive_metrics(path.parent, m.get("fingerprint"), problems))
         m["_dir"] = str(path.parent)
         runs.append(m)
     return runs
 
 
-def drive_metrics(run_dir: Path, fingerprint: str | None) -> dict:
-    """The closed-loop rows of a run's drive.json (trainers/drive.py, a2maml/closed_loop): the model's only when the
-    model that drove is the run's (same fingerprint), the model-free references always."""
-    path = run_dir / "drive.json"
-    if not path.is_file():
+def _optional(path: Path, problems: list) -> dict:
+    """A run's optional result file ({} when absent; a damaged one is listed in ``problems``)."""
+    if not os.path.lexists(path):
         return {}
     try:
-        drive = json.loads(path.read_text())
-    except json.JSONDecodeError:
+        return read_result(path)
+    except ResultFileError as err:
+        problems.append((path, str(err)))
         return {}
+
+
+def drive_metrics(run_dir: Path, fingerprint: str | None, problems: list | None = None) -> dict:
+    """The closed-loop rows of a run's drive.json (trainers/drive.py, a2maml/closed_loop): the model's only when the
+    model that drove is the run's (same fingerprint), the model-free references always."""
+    drive = _optional(run_dir / "drive.json", [] if problems is None else problems)
     keep = [k for k in DRIVE_KEYS if k in drive and isinstance(drive[k], (int, float))]
     if drive.get("fingerprint") != fingerprint:
         return {k: float(drive[k]) for k in keep if not k.startswith("model_")}
@@ -86,7 +93,7 @@ def _launch_grid(hydra_cfg, job_cfg) -> list[dict]:
     return grid
 
 
-def expected_grid(root: Path) -> list[dict] | None:
+def expected_grid(root: Path, problems: list | None = None) -> list[dict] | None:
     """The union of the sweeps' combinations (None when no launch left a record).
 
     Hydra keeps one ``multirun.yaml`` per sweep directory, so when several
@@ -95,14 +102,17 @@ def expected_grid(root: Path) -> list[dict] | None:
     ``.hydra/hydra.yaml`` keeps its own launch's sweeper params, so those are
     read too.
     """
-    sources = [(cfg.hydra, cfg) for cfg in map(OmegaConf.load, sorted(root.rglob("multirun.yaml")))]
+    problems = [] if problems is None else problems
+    sources = [(cfg.hydra, cfg) for cfg in (_load_yaml(f, problems) for f in sorted(root.rglob("multirun.yaml")))
+               if cfg is not None]
     seen_launches = set()
     for hydra_file in sorted(root.rglob(".hydra/hydra.yaml")):
-        hydra_cfg = OmegaConf.load(hydra_file).hydra
+        hydra_yaml = _load_yaml(hydra_file, problems)
         job_file = hydra_file.with_name("config.yaml")
-        if not job_file.is_file():
+        job_cfg = _load_yaml(job_file, problems) if job_file.is_file() else None
+        if hydra_yaml is None or job_cfg is None:
             continue
-        job_cfg = OmegaConf.load(job_file)
+        hydra_cfg = hydra_yaml.hydra
         params = _sweeper_params(hydra_cfg)
         fixed = {k: str(OmegaConf.select(job_cfg, k)) for k in ("method.name", "scenario.name", "corruption.p", "seed")
                  if k.split(".")[0] not in params and k not in params}
@@ -117,6 +127,21 @@ def expected_grid(root: Path) -> list[dict] | None:
     return list(unique.values())
 
 
+def _load_yaml(path: Path, problems: list):
+    """A Hydra record of the sweep (multirun.yaml, .hydra/*.yaml), None (listed in ``problems``) when unusable."""
+    try:
+        if not path.is_file():
+            raise ValueError("not a regular file")
+        cfg = OmegaConf.load(path)
+        if not isinstance(cfg, DictConfig) or ("hydra" not in cfg and path.name != "config.yaml"):
+            raise ValueError("not a Hydra record (no hydra: section)")
+        return cfg
+    except Exception as err:  # noqa: BLE001 - a torn YAML file raises yaml's or OmegaConf's own errors
+        problems.append((path, f"{path} cannot be read as a Hydra record ({str(err).splitlines()[0][:200]}); "
+                               "the expected grid leaves its launch out"))
+        return None
+
+
 def unfinished_jobs(root: Path) -> dict:
     """The run directories under ``root`` whose job started (``job.json``, trainers/cluster.py) but
     wrote no ``metrics.json``, keyed like the expected grid; the newest record wins."""
@@ -125,9 +150,9 @@ def unfinished_jobs(root: Path) -> dict:
         if (path.parent / "metrics.json").is_file():
             continue
         try:
-            job = json.loads(path.read_text())
+            job = read_json(path)
             jobs[RunKey.of(job)] = {**job, "_dir": str(path.parent)}
-        except (ValueError, KeyError, TypeError):  # a torn or foreign job.json: not a record of ours
+        except (ValueError, KeyError, TypeError, AttributeError):  # a torn or foreign job.json: not a record of ours
             continue
     return jobs
 
