@@ -1,4 +1,5 @@
-"""Two sweeps compared run by run: every metrics.json value equal except timings, commit and fingerprint.
+"""Two sweeps compared run by run: every value of each run's result files (metrics.json, drive.json,
+controls.json) equal except timings, commit and fingerprint.
 
 A refactor that claims "no behaviour change" runs the same sweep before and after and shows
 
@@ -16,22 +17,26 @@ from pathlib import Path
 # what may differ without a behaviour change: timings, the code's commit, the config's hash (a
 # renamed key changes it) and the dataset's path
 SKIP = {"commit", "wall_seconds", "train_frames_per_s", "fingerprint", "dataset"}
+TIMING_PREFIX = "seconds_"  # a run's time profile (seconds_fit, seconds_data, ...)
 
 
 def undefined(x) -> bool:
     return x is None or (isinstance(x, float) and x != x)
 
 
+RESULT_FILES = ("metrics.json", "drive.json", "controls.json")
+
+
 def compare(before: Path, after: Path) -> list[tuple[str, bool, str]]:
     rows = []
-    for path in sorted(before.glob("*/*/p*/seed*/metrics.json")):
-        rel = path.relative_to(before).parent
-        other = after / rel / "metrics.json"
+    for path in sorted(p for name in RESULT_FILES for p in before.rglob(name)):
+        rel = path.relative_to(before)
+        other = after / rel
         if not other.is_file():
             rows.append((str(rel), False, "missing after"))
             continue
         a, b = json.loads(path.read_text()), json.loads(other.read_text())
-        keys = sorted((set(a) | set(b)) - SKIP)
+        keys = sorted(k for k in (set(a) | set(b)) - SKIP if not k.startswith(TIMING_PREFIX))
         diff = [k for k in keys if not (a.get(k) == b.get(k) or (undefined(a.get(k)) and undefined(b.get(k))))]
         shown = ", ".join(f"{k}: {a.get(k)} -> {b.get(k)}" for k in diff[:4])
         rows.append((str(rel), not diff, f"{len(keys) - len(diff)}/{len(keys)} values equal" + (f"; {shown}" if diff else "")))

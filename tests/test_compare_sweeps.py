@@ -1,0 +1,39 @@
+"""benchmarks/compare_sweeps.py: the check behind every "no behaviour change" claim."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "compare_sweeps.py"
+
+
+def _sweep(root: Path, auroc: float, collision: float, seconds: float) -> Path:
+    run = root / "a2maml" / "overtaking" / "p0.3" / "seed0" / "loop=dagger"
+    run.mkdir(parents=True)
+    (run / "metrics.json").write_text(json.dumps({"auroc": auroc, "adr": None, "seconds_fit": seconds,
+                                                  "wall_seconds": seconds, "commit": str(seconds)}))
+    (run / "drive.json").write_text(json.dumps({"model_collision_rate": collision, "fingerprint": str(seconds)}))
+    return root
+
+
+def _compare(a: Path, b: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), str(a), str(b)], capture_output=True, text=True)
+
+
+def test_equal_up_to_timings_commit_and_undefined_values(tmp_path):
+    out = _compare(_sweep(tmp_path / "a", 0.8, 0.1, 1.0), _sweep(tmp_path / "b", 0.8, 0.1, 2.0))
+    assert out.returncode == 0, out.stdout
+    assert "metrics.json | 2/2 values equal" in out.stdout and "drive.json | 1/1 values equal" in out.stdout
+
+
+def test_a_changed_metric_or_drive_value_or_a_missing_run_fails(tmp_path):
+    before = _sweep(tmp_path / "a", 0.8, 0.1, 1.0)
+    for name, (auroc, collision) in {"metric": (0.81, 0.1), "drive": (0.8, 0.2)}.items():
+        out = _compare(before, _sweep(tmp_path / name, auroc, collision, 1.0))
+        assert out.returncode == 1 and "values equal;" in out.stdout, (name, out.stdout)
+    (tmp_path / "empty").mkdir()
+    out = _compare(before, tmp_path / "empty")
+    assert out.returncode == 1 and "missing after" in out.stdout
