@@ -268,8 +268,8 @@ def test_simulator_code_hash_reads_the_generating_modules_only(monkeypatch):
     from a2maml.data import generate
 
     read = []
-    original = Path.read_bytes
-    monkeypatch.setattr(Path, "read_bytes", lambda self: read.append(self.name) or original(self))
+    original = Path.read_text
+    monkeypatch.setattr(Path, "read_text", lambda self: read.append(self.name) or original(self))
     generate.simulator_code_hash()
     assert {"simulator.py", "raycast.py", "behaviour.py", "env.py", "generate.py"} <= set(read)
     assert not {"labelstats.py", "viz.py"} & set(read)

@@ -8,9 +8,11 @@ directory is validated (complete, hash, file sizes) before it is used.
 """
 from __future__ import annotations
 
+import ast
 import contextlib
 
 import dataclasses
+import hashlib
 import time
 import warnings
 from pathlib import Path
@@ -49,16 +51,29 @@ def trail_seed(data_seed: int, split: str, trail: int) -> int:
 NOT_GENERATION = ("labelstats.py", "viz.py")
 
 
-def simulator_code_hash() -> str:
-    """Hash of the simulator's and this module's source: a code change also invalidates cached data."""
-    import hashlib
+def code_digest(paths) -> str:
+    """Hash of what Python files do: their syntax trees without docstrings, in the given order.
 
+    An edited comment or docstring, or code moved between lines, keeps every cached dataset and
+    reference drive this hash names; a change to the code does not (tests/test_code_digest.py)."""
     digest = hashlib.sha256()
+    for path in paths:
+        tree = ast.parse(Path(path).read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                    and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+        digest.update(ast.dump(tree).encode())
+    return digest.hexdigest()[:12]
+
+
+def simulator_code_hash() -> str:
+    """Hash of the simulator's and this module's code: a code change also invalidates cached data."""
     root = Path(sim_pkg.__file__).parent
     sources = [p for p in root.rglob("*.py") if p.relative_to(root).as_posix() not in NOT_GENERATION]
-    for path in sorted(sources, key=lambda p: p.relative_to(root).as_posix()) + [Path(__file__)]:
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:12]
+    return code_digest(sorted(sources, key=lambda p: p.relative_to(root).as_posix()) + [Path(__file__)])
 
 
 def generation_config(scenario: str, sim: SimConfig, trails: dict[str, int], seed: int) -> dict[str, Any]:
