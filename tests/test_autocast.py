@@ -260,7 +260,7 @@ def test_converted_data_runs_a2maml_forward_and_the_trainer(recordings, tmp_path
     cfg = compose_config(["data=autocast", f"data.path={out}", "trainer.epochs=1", "trainer.batch_size=4",
                           "trainer.progress=false", "data.progress=false", "trainer.dagger_rounds=3",
                           f"run_dir={tmp_path / 'run'}"])
-    with pytest.raises(KeyError, match="hazard_hit.*method.hazard_map_weight=0"):  # on by default; no hazard truth here
+    with pytest.raises(ValueError, match="hazard_map_weight=.* pass method.hazard_map_weight=0"):  # no hazard truth
         run(cfg)
     cfg = compose_config(["data=autocast", f"data.path={out}", "trainer.epochs=1", "trainer.batch_size=4",
                           "trainer.progress=false", "data.progress=false", "trainer.dagger_rounds=3",

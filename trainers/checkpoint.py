@@ -33,6 +33,9 @@ def load_checkpoint(path: Path, fingerprint: str) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         raise CheckpointError(f"cannot load checkpoint {path}: {err}") from err
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"checkpoint {path} is not a checkpoint of this project (a {type(ckpt).__name__}, "
+                              "not a dict with 'model' and 'fingerprint')")
     if ckpt.get("fingerprint") != fingerprint:
         raise CheckpointError(
             f"checkpoint {path} was made with another config (fingerprint {ckpt.get('fingerprint')}, "

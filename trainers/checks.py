@@ -1,6 +1,8 @@
 """Values of a run's config that the schema types cannot rule out, refused before any data or model is built."""
 from __future__ import annotations
 
+import math
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -14,7 +16,7 @@ def _check_ranges(cfg: DictConfig) -> None:
     t, d = cfg.trainer, cfg.data
     rules = [("trainer.epochs", t.epochs >= 1, "an integer >= 1"),
              ("trainer.batch_size", t.batch_size >= 1, "an integer >= 1"),
-             ("trainer.lr", t.lr > 0, "> 0"),
+             ("trainer.lr", 0 < t.lr < math.inf, "a finite number > 0"),
              ("trainer.grad_clip", t.grad_clip >= 0, ">= 0 (0 = off)"),
              ("trainer.num_threads", t.num_threads >= 0, ">= 0 (0 = torch's default)"),
              ("data.train_trails", d.train_trails >= 1, "an integer >= 1"),
@@ -55,3 +57,7 @@ def check_run_config(cfg: DictConfig) -> None:
         if cfg.trainer.compile_backend not in backends:
             raise ValueError(f"trainer.compile_backend must be one of {sorted(backends)}, "
                              f"got {cfg.trainer.compile_backend!r}")
+    if cfg.data.source != "sim" and float(cfg.method.get("hazard_map_weight", 0.0) or 0.0) > 0:
+        raise ValueError(f"method.hazard_map_weight={cfg.method.hazard_map_weight} trains on the built-in "
+                         f"simulator's hazard returns, which data.source={cfg.data.source!r} does not record: pass "
+                         "method.hazard_map_weight=0")

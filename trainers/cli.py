@@ -1,10 +1,24 @@
 """What the run-directory commands share: ``key=value`` arguments and the printed tables."""
 from __future__ import annotations
 
+import contextlib
 import re
 from typing import Sequence
 
+from omegaconf.errors import OmegaConfBaseException
+
 from a2maml.data.controls import CONTROL_PREFIX, pose_error_prefix
+from trainers.checkpoint import CheckpointError
+
+
+@contextlib.contextmanager
+def one_line_errors(prog: str):
+    """A run-directory command's refusals (a bad setting, file or checkpoint) as one line naming the key or
+    file, not a traceback."""
+    try:
+        yield
+    except (CheckpointError, OSError, ValueError, OmegaConfBaseException) as err:
+        raise SystemExit(f"{prog}: {str(err).strip()}") from None
 
 
 def run_cli_args(args: Sequence[str], own: Sequence[str], prog: str, usage: str) -> tuple[dict, list[str]] | None:

@@ -35,12 +35,13 @@ from a2maml.config import typed
 from a2maml.data.generate import trail_seed
 from a2maml.evaluation import TEST_STREAM, VAL_STREAM
 from a2maml.identity import coordinates, fingerprint
-from a2maml.metrics import json_metrics, read_metrics
+from a2maml.metrics import json_metrics
+from a2maml.results import ResultFileError, read_result, write_atomic
 from a2maml.runtime import configure_allocator
 from a2maml.sim import SimConfig
 from a2maml.sim.scenarios import check_config
 from trainers.checkpoint import CheckpointError
-from trainers.cli import cli_int, run_cli_args
+from trainers.cli import cli_int, one_line_errors, run_cli_args
 from trainers.experiment import load_run, run_config
 from trainers.run_dir import main_rank
 
@@ -62,11 +63,13 @@ def _open_run(run_dir: Path, policy: str, overrides):
             run = load_run(run_dir, "last.pt", overrides)  # refuses another config's checkpoint
             return run.cfg, run.model, run.corruption
         return run_config(run_dir, overrides), None, None
-    except (FileNotFoundError, CheckpointError) as err:
+    except (OSError, ValueError, CheckpointError) as err:
         raise _fail(err) from err
 
 
 def _driving_sim(cfg: DictConfig, frames: int) -> SimConfig:
+    if int(frames) < 2:
+        raise _fail(f"frames must be an integer >= 2 (frames per trail), got {frames}")
     if cfg.data.source != "sim":
         raise _fail("closed-loop driving needs the built-in simulator (data.source=sim)")
     sim_cfg = typed(cfg.scenario.sim, SimConfig)
@@ -153,6 +156,8 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     run_dir = Path(run_dir)
     if policy not in POLICIES:
         raise _fail(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
+    if out is not None and Path(out).exists() and not Path(out).is_dir():  # before the drive, not after it
+        raise _fail(f"out={out} is a file; out names the directory drive.json is written to")
     cfg, model, corruption = _open_run(run_dir, policy, overrides)
     sim_cfg = _driving_sim(cfg, frames)
     configure_allocator(cfg)
@@ -173,16 +178,27 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     out = run_dir if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / ("drive.json" if split == "test" else f"drive_{split}.json")
-    result = merge_drive_record(read_metrics(path.read_text()) if path.is_file() else {}, metrics, policy, n,
-                                frames, path)
+    result = merge_drive_record(stored_drive(path), metrics, policy, n, frames, path)
     if policy == "model":  # which trained model drove: a retrained run invalidates the model rows
         result["fingerprint"] = fingerprint(cfg)
     coords = coordinates(cfg)
     result.update({"frames": int(frames), "scenario": scenario, "p": coords["p"], "seed": coords["seed"],
                    "method": coords["method"], "trail_seeds": seeds[:3] + (["..."] if n > 3 else [])})
-    path.write_text(json_metrics(result))
+    write_atomic(path, json_metrics(result))
     _write_csv(out / (f"drive_{policy}.csv" if split == "test" else f"drive_{split}_{policy}.csv"), logs)
     return result
+
+
+def stored_drive(path: Path) -> dict:
+    """What an earlier pass wrote to ``path`` ({} when nothing, or when the file is damaged: torn by a
+    failed write, or not a drive record; it is named, and its rows are driven again)."""
+    if not path.exists():
+        return {}
+    try:
+        return read_result(path)
+    except ResultFileError as err:
+        log.warning("%s; its rows are driven again and the file is replaced", err)
+        return {}
 
 
 def _select_settings(cfg: DictConfig) -> dict:
@@ -194,11 +210,8 @@ def _select_settings(cfg: DictConfig) -> dict:
 
 def _already_driven(cfg: DictConfig, path: Path) -> dict | None:
     """drive.json when it holds the model rows of this run, trails, frames and brake rule."""
-    if not path.is_file():
-        return None
-    try:
-        stored = json.loads(path.read_text())
-    except json.JSONDecodeError:
+    stored = stored_drive(path)
+    if not stored:
         return None
     rule = drive_rule(cfg).text
     same = (stored.get("fingerprint") == fingerprint(cfg) and stored.get("model_trails") == int(cfg.eval.drive_trails)
@@ -238,10 +251,11 @@ def main(argv: list[str] | None = None) -> None:
         return
     kv, overrides = parsed
     number = functools.partial(cli_int, kv, prog="a2maml-drive", usage=USAGE)  # the range is drive_run's one check
-    result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
-                       number("trails", None), Path(kv["out"]) if "out" in kv else None,
-                       overrides, number("frames", DRIVE_FRAMES), kv.get("threshold"), kv.get("split", "test"),
-                       number("workers", 1))
+    with one_line_errors("a2maml-drive"):
+            result = drive_run(Path(kv["run"]) if "run" in kv else None, kv.get("policy", "model"),
+                           number("trails", None), Path(kv["out"]) if "out" in kv else None,
+                           overrides, number("frames", DRIVE_FRAMES), kv.get("threshold"),
+                           kv.get("split", "test"), number("workers", 1))
     print(json.dumps({k: v for k, v in result.items() if isinstance(v, float)}, indent=2, sort_keys=True))
 
 

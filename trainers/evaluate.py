@@ -30,19 +30,30 @@ import torch
 
 from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.distributed import cpu_threads
-from a2maml.evaluation import TEST_STREAM, evaluate_budgets, evaluate_controls, evaluate_matched, \
+from a2maml.evaluation import TEST_STREAM, check_budgets, evaluate_budgets, evaluate_controls, evaluate_matched, \
     evaluate_pose_errors
 from a2maml.identity import coordinates, fingerprint, git_commit
-from a2maml.metrics import json_metrics, read_metrics
+from a2maml.metrics import json_metrics
+from a2maml.results import ResultFileError, read_result, write_atomic
 from a2maml.runtime import configure_allocator
-from trainers.checkpoint import CheckpointError
-from trainers.cli import format_controls, run_cli_args
+from trainers.cli import format_controls, one_line_errors, run_cli_args
 from trainers.devices import resolve_device
 from trainers.experiment import load_run
 
 log = logging.getLogger("a2maml")
 USAGE = ("usage: python -m trainers.evaluate run=<run dir> [eval.controls=[none,ego,shuffle_meta]] "
          "[eval.pose_errors=[0.5,1,2,4]] [key=value ...]")
+
+
+def _stored(path: Path, consequence: str) -> dict:
+    """A result file of the run ({} when there is none, or when it is damaged: named, with ``consequence``)."""
+    if not path.exists():
+        return {}
+    try:
+        return read_result(path)
+    except ResultFileError as err:
+        log.warning("%s; %s", err, consequence)
+        return {}
 
 
 def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
@@ -52,14 +63,15 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     cfg, ckpt, ckpt_path, model = run.cfg, run.checkpoint, run_dir / "checkpoints" / "last.pt", run.model
     check_controls(cfg.eval.controls)
     pose_errors = check_pose_errors(cfg.eval.pose_errors)
+    check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
+    resolve_device(cfg.trainer.device)  # before the data is loaded
     config_fingerprint = fingerprint(cfg)
     threads = cpu_threads(cfg.trainer.num_threads)
     if threads > 0:
         torch.set_num_threads(threads)
     configure_allocator(cfg)
     data = run.data()
-    stored_path = run_dir / "metrics.json"
-    stored = read_metrics(stored_path.read_text()) if stored_path.is_file() else {}
+    stored = _stored(run_dir / "metrics.json", "the dataset check and the printed rows skip it")
     if stored.get("dataset") and stored["dataset"] != str(data.path):
         log.warning("%s was evaluated on %s; these controls use %s (a changed simulator or data config makes a new "
                     "dataset), so they do not compare with metrics.json", run_dir, stored["dataset"], data.path)
@@ -73,7 +85,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
                                         stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     metrics.update(evaluate_matched(model, data.val, data.test, run.corruption, device, bool(cfg.trainer.amp)))
     out_path = run_dir / "controls.json"
-    result = read_metrics(out_path.read_text()) if out_path.is_file() else {}
+    result = _stored(out_path, "the controls evaluated earlier are dropped and the file is replaced")
     if result.get("fingerprint") != config_fingerprint:
         result = {}  # another config's controls (the run directory was reused): start again
     result.update(metrics)
@@ -90,7 +102,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
         "fingerprint": config_fingerprint,
         "note": "test metrics of the last checkpoint under the sensor-blind controls (trainers/evaluate.py)",
     })
-    out_path.write_text(json_metrics(result))
+    write_atomic(out_path, json_metrics(result))
     return result
 
 
@@ -104,12 +116,9 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"a2maml-evaluate: name one run directory with run=<dir>\n{USAGE}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     run_dir = Path(kv["run"])
-    try:
+    with one_line_errors("a2maml-evaluate"):
         result = evaluate_run(run_dir, overrides)
-    except (CheckpointError, FileNotFoundError) as err:
-        raise SystemExit(f"a2maml-evaluate: {err}") from err
-    stored_path = run_dir / "metrics.json"
-    stored = read_metrics(stored_path.read_text()) if stored_path.is_file() else {}
+    stored = _stored(run_dir / "metrics.json", "its rows are not shown")
     shown = {**{k: v for k, v in stored.items() if isinstance(v, (int, float))}, **result}
     print(format_controls(shown, f"{result['method']} on {result['scenario']}, p={result['p']}, seed={result['seed']} "
                                  f"-> {run_dir / 'controls.json'} (the controls just evaluated; other rows from metrics.json)"))

@@ -33,7 +33,7 @@ import torch
 from a2maml import contract as C
 from a2maml.data.storage import iterate_batches
 from a2maml.evaluation import TEST_STREAM, VAL_STREAM
-from a2maml.metrics import read_metrics
+from a2maml.results import COORDINATES, ResultFileError, read_result, write_atomic
 from trainers.checkpoint import CheckpointError
 from trainers.cli import cli_int, run_cli_args
 from trainers.experiment import load_run
@@ -49,7 +49,11 @@ def finished_runs(sweep: Path, method: str) -> dict[tuple, Path]:
     """{(scenario, p, seed, dataset): run dir} of ``method``'s finished runs under ``sweep``."""
     runs = {}
     for path in sorted(Path(sweep).rglob("metrics.json")):
-        m = read_metrics(path.read_text())
+        try:
+            m = read_result(path, required=COORDINATES)
+        except ResultFileError as err:
+            log.warning("%s; that run is left out of the pairs", err)
+            continue
         if m.get("method") != method:
             continue
         key = (m["scenario"], float(m["p"]), int(m["seed"]), str(m.get("dataset", "")))
@@ -177,14 +181,18 @@ def main(argv: list[str] | None = None) -> None:
     seed = cli_int(kv, "seed", 0, "a2maml-paired", USAGE, low=0)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     torch.set_num_threads(1)
+    out = Path(kv["out"]) if "out" in kv else None
+    if out is not None and (not out.parent.is_dir() or out.is_dir()):  # before the scoring, not after it
+        raise SystemExit(f"a2maml-paired: out={out}: " + (f"{out} is a directory" if out.is_dir() else
+                                                           f"its directory {out.parent} does not exist"))
     try:
         rows = compare(Path(kv["sweep"]), kv["a"], kv["b"], resamples, seed)
     except (CheckpointError, FileNotFoundError) as err:
         raise SystemExit(f"a2maml-paired: {err}") from err
     print(format_rows(rows, kv["a"], kv["b"]))
-    if "out" in kv:
-        Path(kv["out"]).write_text(json.dumps({"a": kv["a"], "b": kv["b"], "resamples": resamples, "rows": rows},
-                                              indent=2) + "\n")
+    if out is not None:
+        write_atomic(out, json.dumps({"a": kv["a"], "b": kv["b"], "resamples": resamples, "rows": rows}, indent=2)
+                     + "\n")
 
 
 if __name__ == "__main__":

@@ -2,14 +2,17 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 from pathlib import Path
 
+import torch
+
 from a2maml.filelock import LockBusy, exclusive_lock
 from a2maml.identity import git_commit
-from a2maml.metrics import read_metrics
+from a2maml.results import ResultFileError, read_result, write_atomic
+
+__all__ = ["finished_run", "main_rank", "refuse_foreign_run", "run_dir_lock", "start_afresh", "write_atomic"]
 
 log = logging.getLogger("a2maml")
 
@@ -17,13 +20,6 @@ log = logging.getLogger("a2maml")
 def main_rank() -> bool:
     """Whether this process is the main one of its job (rank 0 of a DDP job, or alone)."""
     return int(os.environ.get("RANK", "0")) == 0
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename: a kill leaves the old file or the new one."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
@@ -37,11 +33,10 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
     if not path.is_file():
         return None
     try:
-        stored = read_metrics(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON ({err}): a run killed while writing it? delete it to train "
-                         "this run again") from err
-    if not isinstance(stored, dict) or "fingerprint" not in stored:
+        stored = read_result(path)
+    except ResultFileError as err:
+        raise ValueError(f"{err} (skip_done: delete it to train this run again)") from err
+    if "fingerprint" not in stored:
         log.warning("skip_done: %s predates config fingerprints; training again", path)
         return None
     if stored.get("fingerprint") != config_fingerprint:
@@ -55,19 +50,38 @@ def finished_run(run_dir: Path, config_fingerprint: str) -> dict | None:
 
 
 def refuse_foreign_run(run_dir: Path, config_fingerprint: str) -> None:
-    """A run directory that holds the finished run of another config is never overwritten: two runs
-    differing only in a key the default directory name omits (trainer.lr, say) would otherwise
-    silently replace each other's metrics, config and checkpoints."""
+    """A run directory that holds the run of another config, finished (metrics.json) or not (its
+    checkpoints), is never overwritten: two runs differing only in a key the default directory name
+    omits (trainer.lr, say) would otherwise silently replace each other's metrics, config and checkpoints."""
     path = run_dir / "metrics.json"
-    if not path.is_file():
-        return
-    try:
-        stored = json.loads(path.read_text()).get("fingerprint")
-    except (json.JSONDecodeError, AttributeError):
-        stored = None
+    stored = None
+    if path.is_file():
+        try:
+            stored = read_result(path).get("fingerprint")
+        except ResultFileError:
+            stored = None
     if stored is not None and stored != config_fingerprint:
         raise ValueError(f"{run_dir} holds a finished run of another config (fingerprint {stored} != "
                          f"{config_fingerprint}); set run_dir=<another directory> (or hydra.run.dir) or delete it")
+    for name in ("last.pt", "best.pt"):
+        theirs = checkpoint_fingerprint(run_dir / "checkpoints" / name)
+        if theirs is not None and theirs != config_fingerprint:
+            raise ValueError(f"{run_dir} holds checkpoints/{name} of another config (fingerprint {theirs} != "
+                             f"{config_fingerprint}), an unfinished run; resume=true continues only a run of the "
+                             f"same config: set run_dir=<another directory> (or hydra.run.dir), or delete "
+                             f"{run_dir / 'checkpoints'} to replace that run")
+
+
+def checkpoint_fingerprint(path: Path) -> str | None:
+    """The fingerprint a checkpoint file records (None: no such file, or not a checkpoint of ours)."""
+    if not path.is_file():
+        return None
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - a torn or foreign file records no fingerprint
+        return None
+    fp = ckpt.get("fingerprint") if isinstance(ckpt, dict) else None
+    return fp if isinstance(fp, str) else None
 
 
 def start_afresh(run_dir: Path) -> None:

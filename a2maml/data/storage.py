@@ -80,6 +80,7 @@ class SplitWriter:
             raise DatasetError(f"{directory}: the split needs {need / 2**20:.0f} MiB but {directory.parent} has "
                                f"{free / 2**20:.0f} MiB free; free space or set data.cache_dir elsewhere")
         self.directory = directory
+        self.frame_bytes = need // max(num_frames, 1)
         self.store = template.unsqueeze(0).expand(num_frames).memmap_like(str(directory))
         self.cursor = 0
 
@@ -98,6 +99,11 @@ class SplitWriter:
             raise DatasetError(f"{self.directory}: wrote {self.cursor} of {capacity} frames")
         if self.cursor < capacity:
             trimmed_dir = self.directory.with_name(self.directory.name + ".trim")
+            need, free = self.cursor * self.frame_bytes, shutil.disk_usage(self.directory.parent).free
+            if need > free:  # the trim copies the frames written: a full disk mid-copy is a SIGBUS, not a message
+                raise DatasetError(f"{self.directory}: trimming the split to its {self.cursor} frames copies "
+                                   f"{need / 2**20:.0f} MiB but {self.directory.parent} has {free / 2**20:.0f} MiB "
+                                   "free; free space or set data.cache_dir elsewhere")
             trimmed = self.store[: self.cursor].memmap_like(str(trimmed_dir))
             for start in range(0, self.cursor, 1024):  # chunks: paper-scale splits do not fit in RAM
                 end = min(start + 1024, self.cursor)

@@ -4,7 +4,7 @@
 #
 #   benchmarks/cluster/slurm_local.sh start    # install slurm-wlm + munge if missing, configure, start, wait idle
 #   benchmarks/cluster/slurm_local.sh status   # daemons and sinfo; exit 0 only when the node is up
-#   benchmarks/cluster/slurm_local.sh stop     # stop slurmd, slurmctld and munged; no daemon is left running
+#   benchmarks/cluster/slurm_local.sh stop     # stop the slurmd, slurmctld and munged it started (pid files); nothing else
 #
 # Idempotent: start on a running cluster and stop on a stopped one do nothing and succeed. Needs root
 # (it writes /etc/slurm/slurm.conf and starts system daemons); it never overwrites a slurm.conf it did
@@ -98,8 +98,21 @@ ports_free() {
   done
 }
 
+foreign() {  # foreign NAME PIDFILE: the pids of NAME running that PIDFILE does not name (not started here)
+  local mine=""
+  if pid_alive "$2"; then mine="$(cat "$2")"; fi
+  { pgrep -x "$1" || true; } | { grep -vx "${mine:-none}" || true; } | tr '\n' ' '
+}
+
+refuse_foreign() {  # refuse_foreign NAME PIDFILE: never start over a daemon this script did not start
+  local pids; pids="$(foreign "$1" "$2")"
+  [[ -z "$pids" ]] || die "a $1 this script did not start is running (pid $pids); it will not start over it or \
+stop it: stop it yourself, or use the SLURM it belongs to"
+}
+
 start_munge() {
-  if pgrep -x munged >/dev/null; then return; fi
+  if pid_alive "$STATE/munged.pid"; then return; fi
+  refuse_foreign munged "$STATE/munged.pid"
   install -d -o munge -g munge -m 0755 /run/munge
   install -d -o munge -g munge -m 0700 /var/log/munge /var/lib/munge
   if [[ ! -s /etc/munge/munge.key ]]; then
@@ -108,6 +121,9 @@ start_munge() {
     chown munge:munge /etc/munge/munge.key; chmod 0400 /etc/munge/munge.key
   fi
   runuser -u munge -- /usr/sbin/munged || die "munged did not start (see /var/log/munge/munged.log)"
+  local pid; pid="$(cat /run/munge/munged.pid 2>/dev/null || pgrep -n -x -u munge munged)"
+  [[ -n "$pid" ]] || die "munged started but its pid was not found"
+  echo "$pid" > "$STATE/munged.pid"  # stop() stops this pid, and only it
   munge -n | unmunge >/dev/null || die "munge does not authenticate (munge -n | unmunge failed)"
 }
 
@@ -120,6 +136,8 @@ start() {
     say "already running"; status; return
   fi
   install_packages
+  refuse_foreign slurmctld "$STATE/slurmctld.pid"
+  refuse_foreign slurmd "$STATE/slurmd.pid"
   write_config
   start_munge
   pid_alive "$STATE/slurmctld.pid" || { ports_free; slurmctld || die "slurmctld did not start; see $STATE/log/slurmctld.log"; }
@@ -150,25 +168,21 @@ stop() {
   if pid_alive "$STATE/slurmctld.pid"; then scancel --full --state=RUNNING,PENDING --user=root 2>/dev/null || true; fi
   stop_pid slurmd "$STATE/slurmd.pid"
   stop_pid slurmctld "$STATE/slurmctld.pid"
-  pkill -x slurmstepd 2>/dev/null || true
-  if pgrep -x munged >/dev/null; then
-    pkill -x munged || true
-    local i; for i in $(seq 10); do pgrep -x munged >/dev/null || break; sleep 1; done
-    pkill -9 -x munged 2>/dev/null || true
-  fi
+  stop_pid munged "$STATE/munged.pid"
+  # only the daemons started here (their pid files); job steps end with the jobs cancelled above
   local left="" name
-  for name in slurmctld slurmd slurmstepd munged; do  # one name each: pgrep -x matches at most 15 characters
-    pgrep -x "$name" >/dev/null && left+=" $name"
+  for name in slurmctld slurmd munged; do
+    pid_alive "$STATE/$name.pid" && left+=" $name"
   done
-  [[ -z "$left" ]] || die "daemons still running after stop:$left"
-  say "stopped (no slurmctld, slurmd, slurmstepd or munged left)"
+  [[ -z "$left" ]] || die "daemons started here still running after stop:$left"
+  say "stopped the slurmctld, slurmd and munged this script started (others, if any, left alone)"
 }
 
 status() {
   local up=0
   pid_alive "$STATE/slurmctld.pid" && echo "slurmctld: running" || { echo "slurmctld: stopped"; up=1; }
   pid_alive "$STATE/slurmd.pid" && echo "slurmd: running" || { echo "slurmd: stopped"; up=1; }
-  pgrep -x munged >/dev/null && echo "munged: running" || { echo "munged: stopped"; up=1; }
+  pid_alive "$STATE/munged.pid" && echo "munged: running" || { echo "munged: stopped"; up=1; }
   [[ $up == 0 ]] && sinfo
   return $up
 }

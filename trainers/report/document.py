@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from a2maml.identity import RunKey
+from a2maml.results import write_atomic
 from trainers.qualitative import selection_figure, uncertainty_figure
 from trainers.report.aggregate import aggregate, drive_rules, has_runs
 from trainers.report.claims import benchmark_checks, check_claims, closed_loop_checks, uncertainty_checks
@@ -19,11 +20,12 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     """results.md (and the LaTeX tables) of the sweep under ``root``, written to ``out`` (default: root)."""
     out = out or root
     out.mkdir(parents=True, exist_ok=True)
-    runs = gather(root)
+    problems: list = []  # (path, reason) of every result file that could not be used
+    runs = gather(root, problems)
     agg = aggregate(runs)
     lines = [*_header_sections(root, out, runs, agg), *_per_p_sections(agg, runs), *_diagnostic_sections(agg),
-             *_figure_sections(out, runs, agg, qualitative), *_missing_section(root, runs)]
-    (out / "results.md").write_text("\n".join(lines))
+             *_figure_sections(out, runs, agg, qualitative), *_missing_section(root, runs, problems)]
+    write_atomic(out / "results.md", "\n".join(lines))
     _write_latex_tables(out, agg)
     return out / "results.md"
 
@@ -223,9 +225,10 @@ def _figure_sections(out: Path, runs: list, agg: dict, qualitative: bool) -> lis
     return lines
 
 
-def _missing_section(root: Path, runs: list) -> list[str]:
-    """The runs the sweep asked for (its multirun.yaml) that did not finish, with what is known of each."""
-    grid = expected_grid(root)
+def _missing_section(root: Path, runs: list, problems: list) -> list[str]:
+    """The runs the sweep asked for (its multirun.yaml) that did not finish, with what is known of each,
+    and every result file that could not be used, with its path and why."""
+    grid = expected_grid(root, problems)
     done = {RunKey.of(r) for r in runs}
     missing = [g for g in (grid or []) if RunKey.of(g) not in done]
     lines = []
@@ -238,6 +241,10 @@ def _missing_section(root: Path, runs: list) -> list[str]:
                   + describe_job(jobs.get(RunKey.of(g))) for g in missing] + [""]
     else:
         lines += ["All runs of the sweep finished.", ""]
+    if problems:
+        lines += [f"## Missing or failed: result files that could not be read ({len(problems)})", "",
+                  "Each is left out of every table above; the run's other files and the other runs are reported.",
+                  "", *[f"- `{path}`: {reason}" for path, reason in problems], ""]
     return lines
 
 
@@ -247,4 +254,4 @@ def _write_latex_tables(out: Path, agg: dict) -> None:
         suffix = "" if p == 0.3 else f"_p{p}"
         for name, methods, caption in (("table1", TABLE1, "Performance"), ("table2", TABLE2, "Ablations")):
             if sum(has_runs(agg, m, p) for m in methods) >= 2:  # a comparison, not one row
-                (out / f"{name}{suffix}.tex").write_text(latex_table(agg, methods, p, f"{caption} (\\%) at p={p}"))
+                write_atomic(out / f"{name}{suffix}.tex", latex_table(agg, methods, p, f"{caption} (\\%) at p={p}"))

@@ -1,8 +1,8 @@
 """The filmstrip figure: one test trail per scenario, every method's ego driving it (trainers/filmstrip.py)."""
 from __future__ import annotations
 
-import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +12,7 @@ from a2maml.closed_loop.thresholds import brake_threshold, drive_rule
 from a2maml.config import typed
 from a2maml.data.generate import trail_seed
 from a2maml.identity import fingerprint
+from a2maml.results import ResultFileError, read_result
 from a2maml.sim import SimConfig, make_sim
 from a2maml.sim.actors import BUILDING, HAZARD
 from a2maml.sim.geometry import box_corners
@@ -40,9 +41,13 @@ def pick_trail(scenario: str, sim_cfg: SimConfig, data_seed: int, search: int = 
 def run_threshold(run) -> float:
     """The brake threshold the run drove with (drive.json, same model), else its own rule's value."""
     path = run.path / "drive.json"
-    if path.is_file():
-        stored = json.loads(path.read_text())
-        if stored.get("fingerprint") == fingerprint(run.cfg) and isinstance(stored.get("model_threshold"), float):
+    if os.path.lexists(path):
+        try:
+            stored = read_result(path)
+        except ResultFileError:  # a damaged drive.json: the run's own rule gives the threshold
+            stored = {}
+        if stored.get("fingerprint") == fingerprint(run.cfg) and isinstance(stored.get("model_threshold"), float) \
+                and math.isfinite(stored["model_threshold"]):
             return stored["model_threshold"]
     return brake_threshold(drive_rule(run.cfg), run.cfg, run.model, run.corruption)
 

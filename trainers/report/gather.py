@@ -29,6 +29,8 @@ def gather(root: Path, problems: list | None = None) -> list[dict]:
             m = read_result(path, required=COORDINATES)
         except ResultFileError as err:
             problems.append((path, str(err)))
+            for sibling in ("controls.json", "drive.json"):  # listed too when damaged
+                _optional(path.with_name(sibling), problems)
             continue
         controls = _optional(path.with_name("controls.json"), problems)
         if controls.get("fingerprint") == m.get("fingerprint"):
