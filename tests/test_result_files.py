@@ -304,3 +304,90 @@ def test_the_local_slurm_script_stops_only_what_it_started(tmp_path):
     finally:
         mine.kill()
         other.kill()
+
+
+# ---------------------------------------------------------------- one line in the project's terms
+
+def _cli(module: str, *args) -> subprocess.CompletedProcess:
+    import sys
+
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True, cwd=ROOT,
+                          timeout=300, env={**os.environ, "A2MAML_CACHE": os.environ.get("A2MAML_CACHE", "/tmp")})
+
+
+def _one_line(out: subprocess.CompletedProcess, *words) -> None:
+    assert out.returncode != 0
+    assert "Traceback" not in out.stderr, out.stderr[-2000:]
+    for w in words:
+        assert w in out.stderr, (w, out.stderr[-2000:])
+
+
+@pytest.mark.parametrize("override, words", [
+    ("eval.controls=[bogus]", ("eval.controls", "bogus")),
+    ("eval.pose_errors=[-1]", ("eval.pose_errors",)),
+    ("eval.budget_ranks=[bogus]", ("eval.budget_ranks",)),
+    ("trainer.device=gpu0", ("trainer.device", "gpu0")),
+    ("bogus.key=1", ("bogus.key", "is not a key")),
+    ("trainer.lr=0.5", ("trainer.lr=0.5", "changes what the run trained")),
+])
+def test_a_bad_setting_of_evaluate_is_one_line_naming_the_key(config_only_run, override, words):
+    run, cfg = config_only_run
+    _with_checkpoint(run, cfg)
+    _one_line(_cli("trainers.evaluate", f"run={run}", override), "a2maml-evaluate:", *words)
+
+
+def test_bad_drive_arguments_and_checkpoints_are_one_line(config_only_run, tmp_path):
+    run, cfg = config_only_run
+    _one_line(_cli("trainers.drive", f"run={run}", "frames=0", "policy=expert"), "frames must be an integer >= 2")
+    (tmp_path / "file").write_text("")
+    _one_line(_cli("trainers.drive", f"run={tmp_path / 'file'}"), "is a file, not a directory")
+    _one_line(_cli("trainers.drive", f"run={run}", f"out={tmp_path / 'file'}", "policy=expert"), "out=", "is a file")
+    (run / "checkpoints").mkdir()
+    torch.save([1, 2, 3], run / "checkpoints" / "last.pt")
+    _one_line(_cli("trainers.drive", f"run={run}"), "is not a checkpoint of this project")
+    torch.save({"fingerprint": fingerprint(cfg)}, run / "checkpoints" / "last.pt")
+    _one_line(_cli("trainers.drive", f"run={run}"), "holds no model weights")
+    (run / "config.yaml").write_text("")
+    _one_line(_cli("trainers.drive", f"run={run}"), "is not a run's config")
+
+
+def test_paired_names_a_damaged_metrics_json_and_checks_out_before_scoring(tmp_path, caplog):
+    from trainers.paired import finished_runs, main
+
+    _synthetic_sweep(tmp_path)
+    torn = tmp_path / "a2maml" / "overtaking" / "p0.3" / "seed0" / "metrics.json"
+    torn.write_text('{"method": "a2')
+    assert len(finished_runs(tmp_path, "a2maml")) == 2
+    assert any(str(torn) in r.getMessage() for r in caplog.records)
+    with pytest.raises(SystemExit, match="its directory .*missing does not exist"):
+        main([f"sweep={tmp_path}", "a=a2maml", "b=single_agent", "resamples=20", f"out={tmp_path / 'missing' / 'x.json'}"])
+
+
+def test_settings_no_run_can_train_with_are_refused_naming_the_key():
+    from trainers.checks import check_run_config
+
+    with pytest.raises(ValueError, match="trainer.lr must be a finite number > 0"):
+        check_run_config(compose_config(["trainer.lr=inf"]))
+    with pytest.raises(ValueError, match="method.hazard_map_weight=.*pass method.hazard_map_weight=0"):
+        check_run_config(compose_config(["data=autocast", "data.path=/nonexistent"]))
+
+
+def test_a_float64_pose_or_points_is_refused_where_it_enters():
+    from a2maml import contract as C
+    from a2maml.methods.base import validate_batch
+    from a2maml.testing import random_batch
+
+    for key in (C.POSE, ("agents", "lidar", "points")):
+        td = random_batch(batch=2, height=12, width=12, points=16)
+        td.set(key, td.get(key).double())
+        with pytest.raises(ValueError, match=r"got torch.float64 .*cast it to float32"):
+            validate_batch(td, ["rgb", "lidar"])
+
+
+def test_a_meta_json_split_of_the_wrong_shape_is_a_dataset_error(tmp_path):
+    from a2maml.data.storage import FORMAT_VERSION, DatasetError, open_dataset
+
+    (tmp_path / "meta.json").write_text(json.dumps({"format": FORMAT_VERSION, "complete": True,
+                                                    "splits": {"train": "x"}}))
+    with pytest.raises(DatasetError, match="splits.train must be an object"):
+        open_dataset(tmp_path)

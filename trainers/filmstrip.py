@@ -31,7 +31,13 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not args.sweep.is_dir():
         raise SystemExit(f"a2maml-filmstrip: {args.sweep} is not a directory")
-    paths = sweep_filmstrips(gather(args.sweep), args.out or args.sweep, args.seed, args.p)
+    runs = gather(args.sweep)
+    paths = sweep_filmstrips(runs, args.out or args.sweep, args.seed, args.p)
+    kept = [r for r in runs if (Path(r["_dir"]) / "checkpoints" / "last.pt").is_file()]
+    if not paths and kept:
+        raise SystemExit(f"a2maml-filmstrip: no run with --seed {args.seed} --p {args.p} under {args.sweep}; runs that "
+                         f"kept checkpoints/last.pt have seeds {sorted({int(r['seed']) for r in kept})} and p "
+                         f"{sorted({float(r['p']) for r in kept})}")
     if not paths:
         raise SystemExit(f"a2maml-filmstrip: no run under {args.sweep} kept its checkpoints/last.pt")
     for path in paths:

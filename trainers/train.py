@@ -54,7 +54,10 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
         except Exception as err:
             log.error("run failed: %s: %s (run directory %s)", type(err).__name__, err, run_dir)
             if main_rank():
-                write_atomic(run_dir / "job.json", json.dumps(failure_record(record, err), indent=2))
+                try:
+                    write_atomic(run_dir / "job.json", json.dumps(failure_record(record, err), indent=2))
+                except OSError as again:  # a full disk: the run's own error is the one to show
+                    log.error("%s", again)
             raise
         if main_rank():
             write_atomic(run_dir / "job.json", json.dumps({**record, "status": "done"}, indent=2))

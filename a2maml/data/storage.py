@@ -181,6 +181,10 @@ def read_meta(path: Path) -> dict[str, Any]:
         raise DatasetError(f"{meta_file} is not valid JSON ({err}); the dataset is damaged") from err
     if not isinstance(meta, dict) or not isinstance(meta.get("splits", {}), dict):
         raise DatasetError(f"{meta_file} must hold a JSON object with a 'splits' object; the dataset is damaged")
+    bad = [name for name, split in meta.get("splits", {}).items() if not isinstance(split, dict)]
+    if bad:
+        raise DatasetError(f"{meta_file}: splits.{bad[0]} must be an object (its files and sizes); the dataset is "
+                           "damaged")
     if not meta.get("complete", False):
         raise DatasetError(f"{path} is marked incomplete: generation did not finish")
     if meta.get("format") != FORMAT_VERSION:

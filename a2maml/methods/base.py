@@ -159,11 +159,13 @@ def validate_batch(td: TensorDictBase, modalities: Sequence[str], encoded: Seque
         if key not in td.keys(include_nested=True):
             raise ValueError(f"batch lacks {key}; see docs/data.md")
         v = td.get(key)
-        ok = v.is_floating_point() if dtype == "float" else v.dtype == dtype
+        # float64 would reach layers of float32 weights and fail inside torch
+        ok = v.is_floating_point() and v.dtype != torch.float64 if dtype == "float" else v.dtype == dtype
         if not ok or v.dim() != dims:
             want = "a floating dtype" if dtype == "float" else str(dtype)
+            cast = " (float64 is refused: cast it to float32)" if v.dtype == torch.float64 else ""
             raise ValueError(f"{key}: expected {want} with {dims} dims [B={b}, A={a}, ...], got {v.dtype} "
-                             f"{tuple(v.shape)}; see docs/data.md")
+                             f"{tuple(v.shape)}{cast}; see docs/data.md")
     if td.get(C.POSE).shape[-1] != 3:
         raise ValueError(f"{C.POSE}: the last dimension must be (x, y, yaw), got {tuple(td.get(C.POSE).shape)}")
     for m in encoded:
