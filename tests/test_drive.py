@@ -281,3 +281,26 @@ def test_val_drive_chooses_the_most_finished_trails_then_the_fewer_collisions_th
     for bad in ([], [0.0, 1.0], ["a"], "0.5", [float("nan"), 1.0], [0.5]):
         with pytest.raises(ValueError, match="eval.drive_select_factors must be a list of brake-rate factors > 0"):
             check_select_factors(bad)
+
+
+@pytest.mark.parametrize("rule", ["val_rate", "val_drive"])
+def test_the_drive_after_training_from_memory_equals_a_reload_from_the_run_directory(tmp_path, data_cache, rule,
+                                                                                      monkeypatch):
+    """Training drives with the model, corruption and data it holds (it reads no checkpoint back);
+    reloading the run from its config.yaml and last.pt gives the same drive.json and per-trail rows."""
+    import trainers.drive
+
+    run_dir = tmp_path / "run"
+    drive = ["eval.drive=true", "eval.drive_trails=2", "eval.drive_frames=12", f"eval.drive_threshold={rule}",
+             "eval.drive_select_trails=1", "eval.drive_select_factors=[1.0,0.5]"]
+    with monkeypatch.context() as patch:
+        patch.setattr(trainers.drive, "load_run", lambda *a, **k: pytest.fail("the drive after training reloaded the run"))
+        run(compose_config([*TINY, f"data.cache_dir={data_cache}", f"run_dir={run_dir}", "trainer.epochs=1", *drive]))
+    live = json.loads((run_dir / "drive.json").read_text())
+    drive_run(run_dir, "model", trails=2, frames=12, threshold=rule, out=tmp_path / "reloaded",
+              overrides=("eval.drive_select_trails=1", "eval.drive_select_factors=[1.0,0.5]"))
+    reloaded = json.loads((tmp_path / "reloaded" / "drive.json").read_text())
+    assert {k: v for k, v in live.items() if k.startswith(("model_", "select_"))} == \
+        {k: v for k, v in reloaded.items() if k.startswith(("model_", "select_"))}
+    assert (run_dir / "drive_model.csv").read_text() == (tmp_path / "reloaded" / "drive_model.csv").read_text()
+    assert live["fingerprint"] == reloaded["fingerprint"] == json.loads((run_dir / "metrics.json").read_text())["fingerprint"]

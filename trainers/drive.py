@@ -42,7 +42,7 @@ from a2maml.sim import SimConfig
 from a2maml.sim.scenarios import check_config
 from trainers.checkpoint import CheckpointError
 from trainers.cli import cli_int, one_line_errors, run_cli_args
-from trainers.experiment import load_run, run_config
+from trainers.experiment import Experiment, load_run, run_config
 from trainers.run_dir import main_rank
 
 log = logging.getLogger("a2maml")
@@ -79,16 +79,17 @@ def _driving_sim(cfg: DictConfig, frames: int) -> SimConfig:
 
 
 def _model_pass(cfg, model, corruption, threshold, frames: int, workers: int, sim_cfg, seeds,
-                split: str) -> tuple[list[TrailLog], dict]:
+                split: str, val=None) -> tuple[list[TrailLog], dict]:
     """The model's drive under the brake rule ``threshold`` (default: the run's
-    ``eval.drive_threshold``), and what drive.json records of its threshold."""
+    ``eval.drive_threshold``), and what drive.json records of its threshold. ``val``: the
+    validation split when the caller holds it (else the brake rules load it)."""
     extra = {}
     try:
         rule = drive_rule(cfg) if threshold is None else BrakeRule.parse(threshold)
         if rule.text == "val_drive":  # chosen in closed loop on validation trails, recorded beside the rows
-            cut, extra = select_threshold(cfg, model, corruption, frames=frames)
+            cut, extra = select_threshold(cfg, model, corruption, val, frames=frames)
         else:
-            cut = brake_threshold(rule, cfg, model, corruption)
+            cut = brake_threshold(rule, cfg, model, corruption, val)
     except ValueError as err:
         raise _fail(err) from err
     # the validation trails under the validation split's corruption stream (as val_rate and
@@ -148,9 +149,12 @@ def _check_request(policy: str, trails: int, split: str, workers: int) -> None:
 
 def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = None, out: Path | None = None,
               overrides=(), frames: int = DRIVE_FRAMES, threshold: str | None = None, split: str = "test",
-              workers: int = 1) -> dict:
+              workers: int = 1, experiment: Experiment | None = None) -> dict:
     """Closed-loop evaluation of a run (or of a reference policy on its trails); writes drive.json
-    (``split=val``: on the validation trails, to choose between variants, written as drive_val.json)."""
+    (``split=val``: on the validation trails, to choose between variants, written as drive_val.json).
+    ``experiment``: the run as training holds it (config, model, corruption and data in memory),
+    driven without reading its config, checkpoint and data back from disk; ``overrides`` then
+    must be empty (its config is the live one)."""
     if run_dir is None:
         raise _fail(f"name the run directory with run=<dir>\n{USAGE}")
     run_dir = Path(run_dir)
@@ -158,7 +162,14 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
         raise _fail(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
     if out is not None and Path(out).exists() and not Path(out).is_dir():  # before the drive, not after it
         raise _fail(f"out={out} is a file; out names the directory drive.json is written to")
-    cfg, model, corruption = _open_run(run_dir, policy, overrides)
+    val = None
+    if experiment is None:
+        cfg, model, corruption = _open_run(run_dir, policy, overrides)
+    elif overrides:
+        raise ValueError("drive_run: pass overrides or a live experiment, not both")
+    else:
+        cfg, model, corruption = experiment.cfg, experiment.model.eval(), experiment.corruption
+        val = experiment.data().val
     sim_cfg = _driving_sim(cfg, frames)
     configure_allocator(cfg)
     # the drive after training's own default, so that a later pass of another policy lands on the
@@ -169,7 +180,7 @@ def drive_run(run_dir: Path | None, policy: str = "model", trails: int | None = 
     scenario, cache = cfg.scenario.name, cfg.data.get("cache_dir")
     expert_logs = reference_logs(scenario, sim_cfg, seeds, "expert", cache)
     if policy == "model":
-        logs, extra = _model_pass(cfg, model, corruption, threshold, frames, workers, sim_cfg, seeds, split)
+        logs, extra = _model_pass(cfg, model, corruption, threshold, frames, workers, sim_cfg, seeds, split, val)
     else:
         logs, extra = reference_logs(scenario, sim_cfg, seeds, policy, cache), {}
     metrics = {f"{policy}_{k}": v for k, v in summarize(logs, expert_logs).items()}
@@ -220,10 +231,20 @@ def _already_driven(cfg: DictConfig, path: Path) -> dict | None:
     return stored if same else None
 
 
-def drive_after_training(cfg: DictConfig, run_dir: Path) -> dict | None:
+def _in_memory(experiment: Experiment | None) -> bool:
+    """Whether the trained model can drive as training holds it: on the CPU, where the drive of a
+    reloaded run also runs (a model trained on an accelerator is reloaded onto the CPU instead)."""
+    if experiment is None or experiment.model is None:
+        return False
+    return all(p.device.type == "cpu" for p in experiment.model.parameters())
+
+
+def drive_after_training(cfg: DictConfig, run_dir: Path, experiment: Experiment | None = None) -> dict | None:
     """With ``eval.drive=true``: the finished run's model drives ``eval.drive_trails`` test trails and
     drive.json gets its ``model_*`` and ``expert_*`` rows; a drive.json of the same run, trails,
-    frames and brake rule is kept. Main rank only; None when off."""
+    frames and brake rule is kept. ``experiment``: the run as training holds it, driven from memory
+    (the same drive.json as a reload from its directory: tests/test_drive.py). Main rank only; None
+    when off."""
     if not cfg.eval.drive or not main_rank():
         return None
     path = run_dir / "drive.json"
@@ -232,11 +253,14 @@ def drive_after_training(cfg: DictConfig, run_dir: Path) -> dict | None:
         return stored
     started = time.perf_counter()
     trails, frames, select = int(cfg.eval.drive_trails), int(cfg.eval.drive_frames), _select_settings(cfg)
-    # this config's evaluation settings, not those stored with the run (a skip_done hit may bring others)
-    result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=drive_rule(cfg).text,
-                       overrides=(f"eval.drive_select_trails={select['select_trails']}",
-                                  f"eval.drive_select_factors=[{select['select_factors']}]",
-                                  f"eval.drive_select_objective={select['select_objective']}"))
+    if _in_memory(experiment):
+        result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=drive_rule(cfg).text,
+                           experiment=experiment)
+    else:  # this config's evaluation settings, not those stored with the run (a skip_done hit may bring others)
+        result = drive_run(run_dir, "model", trails=trails, frames=frames, threshold=drive_rule(cfg).text,
+                           overrides=(f"eval.drive_select_trails={select['select_trails']}",
+                                      f"eval.drive_select_factors=[{select['select_factors']}]",
+                                      f"eval.drive_select_objective={select['select_objective']}"))
     log.info("closed loop (%d trails x %d frames, %.1f s): collision %.3f, success %.3f, progress %.2f -> %s",
              trails, frames, time.perf_counter() - started, result["model_collision_rate"],
              result["model_success_rate"], result["model_progress"], path)

@@ -185,5 +185,5 @@ def train(exp: Experiment, trainer_hooks: dict | None = None) -> dict:
     result = {**metrics, **scores, **controlled, **result_record(exp, trainer, dagger, data, seconds, started)}
     if trainer.dist.main:
         write_result(exp, result, has_controls=bool(controlled))
-    drive_after_training(cfg, exp.path)
+    drive_after_training(cfg, exp.path, exp)  # the model and data in memory drive
     return result
