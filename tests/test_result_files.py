@@ -391,3 +391,54 @@ def test_a_meta_json_split_of_the_wrong_shape_is_a_dataset_error(tmp_path):
                                                     "splits": {"train": "x"}}))
     with pytest.raises(DatasetError, match="splits.train must be an object"):
         open_dataset(tmp_path)
+
+
+# ---------------------------------------------------------------- guarantees of the protocol
+
+def test_training_validation_and_test_draw_separate_corruption_streams(tiny_cfg, monkeypatch):
+    """Training epoch e corrupts with stream 1 + e, validation with its own, the test split with 0: every
+    split's frame index starts at 0, so a training epoch on stream 0 would see the test frames' faults."""
+    import sys
+
+    from a2maml.data.corruption import SensorCorruption
+    from a2maml.evaluation import TEST_STREAM, VAL_STREAM
+    from trainers.train import run
+
+    calls = []
+    forward = SensorCorruption.forward
+
+    def recording(self, td, stream=0):
+        frame = sys._getframe(1)
+        while "torch" in frame.f_code.co_filename:  # nn.Module's call machinery
+            frame = frame.f_back
+        calls.append((frame.f_code.co_name, stream))
+        return forward(self, td, stream)
+
+    monkeypatch.setattr(SensorCorruption, "forward", recording)
+    cfg = tiny_cfg.copy()
+    cfg.eval.controls, cfg.eval.budgets, cfg.eval.pose_errors = [], [], []
+    run(cfg)
+    streams = {s for _, s in calls}
+    training = {s for caller, s in calls if caller == "train_epoch"}
+    assert training == {1 + e for e in range(int(cfg.trainer.epochs))}
+    assert TEST_STREAM == 0 and {TEST_STREAM, VAL_STREAM} <= streams
+    assert not training & {TEST_STREAM, VAL_STREAM}
+
+
+def test_the_rate_matched_threshold_comes_from_validation_when_it_has_both_classes():
+    from a2maml.evaluation import matched_metrics
+
+    class Scored:
+        frames = 10
+
+        def __init__(self, threshold):
+            self.threshold = threshold
+
+        def rate_matched_threshold(self):
+            return self.threshold
+
+        def at_threshold(self, t):
+            return {"adr": t, "f1": t}
+
+    out = matched_metrics(Scored(0.3), Scored(0.9))
+    assert out["matched_threshold"] == 0.3 and out["matched_adr"] == 0.3
