@@ -366,7 +366,7 @@ def test_paired_names_a_damaged_metrics_json_and_checks_out_before_scoring(tmp_p
 def test_settings_no_run_can_train_with_are_refused_naming_the_key():
     from trainers.checks import check_run_config
 
-    with pytest.raises(ValueError, match="trainer.lr must be a finite number > 0"):
+    with pytest.raises(ValueError, match="trainer.lr must be a finite number, got inf"):
         check_run_config(compose_config(["trainer.lr=inf"]))
     with pytest.raises(ValueError, match="method.hazard_map_weight=.*pass method.hazard_map_weight=0"):
         check_run_config(compose_config(["data=autocast", "data.path=/nonexistent"]))

@@ -16,7 +16,8 @@ def _check_ranges(cfg: DictConfig) -> None:
     t, d = cfg.trainer, cfg.data
     rules = [("trainer.epochs", t.epochs >= 1, "an integer >= 1"),
              ("trainer.batch_size", t.batch_size >= 1, "an integer >= 1"),
-             ("trainer.lr", 0 < t.lr < math.inf, "a finite number > 0"),
+             ("trainer.lr", t.lr > 0, "> 0"),
+             ("trainer.lr", math.isfinite(t.lr), "a finite number"),
              ("trainer.grad_clip", t.grad_clip >= 0, ">= 0 (0 = off)"),
              ("trainer.num_threads", t.num_threads >= 0, ">= 0 (0 = torch's default)"),
              ("data.train_trails", d.train_trails >= 1, "an integer >= 1"),
