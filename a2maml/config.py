@@ -97,6 +97,9 @@ class EvalConfig:
     # collaborator's pose off by N(0, sigma) m in x, y and N(0, sigma) deg in yaw, for each sigma,
     # written as pose_error<sigma>_<metric> (docs/corruption.md "Faults in the messages")
     pose_errors: list[float] = field(default_factory=list)
+    # the metadata control (a2maml/data/metadata_control.py): gradient-boosted trees on every
+    # non-sensor input, fitted once per dataset (cached beside it), written as metadata_<variant>_auroc
+    metadata_control: bool = True
     # closed-loop driving after training (a2maml/closed_loop, docs/closed_loop.md): the run's model
     # brakes the ego on drive_trails test trails of drive_frames steps; writes drive.json
     drive: bool = False

@@ -289,7 +289,7 @@ def test_report_has_the_sensor_blind_controls_table(tmp_path):
     text = report(tmp_path, qualitative=False).read_text()
     section = text.split("## Sensor-blind controls, p = 0.3")[1].split("\n## ")[0]
     rows = {line.split(" | ")[0].lstrip("| "): line for line in section.splitlines() if line.startswith("| ")}
-    assert "AUROC − blind" in rows["method"]
+    assert "AUROC − blind" in rows["method"], "no metadata control in these runs: blind is the reference"
     assert "| 0.820±0.028 | 60.0±0.0 | 0.750±0.000 | 50.0±0.0 |" in rows["A2MAML"]
     assert rows["A2MAML"].endswith("| +0.110 * |"), "0.82 - 0.71, above both spreads (0.028 + 0.014)"
     assert rows["Sensor-blind"].endswith("| (reference) |")

@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from a2maml.data.controls import check_controls, check_pose_errors
+from a2maml.data.metadata_control import balance_settings, cached_metadata_control
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import TEST_STREAM, check_budgets, evaluate_budgets, evaluate_controls, evaluate_matched, \
     evaluate_pose_errors
@@ -84,6 +85,8 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     metrics.update(evaluate_pose_errors(model, data.test, run.corruption, device, list(cfg.eval.pose_errors),
                                         stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     metrics.update(evaluate_matched(model, data.val, data.test, run.corruption, device, bool(cfg.trainer.amp)))
+    if cfg.eval.get("metadata_control", True):  # the dataset's metadata control (a2maml/data/metadata_control.py)
+        metrics.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     out_path = run_dir / "controls.json"
     result = _stored(out_path, "the controls evaluated earlier are dropped and the file is replaced")
     if result.get("fingerprint") != config_fingerprint:

@@ -18,6 +18,7 @@ from a2maml import contract as C
 from a2maml.closed_loop.dagger import DaggerAggregation, dagger_epochs
 from a2maml.config import typed
 from a2maml.data.controls import check_controls, check_pose_errors
+from a2maml.data.metadata_control import balance_settings, cached_metadata_control
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import VAL_STREAM, check_budgets, evaluate_matched, matched_metrics
 from a2maml.identity import coordinates, git_commit
@@ -104,6 +105,8 @@ def score_final_model(trainer: Trainer, data, cfg: DictConfig, controls: list[st
     controlled.update(trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed)))
     controlled.update(trainer.evaluate_budgets(cfg.eval.budgets, cfg.eval.budget_ranks))
     controlled.update(trainer.evaluate_pose_errors(cfg.eval.pose_errors))
+    if cfg.eval.get("metadata_control", True):  # trees on the non-sensor inputs, once per dataset (cached)
+        controlled.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     # ADR and co. once more at the validation-matched brake rate, where every method brakes as often
     # as the expert does on validation (the head's 0.5 is where the class-balanced loss left it)
     if trainer.last_scores:  # the last epoch scored the final model on both splits: no more passes

@@ -7,7 +7,7 @@ from collections import defaultdict
 
 from a2maml.identity import RunKey, grouped_p
 from trainers.report.paper import BUDGET_KEY, CONTROL_METRICS, DRIVE_KEYS, DRIVE_RULE, MATCHED_METRICS, \
-    ONSET_METRICS, POSE_ERROR_KEY, RHO_METRICS, SCENARIOS
+    METADATA_METRICS, ONSET_METRICS, POSE_ERROR_KEY, RHO_METRICS, SCENARIOS
 
 
 def has_runs(agg, method: str, p: float) -> bool:
@@ -26,7 +26,7 @@ def aggregate(runs: list[dict]) -> dict:
         for metric in ("adr", "eir", "ece", "package_size_kib", "auroc", "f1", "accept_rate_clean",
                        "accept_rate_corrupted", "wall_seconds", "adr_ego_sees", "adr_only_collaborators_see",
                        "adr_nobody_sees", "share_only_collaborators_see", "val_adr", "val_auroc", *CONTROL_METRICS,
-                       *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS, *MATCHED_METRICS, *budget_keys):
+                       *METADATA_METRICS, *RHO_METRICS, *DRIVE_KEYS, *ONSET_METRICS, *MATCHED_METRICS, *budget_keys):
             vals = [float(r[metric]) for r in rs if metric in r and not math.isnan(float(r[metric]))]
             stats[metric] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0) if vals else None
         out[key] = stats
@@ -46,10 +46,34 @@ def mean_of(agg, key, metric="adr"):
     return st[metric][0] if st and st.get(metric) else None
 
 
+def metadata_control(agg, scenario: str, p: float, variant: str = "fleet"):
+    """(mean, 0.0) test AUROC of the metadata control ``variant`` on the scenario's dataset, or None.
+
+    One value per dataset (a2maml/data/metadata_control.py), the same in every run on it: read
+    from any method's runs at p, else at any other p (corruption does not reach it); the largest
+    where runs on several datasets disagree."""
+    key = f"metadata_{variant}_auroc"
+    for same_p in (True, False):
+        values = [st[key][0] for (m, s, q), st in agg.items() if s == scenario and (q == p) == same_p
+                  and st.get(key) is not None]
+        if values:
+            return max(values), 0.0
+    return None
+
+
+def strongest_control(agg, scenario: str, p: float) -> tuple[str, tuple] | None:
+    """(name, (mean, std)) of the stronger sensor-blind control of the fleet's inputs: the ``blind``
+    method's test AUROC or the metadata control's (a tie goes to blind); None where neither exists."""
+    found = [(name, st) for name, st in (("blind", agg.get(("blind", scenario, p), {}).get("auroc")),
+                                         ("metadata_fleet", metadata_control(agg, scenario, p))) if st]
+    return max(found, key=lambda item: item[1][0]) if found else None
+
+
 def clearly_above_blind(agg, method: str, scenario: str, p: float) -> bool:
-    """Mean AUROC above the blind method's by more than the two seed stds together (one seed: any margin)."""
-    mine, blind = (agg.get((m, scenario, p), {}).get("auroc") for m in (method, "blind"))
-    return bool(mine and blind) and mine[0] - blind[0] > mine[1] + blind[1]
+    """Mean AUROC above the strongest sensor-blind control's (the blind method or the metadata
+    control) by more than the two seed stds together (one seed: any margin)."""
+    mine, control = agg.get((method, scenario, p), {}).get("auroc"), strongest_control(agg, scenario, p)
+    return bool(mine and control) and mine[0] - control[1][0] > mine[1] + control[1][1]
 
 
 def paired_wins(runs: list[dict], method: str, ref: str, scenario: str, p: float, metric: str) -> tuple[int, int]:

@@ -4,7 +4,8 @@ from __future__ import annotations
 import math
 import statistics
 
-from trainers.report.aggregate import clearly_above_blind, mean_of, paired_wins
+from trainers.report.aggregate import clearly_above_blind, mean_of, metadata_control, paired_wins, \
+    strongest_control
 from trainers.report.paper import PAPER_TABLE1, RHO_METRICS, SCENARIOS, SCENARIO_TITLES, TABLE2, TITLES
 
 
@@ -129,18 +130,25 @@ def _ablation_claims(agg, p: float) -> list[str]:
     return lines
 
 
+def control_title(name: str) -> str:
+    """How the checks name a sensor-blind control: ``blind`` (the method) or the metadata trees."""
+    return {"blind": "blind", "metadata_fleet": "metadata trees (fleet)",
+            "metadata_ego": "metadata trees (ego only)"}.get(name, name)
+
+
 def _blind_claims(agg, p: float) -> list[str]:
-    """A2MAML clearly above the sensor-blind control."""
+    """A2MAML clearly above the strongest sensor-blind control (blind or the metadata trees)."""
     lines = []
     for s in SCENARIOS:  # a result counts only where the sensor-blind control is clearly below it
-        blind = agg.get(("blind", s, p), {}).get("auroc")
+        control = strongest_control(agg, s, p)
         mine = agg.get(("a2maml", s, p), {}).get("auroc")
-        if blind and mine:
+        if control and mine:
+            name, ctrl = control
             above = [TITLES.get(m, m) for m in PAPER_TABLE1 if clearly_above_blind(agg, m, s, p)]
             lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: A2MAML's AUROC is clearly above the sensor-blind "
                          f"control's: {verdict(clearly_above_blind(agg, 'a2maml', s, p))} (A2MAML "
-                         f"{mine[0]:.3f}±{mine[1]:.3f}, blind {blind[0]:.3f}±{blind[1]:.3f}; clearly above it: "
-                         f"{', '.join(above) or 'no method'})")
+                         f"{mine[0]:.3f}±{mine[1]:.3f}, {control_title(name)} {ctrl[0]:.3f}±{ctrl[1]:.3f}; "
+                         f"clearly above it: {', '.join(above) or 'no method'})")
     return lines
 
 
@@ -195,11 +203,14 @@ def closed_loop_checks(agg, p: float = 0.3) -> list[str]:
 
 
 def benchmark_checks(agg, p: float = 0.3) -> list[str]:
-    """The validity checks of the benchmark itself, on mean test AUROC over seeds: the
-    sensor-blind control at most 0.70; the single agent at least 0.05 above it; some
-    collaborative method at least 0.03 above the single agent; and, per collaborative
-    method with a gain over the single agent, blacking out only the collaborators' sensors
-    removes at least half of that gain (the gain comes from what collaborators sense)."""
+    """The validity checks of the benchmark itself, on mean test AUROC over seeds, each against the
+    strongest sensor-blind control there is (trainers/report/aggregate.py ``strongest_control``: the
+    ``blind`` method or the metadata trees on the fleet's inputs): that control at most 0.70; the
+    single agent at least 0.05 above the control of the ego's own inputs (the metadata trees on the
+    ego's inputs; the fleet's control where the runs lack it); some collaborative method at least 0.03
+    above the single agent and at least 0.05 above the fleet's control; and, per collaborative method
+    with a gain over the single agent, blacking out only the collaborators' sensors removes at least
+    half of that gain (the gain comes from what collaborators sense)."""
     lines = []
 
     def verdict(ok):
@@ -211,15 +222,32 @@ def benchmark_checks(agg, p: float = 0.3) -> list[str]:
 
     collab = [m for m in PAPER_TABLE1 if m != "single_agent"]
     for s in SCENARIOS:
-        blind, single = auroc("blind", s), auroc("single_agent", s)
-        if blind is None or single is None:
+        control, single = strongest_control(agg, s, p), auroc("single_agent", s)
+        if control is None or single is None:
             continue
+        name, value = control[0], control[1][0]
+        meta, ego = metadata_control(agg, s, p), metadata_control(agg, s, p, "ego")
+        blind = agg.get(("blind", s, p), {}).get("auroc")
+        ego_name, ego_value = ("metadata_ego", ego[0]) if ego else (name, value)
         best = max((m for m in collab if auroc(m, s) is not None), key=lambda m: auroc(m, s), default=None)
-        parts = [f"blind {blind:.3f} <= 0.70: {verdict(blind <= 0.70)}",
-                 f"single agent {single:.3f} >= blind + 0.05: {verdict(single >= blind + 0.05)}"]
+        if meta is None:  # the blind method alone
+            parts = [f"blind {value:.3f} <= 0.70: {verdict(value <= 0.70)}"]
+        else:
+            both = (f"blind {blind[0]:.3f}, " if blind else "") + f"metadata trees (fleet) {meta[0]:.3f}"
+            parts = [f"strongest sensor-blind control ({control_title(name)}) {value:.3f} <= 0.70: "
+                     f"{verdict(value <= 0.70)} ({both})"]
+        ok = single >= ego_value + 0.05
+        parts.append(f"single agent {single:.3f} >= {control_title(ego_name)} + 0.05: {verdict(ok)}"
+                     + ("" if ok else " (its sensors add less than 0.05 AUROC to what a sensor-blind model "
+                                      "of those inputs scores)"))
         if best is not None:
             parts.append(f"best collaborative ({TITLES.get(best, best)}) {auroc(best, s):.3f} >= single + 0.03: "
                          f"{verdict(auroc(best, s) >= single + 0.03)}")
+            if meta is not None:  # the fleet's metadata floor, as the ego's one for the single agent
+                ok = auroc(best, s) >= value + 0.05
+                parts.append(f"best collaborative {auroc(best, s):.3f} >= {control_title(name)} + 0.05: {verdict(ok)}"
+                             + ("" if ok else " (collaboration's result is within 0.05 AUROC of what the fleet's "
+                                              "non-sensor inputs alone give)"))
         for m in collab:
             mine, ego_only = auroc(m, s), auroc(m, s, "sensors_ego_auroc")
             if mine is not None and ego_only is not None and mine > single:
@@ -228,3 +256,4 @@ def benchmark_checks(agg, p: float = 0.3) -> list[str]:
                              f"{verdict(mine - ego_only >= (mine - single) / 2)}")
         lines.append(f"- {SCENARIO_TITLES[s]}, p = {p}: " + "; ".join(parts))
     return lines
+

@@ -10,6 +10,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from a2maml.data.controls import CONTROL_PREFIX
+from a2maml.data.metadata_control import METADATA_FILE, METADATA_PREFIX
 from a2maml.identity import RunKey
 from a2maml.metrics import MATCHED_PREFIX
 from a2maml.results import COORDINATES, ResultFileError, read_json, read_result
@@ -29,7 +30,7 @@ def gather(root: Path, problems: list | None = None) -> list[dict]:
             m = read_result(path, required=COORDINATES)
         except ResultFileError as err:
             problems.append((path, str(err)))
-            for sibling in ("controls.json", "drive.json"):  # listed too when damaged
+            for sibling in ("controls.json", METADATA_FILE, "drive.json"):  # listed too when damaged
                 _optional(path.with_name(sibling), problems)
             continue
         controls = _optional(path.with_name("controls.json"), problems)
@@ -38,7 +39,11 @@ def gather(root: Path, problems: list | None = None) -> list[dict]:
             # metrics at the validation-matched brake rate
             prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error",
                                                                              f"{MATCHED_PREFIX}_")
-            m.update({k: v for k, v in controls.items() if k.startswith(prefixes) and k not in m})
+            m.update({k: v for k, v in controls.items() if k.startswith((*prefixes, METADATA_PREFIX)) and k not in m})
+        # the metadata control of the run's dataset (python -m trainers.metadata_control <runs dir>)
+        metadata = _optional(path.with_name(METADATA_FILE), problems)
+        if metadata.get("fingerprint") == m.get("fingerprint"):
+            m.update({k: v for k, v in metadata.items() if k.startswith(METADATA_PREFIX) and k not in m})
         m.update(drive_metrics(path.parent, m.get("fingerprint"), problems))
         m["_dir"] = str(path.parent)
         runs.append(m)

@@ -5,15 +5,16 @@
 
 One row per result a reader looks for first (Table 1, the closed loop, Table 2, the noise sweep),
 each cell a mean over the seeds found (± their standard deviation), and beside the methods of each
-folder and p the strongest sensor-blind control: the larger of the ``blind`` method's test AUROC
-and A2MAML's own with every sensor blacked out (``sensors_none_auroc``). A folder that is missing
+folder and p the strongest sensor-blind control: the largest of the ``blind`` method's test AUROC,
+A2MAML's own with every sensor blacked out (``sensors_none_auroc``) and the metadata trees' on the
+fleet's non-sensor inputs (``metadata_fleet_auroc``). A folder that is missing
 gives no rows, never made-up ones.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from trainers.report.aggregate import aggregate
+from trainers.report.aggregate import aggregate, metadata_control
 from trainers.report.gather import gather
 from trainers.report.paper import SCENARIOS, TITLES
 
@@ -37,13 +38,14 @@ def _cells(agg, method, p, metric, scale=1.0, digits=3) -> list[str]:
 
 
 def strongest_blind(agg, scenario: str, p: float, method: str = "a2maml") -> float | None:
-    """The strongest sensor-blind control: the blind method, or the method with every sensor blacked out.
+    """The strongest sensor-blind control: the blind method, the method with every sensor blacked out,
+    or the metadata trees on the fleet's non-sensor inputs (a2maml/data/metadata_control.py).
 
     ``blind`` reads no sensor, so corruption cannot reach it: where it has no run at p, its runs at
     any other p of the same folder stand in."""
     blind = [stats["auroc"] for (m, s, q), stats in agg.items() if m == "blind" and s == scenario and stats.get("auroc")
              and (q == p or ("blind", scenario, p) not in agg)]
-    values = [*blind, agg.get((method, scenario, p), {}).get("sensors_none_auroc")]
+    values = [*blind, agg.get((method, scenario, p), {}).get("sensors_none_auroc"), metadata_control(agg, scenario, p)]
     values = [v[0] for v in values if v is not None]
     return max(values) if values else None
 

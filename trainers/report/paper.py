@@ -26,6 +26,12 @@ PAPER_TABLE1 = [m for m in TABLE1 if m not in CONTROL_METHODS]
 # The sensor-blind controls' metrics (a2maml/data/controls.py): <prefix>_<metric>
 CONTROL_METRICS = [f"{prefix}_{metric}" for prefix in CONTROL_PREFIX.values() for metric in ("auroc", "adr")]
 
+# The metadata control (a2maml/data/metadata_control.py): trees on the non-sensor inputs, one value
+# per dataset; the fleet's inputs, the ego's alone, and the fleet's with the frame index (no model reads it)
+METADATA_METRICS = ["metadata_fleet_auroc", "metadata_ego_auroc", "metadata_fleet_frame_auroc"]
+METADATA_TITLES = {"metadata_fleet": "Metadata trees (fleet)", "metadata_ego": "Metadata trees (ego only)",
+                   "metadata_fleet_frame": "Metadata trees (fleet + frame index)"}
+
 TABLE2 = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both"]
 
 # Diagnostics that read ground truth (a2maml.methods.ORACLE_METHODS): shown as upper bounds, never ranked

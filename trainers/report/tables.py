@@ -7,9 +7,9 @@ from a2maml.data.controls import CONTROL_PREFIX
 from a2maml.models.stages import BUDGET_RANKS
 from a2maml.closed_loop.driver import REFERENCES as DRIVE_REFERENCES  # one reference row per scenario
 from a2maml.identity import grouped_p
-from trainers.report.aggregate import clearly_above_blind, has_runs
-from trainers.report.paper import BUDGET_KEY, COOPERNAUT, ORACLES, PAPER, POSE_ERROR_KEY, RHO_METRICS, SCENARIOS, \
-    SCENARIO_TITLES, TITLES
+from trainers.report.aggregate import clearly_above_blind, has_runs, metadata_control, strongest_control
+from trainers.report.paper import BUDGET_KEY, COOPERNAUT, METADATA_TITLES, ORACLES, PAPER, POSE_ERROR_KEY, \
+    RHO_METRICS, SCENARIOS, SCENARIO_TITLES, TITLES
 
 
 def pm(stat, scale=100.0, digits=1, n=2):
@@ -85,29 +85,50 @@ def visibility_table(agg) -> list[str]:
 
 
 def controls_table(agg, methods, p) -> list[str]:
-    """Per method and scenario: AUROC / ADR with sensors, under each control, and the AUROC gain over blind."""
+    """Per method and scenario: AUROC / ADR with sensors, under each control, and the AUROC gain over
+    the strongest sensor-blind control (the blind method or the metadata trees); then the metadata
+    trees' rows (one value per dataset) and a note on them."""
     rows = [(m, s) for m in methods for s in SCENARIOS if (m, s, p) in agg]
     if not rows:
         return []
     titles = {"sensors_none": "none", "sensors_ego": "ego", "shuffle_meta": "shuffle meta"}
     prefixes = list(CONTROL_PREFIX.values())
+    width = 2 + 2 * len(prefixes)
+    meta = [(v, s, metadata_control(agg, s, p, v)) for v in ("fleet", "ego", "fleet_frame") for s in SCENARIOS]
+    # without the metadata trees the strongest control is blind: the column keeps its name
+    reference = "strongest blind control" if any(st is not None for _, _, st in meta) else "blind"
     out = ["| method | scenario | seeds | AUROC | ADR | " + " | ".join(
-               f"{titles.get(pre, pre)} AUROC | {titles.get(pre, pre)} ADR" for pre in prefixes) + " | AUROC − blind |",
-           "|---|---|---|" + "---|" * (3 + 2 * len(prefixes))]
+               f"{titles.get(pre, pre)} AUROC | {titles.get(pre, pre)} ADR" for pre in prefixes)
+           + f" | AUROC − {reference} |", "|---|---|---|" + "---|" * (1 + width)]
+
+    def gain(name, auroc, s):
+        control = strongest_control(agg, s, p)
+        if control is None or not auroc:
+            return "–"
+        if control[0] == name:
+            return "(reference)"
+        above = clearly_above_blind(agg, name, s, p) if (name, s, p) in agg else False
+        return f"{auroc[0] - control[1][0]:+.3f}" + (" *" if above else "")
+
     for m, s in rows:
         st = agg[(m, s, p)]
         n = st["n"]
         cells = [cell(st["auroc"], 1.0, 3, n), cell(st["adr"], 100.0, 1, n)]
         for pre in prefixes:
             cells += [cell(st.get(f"{pre}_auroc"), 1.0, 3, n), cell(st.get(f"{pre}_adr"), 100.0, 1, n)]
-        blind = agg.get(("blind", s, p), {}).get("auroc")
-        if m == "blind":
-            gain = "(reference)"
-        elif blind and st["auroc"]:
-            gain = f"{st['auroc'][0] - blind[0]:+.3f}" + (" *" if clearly_above_blind(agg, m, s, p) else "")
-        else:
-            gain = "–"
-        out.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[s]} | {n} | " + " | ".join(cells) + f" | {gain} |")
+        out.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES[s]} | {n} | " + " | ".join(cells)
+                   + f" | {gain(m, st['auroc'], s)} |")
+    for v, s, st in (row for row in meta if row[2] is not None):
+        shown = "(not a reference)" if v == "fleet_frame" else gain(f"metadata_{v}", st, s)
+        out.append(f"| {METADATA_TITLES[f'metadata_{v}']} | {SCENARIO_TITLES[s]} | dataset | "
+                   + " | ".join([f"{st[0]:.3f}"] + ["–"] * (width - 1)) + f" | {shown} |")
+    if reference != "blind":
+        out += ["", "*Metadata trees*: gradient-boosted trees on every non-sensor input (poses, speeds, sensor "
+                "flags, validity and range of the fleet's slots, or of the ego's alone), fitted on the train split, "
+                "chosen on validation, scored on test (a2maml/data/metadata_control.py); one value per dataset, so "
+                "no seed spread. *AUROC − strongest blind control*: the method's mean AUROC minus the larger of "
+                "`blind`'s and the fleet's metadata trees'; * = clearly above it. The single agent is checked "
+                "against the ego-only trees; the frame index, which no model reads, is shown for information."]
     return out
 
 
