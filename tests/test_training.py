@@ -40,6 +40,9 @@ def test_run_writes_metrics_config_and_checkpoints(tmp_path, data_cache):
     # and the threshold-dependent ones again at the validation-matched brake rate
     assert 0.0 < metrics["matched_threshold"] < 1.0 and 0.0 <= metrics["matched_adr"] <= 1.0
     assert {"matched_eir", "matched_adr_onset", "matched_precision"} <= set(metrics) and "matched_auroc" not in metrics
+    # the dataset's metadata control (a2maml/data/metadata_control.py), fitted once and cached beside it
+    assert {"metadata_fleet_auroc", "metadata_ego_auroc", "metadata_fleet_frame_auroc"} <= set(metrics)
+    assert list(Path(metrics["dataset"]).parent.glob(Path(metrics["dataset"]).name + ".metadata_control-*.json"))
     from a2maml.metrics import json_metrics
 
     assert metrics == json.loads(json_metrics(result))  # what the run returns, undefined values as null

@@ -8,7 +8,7 @@ distinct dataset of the runs under the directory (each run's ``config.yaml``: sc
 trail counts, data seed and ``data.balance``) the dataset is generated or found in
 ``data.cache_dir`` (default: ``$A2MAML_CACHE``, else ``.a2maml_cache``), the control is fitted or
 read from its cache (a2maml/data/metadata_control.py), and ``<run>/metadata_control.json`` is
-written into each of its runs with the run's fingerprint; the report reads it where
+written into each of its runs with the run's fingerprint and the dataset's name (its config hash); the report reads it where
 ``metrics.json`` lacks the keys. The simulator is deterministic, so a regenerated dataset holds
 the run's frames; a run whose recorded frame counts differ from the regenerated dataset's (the
 simulator changed since) is skipped with a warning, never given another dataset's control.
@@ -77,7 +77,7 @@ def write_group(runs: list[tuple[Path, dict, object]]) -> int:
                         "changed since; skipped", run_dir, data.path, differ)
             continue
         write_atomic(run_dir / METADATA_FILE, json_metrics({
-            **result, **coordinates(run_cfg), "fingerprint": metrics.get("fingerprint"), "dataset": str(data.path),
+            **result, **coordinates(run_cfg), "fingerprint": metrics.get("fingerprint"), "dataset": data.path.name,
             "commit": git_commit(), "note": NOTE}))
         written += 1
     print(f"{data.path}: fleet {result.get('metadata_fleet_auroc', float('nan')):.3f}, ego "
