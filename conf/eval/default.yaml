@@ -3,6 +3,8 @@
 #   none         -> sensors_none_*   every agent's RGB and LiDAR blacked out
 #   ego          -> sensors_ego_*    the collaborators' sensors blacked out, the ego's kept
 #   shuffle_meta -> shuffle_meta_*   the collaborators' poses and speeds from other test frames
+# eval.metadata_control (default true): gradient-boosted trees on the non-sensor inputs, once per
+# dataset (a2maml/data/metadata_control.py) -> metadata_fleet_auroc, metadata_ego_auroc, ...
 # Evaluation only: not in the checkpoint fingerprint (a2maml/identity.py). eval.controls=[] skips them;
 # `python -m trainers.evaluate run=<run dir>` adds them to a finished run (controls.json).
 # Every value is a2maml.config.EvalConfig's default (the one place it is written).
