@@ -55,6 +55,8 @@ VARIANTS = ("fleet", "ego", "fleet_frame")
 # first of each is the fallback without a val split
 GRID = {"learning_rate": (0.05, 0.1), "max_leaf_nodes": (31, 15), "max_iter": (300, 100, 200)}
 RANDOM_STATE = 0
+# measured on the 2-core VM under load: 24 training frames fit 7x slower on 2 threads than on 1
+FRAMES_PER_THREAD = 10_000
 METADATA_PREFIX = "metadata_"  # every result key of the control starts so
 METADATA_FILE = "metadata_control.json"  # a finished run's copy (trainers/metadata_control.py)
 VERSION = 1  # bump when the features or the fit change: old cache files are then not read
@@ -178,12 +180,14 @@ def fit_variant(train: TensorDictBase, val: TensorDictBase | None, test: TensorD
 
 def metadata_control(train: TensorDictBase, val: TensorDictBase | None, test: TensorDictBase, threads: int = 1,
                      grid: Mapping[str, tuple] | None = None, variants=VARIANTS) -> dict:
-    """Every variant's result keys, fitted with at most ``threads`` threads (OpenMP)."""
+    """Every variant's result keys, fitted with at most ``threads`` threads (OpenMP): one per
+    ``FRAMES_PER_THREAD`` training frames, as below that a thread costs more than it brings."""
     from threadpoolctl import threadpool_limits  # scikit-learn's own dependency
 
     started = time.perf_counter()
     out = {}
-    with threadpool_limits(limits=max(1, int(threads))):
+    threads = max(1, min(int(threads), int(train.batch_size[0]) // FRAMES_PER_THREAD))
+    with threadpool_limits(limits=threads):
         for variant in variants:
             out.update(fit_variant(train, val, test, variant, grid)[0])
     out.update({f"metadata_control_frames_{name}": int(td.batch_size[0])
