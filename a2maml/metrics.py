@@ -7,7 +7,8 @@
   (everything the receiver needs: tokens, handshakes, features, variances).
 * accept_rate_clean / accept_rate_corrupted - how often an eligible collaborator
   modality was selected when clean / corrupted (ground-truth flags, diagnostics only);
-  accept_rate_<m>_clean / accept_rate_<m>_corrupted the same per modality.
+  accept_rate_<m>_clean / accept_rate_<m>_corrupted the same per modality;
+  accept_rate_<m>_<family> for a fault library family (docs/corruption.md) where it occurs.
 * adr_ego_sees / adr_only_collaborators_see / adr_nobody_sees - ADR on the brake
   frames where the ego's sensors hit the hazard, where only a linked collaborator's
   do, and where nobody's do (ground-truth visibility, diagnostics only): the middle
@@ -30,7 +31,7 @@ import torch
 from tensordict import TensorDictBase
 
 from . import contract as C
-from .data.corruption import CORRUPTION_TYPES
+from .data.corruption import CORRUPTION_TYPES, PAPER_TYPES
 from .data.stats import sees_hazard
 
 
@@ -169,6 +170,9 @@ class EvalMetrics:
                 acc = self.accept.setdefault(f"{m}_{name}", [0.0, 0.0])
                 acc[0] += float((selected & group).sum())
                 acc[1] += float(group.sum())
+            kind_key = C.corruption_type_key(m)
+            if kind_key in td.keys(include_nested=True):  # a fault library family's own accept rate, where it occurs
+                self._accept_families(m, td.get(kind_key).long(), eligible, selected)
             if rho is not None:  # does the uncertainty token tell corrupted sensors apart? (all agents)
                 have = td.get(C.available_key(m)) & td.get(C.VALID)
                 for name, group in (("clean", have & ~corrupted), ("corrupted", have & corrupted)):
@@ -181,6 +185,17 @@ class EvalMetrics:
                 rhos, kinds = self.rho_instances.setdefault(m, ([], []))
                 rhos.append(rho[eligible].detach().float().cpu())
                 kinds.append(kind[eligible].cpu())
+
+    def _accept_families(self, m: str, kind: torch.Tensor, eligible: torch.Tensor, selected: torch.Tensor) -> None:
+        """``accept_rate_<m>_<family>`` for the fault library's families (ids after the paper's types)."""
+        library = eligible & (kind >= len(PAPER_TYPES[m]))
+        if not bool(library.any()):
+            return
+        for i in kind[library].unique().tolist():
+            group = eligible & (kind == i)
+            acc = self.accept.setdefault(f"{m}_{CORRUPTION_TYPES[m][i]}", [0.0, 0.0])
+            acc[0] += float((selected & group).sum())
+            acc[1] += float(group.sum())
 
     @staticmethod
     def _visibility_group(td, links, frames: int) -> torch.Tensor:
@@ -257,7 +272,9 @@ class EvalMetrics:
         for m, (rhos, kinds) in self.rho_instances.items():
             rho, kind = torch.cat(rhos), torch.cat(kinds)
             clean = kind < 0
-            groups = {"": ~clean, **{f"_{t}": kind == i for i, t in enumerate(CORRUPTION_TYPES[m])}}
+            # the paper's types always (NaN where absent); a fault library family only where it occurs
+            groups = {"": ~clean, **{f"_{t}": kind == i for i, t in enumerate(CORRUPTION_TYPES[m])
+                                     if i < len(PAPER_TYPES[m]) or bool((kind == i).any())}}
             for suffix, bad in groups.items():
                 use = clean | bad
                 ok = bool(clean.any()) and bool(bad.any()) and bool(torch.isfinite(rho[use]).all())

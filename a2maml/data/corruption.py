@@ -33,12 +33,15 @@ from tensordict import TensorDictBase
 from .. import contract as C
 from ..hashing import hash_fold, hashed_uniform, to_uniform
 from ..modalities import MODALITY_UNITS, modality
+from ..modalities.faults import SEVERITIES, check_severities
 from .messages import MESSAGE_FAULT_TYPES, apply_message_faults, check_message_faults
 
-# each modality's corruption types are its unit's (a2maml/modalities); named here for the config
+# each modality's corruption types are its unit's (a2maml/modalities): the paper's, then the fault
+# library's families (a2maml/modalities/faults.py); the paper's are the default, named here for the config
 CORRUPTION_TYPES = {name: unit.corruption_types for name, unit in MODALITY_UNITS.items()}
-RGB_TYPES = CORRUPTION_TYPES["rgb"]
-LIDAR_TYPES = CORRUPTION_TYPES["lidar"]
+PAPER_TYPES = {name: unit.paper_types for name, unit in MODALITY_UNITS.items()}
+RGB_TYPES = PAPER_TYPES["rgb"]
+LIDAR_TYPES = PAPER_TYPES["lidar"]
 
 
 @dataclass
@@ -58,6 +61,9 @@ class CorruptionConfig:
     message_types: list[str] = field(default_factory=lambda: list(MESSAGE_FAULT_TYPES))
     pose_std_m: float = 1.0
     pose_std_deg: float = 1.0
+    # the severities (1-5, ImageNet-C's convention) a fault library family is applied at, one drawn
+    # per instance; the paper's types keep their own ranges above (docs/corruption.md)
+    severities: list[int] = field(default_factory=lambda: list(SEVERITIES))
 
     def types(self, modality_name: str) -> list[str]:
         """The corruption types drawn for a modality: ``<modality>_types``, or all of its unit's
@@ -82,6 +88,7 @@ class CorruptionConfig:
             if not (low <= lo <= hi and (high is None or hi <= high)):
                 bound = f"{low} <= lo <= hi" + (f" <= {high}" if high is not None else "")
                 raise ValueError(f"corruption.{name} must satisfy {bound}, got {rng}")
+        check_severities(self.severities)
         check_message_faults(self.message_p, list(self.message_types), self.pose_std_m, self.pose_std_deg)
 
 

@@ -42,7 +42,8 @@ class Modality:
 
     name: str
     raw: tuple[Raw, ...]
-    corruption_types: tuple[str, ...]
+    paper_types: tuple[str, ...]  # the paper's corruption types of this modality (ids 0, 1, ...)
+    corruption_types: tuple[str, ...]  # paper_types, then the fault library's families (a2maml/modalities/faults.py)
     config_cls: type  # schema of the encoder/<name>/ group
     backbones: dict[str, Callable[..., nn.Module]]
     reprojectable = False  # its raw data can be moved into the ego frame with the pose (points can)

@@ -1,5 +1,7 @@
 """The LiDAR: returns [B, A, P, 3] in the sensor's frame with a mask [B, A, P]; corrupted by ray
-drop or blackout. Its returns can be moved into the ego frame with the pose before encoding."""
+drop or blackout (the paper's types), or by a family of the fault library
+(a2maml/modalities/lidar_faults.py). Its returns can be moved into the ego frame with the pose
+before encoding."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -8,7 +10,9 @@ import torch
 
 from .. import contract as C
 from ..models import encoders as E
+from . import lidar_faults  # noqa: F401  (registers the LiDAR's fault families)
 from .base import Modality, Raw, register_modality
+from .faults import apply_families, families, library_draws
 
 POINTS, MASK = C.LIDAR_POINTS[1:], C.LIDAR_MASK[1:]  # the keys inside the agents group
 
@@ -46,7 +50,8 @@ class LidarEncoderConfig:
 class Lidar(Modality):
     name = "lidar"
     raw = (Raw(POINTS[-1], None, 4), Raw(MASK[-1], torch.bool, 3))
-    corruption_types = ("ray_drop", "blackout")
+    paper_types = ("ray_drop", "blackout")
+    corruption_types = paper_types + families("lidar")  # the library's ids follow the paper's
     config_cls = LidarEncoderConfig
     backbones = E.LIDAR_BACKBONES
     reprojectable = True
@@ -89,6 +94,9 @@ class Lidar(Modality):
     def corrupt(self, corruption, agents, kind, u_strength, u_aux, index, stream):
         if not (kind >= 0).any():
             return
+        library = kind >= len(self.paper_types)
+        if bool(library.any()):  # the library's families first, on their own instances (none by default)
+            self.corrupt_families(corruption, agents, torch.where(library, kind, -1), u_strength, index, stream)
         mask = agents[MASK]
         points = agents[POINTS]
         cfg = corruption.config
@@ -102,6 +110,28 @@ class Lidar(Modality):
         agents[MASK] = mask & ~dropped
         agents[POINTS] = points.masked_fill(dropped[..., None], 0.0)
         self.blackout(agents, kind == self.corruption_types.index("blackout"))
+
+    def corrupt_families(self, corruption, agents, kind, u_strength, index, stream):
+        """The fault library's families (``kind`` >= len(paper_types)) at each instance's severity.
+
+        A family may move or add returns (scatter, noise, crosstalk): ``hazard_hit`` then stays
+        True only for returns still within 0.5 m of where they were."""
+        shape = agents[MASK].shape
+        points, mask = agents[POINTS].flatten(0, 1).clone(), agents[MASK].flatten(0, 1).clone()
+        before_points, before_mask = points.clone(), mask.clone()
+        kinds, severity, draws = library_draws(corruption, self.name, C.MODALITIES.index(self.name), kind,
+                                               u_strength, index, stream)
+
+        def scatter(rows, scan):
+            points[rows], mask[rows] = torch.nan_to_num(scan[0], 0.0, 0.0, 0.0).to(points), scan[1]
+
+        apply_families(kinds, severity, draws, self.corruption_types, len(self.paper_types),
+                       lambda rows: (points[rows], mask[rows]), scatter)
+        agents[POINTS], agents[MASK] = points.view(*shape, 3), mask.view(shape)
+        hit_key = C.LIDAR_HAZARD_HIT[1:]
+        if hit_key in agents.keys(include_nested=True):
+            kept = before_mask & mask & ((points - before_points).norm(dim=-1) < 0.5)
+            agents[hit_key] = agents[hit_key] & kept.view(shape)
 
     def random(self, g, avail, height, width, points):
         b, a = avail.shape

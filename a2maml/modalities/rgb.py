@@ -1,4 +1,5 @@
-"""The camera: uint8 images [B, A, 3, H, W]; corrupted by Gaussian noise, motion blur or blackout."""
+"""The camera: uint8 images [B, A, 3, H, W]; corrupted by Gaussian noise, motion blur or blackout (the
+paper's types), or by a family of the fault library (a2maml/modalities/camera_faults.py)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -8,7 +9,9 @@ import torch.nn.functional as F
 
 from .. import contract as C
 from ..models import encoders as E
+from . import camera_faults  # noqa: F401  (registers the camera's fault families)
 from .base import Modality, Raw, register_modality
+from .faults import apply_families, families, library_draws
 
 PIXELS = C.RGB_PIXELS[1:]  # the key inside the agents group
 NOISE_BANK_SIZE = 61  # Gaussian noise images; an instance picks one and rolls it
@@ -29,7 +32,8 @@ class CameraEncoderConfig:
 class Camera(Modality):
     name = "rgb"
     raw = (Raw(PIXELS[-1], torch.uint8, 5),)
-    corruption_types = ("gaussian_noise", "motion_blur", "blackout")
+    paper_types = ("gaussian_noise", "motion_blur", "blackout")
+    corruption_types = paper_types + families("rgb")  # the library's ids follow the paper's
     config_cls = CameraEncoderConfig
     backbones = E.RGB_BACKBONES
 
@@ -60,6 +64,10 @@ class Camera(Modality):
         pixels = agents[PIXELS]
         if not (kind >= 0).any():
             return
+        library = kind >= len(self.paper_types)
+        if bool(library.any()):  # the library's families first, on their own instances (none by default)
+            self.corrupt_families(corruption, agents, torch.where(library, kind, -1), u_strength, index, stream)
+            pixels = agents[PIXELS]
         cfg = corruption.config
         types = self.corruption_types
         shape = pixels.shape
@@ -94,6 +102,22 @@ class Camera(Modality):
             flat[touched] = img.round_().clamp_(0, 255).to(torch.uint8)
             agents[PIXELS] = flat.view(shape)
         self.blackout(agents, flat_kind.view(shape[:2]) == types.index("blackout"))
+
+    def corrupt_families(self, corruption, agents, kind, u_strength, index, stream):
+        """The fault library's families (``kind`` >= len(paper_types)) at each instance's severity."""
+        pixels = agents[PIXELS]
+        shape = pixels.shape
+        flat = pixels.flatten(0, 1).clone()
+        kinds, severity, draws = library_draws(
+            corruption, self.name, C.MODALITIES.index(self.name), kind, u_strength, index, stream,
+            lambda: corruption.noise_bank(shape[-3:], pixels.device, NOISE_BANK_SIZE))
+
+        def scatter(rows, img):
+            flat[rows] = torch.nan_to_num(img, 0.0, 255.0, 0.0).round_().clamp_(0, 255).to(torch.uint8)
+
+        apply_families(kinds, severity, draws, self.corruption_types, len(self.paper_types),
+                       lambda rows: flat[rows].float(), scatter)
+        agents[PIXELS] = flat.view(shape)
 
     def random(self, g, avail, height, width, points):
         b, a = avail.shape
