@@ -229,6 +229,8 @@ def test_evaluate_command_rebuilds_the_run_and_writes_controls_json(tiny_runs, c
     controls = json.loads((run_dir / "controls.json").read_text())
     assert controls["controls"] == ["none"] and controls["fingerprint"] == result["fingerprint"]
     assert not [k for k in controls if k.startswith(("sensors_ego_", "shuffle_meta_"))]
+    # the dataset's metadata control (a2maml/data/metadata_control.py): the run's own value, from the cache
+    assert controls["metadata_fleet_auroc"] == pytest.approx(result["metadata_fleet_auroc"], abs=0, nan_ok=True)
     for metric in ("auroc", "adr", "eir", "ece", "package_size_kib"):  # the same model, the same test frames
         assert controls[f"sensors_none_{metric}"] == pytest.approx(result[f"sensors_none_{metric}"], abs=0, nan_ok=True)
     main([f"run={run_dir}", "eval.controls=[ego]", "eval.pose_errors=[2]"])  # a second call adds to controls.json

@@ -148,3 +148,37 @@ def test_gather_reads_the_metadata_control_of_the_run(tmp_path):
     runs = {r["seed"]: r for r in gather(tmp_path)}
     assert runs[0]["metadata_fleet_auroc"] == 0.7 and runs[0]["metadata_ego_auroc"] == 0.6
     assert "metadata_fleet_auroc" not in runs[1], "another config's file is not read"
+
+
+def test_the_command_adds_the_control_to_finished_runs_without_a_checkpoint(tmp_path, data_cache, monkeypatch,
+                                                                              capsys):
+    """python -m trainers.metadata_control <runs>: one fit per dataset, metadata_control.json in each
+    run of it with the run's fingerprint; a run whose dataset held other frames is skipped."""
+    from omegaconf import OmegaConf
+
+    from a2maml.data.sources import load_data
+    from a2maml.identity import fingerprint
+    from tests.conftest import TINY, compose_config
+    from trainers import metadata_control as command
+    from trainers.report.gather import gather
+
+    monkeypatch.setattr(MC, "GRID", SMALL)
+    cfg = compose_config([*TINY, f"data.cache_dir={data_cache}"])
+    stored = load_data(cfg.data, cfg.scenario).stored_frames
+    for seed, frames in ((0, stored["train"]), (1, stored["train"]), (2, stored["train"] + 1)):
+        run = tmp_path / "runs" / f"seed{seed}"
+        run.mkdir(parents=True)
+        run_cfg = OmegaConf.merge(cfg, {"seed": seed})
+        (run / "config.yaml").write_text(OmegaConf.to_yaml(run_cfg, resolve=True))
+        (run / "metrics.json").write_text(json.dumps({
+            "method": "a2maml", "scenario": "overtaking", "p": 0.3, "seed": seed, "auroc": 0.8,
+            "fingerprint": fingerprint(run_cfg), "frames_stored_train": frames}))
+    command.main([str(tmp_path / "runs"), f"data.cache_dir={data_cache}", "trainer.num_threads=1"])
+    assert "-> 2 of 3 runs" in capsys.readouterr().out
+    runs = {r["seed"]: r for r in gather(tmp_path / "runs")}
+    assert runs[0]["metadata_fleet_auroc"] == runs[1]["metadata_fleet_auroc"], "one dataset, one control"
+    assert "metadata_ego_auroc" in runs[1] and "metadata_fleet_auroc" not in runs[2]
+    written = json.loads((tmp_path / "runs" / "seed0" / MC.METADATA_FILE).read_text())
+    assert written["fingerprint"] == runs[0]["fingerprint"] and "/" not in written["dataset"]
+    with pytest.raises(SystemExit, match="only"):
+        command.main([str(tmp_path / "runs"), "method.name=blind"])
