@@ -257,9 +257,9 @@ def test_evaluate_command_errors_are_clear(tiny_runs, tmp_path):
         main([f"run={copy}"])
     with pytest.raises(SystemExit, match="run=<dir>"):
         main(["eval.controls=[none]"])
-    with pytest.raises(ValueError, match="eval.controls"):
+    with pytest.raises(SystemExit, match="a2maml-evaluate: eval.controls"):
         main([f"run={run_dir}", "eval.controls=[nothing]"])
-    with pytest.raises(ValueError, match="eval.pose_errors"):
+    with pytest.raises(SystemExit, match="a2maml-evaluate: eval.pose_errors"):
         main([f"run={run_dir}", "eval.pose_errors=[-1]"])
     with pytest.raises(SystemExit, match="another config"):  # an override that changes the model
         main([f"run={run_dir}", "method.fusion_dim=32"])
