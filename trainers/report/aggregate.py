@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import defaultdict
+from pathlib import Path
 
 from a2maml.identity import RunKey, grouped_p
 from trainers.report.paper import BUDGET_KEY, CONTROL_METRICS, DRIVE_KEYS, DRIVE_RULE, MATCHED_METRICS, \
@@ -39,6 +40,30 @@ def aggregate(runs: list[dict]) -> dict:
             if both:
                 stats["paired_wins_over_single"] = (sum(mine[k] > ref[k] for k in both), len(both))
     return out
+
+
+def run_variant(run: dict, root: Path) -> str:
+    """The part of a run's directory below its ``seed<k>`` level: the overrides Hydra put in the path
+    beyond method, scenario, p and seed ("" for a run of the group's plain config)."""
+    parts = Path(run["_dir"]).resolve().relative_to(Path(root).resolve()).parts if "_dir" in run else ()
+    seed_level = [i for i, part in enumerate(parts) if part == f"seed{run.get('seed')}"]
+    return "/".join(parts[seed_level[-1] + 1:]) if seed_level else ""
+
+
+def mixed_groups(runs: list[dict], root: Path) -> list[str]:
+    """One line per (method, scenario, p) whose runs come from different configs (other overrides
+    in their paths, or two runs of one seed): the tables average them together, so say so."""
+    groups = defaultdict(list)
+    for r in runs:
+        groups[RunKey.of(r).group].append(r)
+    lines = []
+    for (m, s, p), rs in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        variants = sorted({run_variant(r, root) or "(no other override)" for r in rs})
+        seeds = [r["seed"] for r in rs]
+        if len(variants) > 1 or len(seeds) != len(set(seeds)):
+            lines.append(f"- {m}, {s}, p = {p}: {len(rs)} runs of {len(variants)} configs ({'; '.join(variants)}) "
+                         "are averaged together; report each config's directory on its own")
+    return lines
 
 
 def mean_of(agg, key, metric="adr"):
