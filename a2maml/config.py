@@ -15,6 +15,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from . import distributed
+from .byte_curve import DEFAULT_BUDGETS as DEFAULT_CURVE_BUDGETS, DEFAULT_THRESHOLDS as DEFAULT_CURVE_THRESHOLDS
 from .data.balance import BalanceConfig
 from .data.controls import CONTROLS
 from .data.corruption import CorruptionConfig
@@ -97,6 +98,12 @@ class EvalConfig:
     # collaborator's pose off by N(0, sigma) m in x, y and N(0, sigma) deg in yaw, for each sigma,
     # written as pose_error<sigma>_<metric> (docs/corruption.md "Faults in the messages")
     pose_errors: list[float] = field(default_factory=list)
+    # the accuracy-per-byte curve of a model with a learned policy (a2maml/byte_curve.py, docs/method.md
+    # "What a message costs"), opt-in: one validation and test pass per accept threshold on pi_theta's
+    # accept probability and per budget K (rank policy), written as curve_<kind><value>_<metric>
+    byte_curve: bool = False
+    byte_curve_thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_CURVE_THRESHOLDS))
+    byte_curve_budgets: list[int] = field(default_factory=lambda: list(DEFAULT_CURVE_BUDGETS))
     # the metadata control (a2maml/data/metadata_control.py): gradient-boosted trees on every
     # non-sensor input, fitted once per dataset (cached beside it), written as metadata_<variant>_auroc
     metadata_control: bool = True

@@ -5,6 +5,10 @@
 * precision, F1, AUROC, ECE (15 bins): torchmetrics.
 * package_size_kib - KiB the ego receives per in-range collaborator per frame
   (everything the receiver needs: tokens, handshakes, features, variances).
+* bytes_per_frame / log2_bytes_per_frame - bytes the ego receives per frame, summed over its
+  senders and modalities (the same count, per frame instead of per link; docs/method.md "What a
+  message costs"), and its log2 (NaN where nothing is received): the x axis of the
+  accuracy-per-byte curve (a2maml/byte_curve.py).
 * accept_rate_clean / accept_rate_corrupted - how often an eligible collaborator
   modality was selected when clean / corrupted (ground-truth flags, diagnostics only);
   accept_rate_<m>_clean / accept_rate_<m>_corrupted the same per modality;
@@ -105,6 +109,9 @@ def rate_matched_threshold(probs: torch.Tensor, labels: torch.Tensor, split: str
 
 
 VISIBILITY_GROUPS = ("ego_sees", "only_collaborators_see", "nobody_sees")
+
+# the byte count per frame (C.PACKAGE_BYTES summed over senders, averaged over frames) and its log2
+BYTES_PER_FRAME, LOG2_BYTES_PER_FRAME = "bytes_per_frame", "log2_bytes_per_frame"
 
 
 class EvalMetrics:
@@ -255,6 +262,8 @@ class EvalMetrics:
         out["auroc"] = float(binary_auroc(prob, target)) if both_classes else float("nan")
         out["ece"] = float(binary_calibration_error(prob, target, n_bins=15))
         out["package_size_kib"] = self.bytes_sum / max(self.links, 1.0) / 1024.0
+        out[BYTES_PER_FRAME] = self.bytes_sum / self.frames
+        out[LOG2_BYTES_PER_FRAME] = math.log2(out[BYTES_PER_FRAME]) if out[BYTES_PER_FRAME] > 0 else float("nan")
         out["frames"] = self.frames
         for name, (acc, total) in self.accept.items():
             out[f"accept_rate_{name}"] = acc / total if total else float("nan")

@@ -3,6 +3,7 @@
     python -m trainers.evaluate run=outputs/a2maml/overtaking/p0.3/seed0
     python -m trainers.evaluate run=<run dir> eval.controls=[none] trainer.device=cpu
     python -m trainers.evaluate run=<run dir> eval.controls=[] eval.pose_errors=[0.5,1,2]  # localisation error
+    python -m trainers.evaluate run=<run dir> eval.controls=[] eval.byte_curve=true  # accuracy per byte
 
 Rebuilds the run's model from ``<run>/config.yaml`` and ``<run>/checkpoints/last.pt``
 (loaded with ``weights_only=True``; a checkpoint of another config is refused),
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from a2maml.byte_curve import check_byte_curve, evaluate_byte_curve
 from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.data.metadata_control import balance_settings, cached_metadata_control
 from a2maml.distributed import cpu_threads
@@ -65,6 +67,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     check_controls(cfg.eval.controls)
     pose_errors = check_pose_errors(cfg.eval.pose_errors)
     check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
+    check_byte_curve(cfg.eval)  # eval.byte_curve=true: the accuracy-per-byte curve (a2maml/byte_curve.py)
     resolve_device(cfg.trainer.device)  # before the data is loaded
     config_fingerprint = fingerprint(cfg)
     threads = cpu_threads(cfg.trainer.num_threads)
@@ -85,6 +88,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     metrics.update(evaluate_pose_errors(model, data.test, run.corruption, device, list(cfg.eval.pose_errors),
                                         stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     metrics.update(evaluate_matched(model, data.val, data.test, run.corruption, device, bool(cfg.trainer.amp)))
+    metrics.update(evaluate_byte_curve(model, data.val, data.test, run.corruption, device, cfg.eval, bool(cfg.trainer.amp)))
     if cfg.eval.get("metadata_control", True):  # the dataset's metadata control (a2maml/data/metadata_control.py)
         metrics.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     out_path = run_dir / "controls.json"

@@ -16,6 +16,7 @@ from torchrl.record.loggers import get_logger
 
 from a2maml import contract as C
 from a2maml.closed_loop.dagger import DaggerAggregation, dagger_epochs
+from a2maml.byte_curve import check_byte_curve, evaluate_byte_curve
 from a2maml.config import typed
 from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.data.metadata_control import balance_settings, cached_metadata_control
@@ -44,6 +45,7 @@ def _prepare_process(cfg: DictConfig) -> list[str]:
     threads, the allocator and the seed; the controls to evaluate."""
     controls = check_controls(cfg.eval.controls)
     check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
+    check_byte_curve(cfg.eval)
     check_pose_errors(cfg.eval.pose_errors)
     threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
     if threads > 0:
@@ -105,6 +107,8 @@ def score_final_model(trainer: Trainer, data, cfg: DictConfig, controls: list[st
     controlled.update(trainer.evaluate_controls(controls, int(cfg.eval.shuffle_seed)))
     controlled.update(trainer.evaluate_budgets(cfg.eval.budgets, cfg.eval.budget_ranks))
     controlled.update(trainer.evaluate_pose_errors(cfg.eval.pose_errors))
+    controlled.update(evaluate_byte_curve(trainer.method, data.val, trainer.test_td, trainer.corruption,  # eval.byte_curve
+                                          trainer.device, cfg.eval, bool(cfg.trainer.amp)))
     if cfg.eval.get("metadata_control", True):  # trees on the non-sensor inputs, once per dataset (cached)
         controlled.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     # ADR and co. once more at the validation-matched brake rate, where every method brakes as often

@@ -282,6 +282,9 @@ class SelectionPolicy(_SelectionBase):
         # start by accepting: the accept logit gets a +1 bias so collaboration is explored
         self.b2 = nn.Parameter(torch.tensor([[0.0, 1.0]]).repeat(groups, 1))
         self.accept_all_while_training = False  # set by A2MAML.set_epoch during the warm-up epochs
+        # evaluation only (a2maml/byte_curve.py accept_threshold): accept where pi_theta's accept
+        # probability exceeds this instead of the argmax of Eq. 5 (None: the argmax, i.e. 0.5)
+        self.accept_threshold: float | None = None
 
     def logits(self, rho: torch.Tensor) -> torch.Tensor:
         """rho [B, A, M] -> logits [B, A, M, 2] (k=0 reject, k=1 accept)."""
@@ -294,6 +297,8 @@ class SelectionPolicy(_SelectionBase):
         prob = logits.softmax(-1)[..., 1]
         if self.training and self.accept_all_while_training:  # warm-up (A2MAML.set_epoch)
             z = eligible(td, self.modalities).to(prob.dtype)
+        elif self.accept_threshold is not None and not self.training:  # a point of the byte curve
+            z = (prob > self.accept_threshold).to(prob.dtype) * eligible(td, self.modalities)
         else:
             z = eq.select(logits, self.tau, self.training) * eligible(td, self.modalities)
         return self._write(td, _with_ego(z, td, self.modalities), prob)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from a2maml.byte_curve import CURVE_PREFIX
 from a2maml.data.controls import CONTROL_PREFIX
 from a2maml.data.metadata_control import METADATA_FILE, METADATA_PREFIX
 from a2maml.identity import RunKey
@@ -35,10 +36,10 @@ def gather(root: Path, problems: list | None = None) -> list[dict]:
             continue
         controls = _optional(path.with_name("controls.json"), problems)
         if controls.get("fingerprint") == m.get("fingerprint"):
-            # what trainers.evaluate adds: the controls, budgets, localisation errors and the
-            # metrics at the validation-matched brake rate
+            # what trainers.evaluate adds: the controls, budgets, localisation errors, the
+            # metrics at the validation-matched brake rate and the accuracy-per-byte curve
             prefixes = tuple(f"{p}_" for p in CONTROL_PREFIX.values()) + ("budget", "pose_error",
-                                                                             f"{MATCHED_PREFIX}_")
+                                                                             f"{MATCHED_PREFIX}_", f"{CURVE_PREFIX}_")
             m.update({k: v for k, v in controls.items() if k.startswith((*prefixes, METADATA_PREFIX)) and k not in m})
         # the metadata control of the run's dataset (python -m trainers.metadata_control <runs dir>)
         metadata = _optional(path.with_name(METADATA_FILE), problems)

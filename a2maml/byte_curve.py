@@ -1,0 +1,115 @@
+"""The accuracy-per-byte curve of one trained model (``eval.byte_curve``; docs/method.md "What a
+message costs").
+
+Communication is compared the way the field compares it (Where2comm, CodeFilling): accuracy against
+log2 of the bytes the ego receives per frame, one point per operating point of the selection. For a
+model with a learned policy pi_theta (Eq. 3) the operating points are, with no retraining:
+
+* ``threshold<t>``: accept a collaborator's modality where pi_theta's accept probability exceeds t
+  (Eq. 5's argmax is t = 0.5); t = 0 accepts every eligible source, t = 1 none;
+* ``budget<K>``: at most K collaborators per modality and frame, the K with the highest accept
+  probability among those Eq. 5 accepted (``eval.budgets``'s machinery, rank ``policy``).
+
+Each point costs one evaluation pass over the validation split (for the validation-matched brake
+rate) and one over the test split, each under its usual corruption stream, and is written as
+``curve_<kind><value>_{auroc,matched_adr,bytes,log2_bytes}``. Models without a learned policy (the
+baselines, accept-all, the oracle) are points of the figure: their own test metrics.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+
+import torch
+from tensordict import TensorDictBase
+
+from .data.corruption import SensorCorruption
+from .evaluation import TEST_STREAM, VAL_STREAM, matched_metrics, score_method
+from .methods.base import selection_budget
+from .metrics import BYTES_PER_FRAME, LOG2_BYTES_PER_FRAME, MATCHED_PREFIX
+from .models import stages as S
+
+CURVE_PREFIX = "curve"
+CURVE_KINDS = ("threshold", "budget")
+CURVE_METRICS = ("auroc", f"{MATCHED_PREFIX}_adr", "bytes", "log2_bytes")
+# the defaults of eval.byte_curve_thresholds and eval.byte_curve_budgets (a2maml/config.py)
+DEFAULT_THRESHOLDS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.98, 1.0)
+DEFAULT_BUDGETS = (0, 1, 2)
+
+
+def curve_prefix(kind: str, value) -> str:
+    """``curve_threshold0.5``, ``curve_budget1``: the metrics.json prefix of one point."""
+    if kind not in CURVE_KINDS:
+        raise ValueError(f"a curve point is one of {CURVE_KINDS}, got {kind!r}")
+    return f"{CURVE_PREFIX}_{kind}{float(value):g}" if kind == "threshold" else f"{CURVE_PREFIX}_{kind}{int(value)}"
+
+
+def check_byte_curve(eval_cfg) -> tuple[list[float], list[int]]:
+    """``eval.byte_curve_thresholds`` and ``eval.byte_curve_budgets`` checked (before anything is
+    trained); ([], []) with ``eval.byte_curve`` off."""
+    if not bool(getattr(eval_cfg, "byte_curve", False)):
+        return [], []
+    thresholds = [float(t) for t in getattr(eval_cfg, "byte_curve_thresholds", DEFAULT_THRESHOLDS)]
+    budgets = [int(b) for b in getattr(eval_cfg, "byte_curve_budgets", DEFAULT_BUDGETS)]
+    bad = [t for t in thresholds if not 0.0 <= t <= 1.0]
+    if bad:
+        raise ValueError(f"eval.byte_curve_thresholds are accept probabilities in [0, 1], got {bad}")
+    if any(b < 0 for b in budgets):
+        raise ValueError(f"eval.byte_curve_budgets are numbers of collaborators >= 0, got {budgets}")
+    if not thresholds and not budgets:
+        raise ValueError("eval.byte_curve=true with no threshold and no budget: give byte_curve_thresholds "
+                         "or byte_curve_budgets")
+    return thresholds, budgets
+
+
+def learned_policy(method) -> S.SelectionPolicy | None:
+    """The model's learned selection stage (a DistributedDataParallel wrapper is looked through), or None."""
+    inner = method.module if hasattr(method, "module") else method
+    return next((m for m in inner.modules() if isinstance(m, S.SelectionPolicy)), None)
+
+
+@contextlib.contextmanager
+def accept_threshold(method, threshold: float):
+    """Evaluate ``method`` accepting where pi_theta's accept probability exceeds ``threshold``
+    (instead of Eq. 5's argmax); restored on exit. ValueError without a learned policy."""
+    policy = learned_policy(method)
+    if policy is None:
+        raise ValueError(f"{type(method).__name__} has no learned selection policy to threshold")
+    saved = policy.accept_threshold
+    try:
+        policy.accept_threshold = float(threshold)
+        yield method
+    finally:
+        policy.accept_threshold = saved
+
+
+def curve_point(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption | None,
+                device: torch.device, amp: bool = False) -> dict:
+    """One point as the model stands: test AUROC, ADR at the validation-matched brake rate (NaN
+    without a usable validation split) and bytes per frame (and its log2) on the test split."""
+    scored = score_method(method, test, corruption, device, TEST_STREAM, amp=amp)
+    metrics = scored.compute()
+    matched = {}
+    if val is not None and val.batch_size[0]:
+        matched = matched_metrics(score_method(method, val, corruption, device, VAL_STREAM, amp=amp), scored)
+    return {"auroc": metrics["auroc"], f"{MATCHED_PREFIX}_adr": matched.get(f"{MATCHED_PREFIX}_adr", math.nan),
+            "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME]}
+
+
+def evaluate_byte_curve(method, val: TensorDictBase | None, test: TensorDictBase,
+                        corruption: SensorCorruption | None, device: torch.device, eval_cfg,
+                        amp: bool = False) -> dict:
+    """Every point of ``eval.byte_curve`` on one trained model, keyed ``curve_<kind><value>_<metric>``;
+    {} with ``eval.byte_curve`` off or for a model without a learned policy."""
+    thresholds, budgets = check_byte_curve(eval_cfg)
+    if learned_policy(method) is None or not (thresholds or budgets):
+        return {}
+    inner = method.module if hasattr(method, "module") else method
+    out = {}
+    for kind, values, setting in (("threshold", thresholds, lambda t: accept_threshold(inner, t)),
+                                  ("budget", budgets, lambda k: selection_budget(inner, k, "policy"))):
+        for value in values:  # one evaluation pass (validation and test) per point
+            with setting(value):
+                point = curve_point(method, val, test, corruption, device, amp)
+            out.update({f"{curve_prefix(kind, value)}_{name}": v for name, v in point.items()})
+    return out

@@ -1,0 +1,160 @@
+"""The byte count (docs/method.md "What a message costs") and the accuracy-per-byte curve
+(a2maml/byte_curve.py): every method's bytes by hand on a crafted batch, the per-frame metrics
+beside the per-link package size, and bytes that fall as the accept threshold rises and as the
+budget shrinks."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.byte_curve import DEFAULT_THRESHOLDS, accept_threshold, check_byte_curve, curve_prefix, \
+    evaluate_byte_curve
+from a2maml.methods import METHODS
+from a2maml.methods.base import selection_budget
+from a2maml.metrics import EvalMetrics
+from tests.test_baselines import TRAINED_AGENTS, VECTOR, batch, build, run
+
+D, M, BPV = 64, 2, 4  # the small encoder's vector width, the two modalities, float32
+KEY = 64  # Who2com's and When2com's key (conf/method/who2com.yaml, when2com.yaml)
+
+
+def crafted_batch(frames: int = 3):
+    """Frame 0: nobody in range; frame 1: slot 1 linked, slots 2 and 3 padding; frame 2: slots 1-3
+    linked, slot 3 without a camera."""
+    td = batch(frames, TRAINED_AGENTS, seed=11, p_missing=0.0)
+    agents = td.get(C.AGENTS)
+    agents.get("in_range")[0, 1:] = False
+    agents.get("valid")[1, 2:] = False
+    agents.get("in_range")[1, 2:] = False
+    agents.get("valid")[2] = True
+    agents.get("in_range")[2] = True
+    agents.get("rgb").get("available")[2, 3] = False
+    return td
+
+
+def by_hand(name: str, out) -> torch.Tensor:
+    """[B, A] bytes received from each slot, counted from the documented convention (float32 values)."""
+    link = (out.get(C.VALID) & out.get(C.IN_RANGE)).float()
+    link[:, 0] = 0
+    keys = out.keys(include_nested=True)  # the blind control selects nothing: no select keys
+    sel = sum(out.get(C.select_key(m)) if C.select_key(m) in keys else 0 * link for m in ("rgb", "lidar")) * link
+    features = M * D + M  # an agent-level message: M x D features and M availability flags
+    used = out.get((C.AGENTS, "link_used"), None)
+    table = {
+        "a2maml": link * M + sel * 2 * D,  # tokens, then f and u of each accepted modality
+        "a2maml_wo_selection": sel * 2 * D,  # no policy, no tokens
+        "a2maml_wo_bayesian": link * M + sel * D,  # concatenation: f only
+        "a2maml_wo_both": sel * D,
+        "a2maml_oracle": sel * 2 * D,  # the flags choose, no token is sent
+        "single_agent": 0 * link,
+        "v2vnet": link * (features + 3),  # + pose
+        "v2x_vit": link * (features + 5),  # + pose, speed, timestamp
+        "blind": link * (3 + 1 + M),  # pose, speed, availability flags
+        "who2com": None if used is None else link * KEY + used.float() * features,
+        "when2com": None if used is None else link * KEY + used.float() * features,
+    }
+    return table[name] * BPV
+
+
+HAND_COUNTED = ("a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both", "a2maml_oracle",
+                "single_agent", "v2vnet", "v2x_vit", "blind", "who2com", "when2com")
+
+
+def test_every_method_has_a_hand_count():
+    assert sorted(HAND_COUNTED) == sorted(METHODS), "a new method: add its byte count to by_hand"
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_bytes_by_hand_on_a_crafted_batch(name):
+    model = build(name, TRAINED_AGENTS, VECTOR)
+    out = run(model, crafted_batch(), False)
+    got = out.get(C.PACKAGE_BYTES)
+    torch.testing.assert_close(got, by_hand(name, out).float())
+    assert (got[0] == 0).all() and (got[:, 0] == 0).all(), "nothing from the ego's own slot or without a link"
+    metrics = EvalMetrics(model.modalities)
+    metrics.update(out.to("cpu"))
+    scored = metrics.compute()
+    links = float(out.get(C.LINK).sum())
+    assert scored["package_size_kib"] == pytest.approx(float(got.sum()) / links / 1024)  # per link, unchanged
+    assert scored["bytes_per_frame"] == pytest.approx(float(got.sum()) / 3)  # per frame, summed over senders
+    if got.sum() > 0:
+        assert scored["log2_bytes_per_frame"] == pytest.approx(math.log2(float(got.sum()) / 3))
+    else:
+        assert math.isnan(scored["log2_bytes_per_frame"])
+
+
+def _bytes(model, td) -> float:
+    with torch.no_grad():
+        return float(run(model, td, False).get(C.PACKAGE_BYTES).sum())
+
+
+def test_bytes_fall_as_the_accept_threshold_rises():
+    model = build("a2maml", TRAINED_AGENTS, VECTOR)
+    td = batch(8, TRAINED_AGENTS, seed=3, p_missing=0.0)
+    prob = torch.stack([run(model, td, False).get(C.accept_prob_key(m))[:, 1:] for m in ("rgb", "lidar")])
+    assert prob.min() < 0.9 and prob.max() > 0.1  # a spread of decisions to cut through
+    curve = []
+    for t in DEFAULT_THRESHOLDS:
+        with accept_threshold(model, t):
+            curve.append(_bytes(model, td))
+    assert all(a >= b for a, b in zip(curve, curve[1:])), curve
+    assert curve[0] > curve[-1]
+    assert curve[0] == _bytes(build("a2maml_wo_selection", TRAINED_AGENTS, VECTOR), td) + _tokens(td)
+    assert curve[-1] == _tokens(td), "threshold 1 accepts nothing: the tokens alone"
+    assert model.policy.accept_threshold is None, "restored on exit"
+
+
+def _tokens(td) -> float:
+    link = (td.get(C.VALID) & td.get(C.IN_RANGE))[:, 1:]
+    return float(link.sum()) * M * BPV
+
+
+def test_argmax_is_the_half_threshold():
+    model = build("a2maml", TRAINED_AGENTS, VECTOR)
+    td = batch(8, TRAINED_AGENTS, seed=3)
+    plain = run(model, td, False)
+    with accept_threshold(model, 0.5):
+        halved = run(model, td.clone(), False)
+    for m in ("rgb", "lidar"):
+        assert torch.equal(plain.get(C.select_key(m)), halved.get(C.select_key(m)))
+
+
+def test_bytes_fall_as_the_budget_shrinks():
+    model = build("a2maml", TRAINED_AGENTS, VECTOR)
+    td = batch(8, TRAINED_AGENTS, seed=3, p_missing=0.0)
+    curve = []
+    for k in (3, 2, 1, 0):
+        with selection_budget(model, k, "policy"), accept_threshold(model, 0.0):
+            curve.append(_bytes(model, td))
+    assert all(a >= b for a, b in zip(curve, curve[1:])), curve
+    assert curve[0] > curve[-1] == _tokens(td)
+
+
+def test_the_curve_writes_one_point_per_setting():
+    class Eval:
+        byte_curve, byte_curve_thresholds, byte_curve_budgets = True, [0.0, 0.5, 1.0], [1, 0]
+
+    model = build("a2maml", TRAINED_AGENTS, VECTOR)
+    td = batch(16, TRAINED_AGENTS, seed=4, p_missing=0.0)
+    out = evaluate_byte_curve(model, td, td, None, torch.device("cpu"), Eval)
+    assert sorted(out) == sorted(f"{curve_prefix(kind, v)}_{metric}" for kind, vs in (("threshold", [0.0, 0.5, 1.0]),
+                                                                                         ("budget", [1, 0]))
+                                 for v in vs for metric in ("auroc", "matched_adr", "bytes", "log2_bytes"))
+    bytes_ = [out[f"curve_threshold{t:g}_bytes"] for t in (0.0, 0.5, 1.0)]
+    assert bytes_ == sorted(bytes_, reverse=True) and out["curve_budget1_bytes"] >= out["curve_budget0_bytes"]
+    assert out["curve_threshold1_log2_bytes"] == pytest.approx(math.log2(out["curve_threshold1_bytes"]))
+    assert evaluate_byte_curve(build("v2vnet", TRAINED_AGENTS, VECTOR), td, td, None, torch.device("cpu"), Eval) == {}
+
+
+def test_the_curve_is_off_by_default_and_checks_its_settings():
+    from a2maml.config import EvalConfig
+
+    assert check_byte_curve(EvalConfig()) == ([], [])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        check_byte_curve(EvalConfig(byte_curve=True, byte_curve_thresholds=[1.5]))
+    with pytest.raises(ValueError, match=">= 0"):
+        check_byte_curve(EvalConfig(byte_curve=True, byte_curve_budgets=[-1]))
+    assert curve_prefix("threshold", 0.05) == "curve_threshold0.05" and curve_prefix("budget", 2) == "curve_budget2"
