@@ -19,6 +19,7 @@ from .byte_curve import DEFAULT_BUDGETS as DEFAULT_CURVE_BUDGETS, DEFAULT_THRESH
 from .data.balance import BalanceConfig
 from .data.controls import CONTROLS
 from .data.corruption import CorruptionConfig
+from .heldout import HELDOUT_DEFAULTS
 from .methods import METHODS, EncoderConfig
 from .sim.config import SimConfig
 
@@ -104,6 +105,20 @@ class EvalConfig:
     byte_curve: bool = False
     byte_curve_thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_CURVE_THRESHOLDS))
     byte_curve_budgets: list[int] = field(default_factory=lambda: list(DEFAULT_CURVE_BUDGETS))
+    # the held-out fault protocol (a2maml/heldout.py, docs/corruption.md "Held-out faults"), opt-in:
+    # the validation split under the heldout_val families, the test split under the heldout_test ones
+    # (the same p, per agent and modality), each family at a severity of heldout_severities;
+    # heldout_per_family adds one pass per family; heldout_messages, each alone on top of the trained
+    # corruption, faults heldout_message_p of the linked collaborators' messages' content
+    # (lag: stored frames back), written as heldout_val_*, heldout_test_*, message_<kind>_*
+    heldout: bool = HELDOUT_DEFAULTS["heldout"]
+    heldout_val: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_val"]))
+    heldout_test: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_test"]))
+    heldout_severities: list[int] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_severities"]))
+    heldout_per_family: bool = HELDOUT_DEFAULTS["heldout_per_family"]
+    heldout_messages: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_messages"]))
+    heldout_message_p: float = HELDOUT_DEFAULTS["heldout_message_p"]
+    heldout_message_lag: int = HELDOUT_DEFAULTS["heldout_message_lag"]
     # the metadata control (a2maml/data/metadata_control.py): gradient-boosted trees on every
     # non-sensor input, fitted once per dataset (cached beside it), written as metadata_<variant>_auroc
     metadata_control: bool = True

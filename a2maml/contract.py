@@ -111,7 +111,8 @@ def corruption_type_key(modality: str) -> tuple[str, str, str]:
 
 
 # diagnostic, int8 [B, A]: the fault of each collaborator's message (-1 = none, else the index in
-# a2maml.data.messages.MESSAGE_FAULT_TYPES); written only where message faults are applied
+# a2maml.data.messages.MESSAGE_FAULT_TYPES, then CONTENT_FAULT_TYPES: 2 stale, 3 replay, 4 latency);
+# written only where message faults are applied
 MESSAGE_FAULT = (AGENTS, "message_fault")
 
 

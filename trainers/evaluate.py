@@ -4,6 +4,7 @@
     python -m trainers.evaluate run=<run dir> eval.controls=[none] trainer.device=cpu
     python -m trainers.evaluate run=<run dir> eval.controls=[] eval.pose_errors=[0.5,1,2]  # localisation error
     python -m trainers.evaluate run=<run dir> eval.controls=[] eval.byte_curve=true  # accuracy per byte
+    python -m trainers.evaluate run=<run dir> eval.controls=[] eval.heldout=true  # held-out fault families
 
 Rebuilds the run's model from ``<run>/config.yaml`` and ``<run>/checkpoints/last.pt``
 (loaded with ``weights_only=True``; a checkpoint of another config is refused),
@@ -35,6 +36,7 @@ from a2maml.data.metadata_control import balance_settings, cached_metadata_contr
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import TEST_STREAM, check_budgets, evaluate_budgets, evaluate_controls, evaluate_matched, \
     evaluate_pose_errors
+from a2maml.heldout import check_heldout, evaluate_heldout
 from a2maml.identity import coordinates, fingerprint, git_commit
 from a2maml.metrics import json_metrics
 from a2maml.results import ResultFileError, read_result, write_atomic
@@ -68,6 +70,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     pose_errors = check_pose_errors(cfg.eval.pose_errors)
     check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
     check_byte_curve(cfg.eval)  # eval.byte_curve=true: the accuracy-per-byte curve (a2maml/byte_curve.py)
+    check_heldout(cfg.eval, run.corruption.config)  # eval.heldout=true: unseen fault families (a2maml/heldout.py)
     resolve_device(cfg.trainer.device)  # before the data is loaded
     config_fingerprint = fingerprint(cfg)
     threads = cpu_threads(cfg.trainer.num_threads)
@@ -89,6 +92,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
                                         stream=TEST_STREAM, amp=bool(cfg.trainer.amp)))
     metrics.update(evaluate_matched(model, data.val, data.test, run.corruption, device, bool(cfg.trainer.amp)))
     metrics.update(evaluate_byte_curve(model, data.val, data.test, run.corruption, device, cfg.eval, bool(cfg.trainer.amp)))
+    metrics.update(evaluate_heldout(model, data.val, data.test, run.corruption, device, cfg.eval, bool(cfg.trainer.amp)))
     if cfg.eval.get("metadata_control", True):  # the dataset's metadata control (a2maml/data/metadata_control.py)
         metrics.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     out_path = run_dir / "controls.json"

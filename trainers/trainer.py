@@ -34,6 +34,7 @@ from a2maml.data.corruption import SensorCorruption
 from a2maml.data.storage import iterate_batches
 from a2maml.evaluation import TEST_STREAM, VAL_STREAM, autocast, evaluate_budgets, evaluate_controls, \
     evaluate_pose_errors, score_method
+from a2maml.heldout import evaluate_heldout
 from a2maml.metrics import EvalMetrics
 from trainers.checkpoint import atomic_save, load_checkpoint
 from trainers.devices import init_distributed, resolve_device
@@ -221,6 +222,10 @@ class Trainer:
     def evaluate_pose_errors(self, sigmas) -> dict:
         """The test metrics under each test-time localisation error (``pose_error<sigma>_<metric>``)."""
         return evaluate_pose_errors(self.method, self.test_td, self.corruption, self.device, sigmas, amp=self.cfg.amp)
+
+    def evaluate_heldout(self, eval_cfg, val: TensorDictBase | None) -> dict:
+        """The held-out fault protocol's metrics (a2maml/heldout.py; {} with ``eval.heldout`` off)."""
+        return evaluate_heldout(self.method, val, self.test_td, self.corruption, self.device, eval_cfg, amp=self.cfg.amp)
 
     def evaluate_budgets(self, budgets, ranks) -> dict:
         """The test metrics under each bandwidth budget and ranking (``budget<K>_<rank>_<metric>``)."""

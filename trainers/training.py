@@ -19,9 +19,11 @@ from a2maml.closed_loop.dagger import DaggerAggregation, dagger_epochs
 from a2maml.byte_curve import check_byte_curve, evaluate_byte_curve
 from a2maml.config import typed
 from a2maml.data.controls import check_controls, check_pose_errors
+from a2maml.data.corruption import CorruptionConfig
 from a2maml.data.metadata_control import balance_settings, cached_metadata_control
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import VAL_STREAM, check_budgets, evaluate_matched, matched_metrics
+from a2maml.heldout import check_heldout
 from a2maml.identity import coordinates, git_commit
 from a2maml.metrics import json_metrics
 from a2maml.runtime import configure_allocator
@@ -47,6 +49,7 @@ def _prepare_process(cfg: DictConfig) -> list[str]:
     check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
     check_byte_curve(cfg.eval)
     check_pose_errors(cfg.eval.pose_errors)
+    check_heldout(cfg.eval, typed(cfg.corruption, CorruptionConfig))
     threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
     if threads > 0:
         torch.set_num_threads(threads)
@@ -109,6 +112,7 @@ def score_final_model(trainer: Trainer, data, cfg: DictConfig, controls: list[st
     controlled.update(trainer.evaluate_pose_errors(cfg.eval.pose_errors))
     controlled.update(evaluate_byte_curve(trainer.method, data.val, trainer.test_td, trainer.corruption,  # eval.byte_curve
                                           trainer.device, cfg.eval, bool(cfg.trainer.amp)))
+    controlled.update(trainer.evaluate_heldout(cfg.eval, data.val))  # eval.heldout: unseen fault families
     if cfg.eval.get("metadata_control", True):  # trees on the non-sensor inputs, once per dataset (cached)
         controlled.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     # ADR and co. once more at the validation-matched brake rate, where every method brakes as often

@@ -144,8 +144,8 @@ def haze(img, severity, draws):
                 "made monotone: more flakes, a whiter image at each severity)")
 def snow(img, severity, draws):
     loc, scale, zoom, threshold, length_frac, mix = by_severity(
-        ((0.1, 0.3, 3.0, 0.5, 0.04, 0.8), (0.2, 0.3, 2.5, 0.5, 0.05, 0.72), (0.3, 0.3, 2.5, 0.55, 0.05, 0.65),
-         (0.4, 0.3, 2.5, 0.55, 0.06, 0.6), (0.55, 0.3, 2.5, 0.6, 0.06, 0.55)), severity)
+        ((0.1, 0.3, 3.0, 0.5, 0.04, 0.8), (0.2, 0.3, 2.5, 0.55, 0.05, 0.72), (0.3, 0.3, 2.5, 0.65, 0.05, 0.65),
+         (0.4, 0.3, 2.5, 0.7, 0.06, 0.6), (0.55, 0.3, 2.5, 0.8, 0.06, 0.55)), severity)
     x = _unit(img)
     n, _, h, w = x.shape
     flakes = loc + scale * draws.gaussian_field(4)[:, :1]

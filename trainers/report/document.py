@@ -11,6 +11,7 @@ from trainers.report.claims import benchmark_checks, check_claims, closed_loop_c
 from trainers.report.figures import noise_figure
 from trainers.report.filmstrip import sweep_filmstrips
 from trainers.report.gather import describe_job, expected_grid, gather, unfinished_jobs
+from trainers.report.robustness import robustness_sections
 from trainers.report.paper import ORACLES, SCENARIOS, SCENARIO_TITLES, TABLE1, TABLE2, TITLES
 from trainers.report.tables import budget_table, closed_loop_table, controls_table, latex_table, method_table, \
     onset_table, pm, pose_error_table, uncertainty_table, visibility_table
@@ -23,7 +24,8 @@ def report(root: Path, out: Path | None = None, qualitative: bool = True) -> Pat
     problems: list = []  # (path, reason) of every result file that could not be used
     runs = gather(root, problems)
     agg = aggregate(runs)
-    lines = [*_header_sections(root, out, runs, agg), *_per_p_sections(agg, runs), *_diagnostic_sections(agg),
+    lines = [*_header_sections(root, out, runs, agg), *_per_p_sections(agg, runs),
+             *robustness_sections(runs, SHOWN), *_diagnostic_sections(agg),
              *_figure_sections(out, runs, agg, qualitative), *_missing_section(root, runs, problems)]
     write_atomic(out / "results.md", "\n".join(lines))
     _write_latex_tables(out, agg)

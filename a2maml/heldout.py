@@ -1,0 +1,172 @@
+"""The held-out fault protocol: a model scored under fault families it was not trained with.
+
+ImageNet-C's protocol (Hendrycks and Dietterich, ICLR 2019), and RCP-Bench's and Robo3D's for
+collaborative and LiDAR perception: the families are split into the *trained* set (the training
+corruption's ``corruption.rgb_types`` and ``corruption.lidar_types``: the paper's five types by
+default), a *validation-held-out* set (``eval.heldout_val``), on which every choice of a method or
+a setting is made, and a *test-held-out* set (``eval.heldout_test``), only reported. After
+training (``eval.heldout=true``) or on a finished run (``python -m trainers.evaluate run=<dir>
+eval.heldout=true``) the model is scored on the validation split under the validation-held-out
+families and on the test split under the test-held-out ones:
+
+* the same instances fail as under the trained corruption (the same p, per agent and modality,
+  the same stream of each split: the fire draws are the same hashes), only the family differs:
+  drawn uniformly from the held-out set, its severity uniformly from ``eval.heldout_severities``;
+  a modality with no family in a set stays clean there;
+* the draws are counter-based hashes (a2maml/hashing.py), so no random number the existing
+  evaluation uses is consumed or moved: every other metric of a run stays bit-identical;
+* keys ``heldout_val_<metric>`` and ``heldout_test_<metric>`` (auroc, adr, rho_auroc_<m>,
+  accept_rate_<m>_corrupted and _clean, per family rho_auroc_<m>_<family> and
+  accept_rate_<m>_<family>), ``heldout_<split>_matched_<metric>`` at the brake probability
+  where the model brakes on the validation-held-out frames as often as the expert (a choice,
+  made on validation-held-out);
+* ``eval.heldout_per_family``: each family alone as well (``heldout_<split>_<family>_<metric>``,
+  AUROC, matched ADR, rho AUROC and accept rates), one pass per family;
+* faults of the messages' content (``eval.heldout_messages``: stale, replay, latency,
+  a2maml/data/messages.py), each alone at ``eval.heldout_message_p`` per linked collaborator on
+  top of the trained sensor corruption: ``message_<kind>_<metric>`` (test split) and
+  ``val_message_<kind>_<metric>`` (validation split).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+from tensordict import TensorDictBase
+
+from .data.corruption import PAPER_TYPES, CorruptionConfig, SensorCorruption
+from .data.messages import CONTENT_FAULT_TYPES, ContentFaults, check_content_faults
+from .evaluation import TEST_STREAM, VAL_STREAM, score_method
+from .metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics
+from .modalities.faults import FAULT_FAMILIES, check_severities
+
+HELDOUT_PREFIX = {"val": "heldout_val", "test": "heldout_test"}
+MESSAGE_PREFIX = {"val": "val_message", "test": "message"}
+# the defaults: each set mixes noise, blur, weather, digital and occlusion kinds of both modalities
+# (ImageNet-C keeps speckle noise, Gaussian blur, spatter and saturate for validation, the rest for test)
+DEFAULT_HELDOUT_VAL = ("speckle_noise", "defocus_blur", "haze", "contrast", "pixelate", "occlusion",
+                       "fog_scatter", "range_noise", "wet_ground")
+DEFAULT_HELDOUT_TEST = ("shot_noise", "impulse_noise", "glass_blur", "zoom_blur", "snow", "frost", "brightness", "jpeg",
+                        "elastic", "lens_dirt", "snow_scatter", "beam_missing", "crosstalk", "motion_distortion",
+                        "incomplete_echo", "sector_occlusion")
+# the eval settings of the protocol and their defaults (a2maml.config.EvalConfig's fields take them
+# from here; a stored config.yaml written before they existed reads these)
+HELDOUT_DEFAULTS = {"heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
+                    "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
+                    "heldout_messages": list(CONTENT_FAULT_TYPES), "heldout_message_p": 0.3, "heldout_message_lag": 2}
+
+
+def setting(eval_cfg, name: str):
+    """``eval.<name>`` of a config node or dataclass, or its default where the node lacks it."""
+    value = eval_cfg.get(name, None) if hasattr(eval_cfg, "get") else getattr(eval_cfg, name, None)
+    return HELDOUT_DEFAULTS[name] if value is None else value
+
+
+# per family, the metrics kept (the mixed pass keeps every metric)
+FAMILY_METRICS = ("auroc", "adr", "rho_auroc_", "accept_rate_")
+
+
+def _families(names, key: str) -> list[str]:
+    names = list(names)
+    if not names:
+        raise ValueError(f"{key} is empty: name at least one fault family (a2maml/modalities/faults.py)")
+    bad = [n for n in names if n not in FAULT_FAMILIES]
+    if bad:
+        raise ValueError(f"{key}: unknown fault family {bad}; choose from {sorted(FAULT_FAMILIES)}")
+    return names
+
+
+def check_heldout(eval_cfg, corruption: CorruptionConfig) -> dict[str, list[str]] | None:
+    """The held-out sets {"val": [...], "test": [...]} of ``eval`` checked against the trained set of
+    ``corruption`` (None where ``eval.heldout`` is off); a one-line ValueError naming the key for an
+    unknown family, a severity outside 1-5, a set that overlaps the trained set or the other, an
+    empty set, a bad message setting."""
+    if not bool(setting(eval_cfg, "heldout")):
+        return None
+    sets = {"val": _families(setting(eval_cfg, "heldout_val"), "eval.heldout_val"),
+            "test": _families(setting(eval_cfg, "heldout_test"), "eval.heldout_test")}
+    check_severities(setting(eval_cfg, "heldout_severities"), "eval.heldout_severities")
+    trained = {t for m in PAPER_TYPES for t in corruption.types(m)}
+    for split, names in sets.items():
+        both = sorted(set(names) & trained)
+        if both:
+            raise ValueError(f"eval.heldout_{split}: {both} are in the trained set (corruption.<modality>_types); "
+                             "a held-out family must not be trained with")
+    both = sorted(set(sets["val"]) & set(sets["test"]))
+    if both:
+        raise ValueError(f"eval.heldout_test: {both} are also in eval.heldout_val; the two sets must not overlap")
+    check_content_faults(setting(eval_cfg, "heldout_messages"), setting(eval_cfg, "heldout_message_p"),
+                         setting(eval_cfg, "heldout_message_lag"))
+    return sets
+
+
+def heldout_corruption(corruption: CorruptionConfig, families, severities) -> SensorCorruption:
+    """The run's corruption with its types replaced by ``families`` (each to its modality; a modality
+    without one stays clean) at ``severities``; p, mode, seed and the message faults kept."""
+    by_modality = {m: [f for f in families if FAULT_FAMILIES[f].modality == m] for m in PAPER_TYPES}
+    return SensorCorruption(replace(corruption, rgb_types=by_modality.get("rgb", []),
+                                    lidar_types=by_modality.get("lidar", []), severities=list(severities)))
+
+
+def _prefixed(prefix: str, metrics: dict, keep=None) -> dict:
+    return {f"{prefix}_{k}": v for k, v in metrics.items() if keep is None or k.startswith(keep)}
+
+
+def _matched(prefix: str, scored: EvalMetrics, threshold: float | None) -> dict:
+    if threshold is None:
+        return {}
+    return {f"{prefix}_{MATCHED_PREFIX}_{k}": v for k, v in scored.at_threshold(threshold).items()
+            if k.startswith(THRESHOLD_METRICS)}
+
+
+def _threshold(scored: EvalMetrics) -> float | None:
+    try:
+        return scored.rate_matched_threshold("the validation-held-out frames")
+    except ValueError:  # one class only: no brake rate to match
+        return None
+
+
+@torch.no_grad()
+def evaluate_heldout(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption,
+                     device: torch.device, eval_cfg, amp: bool = False) -> dict:
+    """The held-out protocol's metrics (module docstring); {} where ``eval.heldout`` is off."""
+    sets = check_heldout(eval_cfg, corruption.config)
+    if sets is None:
+        return {}
+    severities = list(setting(eval_cfg, "heldout_severities"))
+    splits = {"val": (val, VAL_STREAM), "test": (test, TEST_STREAM)}
+    splits = {k: v for k, v in splits.items() if v[0] is not None and v[0].batch_size[0] > 0}
+    out, scored = {}, {}
+    for split, (td, stream) in splits.items():
+        scored[split] = score_method(method, td, heldout_corruption(corruption.config, sets[split], severities),
+                                     device, stream, amp=amp)
+        out.update(_prefixed(HELDOUT_PREFIX[split], scored[split].compute()))
+    threshold = _threshold(scored["val"]) if "val" in scored else None
+    out[f"{HELDOUT_PREFIX['val']}_{MATCHED_PREFIX}_threshold"] = float("nan") if threshold is None else threshold
+    for split, metrics in scored.items():
+        out.update(_matched(HELDOUT_PREFIX[split], metrics, threshold))
+    if bool(setting(eval_cfg, "heldout_per_family")):
+        for split, (td, stream) in splits.items():
+            for family in sets[split]:
+                one = score_method(method, td, heldout_corruption(corruption.config, [family], severities), device,
+                                   stream, amp=amp)
+                prefix = f"{HELDOUT_PREFIX[split]}_{family}"
+                out.update(_prefixed(prefix, one.compute(), FAMILY_METRICS))
+                out.update(_matched(prefix, one, threshold))
+    out.update(evaluate_content_faults(method, splits, corruption, device, eval_cfg, threshold, amp))
+    return out
+
+
+def evaluate_content_faults(method, splits: dict, corruption: SensorCorruption, device: torch.device, eval_cfg,
+                            threshold: float | None, amp: bool = False) -> dict:
+    """Each fault of ``eval.heldout_messages`` alone on top of the trained sensor corruption, per split."""
+    out = {}
+    p, lag = float(setting(eval_cfg, "heldout_message_p")), int(setting(eval_cfg, "heldout_message_lag"))
+    for kind in check_content_faults(setting(eval_cfg, "heldout_messages"), p, lag):
+        for split, (td, stream) in splits.items():
+            control = ContentFaults(td, kind, p, int(corruption.config.seed), stream, lag)
+            one = score_method(method, td, corruption, device, stream, amp=amp, control=control)
+            prefix = f"{MESSAGE_PREFIX[split]}_{kind}"
+            out.update(_prefixed(prefix, one.compute()))
+            out.update(_matched(prefix, one, threshold))
+    return out

@@ -1,0 +1,187 @@
+"""The robustness tables of the report: each model under the trained, validation-held-out and
+test-held-out fault families (a2maml/heldout.py, docs/corruption.md "Held-out faults"), per
+scenario and p, and the faults of the messages' content in their own rows.
+
+AUROC and the matched-rate ADR (at the brake rate of the expert on validation) per set; the
+corruption error normalised by the single agent's, as ImageNet-C normalises by AlexNet's:
+CE = (1 - AUROC of the model) / (1 - AUROC of the single agent) under the same faults (below 1:
+the model errs less than the ego alone; mCE: the mean of the per-family CEs where every family
+was scored alone, ``eval.heldout_per_family``). A run's keys come from its metrics.json, else from
+its controls.json (``python -m trainers.evaluate run=<dir> eval.heldout=true``) when that file's
+fingerprint is the run's.
+"""
+from __future__ import annotations
+
+import math
+import re
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+from a2maml.identity import RunKey
+from a2maml.results import ResultFileError, read_result
+from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
+
+HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message)_.+")
+REFERENCE = "single_agent"
+SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
+CONTENT_KINDS = ("stale", "replay", "latency")
+
+
+def with_heldout_keys(runs: list[dict]) -> list[dict]:
+    """The runs, each with the held-out keys its controls.json adds (fingerprint checked)."""
+    out = []
+    for r in runs:
+        path = Path(r.get("_dir", "")) / "controls.json"
+        extra = {}
+        if r.get("_dir") and path.is_file():
+            try:
+                stored = read_result(path)
+            except ResultFileError:  # the report lists damaged files elsewhere (gather)
+                stored = {}
+            if stored.get("fingerprint") == r.get("fingerprint"):
+                extra = {k: v for k, v in stored.items() if HELDOUT_KEY.fullmatch(k) and k not in r}
+        out.append({**r, **extra})
+    return out
+
+
+def _stats(runs: list[dict]) -> dict:
+    """(method, scenario, p) -> {key: (mean, std, n)} over seeds for the keys robustness reads."""
+    groups = defaultdict(list)
+    for r in runs:
+        groups[RunKey.of(r).group].append(r)
+    out = {}
+    for key, rs in groups.items():
+        names = {k for r in rs for k in r if HELDOUT_KEY.fullmatch(k)} | {"auroc", "matched_adr", "accept_rate_clean"}
+        stats = {}
+        for k in names:
+            vals = [float(r[k]) for r in rs if isinstance(r.get(k), (int, float)) and not math.isnan(float(r[k]))]
+            if vals:
+                stats[k] = (statistics.mean(vals), statistics.stdev(vals) if len(vals) > 1 else 0.0, len(vals))
+        out[key] = stats
+    return out
+
+
+def _fmt(stat, scale: float = 1.0, digits: int = 3) -> str:
+    if stat is None:
+        return "–"
+    mean, std, n = stat
+    return f"{mean * scale:.{digits}f}" + (f"±{std * scale:.{digits}f}" if n > 1 else "")
+
+
+def corruption_error(model: tuple | None, reference: tuple | None) -> float | None:
+    """ImageNet-C's normalised corruption error of an AUROC: (1 - model) / (1 - reference)."""
+    if model is None or reference is None or reference[0] >= 1.0:
+        return None
+    return (1.0 - model[0]) / (1.0 - reference[0])
+
+
+def _families(stats: dict, split: str) -> list[str]:
+    pattern = re.compile(rf"heldout_{split}_(.+)_auroc")
+    return sorted({m.group(1) for st in stats.values() for k in st if (m := pattern.fullmatch(k))
+                   and not m.group(1).startswith(("rho_", "matched", "accept"))})
+
+
+def _mce(st: dict, ref: dict, families: list[str]) -> float | None:
+    ces = [corruption_error(st.get(f"heldout_test_{f}_auroc"), ref.get(f"heldout_test_{f}_auroc")) for f in families]
+    ces = [c for c in ces if c is not None]
+    return sum(ces) / len(ces) if ces and len(ces) == len(families) else None
+
+
+def robustness_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
+    """One scenario and p: each method's AUROC and matched ADR per set, CE and mCE, rho AUROC and
+    accept rates on the test-held-out families."""
+    rows = [m for m in methods if "heldout_test_auroc" in stats.get((m, scenario, p), {})]
+    if not rows:
+        return []
+    ref = stats.get((REFERENCE, scenario, p), {})
+    clean = {m: stats.get((m, scenario, 0.0), {}).get("auroc") for m in rows}
+    families = _families(stats, "test")
+    head = ["method", "seeds", "AUROC clean (p = 0 run)", *(f"AUROC {s}" for s, _ in SETS),
+            *(f"matched ADR {s}" for s, _ in SETS), "CE test-held-out", "mCE (per family)",
+            "rho AUROC RGB / LiDAR, test-held-out", "accepted: broken / clean, test-held-out"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in rows:
+        st = stats[(m, scenario, p)]
+        n = max(v[2] for v in st.values())
+        ce = corruption_error(st.get("heldout_test_auroc"), ref.get("heldout_test_auroc"))
+        mce = _mce(st, ref, families) if families else None
+        cells = [TITLES.get(m, m), str(n), _fmt(clean[m]), *(_fmt(st.get(f"{pre}auroc")) for _, pre in SETS),
+                 *(_fmt(st.get(f"{pre}matched_adr"), 100, 1) for _, pre in SETS),
+                 "–" if ce is None else f"{ce:.2f}", "–" if mce is None else f"{mce:.2f}",
+                 f"{_fmt(st.get('heldout_test_rho_auroc_rgb'), 1, 2)} / {_fmt(st.get('heldout_test_rho_auroc_lidar'), 1, 2)}",
+                 f"{_fmt(st.get('heldout_test_accept_rate_corrupted'), 100, 0)} / "
+                 f"{_fmt(st.get('heldout_test_accept_rate_clean'), 100, 0)}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def family_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
+    """Test AUROC per test-held-out family (each family alone) and its CE against the single agent."""
+    families = _families(stats, "test")
+    rows = [m for m in methods if any(f"heldout_test_{f}_auroc" in stats.get((m, scenario, p), {}) for f in families)]
+    if not rows:
+        return []
+    ref = stats.get((REFERENCE, scenario, p), {})
+    lines = ["| method | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+    for m in rows:
+        st = stats[(m, scenario, p)]
+        cells = []
+        for f in families:
+            ce = corruption_error(st.get(f"heldout_test_{f}_auroc"), ref.get(f"heldout_test_{f}_auroc"))
+            cells.append(_fmt(st.get(f"heldout_test_{f}_auroc"), 1, 3) + ("" if ce is None or m == REFERENCE
+                                                                          else f" (CE {ce:.2f})"))
+        lines.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def message_rows(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
+    """The faults of the messages' content, each in its own row: test AUROC against the clean-message
+    AUROC (the trained corruption alone), matched ADR, the faulted messages' accept rate against
+    the honest ones'."""
+    lines = []
+    for m in methods:
+        st = stats.get((m, scenario, p), {})
+        for kind in CONTENT_KINDS:
+            if f"message_{kind}_auroc" not in st:
+                continue
+            if not lines:
+                lines = ["| method | message fault | AUROC | AUROC, honest messages | matched ADR | accepted: faulted / honest |",
+                         "|---|---|---|---|---|---|"]
+            lines.append(f"| {TITLES.get(m, m)} | {kind} | {_fmt(st.get(f'message_{kind}_auroc'))} | {_fmt(st.get('auroc'))} | "
+                         f"{_fmt(st.get(f'message_{kind}_matched_adr'), 100, 1)} | "
+                         f"{_fmt(st.get(f'message_{kind}_accept_rate_message_fault'), 100, 0)} / "
+                         f"{_fmt(st.get(f'message_{kind}_accept_rate_clean'), 100, 0)} |")
+    return lines
+
+
+def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
+    """The report's robustness sections: per p and scenario, the held-out table, the per-family
+    table and the message rows; nothing where no run has the held-out keys."""
+    stats = _stats(with_heldout_keys(runs))
+    ps = sorted({p for (_, _, p), st in stats.items() if "heldout_test_auroc" in st or
+                 any(k.startswith("message_") for k in st)})
+    lines = []
+    for p in ps:
+        for sc in SCENARIOS:
+            table = robustness_table(stats, sc, p, methods)
+            families = family_table(stats, sc, p, methods)
+            messages = message_rows(stats, sc, p, methods)
+            if not (table or families or messages):
+                continue
+            lines += [f"## Robustness to unseen faults, {SCENARIO_TITLES[sc]}, p = {p} (eval.heldout; docs/corruption.md)",
+                      "", "Test AUROC and matched-rate ADR (%) under the trained families (the run's own test "
+                      "metrics), the validation-held-out families (validation split: where choices are made) and "
+                      "the test-held-out families (test split: only reported); the same instances fail in each, "
+                      "only the family differs. CE = (1 - AUROC) / (1 - the single agent's AUROC) on the "
+                      "test-held-out families (ImageNet-C's normalisation; below 1 = fewer errors than the ego "
+                      "alone); mCE = the mean CE over the families scored alone. Clean = the method's p = 0 run "
+                      "where there is one.", ""]
+            lines += table + ([""] if table else [])
+            if families:
+                lines += ["Test AUROC per test-held-out family, each alone (CE against the single agent):", "",
+                          *families, ""]
+            if messages:
+                lines += [f"Faults of the messages' content (test split; each alone on top of the trained "
+                          f"corruption):", "", *messages, ""]
+    return lines
