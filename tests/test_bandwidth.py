@@ -158,3 +158,58 @@ def test_the_curve_is_off_by_default_and_checks_its_settings():
     with pytest.raises(ValueError, match=">= 0"):
         check_byte_curve(EvalConfig(byte_curve=True, byte_curve_budgets=[-1]))
     assert curve_prefix("threshold", 0.05) == "curve_threshold0.05" and curve_prefix("budget", 2) == "curve_budget2"
+
+
+# ------------------------------------------------------------------ the report's figure and table
+def _synthetic_runs():
+    """Two seeds in the first scenario at p = 0.3: the single agent (AUROC 0.60, no bytes), accept-all
+    (0.70 at 10,000 B per frame), V2VNet (0.65 at 8,192 B) and an A2MAML curve."""
+    from trainers.report.paper import SCENARIOS
+
+    def r(method, seed, auroc, nbytes, **curve):
+        return {"method": method, "scenario": SCENARIOS[0], "p": 0.3, "seed": seed, "auroc": auroc,
+                "matched_adr": auroc - 0.1, "bytes_per_frame": nbytes, **curve}
+
+    runs = []
+    for seed, (mid_bytes, mid_auroc) in enumerate(((2900.0, 0.696), (3100.0, 0.698))):
+        curve = {"curve_threshold0_bytes": 10000.0, "curve_threshold0_auroc": 0.70,
+                 "curve_threshold0.5_bytes": mid_bytes, "curve_threshold0.5_auroc": mid_auroc,
+                 "curve_threshold0.9_bytes": 500.0, "curve_threshold0.9_auroc": 0.68,
+                 "curve_budget0_bytes": 64.0, "curve_budget0_auroc": 0.62, "curve_budget0_matched_adr": 0.5}
+        runs += [r("a2maml", seed, mid_auroc, mid_bytes, **curve), r("single_agent", seed, 0.60, 0.0),
+                 r("a2maml_wo_selection", seed, 0.70, 10000.0), r("v2vnet", seed, 0.65, 8192.0)]
+    return runs
+
+
+def test_the_bandwidth_table_arithmetic():
+    from trainers.report.bandwidth import bandwidth_aggregate, bandwidth_rows, bandwidth_table
+    from trainers.report.paper import SCENARIOS
+
+    bw = bandwidth_aggregate(_synthetic_runs())
+    a2 = {s: (b, a) for s, b, a, _ in bw[("a2maml", SCENARIOS[0], 0.3)]["points"]}
+    assert a2["threshold0.5"] == pytest.approx((3000.0, 0.697)) and a2["own"] == pytest.approx((3000.0, 0.697))
+    rows = {r["method"]: r for r in bandwidth_rows(bw, SCENARIOS[0], 0.3)}
+    assert sorted(rows) == ["a2maml", "a2maml_wo_selection", "v2vnet"]
+    # the gain is 0.10: 95 % is AUROC 0.695 (the 3,000 B point), 98 % is 0.698 (only the 10,000 B point)
+    assert rows["a2maml"]["reach"] == {0.95: 3000.0, 0.98: 10000.0}
+    assert rows["a2maml"]["share"] == {0.95: pytest.approx(0.3), 0.98: pytest.approx(1.0)}
+    assert rows["v2vnet"]["reach"] == {0.95: None, 0.98: None}
+    assert rows["a2maml_wo_selection"]["reach"] == {0.95: 10000.0, 0.98: 10000.0}
+    # the area: the best AUROC reachable with at most 2^x bytes, x from 4 to 16, over the width 12
+    steps = [(4.0, 0.60), (6.0, 0.62), (math.log2(500), 0.68), (math.log2(3000), 0.697), (math.log2(10000), 0.70)]
+    area = sum(a * (x1 - x0) for (x0, a), (x1, _) in zip(steps, steps[1:] + [(16.0, None)])) / 12
+    assert rows["a2maml"]["area"] == pytest.approx(area)
+    assert rows["v2vnet"]["area"] == pytest.approx((0.60 * (13 - 4) + 0.65 * 3) / 12)
+    text = "\n".join(bandwidth_table(bw, 0.3))
+    assert "| A2MAML | 2 | 5 | 3,000 B (30 %) | 10,000 B (100 %) |" in text.replace("A2MAML (curve)", "A2MAML")
+    assert "not reached" in text and "+0.100" in text
+
+
+def test_the_bandwidth_figure_is_drawn(tmp_path):
+    from trainers.report.bandwidth import bandwidth_sections
+
+    lines = bandwidth_sections(_synthetic_runs(), tmp_path)
+    assert (tmp_path / "fig_bandwidth.png").stat().st_size > 10_000
+    assert "![bandwidth](fig_bandwidth.png)" in lines and any(line.startswith("### Bytes to") for line in lines)
+    no_curve = [r for r in _synthetic_runs() if r["method"] != "a2maml"]
+    assert bandwidth_sections(no_curve, tmp_path / "none") == []

@@ -7,6 +7,7 @@ from a2maml.identity import RunKey
 from a2maml.results import write_atomic
 from trainers.qualitative import selection_figure, uncertainty_figure
 from trainers.report.aggregate import aggregate, drive_rules, has_runs, mixed_groups
+from trainers.report.bandwidth import bandwidth_sections
 from trainers.report.claims import benchmark_checks, check_claims, closed_loop_checks, uncertainty_checks
 from trainers.report.figures import noise_figure
 from trainers.report.filmstrip import sweep_filmstrips
@@ -201,6 +202,7 @@ def _figure_sections(out: Path, runs: list, agg: dict, qualitative: bool) -> lis
     if drawn:
         title = "ADR" + (" and closed-loop collisions" if "model_collision_rate" in drawn else "")
         lines += [f"## {title} against corruption probability", "", "![noise](fig_noise.png)", ""]
+    lines += bandwidth_sections(runs, out)  # accuracy per byte (eval.byte_curve), [] without a curve
     if qualitative:
         a2 = [r for r in runs if r["method"] == "a2maml"]
         if a2:

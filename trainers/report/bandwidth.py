@@ -1,0 +1,225 @@
+"""Accuracy per byte (docs/method.md "What a message costs"): ``fig_bandwidth.png`` and its table.
+
+Test AUROC and matched-rate ADR against log2 of the bytes the ego receives per frame, per scenario
+and p. A2MAML is a curve (its ``curve_*`` points, ``eval.byte_curve``, on one trained model per
+seed); accept-all and the agent-level baselines are points (their own test metrics); the single
+agent is a flat line; the oracle selection a dashed reference. The table gives, per method, the
+bytes of the cheapest operating point that reaches 95 % and 98 % of accept-all's AUROC gain over the
+single agent, and the area under the AUROC curve over a fixed range of log2 bytes.
+"""
+from __future__ import annotations
+
+import math
+import re
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+from a2maml.identity import grouped_p
+from a2maml.metrics import BYTES_PER_FRAME
+from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
+
+CURVE_METHOD, ACCEPT_ALL, SINGLE, ORACLE = "a2maml", "a2maml_wo_selection", "single_agent", "a2maml_oracle"
+POINT_METHODS = (ACCEPT_ALL, "v2vnet", "v2x_vit", "who2com", "when2com")
+TABLE_METHODS = (CURVE_METHOD, *POINT_METHODS, ORACLE)
+GAIN_LEVELS = (0.95, 0.98)  # shares of accept-all's AUROC gain over the single agent
+LOG2_RANGE = (4.0, 16.0)  # the fixed byte range of the area under the curve: 16 B to 64 KiB per frame
+OWN = "own"  # a run's own operating point (its test metrics)
+CURVE_KEY = re.compile(r"curve_((?:threshold|budget)[0-9.e+-]+)_(auroc|matched_adr|bytes)")
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(float(x))
+
+
+def run_points(run: dict) -> dict[str, dict]:
+    """One run's operating points, setting -> {"bytes", "auroc", "matched_adr"}: its own (where it
+    has bytes_per_frame) and each point of its byte curve."""
+    points: dict[str, dict] = defaultdict(dict)
+    for key, value in run.items():
+        match = CURVE_KEY.fullmatch(key)
+        if match and _finite(value):
+            points[match.group(1)][match.group(2)] = float(value)
+    if _finite(run.get(BYTES_PER_FRAME)):
+        points[OWN] = {"bytes": float(run[BYTES_PER_FRAME]), "auroc": run.get("auroc"),
+                       "matched_adr": run.get("matched_adr")}
+    return {k: v for k, v in points.items() if _finite(v.get("bytes")) and _finite(v.get("auroc"))}
+
+
+def bandwidth_aggregate(runs: list[dict]) -> dict:
+    """(method, scenario, p) -> {"n": seeds, "auroc": mean test AUROC, "points": [(setting, mean bytes
+    per frame, mean AUROC, mean matched ADR or None), ...]}: each setting averaged over the seeds
+    that have it (bytes as a mean, then log2 for the axis)."""
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["method"], r["scenario"], grouped_p(r["p"]))].append(r)
+    out = {}
+    for key, rs in groups.items():
+        by_setting = defaultdict(list)
+        for r in rs:
+            for setting, point in run_points(r).items():
+                by_setting[setting].append(point)
+        points = []
+        for setting, pts in sorted(by_setting.items()):
+            adr = [float(p["matched_adr"]) for p in pts if _finite(p.get("matched_adr"))]
+            points.append((setting, statistics.mean(p["bytes"] for p in pts), statistics.mean(p["auroc"] for p in pts),
+                           statistics.mean(adr) if adr else None))
+        aurocs = [float(r["auroc"]) for r in rs if _finite(r.get("auroc"))]
+        out[key] = {"n": len(rs), "auroc": statistics.mean(aurocs) if aurocs else None, "points": points}
+    return out
+
+
+def log2_bytes(b: float) -> float:
+    """The figure's x: log2 bytes per frame (-inf for nothing received)."""
+    return math.log2(b) if b > 0 else -math.inf
+
+
+def bytes_to_reach(points, target: float) -> float | None:
+    """The bytes per frame of the cheapest point whose AUROC reaches ``target`` (None: none does)."""
+    reached = [b for _, b, auroc, _ in points if auroc >= target]
+    return min(reached) if reached else None
+
+
+def area_under_curve(points, floor: float, lo: float = LOG2_RANGE[0], hi: float = LOG2_RANGE[1]) -> float:
+    """Mean over x in [lo, hi] (log2 bytes per frame) of the best AUROC reachable with at most 2^x
+    bytes, ``floor`` (the single agent's AUROC) below the cheapest point: the area under the step
+    envelope divided by hi - lo."""
+    steps = sorted((min(max(log2_bytes(b), lo), hi), auroc) for _, b, auroc, _ in points)
+    area, best, x = 0.0, floor, lo
+    for at, auroc in steps:
+        area += best * (at - x)
+        best, x = max(best, auroc), at
+    return (area + best * (hi - x)) / (hi - lo)
+
+
+def bandwidth_rows(bw: dict, scenario: str, p: float) -> list[dict]:
+    """Per method of TABLE_METHODS with points at (scenario, p): its bytes to each gain level, its
+    share of accept-all's bytes, and its area; [] without the single agent and accept-all."""
+    single, accept = bw.get((SINGLE, scenario, p)), bw.get((ACCEPT_ALL, scenario, p))
+    own = dict((s, (b, a)) for s, b, a, _ in accept["points"]) if accept else {}
+    if not single or single["auroc"] is None or OWN not in own:
+        return []
+    base, (accept_bytes, accept_auroc) = single["auroc"], own[OWN]
+    gain = accept_auroc - base
+    rows = []
+    for m in TABLE_METHODS:
+        st = bw.get((m, scenario, p))
+        if not st or not st["points"]:
+            continue
+        reach = {level: bytes_to_reach(st["points"], base + level * gain) if gain > 0 else None
+                 for level in GAIN_LEVELS}
+        rows.append({"method": m, "n": st["n"], "points": len(st["points"]), "reach": reach,
+                     "share": {lv: b / accept_bytes if b is not None and accept_bytes > 0 else None
+                               for lv, b in reach.items()},
+                     "area": area_under_curve(st["points"], base), "gain": gain})
+    return rows
+
+
+def _bytes_cell(b, share) -> str:
+    if b is None:
+        return "not reached"
+    return f"{b:,.0f} B ({share * 100:.0f} %)" if share is not None else f"{b:,.0f} B"
+
+
+def bandwidth_table(bw: dict, p: float) -> list[str]:
+    """Markdown rows of every scenario at p that has the single agent and accept-all."""
+    lines = []
+    for s in SCENARIOS:
+        rows = bandwidth_rows(bw, s, p)
+        if not rows:
+            continue
+        lines += [f"{SCENARIO_TITLES[s]} (accept-all's AUROC gain over the single agent: {rows[0]['gain']:+.3f}):", "",
+                  "| method | seeds | points | bytes/frame to 95 % of the gain (% of accept-all's) | to 98 % | "
+                  f"AUROC area, log2 bytes {LOG2_RANGE[0]:g}-{LOG2_RANGE[1]:g} |", "|---|---|---|---|---|---|"]
+        for r in rows:
+            name = TITLES.get(r["method"], r["method"]) + (" (oracle)" if r["method"] == ORACLE else "")
+            cells = [_bytes_cell(r["reach"][lv], r["share"][lv]) for lv in GAIN_LEVELS]
+            lines.append(f"| {name} | {r['n']} | {r['points']} | " + " | ".join(cells) + f" | {r['area']:.3f} |")
+        lines.append("")
+    return lines
+
+
+def bandwidth_figure(bw: dict, path: Path) -> bool:
+    """fig_bandwidth.png: per p two rows (test AUROC, matched-rate ADR) by scenario against log2 bytes
+    per frame; False (no figure) where no A2MAML curve exists."""
+    panels = sorted({(s, p) for (m, s, p), st in bw.items() if m == CURVE_METHOD and len(st["points"]) > 1},
+                    key=lambda sp: (sp[1], SCENARIOS.index(sp[0]) if sp[0] in SCENARIOS else 99))
+    if not panels:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ps = sorted({p for _, p in panels})
+    scenarios = [s for s in SCENARIOS if any(s == sc for sc, _ in panels)]
+    fig, axes = plt.subplots(2 * len(ps), len(scenarios), figsize=(4.2 * len(scenarios), 3.3 * 2 * len(ps)),
+                             squeeze=False)
+    for i, p in enumerate(ps):
+        for j, s in enumerate(scenarios):
+            for k, label in enumerate(("test AUROC", "ADR, matched rate (%)")):
+                _panel(axes[2 * i + k][j], bw, s, p, k + 2, label)
+                axes[2 * i + k][j].set_title(f"{SCENARIO_TITLES.get(s, s)}, p = {p}")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _panel(ax, bw: dict, s: str, p: float, column: int, label: str) -> None:
+    """One metric (column 2: AUROC, 3: matched ADR of the point tuples) against log2 bytes."""
+    scale = 1.0 if column == 2 else 100.0
+
+    def xy(points):
+        pts = sorted((log2_bytes(pt[1]), pt[column] * scale) for pt in points if pt[column] is not None and pt[1] > 0)
+        return [x for x, _ in pts], [y for _, y in pts]
+
+    curve = bw.get((CURVE_METHOD, s, p))
+    if curve:
+        ax.plot(*xy(curve["points"]), marker=".", label=f"{TITLES.get(CURVE_METHOD, CURVE_METHOD)} (curve)")
+    for m in POINT_METHODS:
+        own = [pt for pt in bw.get((m, s, p), {}).get("points", []) if pt[0] == OWN]
+        if own:
+            ax.plot(*xy(own), marker="o", linestyle="none", label=TITLES.get(m, m))
+    oracle = [pt for pt in bw.get((ORACLE, s, p), {}).get("points", []) if pt[0] == OWN]
+    if oracle and oracle[0][column] is not None:
+        ax.axhline(oracle[0][column] * scale, linestyle="--", color="0.3", label="oracle selection")
+        ax.plot(*xy(oracle), marker="*", color="0.3", linestyle="none")
+    single = bw.get((SINGLE, s, p))
+    value = _single_value(single, column)
+    if value is not None:
+        ax.axhline(value * scale, color="0.6", label="single agent")
+    ax.set_xlabel("log2 bytes received per frame")
+    ax.set_ylabel(label)
+    ax.grid(alpha=0.3)
+
+
+def _single_value(single, column: int):
+    if not single:
+        return None
+    if column == 2:
+        return single["auroc"]
+    own = [pt for pt in single["points"] if pt[0] == OWN]
+    return own[0][3] if own else None
+
+
+def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
+    """The report's accuracy-per-byte section: the figure and, per p, the table ([] without a curve)."""
+    bw = bandwidth_aggregate(runs)
+    if not bandwidth_figure(bw, out / "fig_bandwidth.png"):
+        return []
+    lines = ["## Accuracy per byte (eval.byte_curve; docs/method.md \"What a message costs\")", "",
+             "Test AUROC and ADR at the validation-matched brake rate against log2 of the bytes the ego receives "
+             "per frame (summed over its collaborators and modalities, float32 values). A2MAML is one trained model "
+             "per seed swept over its policy's accept threshold and the budget K; the other methods are points, the "
+             "single agent a flat line, the oracle selection dashed. The table: the bytes per frame of the cheapest "
+             "point that reaches 95 % and 98 % of accept-all's AUROC gain over the single agent (in brackets, as a "
+             "share of accept-all's bytes), and the mean over the byte range of the best AUROC reachable with at most "
+             "that many bytes (the single agent's below a method's cheapest point).", "",
+             "![bandwidth](fig_bandwidth.png)", ""]
+    for p in sorted({k[2] for k in bw}):
+        table = bandwidth_table(bw, p)
+        if table:
+            lines += [f"### Bytes to accept-all's gain, p = {p}", "", *table]
+    return lines
