@@ -24,7 +24,11 @@ def atomic_save(obj, path: Path) -> None:
         tmp.unlink(missing_ok=True)
         free = shutil.disk_usage(path.parent).free
         raise OSError(f"cannot write checkpoint {path} ({free / 2**20:.1f} MiB free on its disk; full?): {err}") from err
-    os.replace(tmp, path)
+    try:
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OSError(err.errno, f"cannot write checkpoint {path}: {err.strerror or err}") from err
 
 
 def load_checkpoint(path: Path, fingerprint: str) -> dict:
