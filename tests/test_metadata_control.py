@@ -173,7 +173,11 @@ def test_the_command_adds_the_control_to_finished_runs_without_a_checkpoint(tmp_
         (run / "metrics.json").write_text(json.dumps({
             "method": "a2maml", "scenario": "overtaking", "p": 0.3, "seed": seed, "auroc": 0.8,
             "fingerprint": fingerprint(run_cfg), "frames_stored_train": frames}))
-    command.main([str(tmp_path / "runs"), f"data.cache_dir={data_cache}", "trainer.num_threads=1"])
+    threads = torch.get_num_threads()
+    try:  # trainer.num_threads sets torch's threads for the process: the tests after this one keep theirs
+        command.main([str(tmp_path / "runs"), f"data.cache_dir={data_cache}", "trainer.num_threads=1"])
+    finally:
+        torch.set_num_threads(threads)
     assert "-> 2 of 3 runs" in capsys.readouterr().out
     runs = {r["seed"]: r for r in gather(tmp_path / "runs")}
     assert runs[0]["metadata_fleet_auroc"] == runs[1]["metadata_fleet_auroc"], "one dataset, one control"
