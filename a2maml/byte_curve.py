@@ -10,8 +10,9 @@ model with a learned policy pi_theta (Eq. 3) the operating points are, with no r
 * ``budget<K>``: at most K collaborators per modality and frame, the K with the highest accept
   probability among those Eq. 5 accepted (``eval.budgets``'s machinery, rank ``policy``).
 
-Each point costs one evaluation pass over the validation split (for the validation-matched brake
-rate) and one over the test split, each under its usual corruption stream, and is written as
+Each point is scored on the validation split (for the validation-matched brake rate) and on the
+test split, each under its usual corruption stream; each split is corrupted and encoded once for
+all points, so a point costs less than one evaluation pass (``score_points``). It is written as
 ``curve_<kind><value>_{auroc,matched_adr,bytes,log2_bytes}``. Models without a learned policy (the
 baselines, accept-all, the oracle) are points of the figure: their own test metrics.
 """
@@ -23,10 +24,12 @@ import math
 import torch
 from tensordict import TensorDictBase
 
+from . import contract as C
 from .data.corruption import SensorCorruption
-from .evaluation import TEST_STREAM, VAL_STREAM, matched_metrics, score_method
-from .methods.base import selection_budget
-from .metrics import BYTES_PER_FRAME, LOG2_BYTES_PER_FRAME, MATCHED_PREFIX
+from .data.storage import iterate_batches
+from .evaluation import TEST_STREAM, VAL_STREAM, autocast, matched_metrics, score_method
+from .methods.base import drop_broken_messages, selection_budget, validate_batch
+from .metrics import BYTES_PER_FRAME, LOG2_BYTES_PER_FRAME, MATCHED_PREFIX, EvalMetrics
 from .models import stages as S
 
 CURVE_PREFIX = "curve"
@@ -96,20 +99,61 @@ def curve_point(method, val: TensorDictBase | None, test: TensorDictBase, corrup
             "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME]}
 
 
+def _settings(method, thresholds, budgets) -> list[tuple[str, object]]:
+    """(prefix, context manager factory) of every point, thresholds first."""
+    inner = method.module if hasattr(method, "module") else method
+    return ([(curve_prefix("threshold", t), lambda t=t: accept_threshold(inner, t)) for t in thresholds]
+            + [(curve_prefix("budget", k), lambda k=k: selection_budget(inner, k, "policy")) for k in budgets])
+
+
+@torch.no_grad()
+def score_points(method, td: TensorDictBase, corruption: SensorCorruption | None, device: torch.device,
+                 settings, stream: int, batch_size: int = 256, amp: bool = False) -> list[EvalMetrics]:
+    """``score_method`` of every setting at once: each batch is corrupted, checked and encoded once
+    (the stages before the selection, Eq. 2 and the tokens, do not depend on the setting: evaluation
+    draws no noise), then the selection, fusion, head and byte count run once per setting. The same
+    metrics as one ``score_method`` pass per setting (tests/test_bandwidth.py)."""
+    inner = method.module if hasattr(method, "module") else method
+    inner.eval()
+    stages = list(inner.pipeline.module)
+    cut = next(i for i, st in enumerate(stages) if isinstance(st, S._SelectionBase))
+    metrics = [EvalMetrics(inner.modalities) for _ in settings]
+    for batch in iterate_batches(td, batch_size, shuffle=False):
+        batch = (corruption(batch, stream=stream) if corruption is not None else batch).to(device)
+        validate_batch(batch, inner.modalities, inner.encoded)
+        with autocast(device, amp):
+            batch = drop_broken_messages(batch)
+            for stage in stages[:cut]:  # encoders and tokens: once per batch
+                batch = stage(batch)
+            for (_, setting), scored in zip(settings, metrics):  # each stage rewrites every key it writes
+                with setting():
+                    out = batch
+                    for stage in stages[cut:]:
+                        out = stage(out)
+                    out.set(C.PACKAGE_BYTES, inner.package_bytes(out).float())
+                    out.set(C.LINK, inner.links(out))
+                    scored.update(out.to("cpu"))
+    return metrics
+
+
 def evaluate_byte_curve(method, val: TensorDictBase | None, test: TensorDictBase,
                         corruption: SensorCorruption | None, device: torch.device, eval_cfg,
                         amp: bool = False) -> dict:
     """Every point of ``eval.byte_curve`` on one trained model, keyed ``curve_<kind><value>_<metric>``;
-    {} with ``eval.byte_curve`` off or for a model without a learned policy."""
+    {} with ``eval.byte_curve`` off or for a model without a learned policy. The test and validation
+    splits are each encoded once for all points (``score_points``)."""
     thresholds, budgets = check_byte_curve(eval_cfg)
     if learned_policy(method) is None or not (thresholds or budgets):
         return {}
-    inner = method.module if hasattr(method, "module") else method
+    settings = _settings(method, thresholds, budgets)
+    tests = score_points(method, test, corruption, device, settings, TEST_STREAM, amp=amp)
+    vals = (score_points(method, val, corruption, device, settings, VAL_STREAM, amp=amp)
+            if val is not None and val.batch_size[0] else [None] * len(settings))
     out = {}
-    for kind, values, setting in (("threshold", thresholds, lambda t: accept_threshold(inner, t)),
-                                  ("budget", budgets, lambda k: selection_budget(inner, k, "policy"))):
-        for value in values:  # one evaluation pass (validation and test) per point
-            with setting(value):
-                point = curve_point(method, val, test, corruption, device, amp)
-            out.update({f"{curve_prefix(kind, value)}_{name}": v for name, v in point.items()})
+    for (prefix, _), scored, val_scored in zip(settings, tests, vals):
+        metrics = scored.compute()
+        matched = matched_metrics(val_scored, scored)
+        point = {"auroc": metrics["auroc"], f"{MATCHED_PREFIX}_adr": matched.get(f"{MATCHED_PREFIX}_adr", math.nan),
+                 "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME]}
+        out.update({f"{prefix}_{name}": v for name, v in point.items()})
     return out

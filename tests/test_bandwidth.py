@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from a2maml import contract as C
-from a2maml.byte_curve import DEFAULT_THRESHOLDS, accept_threshold, check_byte_curve, curve_prefix, \
+from a2maml.byte_curve import DEFAULT_THRESHOLDS, accept_threshold, check_byte_curve, curve_point, curve_prefix, \
     evaluate_byte_curve
 from a2maml.methods import METHODS
 from a2maml.methods.base import selection_budget
@@ -146,6 +146,16 @@ def test_the_curve_writes_one_point_per_setting():
     bytes_ = [out[f"curve_threshold{t:g}_bytes"] for t in (0.0, 0.5, 1.0)]
     assert bytes_ == sorted(bytes_, reverse=True) and out["curve_budget1_bytes"] >= out["curve_budget0_bytes"]
     assert out["curve_threshold1_log2_bytes"] == pytest.approx(math.log2(out["curve_threshold1_bytes"]))
+    # encoded once for every point: the same numbers as one full evaluation pass per point
+    val = batch(16, TRAINED_AGENTS, seed=5, p_missing=0.0)
+    out = evaluate_byte_curve(model, val, td, None, torch.device("cpu"), Eval)
+    for t in (0.0, 0.5, 1.0):
+        with accept_threshold(model, t):
+            full = curve_point(model, val, td, None, torch.device("cpu"))
+        assert {k: out[f"curve_threshold{t:g}_{k}"] for k in full} == pytest.approx(full, nan_ok=True)
+    with selection_budget(model, 1, "policy"):
+        full = curve_point(model, val, td, None, torch.device("cpu"))
+    assert {k: out[f"curve_budget1_{k}"] for k in full} == pytest.approx(full, nan_ok=True)
     assert evaluate_byte_curve(build("v2vnet", TRAINED_AGENTS, VECTOR), td, td, None, torch.device("cpu"), Eval) == {}
 
 
