@@ -67,6 +67,16 @@ def test_the_control_reads_no_sensor_and_the_ego_variant_only_the_ego():
     assert MC.metadata_features(test, "fleet_frame").shape[1] == fleet.shape[1] * fleet.shape[2] + 1
 
 
+def test_a_slot_that_is_never_linked_on_the_train_split_is_no_error():
+    train, val, test = (_split(n, seed, _ego_fast) for n, seed in ((200, 0), (60, 1), (60, 2)))
+    for td in (train, val):
+        valid = td.get(C.VALID).clone()
+        valid[:, 2] = False  # the last slot is padding throughout: its columns hold no value
+        td.set(C.VALID, valid)
+    found = MC.metadata_control(train, val, test, grid=SMALL, variants=("fleet",))
+    assert found["metadata_fleet_auroc"] > 0.9
+
+
 def test_the_control_is_cached_beside_its_dataset_and_reused(tmp_path, monkeypatch):
     data = Data(tmp_path / "overtaking-abc", _split(200, 0, _ego_fast), _split(60, 1, _ego_fast),
                 _split(60, 2, _ego_fast))

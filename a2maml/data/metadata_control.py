@@ -121,29 +121,42 @@ def _settings(grid: Mapping[str, tuple]) -> list[dict]:
     return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
 
 
-def fit(features: np.ndarray, labels: np.ndarray, setting: Mapping, max_iter: int):
+class Fitted:
+    """A fitted classifier and the feature columns it reads: a column with no value on the train
+    split (a slot that is never linked there) carries nothing and is dropped (the binning needs one)."""
+
+    def __init__(self, model, keep: np.ndarray):
+        self.model, self.keep = model, keep
+
+    def columns(self, features: np.ndarray) -> np.ndarray:
+        return features[:, self.keep]
+
+
+def fit(features: np.ndarray, labels: np.ndarray, setting: Mapping, max_iter: int) -> Fitted:
     """One HistGradientBoostingClassifier, deterministic (fixed random_state, no early stopping)."""
     from sklearn.ensemble import HistGradientBoostingClassifier  # deferred: only this control needs scikit-learn
 
+    keep = ~np.isnan(features).all(axis=0)
     model = HistGradientBoostingClassifier(early_stopping=False, random_state=RANDOM_STATE, max_iter=int(max_iter),
                                            **setting)
-    return model.fit(features, labels)
+    return Fitted(model.fit(features[:, keep], labels), keep)
 
 
-def predict(model, features: np.ndarray, iterations: int | None = None) -> np.ndarray:
+def predict(fitted: Fitted, features: np.ndarray, iterations: int | None = None) -> np.ndarray:
     """The brake probability of each frame, after ``iterations`` boosting iterations (all: None)."""
+    model, x = fitted.model, fitted.columns(features)
     if iterations is None or iterations >= model.n_iter_:
-        return model.predict_proba(features)[:, 1]
-    for i, prob in enumerate(model.staged_predict_proba(features), start=1):
+        return model.predict_proba(x)[:, 1]
+    for i, prob in enumerate(model.staged_predict_proba(x), start=1):
         if i == iterations:
             return prob[:, 1]
     raise ValueError(f"the model has {model.n_iter_} iterations, not {iterations}")
 
 
-def _staged_scores(model, features: np.ndarray, labels: np.ndarray, stages: list[int]) -> dict[int, float]:
+def _staged_scores(fitted: Fitted, features: np.ndarray, labels: np.ndarray, stages: list[int]) -> dict[int, float]:
     """Validation AUROC after each number of iterations in ``stages`` (one pass over the stages)."""
     out = {}
-    for i, prob in enumerate(model.staged_predict_proba(features), start=1):
+    for i, prob in enumerate(fitted.model.staged_predict_proba(fitted.columns(features)), start=1):
         if i in stages:
             out[i] = auroc(prob[:, 1], labels)
     return out
