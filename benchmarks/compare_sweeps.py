@@ -1,5 +1,6 @@
 """Two sweeps compared run by run: every value of each run's result files (metrics.json, drive.json,
-controls.json) equal except timings, commit and fingerprint.
+controls.json) equal except timings, commit and fingerprint; keys only the later run has are
+listed as new metrics, not as differences.
 
 A refactor that claims "no behaviour change" runs the same sweep before and after and shows
 
@@ -36,10 +37,13 @@ def compare(before: Path, after: Path) -> list[tuple[str, bool, str]]:
             rows.append((str(rel), False, "missing after"))
             continue
         a, b = json.loads(path.read_text()), json.loads(other.read_text())
-        keys = sorted(k for k in (set(a) | set(b)) - SKIP if not k.startswith(TIMING_PREFIX))
+        # a key only the later run has is a new metric, not a changed one: listed, not a difference
+        added = sorted(k for k in set(b) - set(a) - SKIP if not k.startswith(TIMING_PREFIX))
+        keys = sorted(k for k in set(a) - SKIP if not k.startswith(TIMING_PREFIX))
         diff = [k for k in keys if not (a.get(k) == b.get(k) or (undefined(a.get(k)) and undefined(b.get(k))))]
         shown = ", ".join(f"{k}: {a.get(k)} -> {b.get(k)}" for k in diff[:4])
-        rows.append((str(rel), not diff, f"{len(keys) - len(diff)}/{len(keys)} values equal" + (f"; {shown}" if diff else "")))
+        text = f"{len(keys) - len(diff)}/{len(keys)} values equal" + (f"; {shown}" if diff else "")
+        rows.append((str(rel), not diff, text + (f"; {len(added)} new keys ({', '.join(added[:3])}, ...)" if added else "")))
     return rows
 
 

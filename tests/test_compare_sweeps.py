@@ -37,3 +37,14 @@ def test_a_changed_metric_or_drive_value_or_a_missing_run_fails(tmp_path):
     (tmp_path / "empty").mkdir()
     out = _compare(before, tmp_path / "empty")
     assert out.returncode == 1 and "missing after" in out.stdout
+
+
+def test_a_new_metric_is_listed_and_a_vanished_one_fails(tmp_path):
+    before = _sweep(tmp_path / "a", 0.8, 0.1, 1.0)
+    after = _sweep(tmp_path / "b", 0.8, 0.1, 1.0)
+    path = next(after.rglob("metrics.json"))
+    path.write_text(path.read_text().replace('"auroc"', '"new_metric": 1.0, "auroc"'))
+    out = _compare(before, after)
+    assert out.returncode == 0 and "1 new keys (new_metric" in out.stdout, out.stdout
+    path.write_text(path.read_text().replace('"auroc": 0.8, ', ''))
+    assert _compare(before, after).returncode == 1
