@@ -66,7 +66,9 @@ def uncertainty_checks(runs: list[dict], agg, method: str = "a2maml", p: float =
 def check_claims(agg) -> list[str]:
     """The paper's claims, each computed from these runs: holds / does not hold."""
     p = 0.3
-    return [*_adr_claims(agg, p), *_package_size_claim(agg, p), *_ablation_claims(agg, p), *_blind_claims(agg, p),
+    # a result counts only where the sensor-blind control is clearly below it: checked at every p
+    every_p = [line for q in sorted({key[2] for key in agg}) for line in _blind_claims(agg, q)]
+    return [*_adr_claims(agg, p), *_package_size_claim(agg, p), *_ablation_claims(agg, p), *every_p,
             *_noise_claims(agg, p)]
 
 

@@ -45,7 +45,7 @@ def _header_sections(root: Path, out: Path, runs: list, agg: dict) -> list[str]:
     mixed = mixed_groups(runs, root)
     if mixed:
         lines += ["## Warning: runs of different configs in one row", "", *mixed, ""]
-    validity = benchmark_checks(agg)
+    validity = [line for p in sorted({key[2] for key in agg}) for line in benchmark_checks(agg, p)]  # every p
     if validity:
         lines += ["## Does the benchmark need the sensors? (mean test AUROC)", "", *validity, ""]
     claims = check_claims(agg)
