@@ -107,12 +107,13 @@ def _controls_section(agg: dict, p: float) -> list[str]:
         "The test metrics again with the sensors taken away at test time, on top of the same test "
         "corruption (a2maml/data/controls.py): *none* = every agent's RGB and LiDAR blacked out, "
         "*ego* = only the collaborators' sensors blacked out, *shuffle meta* = the collaborators' "
-        "poses and speeds taken from other test frames. *AUROC − blind* = the method's mean AUROC "
-        "minus the mean AUROC of the `blind` method (pose, speed and sensor flags only, no sensor "
-        "data) in the same scenario; * = clearly above it (by more than the two seed stds together). "
-        "A result says something about the sensors only where blind is clearly below it and "
-        "*none* falls; – = the runs predate the controls (`python -m trainers.evaluate run=<dir>` "
-        "adds them).", controls_table(agg, SHOWN, p))
+        "poses and speeds taken from other test frames. The gain column is the method's mean AUROC "
+        "minus the strongest sensor-blind control's in the same scenario: the `blind` method (pose, "
+        "speed and sensor flags only, no sensor data) or the metadata trees on the fleet's non-sensor "
+        "inputs, whichever scores higher; * = clearly above it (by more than the two seed stds "
+        "together). A result says something about the sensors only where that control is clearly "
+        "below it and *none* falls; – = the runs predate the controls (`python -m trainers.evaluate "
+        "run=<dir>` adds them).", controls_table(agg, SHOWN, p))
 
 
 def _evaluation_sections(agg: dict, runs: list, p: float) -> list[str]:
