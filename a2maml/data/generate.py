@@ -13,6 +13,7 @@ import contextlib
 
 import dataclasses
 import hashlib
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -51,6 +52,9 @@ def trail_seed(data_seed: int, split: str, trail: int) -> int:
 NOT_GENERATION = ("labelstats.py", "viz.py")
 
 
+_AST_LOCK = threading.Lock()
+
+
 def code_digest(paths) -> str:
     """Hash of what Python files do: their syntax trees without docstrings, in the given order.
 
@@ -58,7 +62,8 @@ def code_digest(paths) -> str:
     reference drive this hash names; a change to the code does not (tests/test_code_digest.py)."""
     digest = hashlib.sha256()
     for path in paths:
-        tree = ast.parse(Path(path).read_text(), filename=str(path))
+        with _AST_LOCK:  # CPython's parser is not safe from two threads at once (a SystemError)
+            tree = ast.parse(Path(path).read_text(), filename=str(path))
         for node in ast.walk(tree):
             body = getattr(node, "body", None)
             if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
