@@ -68,4 +68,8 @@ def format_controls(metrics: dict, title: str, keys=("auroc", "adr", "eir")) -> 
     lines = [f"\n{title}", "| control | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     lines += [f"| {name} | " + " | ".join(f"{metrics.get(pre + k, float('nan')):.3f}" for k in keys) + " |"
               for name, pre in rows]
+    # the metadata trees (a2maml/data/metadata_control.py) score AUROC only: no brake decision to count
+    lines += [f"| metadata trees ({variant}) | {metrics[f'metadata_{variant}_{keys[0]}']:.3f} | "
+              + " | ".join("–" for _ in keys[1:]) + " |"
+              for variant in ("fleet", "ego") if isinstance(metrics.get(f"metadata_{variant}_{keys[0]}"), float)]
     return "\n".join(lines) + "\n"
