@@ -19,6 +19,7 @@ from pathlib import Path
 # renamed key changes it) and the dataset's path
 SKIP = {"commit", "wall_seconds", "train_frames_per_s", "fingerprint", "dataset"}
 TIMING_PREFIX = "seconds_"  # a run's time profile (seconds_fit, seconds_data, ...)
+TIMING_SUFFIX = "_seconds"  # other timings (metadata_control_seconds: the metadata trees' fit)
 
 
 def undefined(x) -> bool:
@@ -38,8 +39,9 @@ def compare(before: Path, after: Path) -> list[tuple[str, bool, str]]:
             continue
         a, b = json.loads(path.read_text()), json.loads(other.read_text())
         # a key only the later run has is a new metric, not a changed one: listed, not a difference
-        added = sorted(k for k in set(b) - set(a) - SKIP if not k.startswith(TIMING_PREFIX))
-        keys = sorted(k for k in set(a) - SKIP if not k.startswith(TIMING_PREFIX))
+        timing = lambda k: k.startswith(TIMING_PREFIX) or k.endswith(TIMING_SUFFIX)
+        added = sorted(k for k in set(b) - set(a) - SKIP if not timing(k))
+        keys = sorted(k for k in set(a) - SKIP if not timing(k))
         diff = [k for k in keys if not (a.get(k) == b.get(k) or (undefined(a.get(k)) and undefined(b.get(k))))]
         shown = ", ".join(f"{k}: {a.get(k)} -> {b.get(k)}" for k in diff[:4])
         text = f"{len(keys) - len(diff)}/{len(keys)} values equal" + (f"; {shown}" if diff else "")

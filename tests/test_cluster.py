@@ -114,7 +114,8 @@ def test_the_report_says_why_a_run_has_no_metrics(tmp_path):
 
 def _same_metrics(a: dict, b: dict) -> list[str]:
     same = lambda x, y: x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))
-    return [k for k in a if k not in UNTIMED and not k.startswith("seconds_") and not same(a[k], b.get(k))]
+    timing = lambda k: k.startswith("seconds_") or k.endswith("_seconds")  # metadata_control_seconds: a fit's time
+    return [k for k in a if k not in UNTIMED and not timing(k) and not same(a[k], b.get(k))]
 
 
 def _free_port() -> int:
