@@ -8,6 +8,8 @@ tests/test_configs.py composes every yaml of every group into its schema.
 """
 from __future__ import annotations
 
+import hashlib
+import re
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -152,23 +154,30 @@ SCHEMAS = {
 
 
 MAX_DIRNAME = 120  # characters of a run directory's override part; file systems allow 255
+# Hydra joins a run's overrides with these (conf/config.yaml, hydra.job.config.override_dirname):
+# '=' and ',' would make a name that cannot be passed back as an unquoted run_dir= override
+DIRNAME_KV_SEP, DIRNAME_ITEM_SEP = "-", "+"
+_DIRNAME_SAFE = re.compile(r"[^A-Za-z0-9._@+-]")  # what Hydra's override grammar and every file system take
 
 
 def short_dirname(overrides: str, world_size=1) -> str:
-    """A run directory's override part (Hydra's ``job.override_dirname``), cut to MAX_DIRNAME
-    characters with a hash of the whole, so many overrides never make a name the file system
-    refuses and two cut names never collide.
+    """A run directory's override part (Hydra's ``job.override_dirname``).
+
+    Characters that a file system or Hydra's override grammar would refuse unquoted (list
+    brackets, commas, quotes, '/', '=') become '_', with a hash of the original so two such
+    names never collide; a name longer than MAX_DIRNAME characters is cut, with a hash of the
+    whole. So ``run_dir=outputs/.../<name>`` can always be typed back unquoted.
     A DDP run (``WORLD_SIZE`` > 1) trains differently from the one-process run of its config, so
     it gets its own directory (``ddp<N>``) instead of replacing that run's results."""
     overrides = str(overrides or "")
     if int(world_size) > 1:
-        overrides = f"{overrides},ddp{int(world_size)}" if overrides else f"ddp{int(world_size)}"
-    if len(overrides) <= MAX_DIRNAME:
-        return overrides
-    import hashlib
-
+        ddp = f"ddp{int(world_size)}"
+        overrides = f"{overrides}{DIRNAME_ITEM_SEP}{ddp}" if overrides else ddp
+    safe = _DIRNAME_SAFE.sub("_", overrides)
+    if safe == overrides and len(safe) <= MAX_DIRNAME:
+        return safe
     digest = hashlib.blake2b(overrides.encode(), digest_size=6).hexdigest()
-    return f"{overrides[:MAX_DIRNAME - 13]}-{digest}"
+    return f"{safe[:MAX_DIRNAME - 13]}-{digest}"
 
 
 def register_configs() -> None:

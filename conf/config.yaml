@@ -34,6 +34,9 @@ hydra:
     chdir: false
     config:
       override_dirname:
+        # not '=' and ',': a run directory's name must pass back unquoted as run_dir= (a2maml.config.DIRNAME_KV_SEP)
+        kv_sep: "-"
+        item_sep: "+"
         # keys already in the path, or that do not change results (the fingerprint's _NOT_RESULTS)
         exclude_keys: [method, scenario, corruption.p, seed, experiment, +experiment, trainer.progress, data.progress, trainer.num_threads, trainer.allocator,
                        trainer.device, data.cache_dir, logger, resume, skip_done, run_dir]

@@ -76,10 +76,39 @@ def test_launchers_compose(launcher, target):
 def test_long_override_lists_give_short_distinct_run_directory_names():
     from a2maml.config import MAX_DIRNAME, short_dirname
 
-    base = ",".join(f"scenario.sim.lidar.channels={i}" for i in range(12))
-    a, b = short_dirname(base + ",trainer.lr=0.1"), short_dirname(base + ",trainer.lr=0.2")
+    base = "+".join(f"scenario.sim.lidar.channels-{i}" for i in range(12))
+    a, b = short_dirname(base + "+trainer.lr-0.1"), short_dirname(base + "+trainer.lr-0.2")
     assert len(a) == len(b) == MAX_DIRNAME and a != b and a[:50] == base[:50]
-    assert short_dirname("trainer.lr=0.1") == "trainer.lr=0.1"
+    assert short_dirname("trainer.lr-0.1") == "trainer.lr-0.1"
+
+
+def _hydra_value(override: str):
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create().parse_override(override).value()
+
+
+def test_run_directory_names_pass_back_unquoted_as_run_dir(tmp_path):
+    """A default run directory (the overrides joined into its name) is typed back as
+    ``run_dir=<dir>`` without quoting: Hydra's grammar refuses '=' and ',' unquoted."""
+    from hydra import compose, initialize_config_dir
+
+    from a2maml.config import DIRNAME_ITEM_SEP, DIRNAME_KV_SEP, register_configs, short_dirname
+
+    register_configs()
+    overrides = ["trainer.epochs=2", "eval.controls=[ego,none]", "corruption.noise_std=[0.1,0.2]",
+                 "data.path=/data/x", "method.fusion_dim=32"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=overrides, return_hydra_config=True)
+    sep = cfg.hydra.job.config.override_dirname
+    assert (sep.kv_sep, sep.item_sep) == (DIRNAME_KV_SEP, DIRNAME_ITEM_SEP)  # one source, tested
+    joined = DIRNAME_ITEM_SEP.join(sorted(o.replace("=", DIRNAME_KV_SEP, 1) for o in overrides))
+    for name in (short_dirname(joined), short_dirname(joined, world_size=2), short_dirname("trainer.epochs-2")):
+        run_dir = f"outputs/a2maml/overtaking/p0.3/seed0/{name}"
+        assert _hydra_value(f"run_dir={run_dir}") == run_dir
+        assert "/" not in name and len(name) <= 120
+    # two names that differ only in characters the sanitiser replaced stay distinct
+    assert short_dirname("eval.controls-[ego]") != short_dirname("eval.controls-(ego)")
 
 
 @pytest.mark.parametrize("variant,delta", [
