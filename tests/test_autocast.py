@@ -427,6 +427,26 @@ def test_interrupted_conversion_resumes_to_the_same_result(recordings, tmp_path)
         AC.convert(cfg_for(recordings, out, "comm_range=20"))
 
 
+@pytest.mark.parametrize("report", ['{"frames": 3', "[1]", '{"frames": 300, "skipped": {}, "stats": {}, "examples": []}',
+                                    '{"frames": "3", "skipped": {}, "stats": {}, "examples": []}', "NaN"])
+def test_a_damaged_episode_report_in_the_work_folder_is_named_and_redone(recordings, tmp_path, report):
+    """A torn or edited ``<out>.converting/<split>/<trace>.json`` is named in a warning and that
+    episode is converted again: the rerun ends in the uninterrupted result, not a bare JSON error,
+    a TypeError, or frames assembled that were never written."""
+    full = tmp_path / "full"
+    AC.convert(cfg_for(recordings, full))
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        AC.convert(cfg_for(recordings, out), on_episode_done=lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    bad = tmp_path / "resumed.converting" / "train" / "3.json"
+    bad.write_text(report)
+    redone = []
+    with pytest.warns(UserWarning, match=r"3\.json.*converting episode train/3 again"):
+        AC.convert(cfg_for(recordings, out), on_episode_done=lambda s, t, r: redone.append((s, t)))
+    assert redone[0] == ("train", 3)
+    _assert_same(full, out)
+
+
 def test_resume_with_another_config_is_refused(recordings, tmp_path):
     out = tmp_path / "o"
     with pytest.raises(KeyboardInterrupt):

@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,7 @@ import torch
 from tensordict import TensorDict
 
 from ... import contract as C
+from ...results import ResultFileError, read_json, write_atomic
 from ..storage import FORMAT_VERSION, DatasetDir, DatasetError, SplitWriter, config_hash, read_meta
 from .carla import carla_matrix, contract_pose, preprocess_lidar, relative_matrix
 from .config import AutocastConfig, AutocastError, LidarPrepConfig, as_config, content_config, validate_config
@@ -58,9 +60,38 @@ def read_episode(ep: Episode, cfg: AutocastConfig, report: Optional["EpisodeRepo
 
 
 def _atomic_write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(obj, indent=2, sort_keys=True))
+
+
+def check_episode_report(path: Path, store: Path) -> dict[str, Any]:
+    """An episode report of the work folder (``EpisodeReport.to_json``), checked: a JSON object
+    with a whole ``frames`` within what the episode's stored frames hold, and counts and examples
+    of their types. Raises ResultFileError naming the file and the key."""
+    rep = read_json(path)
+    if not isinstance(rep, dict):
+        raise ResultFileError(f"{path}: an episode report must be a JSON object, not {type(rep).__name__}")
+    frames = rep.get("frames")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
+        raise ResultFileError(f"{path}: 'frames' must be a whole number >= 0, not {frames!r}")
+    for key in ("skipped", "stats"):
+        counts = rep.get(key)
+        if not isinstance(counts, dict) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in counts.values()):
+            raise ResultFileError(f"{path}: {key!r} must map reasons to counts, not {counts!r}")
+    if not isinstance(rep.get("examples"), list):
+        raise ResultFileError(f"{path}: 'examples' must be a list")
+    if frames:
+        slots = _stored_frames(store)
+        if frames > slots:
+            raise ResultFileError(f"{path}: 'frames' is {frames} but {store} holds {slots} frames")
+    return rep
+
+
+def _stored_frames(store: Path) -> int:
+    try:
+        return int(TensorDict.load_memmap(str(store), allow_pickle=False).batch_size[0])
+    except Exception:  # a missing or damaged store holds no frame the report can count on
+        return 0
 
 
 class Converter:
@@ -103,8 +134,18 @@ class Converter:
         _atomic_write_json(state_file, {"config_hash": self.hash, "config": self.content})
 
     def _done(self, split: str, trace_id: int) -> Optional[dict[str, Any]]:
+        """The report of a finished episode, or None when the episode must be converted (again):
+        a report that is torn or not one this converter writes is named in a warning and redone,
+        so it never ends a rerun in a bare JSON error or assembles frames that were not written."""
         f = self.work / split / f"{trace_id}.json"
-        return json.loads(f.read_text()) if f.is_file() else None
+        if not f.exists():
+            return None
+        try:
+            return check_episode_report(f, self.work / split / str(trace_id))
+        except ResultFileError as err:
+            warnings.warn(f"{err}; converting episode {split}/{trace_id} again", stacklevel=2)
+            f.unlink(missing_ok=True)
+            return None
 
     # -- one episode ---------------------------------------------------------------------------
     def convert_episode(self, split: str, trace_dir: Path, bar) -> dict[str, Any]:
