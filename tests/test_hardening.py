@@ -321,15 +321,48 @@ def test_meta_json_of_the_wrong_shape_is_a_dataset_error(tmp_path):
 def test_a_checkpoint_that_cannot_be_written_names_the_path_and_leaves_no_temp_file(tmp_path, monkeypatch):
     import trainers.checkpoint as T
 
+    handles = []
+
     def full_disk(obj, f):
-        Path(f).write_bytes(b"partial")
+        f.write(b"partial")
+        handles.append(f)
         raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 266112 vs 266016")
 
+    real_usage = T.shutil.disk_usage
+
+    def usage(path):  # the free space is measured once the partial file is closed and removed
+        assert handles[0].closed and not (tmp_path / "last.pt.tmp").exists()
+        return real_usage(path)
+
     monkeypatch.setattr(T.torch, "save", full_disk)
+    monkeypatch.setattr(T.shutil, "disk_usage", usage)
     (tmp_path / "last.pt").write_bytes(b"previous")
     with pytest.raises(OSError, match="cannot write checkpoint .*last.pt.*MiB free"):
         T.atomic_save({"x": 1}, tmp_path / "last.pt")
     assert (tmp_path / "last.pt").read_bytes() == b"previous" and not (tmp_path / "last.pt.tmp").exists()
+
+
+def test_a_run_whose_checkpoint_cannot_be_written_ends_with_that_error_and_job_json_failed(tiny_cfg, tmp_path,
+                                                                                            monkeypatch):
+    """A full disk at a checkpoint: the error shown last is the checkpoint's (path, free space), job.json
+    says failed with it, and no temporary file is left in the run directory."""
+    import trainers.checkpoint as T
+    from trainers.train import run
+
+    real_save = T.torch.save
+
+    def full_at_best(obj, f):
+        if Path(f.name).name.startswith("best"):
+            raise RuntimeError("unexpected pos 1087488 vs 1087376")
+        real_save(obj, f)
+
+    monkeypatch.setattr(T.torch, "save", full_at_best)
+    with pytest.raises(OSError, match="cannot write checkpoint .*best.pt"):
+        run(tiny_cfg, Path(tiny_cfg.run_dir))
+    run_dir = Path(tiny_cfg.run_dir)
+    job = json.loads((run_dir / "job.json").read_text())
+    assert job["status"] == "failed" and "best.pt" in job["error"]
+    assert not [p for p in run_dir.rglob("*") if ".tmp" in p.name]
 
 
 def test_a_one_frame_trail_is_refused_with_its_reason():

@@ -19,7 +19,11 @@ def atomic_save(obj, path: Path) -> None:
     free space, and removes the partial temporary file."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        torch.save(obj, tmp)
+        # our own handle, closed before the unlink below: torch's writer left open would hold
+        # the partial file's space, so the free space named and the job.json written after a
+        # failure would still see a full disk
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
     except (OSError, RuntimeError) as err:
         tmp.unlink(missing_ok=True)
         free = shutil.disk_usage(path.parent).free
