@@ -113,6 +113,11 @@ class EvalConfig:
     # heldout_per_family adds one pass per family; heldout_messages, each alone on top of the trained
     # corruption, faults heldout_message_p of the linked collaborators' messages' content
     # (lag: stored frames back), written as heldout_val_*, heldout_test_*, message_<kind>_*
+    # the sensor health gate (a2maml/data/health.py, docs/method.md), opt-in: the model scored again
+    # with every collaborator source whose raw-sensor descriptor lies beyond the health_gate_quantile
+    # of clean validation sources dropped (gate_*; with heldout, heldout_<split>_gate_*, message_<kind>_gate_*)
+    health_gate: bool = HELDOUT_DEFAULTS["health_gate"]
+    health_gate_quantile: float = HELDOUT_DEFAULTS["health_gate_quantile"]
     heldout: bool = HELDOUT_DEFAULTS["heldout"]
     heldout_val: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_val"]))
     heldout_test: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_test"]))

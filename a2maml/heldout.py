@@ -35,6 +35,7 @@ import torch
 from tensordict import TensorDictBase
 
 from .data.corruption import PAPER_TYPES, CorruptionConfig, SensorCorruption
+from .data.health import DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HealthGate
 from .data.messages import CONTENT_FAULT_TYPES, ContentFaults, check_content_faults
 from .evaluation import TEST_STREAM, VAL_STREAM, score_method
 from .metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics
@@ -51,7 +52,7 @@ DEFAULT_HELDOUT_TEST = ("shot_noise", "impulse_noise", "glass_blur", "zoom_blur"
                         "incomplete_echo", "sector_occlusion")
 # the eval settings of the protocol and their defaults (a2maml.config.EvalConfig's fields take them
 # from here; a stored config.yaml written before they existed reads these)
-HELDOUT_DEFAULTS = {"heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
+HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE, "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
                     "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
                     "heldout_messages": list(CONTENT_FAULT_TYPES), "heldout_message_p": 0.3, "heldout_message_lag": 2}
 
@@ -81,6 +82,9 @@ def check_heldout(eval_cfg, corruption: CorruptionConfig) -> dict[str, list[str]
     ``corruption`` (None where ``eval.heldout`` is off); a one-line ValueError naming the key for an
     unknown family, a severity outside 1-5, a set that overlaps the trained set or the other, an
     empty set, a bad message setting."""
+    quantile = setting(eval_cfg, "health_gate_quantile")
+    if not isinstance(quantile, (int, float)) or not 0.0 < float(quantile) < 1.0:
+        raise ValueError(f"eval.health_gate_quantile must be a number in (0, 1), got {quantile!r}")
     if not bool(setting(eval_cfg, "heldout")):
         return None
     sets = {"val": _families(setting(eval_cfg, "heldout_val"), "eval.heldout_val"),
@@ -169,4 +173,60 @@ def evaluate_content_faults(method, splits: dict, corruption: SensorCorruption, 
             prefix = f"{MESSAGE_PREFIX[split]}_{kind}"
             out.update(_prefixed(prefix, one.compute()))
             out.update(_matched(prefix, one, threshold))
+    return out
+
+
+# the metrics kept behind the health gate (besides its own detection metrics)
+GATE_METRICS = ("auroc", "adr", "f1", "package_size_kib", "bytes_per_frame")
+
+
+def _chain(*controls):
+    """One control applying ``controls`` in order (a message fault, then the gate that sees its result)."""
+    def apply(batch):
+        for c in controls:
+            batch = c(batch)
+        return batch
+    return apply
+
+
+@torch.no_grad()
+def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | None, test: TensorDictBase,
+                         corruption: SensorCorruption, device: torch.device, eval_cfg, amp: bool = False) -> dict:
+    """``method`` behind the sensor health gate (a2maml/data/health.py), fitted on the clean train split:
+    ``gate_<metric>`` under the trained corruption (test split, and ``gate_matched_*`` at the brake rate
+    matched on the gated validation frames), the gate's own ``gate_detect_auroc_<m>`` and
+    ``gate_drop_rate_<m>_{corrupted,clean}``; with ``eval.heldout`` the same under the held-out sets
+    (``heldout_<split>_gate_*``) and each message fault (``message_<kind>_gate_*``).
+    {} where ``eval.health_gate`` is off."""
+    if not bool(setting(eval_cfg, "health_gate")):
+        return {}
+    gate = HealthGate.fit(train, val, method.modalities, float(setting(eval_cfg, "health_gate_quantile")))
+    splits = {"val": (val, VAL_STREAM), "test": (test, TEST_STREAM)}
+    splits = {k: v for k, v in splits.items() if v[0] is not None and v[0].batch_size[0] > 0}
+    sets = check_heldout(eval_cfg, corruption.config)
+    # per case, the corruption of each split and the prefix of its metrics
+    cases = [({"val": corruption, "test": corruption}, {"val": f"val_{HEALTH_PREFIX}", "test": HEALTH_PREFIX})]
+    if sets is not None:
+        severities = list(setting(eval_cfg, "heldout_severities"))
+        cases.append(({split: heldout_corruption(corruption.config, sets[split], severities) for split in splits},
+                      {split: f"{HELDOUT_PREFIX[split]}_{HEALTH_PREFIX}" for split in splits}))
+    out = {}
+    for corrupt, prefixes in cases:
+        scored = {}
+        for split, (td, stream) in splits.items():
+            gate.records = []
+            scored[split] = score_method(method, td, corrupt[split], device, stream, amp=amp, control=gate)
+            out.update(_prefixed(prefixes[split], scored[split].compute(), GATE_METRICS))
+            out.update({f"{prefixes[split]}_{k[len(HEALTH_PREFIX) + 1:]}": v for k, v in gate.detection_metrics().items()})
+        threshold = _threshold(scored["val"]) if "val" in scored else None  # matched on the gated validation frames
+        if threshold is not None and "test" in scored:
+            out.update(_matched(prefixes["test"], scored["test"], threshold))
+    gate.records = None
+    if sets is not None and "test" in splits:
+        p, lag = float(setting(eval_cfg, "heldout_message_p")), int(setting(eval_cfg, "heldout_message_lag"))
+        td, stream = splits["test"]
+        for kind in check_content_faults(setting(eval_cfg, "heldout_messages"), p, lag):
+            content = ContentFaults(td, kind, p, int(corruption.config.seed), stream, lag)
+            one = score_method(method, td, corruption, device, stream, amp=amp, control=_chain(content, gate))
+            out.update(_prefixed(f"{MESSAGE_PREFIX['test']}_{kind}_{HEALTH_PREFIX}", one.compute(), GATE_METRICS))
     return out

@@ -22,7 +22,7 @@ from a2maml.identity import RunKey
 from a2maml.results import ResultFileError, read_result
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
-HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message)_.+")
+HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate)_.+")
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
 CONTENT_KINDS = ("stale", "replay", "latency")
@@ -52,7 +52,8 @@ def _stats(runs: list[dict]) -> dict:
         groups[RunKey.of(r).group].append(r)
     out = {}
     for key, rs in groups.items():
-        names = {k for r in rs for k in r if HELDOUT_KEY.fullmatch(k)} | {"auroc", "matched_adr", "accept_rate_clean"}
+        names = {k for r in rs for k in r if HELDOUT_KEY.fullmatch(k)} | {"auroc", "matched_adr", "accept_rate_clean",
+                                                                            "bytes_per_frame"}
         stats = {}
         for k in names:
             vals = [float(r[k]) for r in rs if isinstance(r.get(k), (int, float)) and not math.isnan(float(r[k]))]
@@ -155,11 +156,34 @@ def message_rows(stats: dict, scenario: str, p: float, methods: list[str]) -> li
     return lines
 
 
+def gate_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
+    """Each method without and behind the sensor health gate (``eval.health_gate``, a2maml/data/health.py):
+    AUROC per set, bytes per frame, and the gate's own detection on the test-held-out families."""
+    rows = [m for m in methods if "gate_auroc" in stats.get((m, scenario, p), {})]
+    if not rows:
+        return []
+    head = ["method", *(f"AUROC {s}: without / with gate" for s, _ in SETS), "bytes per frame: without / with gate",
+            "gate AUROC (broken vs clean) RGB / LiDAR, test-held-out", "dropped: broken / clean, test-held-out RGB / LiDAR"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in rows:
+        st = stats[(m, scenario, p)]
+        sets = [f"{_fmt(st.get(f'{pre}auroc'))} / {_fmt(st.get(f'{pre}gate_auroc' if pre else 'gate_auroc'))}"
+                for _, pre in SETS]
+        drops = " / ".join(f"{_fmt(st.get(f'heldout_test_gate_drop_rate_{mod}_corrupted'), 100, 0)}-"
+                           f"{_fmt(st.get(f'heldout_test_gate_drop_rate_{mod}_clean'), 100, 0)}" for mod in ("rgb", "lidar"))
+        cells = [TITLES.get(m, m), *sets,
+                 f"{_fmt(st.get('bytes_per_frame'), 1, 0)} / {_fmt(st.get('gate_bytes_per_frame'), 1, 0)}",
+                 f"{_fmt(st.get('heldout_test_gate_detect_auroc_rgb'), 1, 2)} / "
+                 f"{_fmt(st.get('heldout_test_gate_detect_auroc_lidar'), 1, 2)}", drops]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
     """The report's robustness sections: per p and scenario, the held-out table, the per-family
     table and the message rows; nothing where no run has the held-out keys."""
     stats = _stats(with_heldout_keys(runs))
-    ps = sorted({p for (_, _, p), st in stats.items() if "heldout_test_auroc" in st or
+    ps = sorted({p for (_, _, p), st in stats.items() if "heldout_test_auroc" in st or "gate_auroc" in st or
                  any(k.startswith("message_") for k in st)})
     lines = []
     for p in ps:
@@ -167,7 +191,8 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
             table = robustness_table(stats, sc, p, methods)
             families = family_table(stats, sc, p, methods)
             messages = message_rows(stats, sc, p, methods)
-            if not (table or families or messages):
+            gated = gate_table(stats, sc, p, methods)
+            if not (table or families or messages or gated):
                 continue
             lines += [f"## Robustness to unseen faults, {SCENARIO_TITLES[sc]}, p = {p} (eval.heldout; docs/corruption.md)",
                       "", "Test AUROC and matched-rate ADR (%) under the trained families (the run's own test "
@@ -181,6 +206,11 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
             if families:
                 lines += ["Test AUROC per test-held-out family, each alone (CE against the single agent):", "",
                           *families, ""]
+            if gated:
+                lines += ["Behind the sensor health gate (eval.health_gate; docs/method.md): a collaborator's source "
+                          "is dropped where its raw-sensor statistics lie beyond the 95th percentile of clean "
+                          "validation sources. Dropped: the share of broken and of clean collaborator sources "
+                          "the gate drops.", "", *gated, ""]
             if messages:
                 lines += [f"Faults of the messages' content (test split; each alone on top of the trained "
                           f"corruption):", "", *messages, ""]

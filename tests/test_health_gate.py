@@ -1,0 +1,126 @@
+"""The sensor health gate (a2maml/data/health.py) and its evaluation (a2maml/heldout.py
+evaluate_health_gate)."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from a2maml import contract as C
+from a2maml.config import EvalConfig
+from a2maml.data.corruption import CorruptionConfig, SensorCorruption
+from a2maml.data.health import HealthGate, descriptor, lidar_descriptor, rgb_descriptor
+from a2maml.evaluation import evaluate_method
+from a2maml.heldout import check_heldout, evaluate_health_gate
+from tests.conftest import build
+from tests.test_heldout import _split
+
+
+def _smooth_split(frames=64, agents=3, seed=0):
+    """Frames whose sensors look alike (smooth images, a ring of returns), so a broken one stands out."""
+    td = _split(trails=frames // 4, frames=4, agents=agents, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    b, a = td.batch_size[0], agents
+    h, w = td.get(C.RGB_PIXELS).shape[-2:]
+    ramp = torch.linspace(60, 200, h)[:, None].expand(h, w)
+    pixels = ramp + torch.randn(b, a, 3, h, w, generator=g) * 4
+    td.set(C.RGB_PIXELS, pixels.clamp(0, 255).to(torch.uint8))
+    p = td.get(C.LIDAR_POINTS).shape[-2]
+    az = torch.linspace(-3.1, 3.1, p)
+    r = 15 + torch.randn(b, a, p, generator=g)
+    td.set(C.LIDAR_POINTS, torch.stack([r * az.cos(), r * az.sin(), torch.full_like(r, -1.0)], -1))
+    td.set(C.LIDAR_MASK, torch.ones(b, a, p, dtype=torch.bool))
+    return td
+
+
+def test_the_descriptors_are_batched_over_frames_and_agents():
+    td = _smooth_split(frames=8, agents=3)
+    rgb, lidar = descriptor(td, "rgb"), descriptor(td, "lidar")
+    assert rgb.shape == (8, 3, 17) and lidar.shape == (8, 3, 28) and torch.isfinite(rgb).all() and torch.isfinite(lidar).all()
+    # one slot alone gives the same descriptor as in the batch: agents are a tensor dimension, nothing mixes them
+    assert torch.allclose(rgb_descriptor(td.get(C.RGB_PIXELS)[2:3, 1:2]), rgb[2:3, 1:2])
+    assert torch.allclose(lidar_descriptor(td.get(C.LIDAR_POINTS)[:, 2:], td.get(C.LIDAR_MASK)[:, 2:]), lidar[:, 2:])
+    with pytest.raises(ValueError, match="no descriptor for modality 'radar'"):
+        descriptor(td, "radar")
+
+
+def test_the_gate_drops_broken_collaborator_sources_keeps_the_ego_and_about_the_quantile_of_clean_ones():
+    train, val, test = _smooth_split(seed=0), _smooth_split(seed=1), _smooth_split(seed=2)
+    gate = HealthGate.fit(train, val, ["rgb", "lidar"], quantile=0.9)
+    broken = test.clone()
+    broken.get(C.RGB_PIXELS)[:, :, ...] = 0  # every camera blacked out, the ego's too
+    broken.get(C.LIDAR_MASK)[:, :, ::2] = False  # half the rays dropped
+    flags = torch.zeros(test.batch_size[0], 3, dtype=torch.bool)
+    flags[:, 1] = True  # only collaborator 1 is flagged corrupted for the detection metrics
+    for m in ("rgb", "lidar"):
+        broken.set(C.corrupted_key(m), flags)
+    gate.records = []
+    out = gate(broken.clone())
+    assert out.get(C.available_key("rgb"))[:, 0].all() and out.get(C.available_key("lidar"))[:, 0].all()  # the ego's own
+    assert not out.get(C.available_key("rgb"))[:, 1:].any() and not out.get(C.available_key("lidar"))[:, 1:].any()
+    # clean test sources: kept at about the quantile (10 % dropped by construction, give or take)
+    broken_records, gate.records = gate.records, None  # the detection metrics below: the broken batch only
+    clean = gate(test.clone())
+    kept = torch.cat([clean.get(C.available_key(m))[:, 1:].flatten() for m in ("rgb", "lidar")]).float().mean()
+    assert 0.75 <= float(kept) <= 1.0
+    gate.records = broken_records
+    metrics = gate.detection_metrics()
+    assert metrics["gate_drop_rate_rgb_corrupted"] == 1.0 and metrics["gate_drop_rate_lidar_corrupted"] == 1.0
+    # the flagged-clean collaborator 2 was broken too, so here it is dropped as well: AUROC needs both classes
+    assert metrics["gate_drop_rate_rgb_clean"] == 1.0
+    assert metrics["gate_detect_auroc_rgb"] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("q", [0.0, 1.0, -0.1, "x"])
+def test_a_bad_gate_quantile_is_refused_naming_the_key(q):
+    with pytest.raises(ValueError, match="eval.health_gate_quantile") as err:
+        check_heldout(replace(EvalConfig(), health_gate=True, health_gate_quantile=q), CorruptionConfig())
+    assert "\n" not in str(err.value)
+
+
+def test_the_gated_evaluation_writes_its_keys_and_moves_nothing_the_evaluation_uses():
+    torch.manual_seed(0)
+    model = build("a2maml", 3, ["encoder.rgb.widths=[4,8,8]"])
+    train, val, test = _smooth_split(seed=0), _smooth_split(seed=1), _smooth_split(seed=2)
+    corruption = SensorCorruption(CorruptionConfig(p=0.5))
+    device = torch.device("cpu")
+    before = evaluate_method(model, test, corruption, device)
+    rng = torch.get_rng_state()
+    cfg = replace(EvalConfig(), health_gate=True, heldout=True, heldout_val=["haze", "range_noise"],
+                  heldout_test=["jpeg", "crosstalk"], heldout_messages=["stale"])
+    out = evaluate_health_gate(model, train, val, test, corruption, device, cfg)
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert evaluate_method(model, test, corruption, device) == pytest.approx(before, nan_ok=True)
+    for key in ("gate_auroc", "gate_bytes_per_frame", "val_gate_auroc", "gate_detect_auroc_lidar",
+                "gate_drop_rate_rgb_corrupted", "gate_drop_rate_rgb_clean", "heldout_val_gate_auroc",
+                "heldout_test_gate_auroc", "heldout_test_gate_detect_auroc_rgb", "message_stale_gate_auroc"):
+        assert key in out, key
+    # the trained corruption (blackout, noise, blur, ray drop) is what the gate sees best
+    assert out["gate_drop_rate_rgb_corrupted"] > out["gate_drop_rate_rgb_clean"]
+    assert evaluate_health_gate(model, train, val, test, corruption, device, cfg) == pytest.approx(out, nan_ok=True)
+    assert evaluate_health_gate(model, train, val, test, corruption, device, EvalConfig()) == {}  # off by default
+
+
+def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
+    import json
+
+    from trainers.report import report
+
+    gate = {"gate_auroc": 0.78, "heldout_val_gate_auroc": 0.74, "heldout_test_gate_auroc": 0.72, "gate_bytes_per_frame": 900,
+            "heldout_test_gate_detect_auroc_rgb": 0.99, "heldout_test_gate_detect_auroc_lidar": 0.9,
+            "heldout_test_gate_drop_rate_rgb_corrupted": 0.97, "heldout_test_gate_drop_rate_rgb_clean": 0.05,
+            "heldout_test_gate_drop_rate_lidar_corrupted": 0.8, "heldout_test_gate_drop_rate_lidar_clean": 0.04}
+    for seed in (0, 1):
+        d = tmp_path / "a2maml" / "left_turn" / "p0.3" / f"seed{seed}"
+        d.mkdir(parents=True)
+        m = {"method": "a2maml", "scenario": "left_turn", "p": 0.3, "seed": seed, "auroc": 0.8, "adr": 0.6, "eir": 0.7,
+             "ece": 0.1, "package_size_kib": 0.5, "fingerprint": f"f{seed}", "matched_adr": 0.55, "bytes_per_frame": 1200,
+             "heldout_val_auroc": 0.75, "heldout_test_auroc": 0.7}
+        (d / "metrics.json").write_text(json.dumps(m))
+        (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **gate}))  # evaluate added the gate later
+    text = report(tmp_path, qualitative=False).read_text()
+    section = text.split("Behind the sensor health gate")[1].split("\n\n", 2)[1]
+    row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
+    assert row.startswith("| A2MAML | 0.800±0.000 / 0.780±0.000 | 0.750±0.000 / 0.740±0.000 | 0.700±0.000 / 0.720±0.000 |")
+    assert "| 1200±0 / 900±0 | 0.99±0.00 / 0.90±0.00 | 97±0-5±0 / 80±0-4±0 |" in row
