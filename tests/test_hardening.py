@@ -378,3 +378,18 @@ def test_an_unknown_method_is_refused_with_the_registered_names():
     with pytest.raises(ValueError, match=r"unknown method 'a2mam'; registered: \['a2maml', "):
         build_method(SimpleNamespace(name="a2mam"), None, 4)
     assert "a2maml" in METHODS
+
+
+@pytest.mark.parametrize("args", [["--p", "0.5"], ["--seed", "7"], ["--p", "nan"]])
+def test_filmstrip_matching_no_run_names_the_seeds_and_ps_that_kept_checkpoints(tmp_path, args):
+    """A filter that matches nothing says which seeds and p the runs with checkpoints have (it said
+    'no run kept its checkpoints/last.pt', although they did)."""
+    from trainers.filmstrip import main
+
+    d = tmp_path / "a2maml" / "overtaking" / "p0.3" / "seed0"
+    (d / "checkpoints").mkdir(parents=True)
+    (d / "checkpoints" / "last.pt").write_bytes(b"")
+    (d / "metrics.json").write_text(json.dumps({"method": "a2maml", "scenario": "overtaking", "p": 0.3, "seed": 0,
+                                                "auroc": 0.8, "adr": 0.6, "fingerprint": "f"}))
+    with pytest.raises(SystemExit, match=r"no run with .*runs that kept checkpoints/last.pt have seeds \[0\] and p \[0.3\]"):
+        main([str(tmp_path), *args])
