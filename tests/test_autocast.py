@@ -447,6 +447,12 @@ def test_a_damaged_episode_report_in_the_work_folder_is_named_and_redone(recordi
     _assert_same(full, out)
 
 
+def test_an_out_that_is_a_file_is_named_as_a_file(recordings, tmp_path):
+    (tmp_path / "f").write_text("")
+    with pytest.raises(AC.AutocastError, match=r"out=.*f is a file, not a dataset directory"):
+        AC.convert(cfg_for(recordings, tmp_path / "f"))
+
+
 def test_resume_with_another_config_is_refused(recordings, tmp_path):
     out = tmp_path / "o"
     with pytest.raises(KeyboardInterrupt):

@@ -442,3 +442,18 @@ def test_the_rate_matched_threshold_comes_from_validation_when_it_has_both_class
 
     out = matched_metrics(Scored(0.3), Scored(0.9))
     assert out["matched_threshold"] == 0.3 and out["matched_adr"] == 0.3
+
+
+def test_a_reference_cache_path_that_is_a_directory_is_named_before_driving(tmp_path, monkeypatch):
+    from a2maml.closed_loop import references
+    from a2maml.sim import SimConfig
+
+    sim = SimConfig(episode_length=12)
+    sim.camera.height = sim.camera.width = 12
+    references.reference_logs("overtaking", sim, [5], "expert", tmp_path)
+    (path,) = (tmp_path / "drive").glob("*.json")
+    path.unlink()
+    path.mkdir()
+    monkeypatch.setattr(references, "drive", lambda *a: pytest.fail("drove although the result cannot be stored"))
+    with pytest.raises(OSError, match=f"drive reference cache {path} is a directory; remove it"):
+        references.reference_logs("overtaking", sim, [5], "expert", tmp_path)

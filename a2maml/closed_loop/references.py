@@ -93,6 +93,8 @@ def reference_logs(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: 
                        "sim": dataclasses.asdict(sim_cfg), "seeds": [int(x) for x in seeds],
                        "code": simulator_code_hash(), "drive": hashlib.sha256(Path(driver.__file__).read_bytes()).hexdigest()})
     path = Path(cache_dir) / "drive" / f"{scenario}-{policy}-{key}.json"
+    if path.is_dir():  # before driving: the drive's result could not be stored there
+        raise OSError(f"drive reference cache {path} is a directory; remove it")
     if os.path.lexists(path):
         logs = _cached(path, [int(x) for x in seeds], sim_cfg, policy)
         if logs is not None:
@@ -100,7 +102,5 @@ def reference_logs(scenario: str, sim_cfg: SimConfig, seeds: list[int], policy: 
     logs = drive(scenario, sim_cfg, seeds, policy)
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = [dataclasses.asdict(log) for log in logs]
-    if path.is_dir():
-        raise OSError(f"drive reference cache {path} is a directory; remove it")
     write_atomic(path, json.dumps({"rows": rows, "digest": _digest(rows)}))  # two runs sharing it never read half
     return logs

@@ -188,6 +188,8 @@ class Converter:
         from tqdm.auto import tqdm
 
         started = time.perf_counter()
+        if self.out.exists() and not self.out.is_dir():
+            raise AutocastError(f"out={self.out} is a file, not a dataset directory; choose another out")
         if self.out.exists():
             meta = read_meta(self.out)
             if meta.get("config_hash") != self.hash:
