@@ -5,7 +5,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import Path, boxes_overlap
+from .geometry import Path, boxes_overlap, boxes_overlap_any
+from .kernels import active, nominal_s_kernel
 
 # roles (also the colour key of the top-down map)
 EGO, COLLABORATOR, HAZARD, OCCLUDER, BACKGROUND, BUILDING = range(6)
@@ -77,6 +78,8 @@ def building(rng: np.random.Generator, x0: float, x1: float, y0: float, y1: floa
 
 def nominal_s(s0: float, v0: float, v_target: float, n: int, dt: float) -> np.ndarray:
     """Ego arc length at frames 0..n when it never brakes (same update as ``Simulator.step``)."""
+    if active() == "numba" and n >= 0 and all(isinstance(v, (float, int)) for v in (s0, v0, v_target, dt)):
+        return nominal_s_kernel(float(s0), float(v0), float(v_target), int(n), ACCEL * dt, float(dt))
     j = np.arange(1, n + 1)
     v = np.minimum(v_target, v0 + ACCEL * dt * j)
     return np.r_[s0, s0 + dt * np.cumsum(v)]
@@ -93,3 +96,12 @@ def overlap_any(pa, dims_a, pb, dims_b, lon=MARGIN_LON, lat=MARGIN_LAT, speed_b=
     return boxes_overlap(xa, ya, np.cos(ta), np.sin(ta), dims_a[0] / 2 + lon, dims_a[1] / 2 + lat,
                          xb, yb, np.cos(tb), np.sin(tb),
                          dims_b[0] / 2 + lon + np.asarray(speed_b) * TIME_GAP, dims_b[1] / 2 + lat)
+
+
+def overlaps(pa, dims_a, pb, dims_b, lon=MARGIN_LON, lat=MARGIN_LAT, speed_b=0.0) -> bool:
+    """``overlap_any(...).any()`` (compiled under the numba backend: geometry.boxes_overlap_any)."""
+    xa, ya, ta = pa
+    xb, yb, tb = pb
+    return boxes_overlap_any(xa, ya, np.cos(ta), np.sin(ta), dims_a[0] / 2 + lon, dims_a[1] / 2 + lat,
+                             xb, yb, np.cos(tb), np.sin(tb),
+                             dims_b[0] / 2 + lon + np.asarray(speed_b) * TIME_GAP, dims_b[1] / 2 + lat)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .kernels import active, overlap_any_kernel, pose_kernel
+
 
 class Path:
     """A planar polyline parameterised by arc length ``s`` (metres).
@@ -82,6 +84,10 @@ class PathTable:
 
     def pose(self, path_idx, s):
         """Poses (x, y, yaw) for arrays of path indices and arc lengths (same shape)."""
+        if active() == "numba":
+            idx, s = np.asarray(path_idx), np.asarray(s)
+            if idx.shape == s.shape and s.ndim and idx.dtype == np.int64 and s.dtype == np.float64:
+                return self._pose_compiled(idx, s)
         L = self.length[path_idx]
         sc = np.clip(s, 0.0, L)
         q = self.offset[path_idx] + sc
@@ -90,6 +96,21 @@ class PathTable:
         yaw = np.interp(q, self.s, self.h)
         extra = s - sc  # negative before the start, positive after the end
         if np.any(extra):
+            he = np.where(extra < 0, self.h0[path_idx], self.h1[path_idx])
+            x = x + extra * np.cos(he)
+            y = y + extra * np.sin(he)
+            yaw = np.where(extra != 0, he, yaw)
+        return x, y, yaw
+
+    def _pose_compiled(self, path_idx, s):
+        """``pose`` with the clip and the interpolation compiled (kernels.pose_kernel); the
+        extrapolation past a path's end, which needs cos/sin, stays numpy's and the reference's."""
+        shape = s.shape
+        x, y, yaw, extra, beyond = pose_kernel(np.ascontiguousarray(path_idx).reshape(-1),
+                                               np.ascontiguousarray(s).reshape(-1), self.length, self.offset,
+                                               self.s, self.x, self.y, self.h)
+        x, y, yaw, extra = x.reshape(shape), y.reshape(shape), yaw.reshape(shape), extra.reshape(shape)
+        if beyond:
             he = np.where(extra < 0, self.h0[path_idx], self.h1[path_idx])
             x = x + extra * np.cos(he)
             y = y + extra * np.sin(he)
@@ -112,6 +133,26 @@ def boxes_overlap(xa, ya, ca, sa, hla, hwa, xb, yb, cb, sb, hlb, hwb):
         rb = hlb * np.abs(cb * ux + sb * uy) + hwb * np.abs(-sb * ux + cb * uy)
         sep |= proj_d > ra + rb
     return ~sep
+
+
+def boxes_overlap_any(*args) -> bool:
+    """``boxes_overlap(*args).any()``. Under the numba backend a compiled loop over the pairs that
+    stops at the first overlap, for float64 arguments of at most 2 dimensions (every caller's
+    case; anything else takes numpy): the same test, so the same answer."""
+    if active() == "numba":
+        arr = []
+        for v in args:
+            v = np.asarray(v)
+            if v.dtype != np.float64 or v.ndim > 2:
+                break
+            if v.ndim < 2:
+                v = v.reshape(1, -1) if v.ndim else v.reshape(1, 1)  # numpy aligns trailing axes
+            arr.append(v if v.flags.c_contiguous else np.ascontiguousarray(v))
+        else:
+            hit = overlap_any_kernel(*arr)
+            if hit >= 0:
+                return bool(hit)
+    return bool(boxes_overlap(*args).any())
 
 
 def box_corners(x, y, yaw, length, width):

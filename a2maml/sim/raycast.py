@@ -6,8 +6,12 @@ horizontal direction, so the expensive part (a 2-D slab test of every
 direction against every box) is done once for all sensors of all agents; the
 per-elevation part only checks, for the few boxes a direction crosses,
 whether the ray passes the side face at the entry distance or drops onto the
-top face, and compares with the ground hit. Everything is numpy on
-[agent, direction, box(, elevation)] arrays; there are no per-ray loops.
+top face, and compares with the ground hit.
+
+Two backends give the same arrays (kernels.py says why and where they may differ):
+the numpy reference below works on dense [agent, direction, box(, elevation)]
+arrays with no per-ray loops; the default compiled caster (``kernels.cast_kernel``)
+loops over only the boxes each ray crosses.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import numpy as np
 
 from .config import CameraConfig, LidarConfig
 from .ground import GroundMap
+from .kernels import cast_kernel, resolve_backend
 
 SKY_ID = -2  # hit id of a ray that hits nothing
 GROUND_ID = -1  # hit id of a ground return
@@ -43,8 +48,9 @@ class Boxes:
 class SensorRig:
     """Ray geometry of the camera and LiDAR, precomputed once per config."""
 
-    def __init__(self, cam: CameraConfig, lidar: LidarConfig) -> None:
+    def __init__(self, cam: CameraConfig, lidar: LidarConfig, backend: str | None = None) -> None:
         self.cam, self.lidar = cam, lidar
+        self.backend = resolve_backend(backend)  # "numba" (compiled) or "numpy" (the reference)
         W, H = cam.width, cam.height
         f = (W / 2) / np.tan(np.deg2rad(cam.fov_deg) / 2)  # focal length in pixels
         u = np.arange(W) + 0.5 - W / 2  # +right
@@ -65,6 +71,10 @@ class SensorRig:
         self.lidar_sec = np.sqrt(1 + self.lidar_tan**2)
         t = np.clip(self.cam_tan / 0.6, 0, 1)[..., None]
         self.sky = (SKY_HORIZON * (1 - t) + SKY_TOP * t).astype(np.float32)  # [W, H, 3]
+        # the compiled caster's constants: the same numpy calls the reference makes per cast
+        self.lidar_cos, self.lidar_sin = np.cos(self.lidar_az), np.sin(self.lidar_az)
+        # a sky pixel's colour (fog 0: col * (1 - 0) + FOG * 0 is col, exactly)
+        self.sky_u8 = np.clip(self.sky, 0, 255).astype(np.uint8)
 
     # ------------------------------------------------------------------------------
     def cast(self, boxes: Boxes, ax, ay, ayaw, cam_h, lidar_h, own, has_rgb, has_lidar, ground: GroundMap):
@@ -93,6 +103,9 @@ class SensorRig:
         ay = np.asarray(ay, np.float32)
         ayaw = np.asarray(ayaw, np.float32)
         az_w = ayaw[:, None] + self.az[None, :]  # [A, D] world azimuths
+        if self.backend == "numba" and _compilable(boxes, ground, self.lidar.max_range):
+            self._cast_compiled(out, boxes, ax, ay, az_w, cam_h, lidar_h, own, has_rgb, has_lidar, ground)
+            return out
         tin, tout, bid, shade, hgt = self._slab(boxes, ax, ay, az_w, own)
         cos_w, sin_w = np.cos(az_w), np.sin(az_w)
         nc = self.n_cam
@@ -120,6 +133,28 @@ class SensorRig:
             out["mask"][il] = ok.transpose(0, 2, 1).reshape(len(il), P)
             out["lidar_id"][il] = np.where(ok, hid, SKY_ID).transpose(0, 2, 1).reshape(len(il), P)
         return out
+
+    def _cast_compiled(self, out, b: Boxes, ax, ay, az_w, cam_h, lidar_h, own, has_rgb, has_lidar, ground):
+        """The compiled caster: numpy evaluates every cos/sin on the same arrays as the
+        reference (so both see the same values), the kernel does the rest in place."""
+        A, D = az_w.shape
+        f32 = np.float32
+        if len(b.x):
+            cb, sb = np.cos(b.yaw), np.sin(b.yaw)
+            ang = az_w[:, :, None] - b.yaw[None, None, :]
+            dx, dy = np.cos(ang), np.sin(ang)
+        else:
+            cb = sb = np.zeros(0, f32)
+            dx = dy = np.zeros((A, D, 0), f32)
+        cos_w, sin_w = np.cos(az_w), np.sin(az_w)
+        g = ground
+        c = np.ascontiguousarray
+        cast_kernel(c(ax), c(ay), c(b.x), c(b.y), cb, sb, dx, dy, cos_w, sin_w, c(own, np.int64), c(has_rgb, bool),
+                    c(has_lidar, bool), c(cam_h, f32), c(lidar_h, f32), c(b.length), c(b.width), c(b.height),
+                    c(b.colour), self.cam_tan, self.cam_sec, self.sky, self.sky_u8, FOG, f32(CAMERA_FAR), self.lidar_tan,
+                    self.lidar_sec, self.lidar_cos, self.lidar_sin, f32(self.lidar.max_range),
+                    self.far, c(g.image), f32(g.x0), f32(g.y0), f32(g.res), c(g.offroad, f32),
+                    out["rgb"], out["cam_id"], out["points"], out["mask"], out["lidar_id"])
 
     # ------------------------------------------------------------------------------
     def _slab(self, b: Boxes, ax, ay, az_w, own):
@@ -160,8 +195,10 @@ class SensorRig:
         K = int(hit.sum(-1).max())
         if K == 0:
             K = 1
-        if K < B:  # keep only the K nearest crossed boxes per direction
-            idx = np.argpartition(tin, K - 1, axis=-1)[..., :K]
+        if K < B:  # keep only the K nearest crossed boxes per direction, in index order: of two boxes
+            # at exactly the same distance the lower index wins, as when every box is kept (and as
+            # in the compiled caster), whatever order numpy's selection leaves them in
+            idx = np.sort(np.argpartition(tin, K - 1, axis=-1)[..., :K], axis=-1)
         else:
             idx = np.broadcast_to(np.arange(B), (A, D, B))
         take = lambda a: np.take_along_axis(a, idx, -1)  # noqa: E731
@@ -219,3 +256,14 @@ class SensorRig:
         hit = (hid != SKY_ID) & np.isfinite(dist3)
         fog = np.where(hit, np.clip(dist3 / far, 0, 1) ** 2, 0)[..., None]
         return col * (1 - fog) + FOG * fog
+
+
+def _compilable(b: Boxes, ground, max_range) -> bool:
+    """The compiled caster repeats the reference's arithmetic for the documented types: float32
+    boxes and colours, a ``GroundMap`` whose origin and resolution, like the LiDAR range, are
+    Python numbers (numpy then computes in float32). Anything else takes the numpy reference."""
+    f32 = np.dtype(np.float32)
+    return (type(ground) is GroundMap and np.result_type(f32, ground.x0, ground.y0, ground.res, max_range) == f32
+            and all(getattr(b, k).dtype == f32 and getattr(b, k).ndim == 1
+                for k in ("x", "y", "yaw", "length", "width", "height"))
+            and b.colour.dtype == f32 and b.colour.ndim == 2)

@@ -4,9 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 from .actors import (ACCEL, BRAKE_DECEL, BUILDING, CAMERA_HEIGHT, COLLABORATOR, EGO, HAZARD,
-                     LIDAR_ABOVE_ROOF, OCCLUDER, BACKGROUND, nominal_s, overlap_any)
+                     LIDAR_ABOVE_ROOF, OCCLUDER, BACKGROUND, nominal_s, overlaps)
 from .config import SimConfig
-from .geometry import PathTable, box_corners, boxes_overlap
+from .geometry import PathTable, box_corners, boxes_overlap_any
+from .kernels import active, resolve_backend, sensor_hits_kernel, using
 from .raycast import Boxes, SensorRig
 from .scenarios import EXTRA_COMMIT, Scenario, Trail, check_config, scenario_class
 
@@ -22,12 +23,16 @@ ROLE_COLOURS = {
 
 
 class Simulator:
-    """One scenario, one trail at a time. See docs/simulator.md for the API."""
+    """One scenario, one trail at a time. See docs/simulator.md for the API.
 
-    def __init__(self, scenario: Scenario, cfg: SimConfig | None = None) -> None:
+    ``backend``: "numba" (compiled hot spots, the default) or "numpy" (the reference); both give
+    the same trails (a2maml/sim/kernels.py). None: ``$A2MAML_SIM_BACKEND``, else numba if it imports."""
+
+    def __init__(self, scenario: Scenario, cfg: SimConfig | None = None, backend: str | None = None) -> None:
         self.cfg = check_config(scenario.name, cfg or SimConfig())
         self.scenario = scenario
-        self.rig = SensorRig(self.cfg.camera, self.cfg.lidar)
+        self.backend = resolve_backend(backend)
+        self.rig = SensorRig(self.cfg.camera, self.cfg.lidar, backend=self.backend)
         self.ground = scenario.ground()
         self.num_agents = self.cfg.num_agents
         self.trail: Trail | None = None
@@ -35,6 +40,10 @@ class Simulator:
     # ------------------------------------------------------------------------------
     def reset(self, seed: int):
         """Start trail ``seed`` (deterministic: same seed and config give the same trail)."""
+        with using(self.backend):
+            return self._reset(seed)
+
+    def _reset(self, seed: int):
         seed = int(seed)
         rng = np.random.default_rng(seed)
         tr = self.scenario.sample(rng, self.cfg)
@@ -60,6 +69,10 @@ class Simulator:
 
     def step(self, brake: int):
         """Advance one frame; ``brake`` = 1 brakes, 0 accelerates toward the target speed."""
+        with using(self.backend):
+            return self._step(brake)
+
+    def _step(self, brake: int):
         if self.trail is None:
             raise RuntimeError("call reset() before step()")
         if self.done:
@@ -87,8 +100,7 @@ class Simulator:
         x, y, yaw = self.poses()
         c, s = np.cos(yaw), np.sin(yaw)
         L, W = self.dims[:, 0] / 2, self.dims[:, 1] / 2
-        hit = boxes_overlap(x[0], y[0], c[0], s[0], L[0], W[0], x[1:], y[1:], c[1:], s[1:], L[1:], W[1:])
-        return bool(hit.any())
+        return boxes_overlap_any(x[0], y[0], c[0], s[0], L[0], W[0], x[1:], y[1:], c[1:], s[1:], L[1:], W[1:])
 
     def expert_brake(self) -> int:
         """Privileged expert: brake if the ego, continuing without braking, would
@@ -100,6 +112,10 @@ class Simulator:
         (default) it predicts only the vehicles that some connected agent's sensor
         has hit in this trail so far, so every brake is explained by what the fleet
         sensed; ``"all"`` predicts every vehicle (omniscient)."""
+        with using(self.backend):
+            return self._expert_brake()
+
+    def _expert_brake(self) -> int:
         cfg, tr = self.cfg, self.trail
         dt = cfg.dt
         n_h = max(1, int(round(cfg.expert_horizon / dt)))
@@ -122,7 +138,7 @@ class Simulator:
         po = self.table.pose(np.broadcast_to(m[:, None], so.shape), so)
         de = (self.dims[0, 0], self.dims[0, 1])
         do = (self.dims[m, 0, None], self.dims[m, 1, None])
-        return int(overlap_any(pe, de, po, do, speed_b=self.v[m, None]).any())
+        return int(overlaps(pe, de, po, do, speed_b=self.v[m, None]))
 
     def zone_distance(self) -> float:
         """Metres of the ego's path past the start of the first commit zone it has not left
@@ -201,6 +217,10 @@ class Simulator:
         (modality 0) or its LiDAR with >= MIN_LIDAR_RETURNS returns (modality 1).
         An agent without the sensor has only SKY_ID hits, so it sees nothing."""
         hits = np.zeros((n, 2, n_boxes), bool)
+        if n_boxes and active() == "numba":
+            sensor_hits_kernel(r["cam_id"].reshape(n, -1), r["lidar_id"].reshape(n, -1), MIN_PIXELS,
+                               MIN_LIDAR_RETURNS, hits)
+            return hits
         for k, (ids, least) in enumerate(((r["cam_id"], MIN_PIXELS), (r["lidar_id"], MIN_LIDAR_RETURNS))):
             flat = ids.reshape(n, -1)
             ok = flat >= 0  # SKY_ID and GROUND_ID are negative
@@ -255,9 +275,9 @@ class Simulator:
         return np.asarray(im, dtype=np.uint8)
 
 
-def make_sim(name: str, cfg: SimConfig | dict | None = None) -> Simulator:
-    """Simulator for scenario ``name`` (one of ``SCENARIOS``)."""
+def make_sim(name: str, cfg: SimConfig | dict | None = None, backend: str | None = None) -> Simulator:
+    """Simulator for scenario ``name`` (one of ``SCENARIOS``); ``backend`` as in ``Simulator``."""
     scenario = scenario_class(name)
     if cfg is None or isinstance(cfg, dict):
         cfg = SimConfig.from_dict(cfg)
-    return Simulator(scenario(), cfg)
+    return Simulator(scenario(), cfg, backend=backend)

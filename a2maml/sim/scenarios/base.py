@@ -14,7 +14,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..actors import BACKGROUND, COLLABORATOR, Actor, nominal_s, overlap_any, sample_vehicle
+from ..actors import BACKGROUND, COLLABORATOR, Actor, nominal_s, overlaps, sample_vehicle
 from ..config import SimConfig
 from ..geometry import Path
 from ..ground import SIDEWALK, GroundMap, Painter
@@ -84,14 +84,14 @@ class Builder:
     def conflict_with_ego(self, a: Actor) -> bool:
         p = a.traj(self.t)
         dims_e, dims_a = (self.ego.length, self.ego.width), (a.length, a.width)
-        return bool(overlap_any(self.ego_nominal, dims_e, p, dims_a, speed_b=a.speed).any()
-                    or overlap_any(self.ego_stopped, dims_e, p, dims_a).any())
+        return (overlaps(self.ego_nominal, dims_e, p, dims_a, speed_b=a.speed)
+                or overlaps(self.ego_stopped, dims_e, p, dims_a))
 
     def clear_of_others(self, a: Actor) -> bool:
         """No overlap (1 m gap lengthwise) with any placed non-ego actor during the window."""
         p = a.traj(self.t)
         for b, pb in zip(self.actors[1:], self.poses[1:]):
-            if overlap_any(p, (a.length, a.width), pb, (b.length, b.width), lon=0.75, lat=0.1).any():
+            if overlaps(p, (a.length, a.width), pb, (b.length, b.width), lon=0.75, lat=0.1):
                 return False
         return True
 
