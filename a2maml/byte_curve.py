@@ -28,16 +28,17 @@ from . import contract as C
 from .data.corruption import SensorCorruption
 from .data.storage import iterate_batches
 from .evaluation import TEST_STREAM, VAL_STREAM, autocast, matched_metrics, score_method
-from .methods.base import drop_broken_messages, selection_budget, validate_batch
+from .methods.base import drop_broken_messages, message_precision, selection_budget, validate_batch
 from .metrics import BYTES_PER_FRAME, LOG2_BYTES_PER_FRAME, MATCHED_PREFIX, EvalMetrics
 from .models import stages as S
 
 CURVE_PREFIX = "curve"
-CURVE_KINDS = ("threshold", "budget")
+CURVE_KINDS = ("threshold", "budget", "bits")
 CURVE_METRICS = ("auroc", f"{MATCHED_PREFIX}_adr", "bytes", "log2_bytes")
 # the defaults of eval.byte_curve_thresholds and eval.byte_curve_budgets (a2maml/config.py)
 DEFAULT_THRESHOLDS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.98, 1.0)
 DEFAULT_BUDGETS = (0, 1, 2)
+DEFAULT_BITS = (8, 4)
 
 
 def curve_prefix(kind: str, value) -> str:
@@ -47,22 +48,31 @@ def curve_prefix(kind: str, value) -> str:
     return f"{CURVE_PREFIX}_{kind}{float(value):g}" if kind == "threshold" else f"{CURVE_PREFIX}_{kind}{int(value)}"
 
 
-def check_byte_curve(eval_cfg) -> tuple[list[float], list[int]]:
-    """``eval.byte_curve_thresholds`` and ``eval.byte_curve_budgets`` checked (before anything is
-    trained); ([], []) with ``eval.byte_curve`` off."""
+def quantisable(method) -> bool:
+    """Whether ``method`` sends f and u maps that ``message_precision`` can quantise."""
+    inner = method.module if hasattr(method, "module") else method
+    return hasattr(inner, "message_bits") and getattr(inner.cfg, "communicate", True)
+
+
+def check_byte_curve(eval_cfg) -> tuple[list[float], list[int], list[int]]:
+    """``eval.byte_curve_thresholds``, ``eval.byte_curve_budgets`` and ``eval.byte_curve_bits`` checked
+    (before anything is trained); ([], [], []) with ``eval.byte_curve`` off."""
     if not bool(getattr(eval_cfg, "byte_curve", False)):
-        return [], []
+        return [], [], []
     thresholds = [float(t) for t in getattr(eval_cfg, "byte_curve_thresholds", DEFAULT_THRESHOLDS)]
     budgets = [int(b) for b in getattr(eval_cfg, "byte_curve_budgets", DEFAULT_BUDGETS)]
+    bits = [int(b) for b in getattr(eval_cfg, "byte_curve_bits", DEFAULT_BITS)]
+    if any(not 1 <= b <= 16 for b in bits):
+        raise ValueError(f"eval.byte_curve_bits are bits per value in 1-16, got {bits}")
     bad = [t for t in thresholds if not 0.0 <= t <= 1.0]
     if bad:
         raise ValueError(f"eval.byte_curve_thresholds are accept probabilities in [0, 1], got {bad}")
     if any(b < 0 for b in budgets):
         raise ValueError(f"eval.byte_curve_budgets are numbers of collaborators >= 0, got {budgets}")
-    if not thresholds and not budgets:
-        raise ValueError("eval.byte_curve=true with no threshold and no budget: give byte_curve_thresholds "
-                         "or byte_curve_budgets")
-    return thresholds, budgets
+    if not thresholds and not budgets and not bits:
+        raise ValueError("eval.byte_curve=true with no threshold, no budget and no bit width: give "
+                         "byte_curve_thresholds, byte_curve_budgets or byte_curve_bits")
+    return thresholds, budgets, bits
 
 
 def learned_policy(method) -> S.SelectionPolicy | None:
@@ -99,11 +109,12 @@ def curve_point(method, val: TensorDictBase | None, test: TensorDictBase, corrup
             "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME]}
 
 
-def _settings(method, thresholds, budgets) -> list[tuple[str, object]]:
-    """(prefix, context manager factory) of every point, thresholds first."""
+def _settings(method, thresholds, budgets, bits=()) -> list[tuple[str, object]]:
+    """(prefix, context manager factory) of every point: thresholds, budgets, then bit widths."""
     inner = method.module if hasattr(method, "module") else method
     return ([(curve_prefix("threshold", t), lambda t=t: accept_threshold(inner, t)) for t in thresholds]
-            + [(curve_prefix("budget", k), lambda k=k: selection_budget(inner, k, "policy")) for k in budgets])
+            + [(curve_prefix("budget", k), lambda k=k: selection_budget(inner, k, "policy")) for k in budgets]
+            + [(curve_prefix("bits", b), lambda b=b: message_precision(inner, b)) for b in bits])
 
 
 @torch.no_grad()
@@ -142,10 +153,14 @@ def evaluate_byte_curve(method, val: TensorDictBase | None, test: TensorDictBase
     """Every point of ``eval.byte_curve`` on one trained model, keyed ``curve_<kind><value>_<metric>``;
     {} with ``eval.byte_curve`` off or for a model without a learned policy. The test and validation
     splits are each encoded once for all points (``score_points``)."""
-    thresholds, budgets = check_byte_curve(eval_cfg)
-    if learned_policy(method) is None or not (thresholds or budgets):
+    thresholds, budgets, bits = check_byte_curve(eval_cfg)
+    if learned_policy(method) is None:  # accept-all and the oracle: no policy to sweep, their messages to quantise
+        thresholds, budgets = [], []
+    if not quantisable(method):
+        bits = []
+    settings = _settings(method, thresholds, budgets, bits)
+    if not settings:
         return {}
-    settings = _settings(method, thresholds, budgets)
     tests = score_points(method, test, corruption, device, settings, TEST_STREAM, amp=amp)
     vals = (score_points(method, val, corruption, device, settings, VAL_STREAM, amp=amp)
             if val is not None and val.batch_size[0] else [None] * len(settings))

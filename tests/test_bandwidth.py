@@ -8,6 +8,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from a2maml import contract as C
 from a2maml.byte_curve import DEFAULT_THRESHOLDS, accept_threshold, check_byte_curve, curve_point, curve_prefix, \
@@ -135,7 +137,7 @@ def test_bytes_fall_as_the_budget_shrinks():
 
 def test_the_curve_writes_one_point_per_setting():
     class Eval:
-        byte_curve, byte_curve_thresholds, byte_curve_budgets = True, [0.0, 0.5, 1.0], [1, 0]
+        byte_curve, byte_curve_thresholds, byte_curve_budgets, byte_curve_bits = True, [0.0, 0.5, 1.0], [1, 0], []
 
     model = build("a2maml", TRAINED_AGENTS, VECTOR)
     td = batch(16, TRAINED_AGENTS, seed=4, p_missing=0.0)
@@ -162,12 +164,82 @@ def test_the_curve_writes_one_point_per_setting():
 def test_the_curve_is_off_by_default_and_checks_its_settings():
     from a2maml.config import EvalConfig
 
-    assert check_byte_curve(EvalConfig()) == ([], [])
+    assert check_byte_curve(EvalConfig()) == ([], [], [])
+    for bad in ([0], [17]):
+        with pytest.raises(ValueError, match="eval.byte_curve_bits"):
+            check_byte_curve(EvalConfig(byte_curve=True, byte_curve_bits=bad))
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         check_byte_curve(EvalConfig(byte_curve=True, byte_curve_thresholds=[1.5]))
     with pytest.raises(ValueError, match=">= 0"):
         check_byte_curve(EvalConfig(byte_curve=True, byte_curve_budgets=[-1]))
     assert curve_prefix("threshold", 0.05) == "curve_threshold0.05" and curve_prefix("budget", 2) == "curve_budget2"
+
+
+# ------------------------------------------------------------------ quantised messages
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3, width=32), min_size=1, max_size=40), st.integers(1, 16))
+def test_the_quantiser_round_trip_is_within_half_a_step(values, bits):
+    from a2maml.models.equations import quantise
+
+    x = torch.tensor(values, dtype=torch.float32)[None]
+    q = quantise(x, bits)
+    step = float(x.max() - x.min()) / (2 ** bits - 1)
+    assert float((q - x).abs().max()) <= step / 2 * (1 + 1e-5) + 1e-4
+    if float(x.max() - x.min()) == 0:
+        assert torch.equal(q, x)  # a constant row is exact
+
+
+def test_quantised_messages_are_counted_at_their_bits_and_leave_the_ego_and_the_batch_as_they_were(monkeypatch):
+    from a2maml.methods.base import message_precision
+    from a2maml.models.equations import QUANT_HEADER_BYTES, quantise
+
+    model = build("a2maml", TRAINED_AGENTS, VECTOR).eval()
+    td = crafted_batch()
+    with torch.no_grad():
+        full = model(td.clone())
+        seen = {}
+        agg = next(m for m in model.modules() if type(m).__name__ == "BayesianAggregation")
+        fuse = type(agg).forward
+
+        def look(stage, received):  # what the fusion receives
+            seen["f"] = received.get(C.feature_key("rgb")).clone()
+            return fuse(stage, received)
+
+        monkeypatch.setattr(type(agg), "forward", look)
+        with message_precision(model, 8):
+            sent = td.clone()
+            q = model(sent)
+    # bytes by hand: tokens (float32) + for each accepted modality f and u at 8 bits + a header each
+    accepted = torch.stack([q.get(C.select_key(m)) for m in model.modalities], 2)
+    link = (q.get(C.VALID) & q.get(C.IN_RANGE)).float()
+    link[:, 0] = 0
+    want = link * (M * BPV + (accepted * 2 * (D * 8 / 8 + QUANT_HEADER_BYTES)).sum(2))
+    assert torch.allclose(q.get(C.PACKAGE_BYTES), want)
+    assert float(q.get(C.PACKAGE_BYTES).sum()) < float(full.get(C.PACKAGE_BYTES).sum()) / 3
+    f = full.get(C.feature_key("rgb"))
+    assert torch.equal(seen["f"][:, 0], f[:, 0])  # the ego's own features are not sent, not quantised
+    assert torch.allclose(seen["f"][:, 1:], quantise(f[:, 1:], 8))
+    assert torch.equal(sent.get(C.feature_key("rgb")), f)  # the caller's batch keeps the float32 features
+    assert torch.equal(q.get(C.feature_key("rgb")), seen["f"])  # the output: what the ego decoded
+    assert model.message_bits is None  # restored
+    with pytest.raises(ValueError, match="sends no f and u maps"):
+        with message_precision(build("v2vnet", TRAINED_AGENTS, VECTOR), 8):
+            pass
+
+
+def test_the_curve_quantises_every_method_that_sends_f_and_u():
+    class Eval:
+        byte_curve, byte_curve_thresholds, byte_curve_budgets, byte_curve_bits = True, [0.5], [], [16, 4]
+
+    td = batch(16, TRAINED_AGENTS, seed=4, p_missing=0.0)
+    for name in ("a2maml", "a2maml_wo_selection"):
+        model = build(name, TRAINED_AGENTS, VECTOR)
+        out = evaluate_byte_curve(model, td, td, None, torch.device("cpu"), Eval)
+        assert "curve_bits4_auroc" in out and out["curve_bits4_bytes"] < out["curve_bits16_bytes"]
+        assert ("curve_threshold0.5_auroc" in out) == (name == "a2maml")  # only a learned policy has a threshold
+        own = curve_point(model, td, td, None, torch.device("cpu"))
+        assert out["curve_bits16_auroc"] == pytest.approx(own["auroc"], abs=2e-3)  # 16 bits: as float32
+    assert evaluate_byte_curve(build("single_agent", TRAINED_AGENTS, VECTOR), td, td, None, torch.device("cpu"), Eval) == {}
 
 
 # ------------------------------------------------------------------ the report's figure and table
@@ -223,3 +295,17 @@ def test_the_bandwidth_figure_is_drawn(tmp_path):
     assert "![bandwidth](fig_bandwidth.png)" in lines and any(line.startswith("### Bytes to") for line in lines)
     no_curve = [r for r in _synthetic_runs() if r["method"] != "a2maml"]
     assert bandwidth_sections(no_curve, tmp_path / "none") == []
+
+
+def test_the_report_tabulates_quantised_messages_against_float32():
+    from trainers.report.bandwidth import bandwidth_aggregate, quantisation_table
+
+    runs = _synthetic_runs()
+    for r in runs:
+        if r["method"] == "a2maml":
+            r.update(curve_bits8_auroc=r["auroc"] - 0.002, curve_bits8_bytes=r["bytes_per_frame"] / 4,
+                     curve_bits4_auroc=r["auroc"] - 0.01, curve_bits4_bytes=r["bytes_per_frame"] / 8)
+    rows = quantisation_table(bandwidth_aggregate(runs), 0.3)
+    assert "8-bit: AUROC change, bytes (% of float32)" in rows[0] and "4-bit" in rows[0]
+    (a2,) = [r for r in rows if "| A2MAML |" in r]
+    assert "| 0.697 | 3,000 | -0.0020, 750 (25 %) | -0.0100, 375 (12 %) |" in a2

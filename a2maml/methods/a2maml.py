@@ -14,6 +14,7 @@ from tensordict import TensorDictBase
 
 from .. import contract as C
 from .. import objectives as O
+from ..models import equations as eq
 from ..models import stages as S
 from .base import EncoderConfig, Method, MethodConfig, build_encoders, feature_layout, register_method
 
@@ -85,6 +86,9 @@ class A2MAML(Method):
                   aggregate, fusion, S.PredictionHead(fusion.out_dim, cfg.head_hidden, cfg.head_dropout, ego_speed=cfg.head_ego_speed)]
         super().__init__(cfg, enc, num_agents, stages, brake_weight=brake_weight)
         self.uses_tokens = cfg.communicate and cfg.selection and not cfg.selection_oracle
+        # bits per value of the f and u sent, where an evaluation quantises them (methods.base.message_precision);
+        # None: float32 (method.bytes_per_value)
+        self.message_bits: int | None = None
         self.log_var_bound = enc.log_var_bound
         # the objective's A2MAML terms (a2maml/objectives.py): the uncertainty term of
         # ``uncertainty_objective`` and, with a learned policy, the bandwidth price
@@ -124,8 +128,12 @@ class A2MAML(Method):
 
     def _bytes_per_modality(self) -> torch.Tensor:
         """[M] bytes of one accepted modality: f (+ u with Bayesian fusion), D values or a C*h*w map."""
+        sent = 2 if self.cfg.bayesian_fusion else 1
+        if self.message_bits is not None:
+            return torch.tensor([float(sent * eq.quantised_bytes(self.feature_sizes[m], self.message_bits))
+                                 for m in self.modalities])
         values = torch.tensor([float(self.feature_sizes[m]) for m in self.modalities])
-        return (2 if self.cfg.bayesian_fusion else 1) * values * self.cfg.bytes_per_value
+        return sent * values * self.cfg.bytes_per_value
 
     def package_bytes(self, td: TensorDictBase) -> torch.Tensor:
         """Tokens (one scalar per modality, when the policy needs them) + f and u of each accepted modality."""

@@ -20,6 +20,7 @@ from torch import nn
 from .. import contract as C
 from .. import objectives as O
 from ..modalities import MODALITY_UNITS, modality
+from ..models import equations as eq
 from ..models import stages as S
 from ..models.stages import collaborator_links  # noqa: F401  (the baselines import it from here)
 
@@ -227,6 +228,38 @@ def selection_budget(method: nn.Module, budget: int, rank: str = "policy"):
     finally:
         for st, (b, r) in zip(stages, saved):
             st.budget, st.budget_rank = b, r
+
+
+@contextlib.contextmanager
+def message_precision(method: nn.Module, bits: int):
+    """Evaluate ``method`` with every collaborator's f and u quantised to ``bits`` bits per value
+    (``eq.quantise``, per map or vector, the float32 minimum and maximum sent beside it) before the
+    fusion, and counted so in the bytes; the ego's own features are not sent, so not quantised.
+    Methods whose messages are f and u (A2MAML and its ablations) only (ValueError otherwise)."""
+    stages = [m for m in method.modules() if isinstance(m, (S.BayesianAggregation, S.ConcatAggregation))]
+    if not stages or not hasattr(method, "message_bits"):
+        raise ValueError(f"{type(method).__name__} sends no f and u maps to quantise")
+    eq.quantise(torch.zeros(1), bits)  # refuses a bit width outside 1-16 before anything runs
+
+    def quantised(stage, td: TensorDictBase) -> TensorDictBase:
+        td = td.copy()  # a shallow copy: the caller's batch keeps the float32 features
+        for m in stage.modalities:
+            for key in (C.feature_key(m), C.log_var_key(m)):
+                if key in td.keys(include_nested=True):
+                    x = td.get(key)
+                    td.set(key, torch.cat([x[:, :1], eq.quantise(x[:, 1:].float(), bits).to(x.dtype)], 1))
+        return td
+
+    saved = method.message_bits
+    try:
+        method.message_bits = int(bits)
+        for st in stages:  # an instance attribute shadows the class's forward until it is deleted
+            st.forward = lambda td, st=st, forward=type(st).forward: forward(st, quantised(st, td))
+        yield method
+    finally:
+        method.message_bits = saved
+        for st in stages:
+            st.__dict__.pop("forward", None)
 
 
 def has_selection_stage(method: nn.Module) -> bool:

@@ -111,3 +111,25 @@ def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: 
     f, u, f_clean [..., D] -> [...]."""
     err = ((f - f_clean).square() / scale).detach()
     return (err * torch.exp(-u) + u).mean(-1)
+
+
+QUANT_HEADER_BYTES = 8  # the float32 minimum and maximum sent with each quantised map or vector
+
+
+def quantise(x: torch.Tensor, bits: int) -> torch.Tensor:
+    """Uniform affine quantisation of each row of ``x`` [..., D] to ``bits`` bits and back (the value
+    the receiver decodes): the row's minimum and maximum are sent as float32, the D values as integers
+    in [0, 2^bits - 1] rounded to nearest. |x - quantise(x)| <= (max - min) / (2 (2^bits - 1)) per row;
+    a constant row is exact. Not in the paper (its stated future work: compressing the messages)."""
+    if not 1 <= int(bits) <= 16:
+        raise ValueError(f"a message is quantised to 1-16 bits per value, got {bits}")
+    levels = float(2 ** int(bits) - 1)
+    lo = x.amin(-1, keepdim=True)
+    span = x.amax(-1, keepdim=True) - lo
+    step = torch.where(span > 0, span / levels, torch.ones_like(span))
+    return lo + torch.round((x - lo) / step) * step
+
+
+def quantised_bytes(values: int, bits: int) -> int:
+    """Bytes of one quantised map or vector of ``values`` values: packed bits plus its header."""
+    return -(-int(values) * int(bits) // 8) + QUANT_HEADER_BYTES

@@ -25,7 +25,8 @@ TABLE_METHODS = (CURVE_METHOD, *POINT_METHODS, ORACLE)
 GAIN_LEVELS = (0.95, 0.98)  # shares of accept-all's AUROC gain over the single agent
 LOG2_RANGE = (4.0, 16.0)  # the fixed byte range of the area under the curve: 16 B to 64 KiB per frame
 OWN = "own"  # a run's own operating point (its test metrics)
-CURVE_KEY = re.compile(r"curve_((?:threshold|budget)[0-9.e+-]+)_(auroc|matched_adr|bytes)")
+CURVE_KEY = re.compile(r"curve_((?:threshold|budget|bits)[0-9.e+-]+)_(auroc|matched_adr|bytes)")
+QUANTISED = "bits"  # the settings of quantised messages: points beside the curve, not on it
 
 
 def _finite(x) -> bool:
@@ -177,7 +178,11 @@ def _panel(ax, bw: dict, s: str, p: float, column: int, label: str) -> None:
 
     curve = bw.get((CURVE_METHOD, s, p))
     if curve:
-        ax.plot(*xy(curve["points"]), marker=".", label=f"{TITLES.get(CURVE_METHOD, CURVE_METHOD)} (curve)")
+        swept = [pt for pt in curve["points"] if not pt[0].startswith(QUANTISED)]
+        ax.plot(*xy(swept), marker=".", label=f"{TITLES.get(CURVE_METHOD, CURVE_METHOD)} (curve)")
+        quantised = [pt for pt in curve["points"] if pt[0].startswith(QUANTISED)]
+        if quantised:
+            ax.plot(*xy(quantised), marker="x", linestyle="none", color="C0", label="A2MAML, 8- and 4-bit f and u")
     for m in POINT_METHODS:
         own = [pt for pt in bw.get((m, s, p), {}).get("points", []) if pt[0] == OWN]
         if own:
@@ -204,6 +209,30 @@ def _single_value(single, column: int):
     return own[0][3] if own else None
 
 
+def quantisation_table(bw: dict, p: float) -> list[str]:
+    """Per scenario, each method with quantised points: its float32 AUROC and bytes, and each bit
+    width's AUROC change and share of the float32 bytes."""
+    widths = sorted({int(pt[0][len(QUANTISED):]) for st in bw.values() for pt in st["points"]
+                     if pt[0].startswith(QUANTISED)}, reverse=True)
+    if not widths:
+        return []
+    head = ["scenario", "method", "float32 AUROC", "float32 bytes/frame",
+            *(f"{b}-bit: AUROC change, bytes (% of float32)" for b in widths)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in SCENARIOS:
+        for m in (CURVE_METHOD, *POINT_METHODS):
+            points = {pt[0]: pt for pt in bw.get((m, s, p), {}).get("points", [])}
+            own = points.get(OWN)
+            if own is None or not any(f"{QUANTISED}{b}" in points for b in widths):
+                continue
+            cells = []
+            for b in widths:
+                pt = points.get(f"{QUANTISED}{b}")
+                cells.append("–" if pt is None else f"{pt[2] - own[2]:+.4f}, {pt[1]:,.0f} ({pt[1] / own[1] * 100:.0f} %)")
+            lines.append(f"| {SCENARIO_TITLES[s]} | {TITLES.get(m, m)} | {own[2]:.3f} | {own[1]:,.0f} | " + " | ".join(cells) + " |")
+    return lines if len(lines) > 2 else []
+
+
 def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
     """The report's accuracy-per-byte section: the figure and, per p, the table ([] without a curve)."""
     bw = bandwidth_aggregate(runs)
@@ -222,4 +251,9 @@ def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
         table = bandwidth_table(bw, p)
         if table:
             lines += [f"### Bytes to accept-all's gain, p = {p}", "", *table]
+        quantised = quantisation_table(bw, p)
+        if quantised:
+            lines += [f"### Quantised messages, p = {p}", "", "f and u of every received source quantised per map "
+                      "(its float32 minimum and maximum sent beside it), at each method's own selection; means over "
+                      "seeds.", "", *quantised, ""]
     return lines
