@@ -12,6 +12,17 @@ out=${2:-$sweep}
 shift $(( $# < 2 ? $# : 2 ))
 extra=("$@")
 total=0
+mkdir -p "$sweep"
+# each scenario's dataset first, two at a time: no sweep worker then waits on another's generation lock
+start=$(date +%s)
+for sc in overtaking left_turn red_light; do
+  python -m trainers.generate scenario=$sc data.progress=false ${extra[@]+"${extra[@]}"} > /dev/null &
+  if (( $(jobs -rp | wc -l) >= 2 )); then wait -n; fi
+done
+while (( $(jobs -rp | wc -l) > 0 )); do wait -n; done  # a failed generation stops the script (set -e)
+took=$(( $(date +%s) - start ))
+total=$(( total + took ))
+echo "datasets: ${took} s" | tee -a "$sweep/timing.txt"
 for e in table1 table2 noise_sweep; do
   start=$(date +%s)
   python -m trainers.train +experiment=$e hydra/launcher=local2 trainer.num_threads=1 \
