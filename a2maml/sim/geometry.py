@@ -50,7 +50,10 @@ class Path:
 
     def pose(self, s):
         s = np.asarray(s, dtype=np.float64)
-        return PathTable([self]).pose(np.zeros(s.shape, np.int64), s)
+        table = self.__dict__.get("_table")
+        if table is None:  # built once per path: a trail's placement poses each path many times
+            table = self.__dict__["_table"] = PathTable([self])
+        return table.pose(np.zeros(s.shape, np.int64), s)
 
     def project(self, xy) -> float:
         """Arc length of the path node nearest to ``xy`` (coarse, for layout only)."""

@@ -151,8 +151,8 @@ class SensorRig:
         c = np.ascontiguousarray
         cast_kernel(c(ax), c(ay), c(b.x), c(b.y), cb, sb, dx, dy, cos_w, sin_w, c(own, np.int64), c(has_rgb, bool),
                     c(has_lidar, bool), c(cam_h, f32), c(lidar_h, f32), c(b.length), c(b.width), c(b.height),
-                    c(b.colour), self.cam_tan, self.cam_sec, self.sky, self.sky_u8, FOG, f32(CAMERA_FAR), self.lidar_tan,
-                    self.lidar_sec, self.lidar_cos, self.lidar_sin, f32(self.lidar.max_range),
+                    c(b.colour), self.cam_tan, self.cam_sec, self.sky, self.sky_u8, FOG, f32(CAMERA_FAR),
+                    self.lidar_tan, self.lidar_sec, self.lidar_cos, self.lidar_sin, f32(self.lidar.max_range),
                     self.far, c(g.image), f32(g.x0), f32(g.y0), f32(g.res), c(g.offroad, f32),
                     out["rgb"], out["cam_id"], out["points"], out["mask"], out["lidar_id"])
 

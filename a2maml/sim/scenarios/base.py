@@ -18,6 +18,7 @@ from ..actors import BACKGROUND, COLLABORATOR, Actor, nominal_s, overlaps, sampl
 from ..config import SimConfig
 from ..geometry import Path
 from ..ground import SIDEWALK, GroundMap, Painter
+from ..kernels import active
 
 LANE = 3.5  # lane width (m)
 EXTRA_COMMIT = 6.0  # max seconds the expert extends its horizon to clear a commit zone
@@ -62,9 +63,11 @@ class Builder:
         self.t = np.arange(n + 1) * cfg.dt
         self.actors: list[Actor] = []
         self.poses: list[tuple] = []
+        self._others = None  # the placed non-ego actors' poses and sizes stacked (clear_of_others)
 
     def set_ego(self, ego: Actor, v_target: float) -> None:
         self.actors.insert(0, ego)
+        self._others = None
         s = nominal_s(ego.s0, ego.speed, v_target, len(self.t) - 1, self.cfg.dt)
         self.ego_s = s
         self.ego_nominal = ego.path.pose(s)
@@ -90,6 +93,15 @@ class Builder:
     def clear_of_others(self, a: Actor) -> bool:
         """No overlap (1 m gap lengthwise) with any placed non-ego actor during the window."""
         p = a.traj(self.t)
+        if active() == "numba":  # one compiled test against every placed actor at once: the same answer
+            if len(self.actors) < 2:
+                return True
+            if self._others is None:
+                others = self.actors[1:]
+                self._others = ([np.stack([pb[k] for pb in self.poses[1:]]) for k in range(3)],
+                                tuple(np.array([getattr(b, k) for b in others])[:, None] for k in ("length", "width")))
+            pb, dims = self._others
+            return not overlaps(p, (a.length, a.width), pb, dims, lon=0.75, lat=0.1)
         for b, pb in zip(self.actors[1:], self.poses[1:]):
             if overlaps(p, (a.length, a.width), pb, (b.length, b.width), lon=0.75, lat=0.1):
                 return False
@@ -98,6 +110,7 @@ class Builder:
     def add(self, a: Actor) -> int:
         self.actors.append(a)
         self.poses.append(a.traj(self.t))
+        self._others = None
         return len(self.actors) - 1
 
     def try_add(self, a: Actor) -> int | None:
@@ -109,6 +122,7 @@ class Builder:
     def remove_last(self) -> None:
         self.actors.pop()
         self.poses.pop()
+        self._others = None
 
     def kind(self, kinds, p=None) -> str:
         return str(kinds[self.rng.choice(len(kinds), p=p)])
