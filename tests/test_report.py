@@ -24,7 +24,7 @@ def test_tiny_multirun_and_report(tmp_path, data_cache):
     parts = [p.parent.relative_to(sweep).parts for p in runs]
     assert {"/".join(x[:4]) for x in parts} == {
         f"{m}/overtaking/p0.3/seed{s}" for m in ("a2maml", "single_agent") for s in (0, 1)}
-    assert len({x[4:] for x in parts}) == 1 and "data.train_trails=3" in parts[0][4]
+    assert len({x[4:] for x in parts}) == 1 and "data.train_trails-3" in parts[0][4]
     # one run lost: the report must say which
     next((sweep / "single_agent/overtaking/p0.3/seed1").rglob("metrics.json")).unlink()
     (sweep / "NOTES.md").write_text("Seed 1 of the single agent was lost on purpose.")
