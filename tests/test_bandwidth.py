@@ -55,6 +55,7 @@ def by_hand(name: str, out) -> torch.Tensor:
         "v2vnet": link * (features + 3),  # + pose
         "v2x_vit": link * (features + 5),  # + pose, speed, timestamp
         "blind": link * (3 + 1 + M),  # pose, speed, availability flags
+        "where2comm": sel * D,  # vectors have no cells: each sent whole (a map's cells: tests/test_where2comm.py)
         "who2com": None if used is None else link * KEY + used.float() * features,
         "when2com": None if used is None else link * KEY + used.float() * features,
     }
@@ -62,7 +63,7 @@ def by_hand(name: str, out) -> torch.Tensor:
 
 
 HAND_COUNTED = ("a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both", "a2maml_oracle",
-                "single_agent", "v2vnet", "v2x_vit", "blind", "who2com", "when2com")
+                "single_agent", "v2vnet", "v2x_vit", "blind", "who2com", "when2com", "where2comm")
 
 
 def test_every_method_has_a_hand_count():

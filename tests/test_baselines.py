@@ -36,7 +36,7 @@ FIXED_SLOTS = {"a2maml_wo_bayesian", "a2maml_wo_both"}
 # Parameters that get no gradient by design, per method (name substring -> why).
 NO_GRADIENT_BY_DESIGN = {
     name: {".head.log_var": "agent-level baselines use the encoders' mean feature only; u is never read"}
-    for name in ("v2vnet", "who2com", "when2com", "v2x_vit")
+    for name in ("v2vnet", "who2com", "when2com", "v2x_vit", "where2comm")
 }
 
 

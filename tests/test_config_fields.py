@@ -52,7 +52,9 @@ ALTERNATIVE = {"threshold": lambda v: 0.5 if v < 0.5 else 0.1, "heads": lambda v
                "clean_pass_sources": lambda v: "all" if v != "all" else "needed",
                "selection_target": lambda v: "feature_error" if v != "feature_error" else "corrupted",
                # far below any flagged source's feature error (the two passes' statistics differ there)
-               "selection_error_threshold": lambda v: v * 1e-3}
+               "selection_error_threshold": lambda v: v * 1e-3,
+               # above confidence x request of an untrained probe (about 0.25 everywhere): cells are then kept back
+               "confidence_threshold": lambda v: 0.3 if v < 0.3 else 0.01}
 
 
 def other_value(name: str, value):

@@ -5,6 +5,7 @@ from . import v2vnet  # noqa: F401
 from . import who2com  # noqa: F401
 from . import when2com  # noqa: F401
 from . import v2x_vit  # noqa: F401
+from . import where2comm  # noqa: F401
 from . import blind  # noqa: F401  (the sensor-blind control)
 
 # methods that read ground truth by design (diagnostics, upper bounds): never competitors

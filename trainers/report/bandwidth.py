@@ -20,7 +20,7 @@ from a2maml.metrics import BYTES_PER_FRAME
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
 CURVE_METHOD, ACCEPT_ALL, SINGLE, ORACLE = "a2maml", "a2maml_wo_selection", "single_agent", "a2maml_oracle"
-POINT_METHODS = (ACCEPT_ALL, "v2vnet", "v2x_vit", "who2com", "when2com")
+POINT_METHODS = (ACCEPT_ALL, "v2vnet", "v2x_vit", "who2com", "when2com", "where2comm")
 TABLE_METHODS = (CURVE_METHOD, *POINT_METHODS, ORACLE)
 GAIN_LEVELS = (0.95, 0.98)  # shares of accept-all's AUROC gain over the single agent
 LOG2_RANGE = (4.0, 16.0)  # the fixed byte range of the area under the curve: 16 B to 64 KiB per frame

@@ -71,7 +71,7 @@ COOPERNAUT = {"Coopernaut's no-V2V": {"overtaking": (45, 36), "left_turn": (40, 
 
 
 TITLES = {"single_agent": "Single-Agent", "v2vnet": "V2VNet", "who2com": "Who2com", "when2com": "When2com",
-          "v2x_vit": "V2X-ViT", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
+          "v2x_vit": "V2X-ViT", "where2comm": "Where2comm", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
           "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both", "blind": "Sensor-blind",
           "a2maml_oracle": "Oracle selection (diagnostic: reads the corruption flags)"}
 
