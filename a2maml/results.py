@@ -105,3 +105,14 @@ def read_result(path: str | Path, required: dict | None = None) -> dict:
             raise ResultFileError(f"{path}: key {key!r} must be {kind.__name__}, got "
                                   f"{'nothing' if key not in data else json.dumps(value)[:60]}")
     return {k: float("nan") if v is None and k not in TEXT_KEYS | LIST_KEYS else v for k, v in data.items()}
+
+
+def run_results(root: str | Path):
+    """(path, metrics or the ResultFileError that refused it) of every ``metrics.json`` under ``root``,
+    in path order, each read with ``read_result`` and the run's coordinates required: the one walk
+    over a sweep that the report, the paired comparison and the metadata control share."""
+    for path in sorted(Path(root).rglob("metrics.json")):
+        try:
+            yield path, read_result(path, required=COORDINATES)
+        except ResultFileError as err:
+            yield path, err

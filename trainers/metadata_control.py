@@ -30,7 +30,7 @@ from a2maml.data.sources import load_data
 from a2maml.distributed import cpu_threads
 from a2maml.identity import coordinates, git_commit
 from a2maml.metrics import json_metrics
-from a2maml.results import COORDINATES, ResultFileError, read_result, write_atomic
+from a2maml.results import ResultFileError, run_results, write_atomic
 from trainers.cli import one_line_errors
 from trainers.experiment import run_config
 
@@ -44,11 +44,9 @@ def dataset_groups(root: Path, overrides: list[str]) -> dict[str, list[tuple[Pat
     """The finished runs under ``root`` grouped by the dataset their config generates:
     {key: [(run dir, metrics.json, config)]}; a run whose metrics.json cannot be read is skipped."""
     groups: dict[str, list] = {}
-    for path in sorted(Path(root).rglob("metrics.json")):
-        try:
-            metrics = read_result(path, required=COORDINATES)
-        except ResultFileError as err:
-            log.warning("%s; skipped", err)
+    for path, metrics in run_results(root):
+        if isinstance(metrics, ResultFileError):
+            log.warning("%s; skipped", metrics)
             continue
         cfg = run_config(path.parent, overrides)
         key = json.dumps({"scenario": str(cfg.scenario.name), "sim": _plain(cfg.scenario.sim),

@@ -33,7 +33,8 @@ import torch
 from a2maml import contract as C
 from a2maml.data.storage import iterate_batches
 from a2maml.evaluation import TEST_STREAM, VAL_STREAM
-from a2maml.results import COORDINATES, ResultFileError, read_result, write_atomic
+from a2maml.identity import RunKey
+from a2maml.results import ResultFileError, run_results, write_atomic
 from trainers.checkpoint import CheckpointError
 from trainers.cli import cli_int, run_cli_args
 from trainers.experiment import load_run
@@ -48,15 +49,14 @@ _KEYS = ("sweep", "a", "b", "resamples", "seed", "out")
 def finished_runs(sweep: Path, method: str) -> dict[tuple, Path]:
     """{(scenario, p, seed, dataset): run dir} of ``method``'s finished runs under ``sweep``."""
     runs = {}
-    for path in sorted(Path(sweep).rglob("metrics.json")):
-        try:
-            m = read_result(path, required=COORDINATES)
-        except ResultFileError as err:
-            log.warning("%s; that run is left out of the pairs", err)
+    for path, m in run_results(sweep):
+        if isinstance(m, ResultFileError):
+            log.warning("%s; that run is left out of the pairs", m)
             continue
         if m.get("method") != method:
             continue
-        key = (m["scenario"], float(m["p"]), int(m["seed"]), str(m.get("dataset", "")))
+        run = RunKey.of(m)
+        key = (run.scenario, run.p, run.seed, str(m.get("dataset", "")))
         if key in runs:
             raise SystemExit(f"a2maml-paired: two finished runs of {method} for scenario {key[0]}, p={key[1]}, "
                              f"seed {key[2]}: {runs[key].parent} and {path.parent}; point sweep= at one of them")

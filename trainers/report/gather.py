@@ -14,7 +14,7 @@ from a2maml.data.controls import CONTROL_PREFIX
 from a2maml.data.metadata_control import METADATA_FILE, METADATA_PREFIX
 from a2maml.identity import RunKey
 from a2maml.metrics import MATCHED_PREFIX
-from a2maml.results import COORDINATES, ResultFileError, read_json, read_result
+from a2maml.results import ResultFileError, read_json, read_result, run_results
 from trainers.report.paper import DRIVE_KEYS, DRIVE_RULE
 
 
@@ -26,11 +26,9 @@ def gather(root: Path, problems: list | None = None) -> list[dict]:
     run's other files and the other runs are read as usual."""
     problems = [] if problems is None else problems
     runs = []
-    for path in sorted(root.rglob("metrics.json")):
-        try:
-            m = read_result(path, required=COORDINATES)
-        except ResultFileError as err:
-            problems.append((path, str(err)))
+    for path, m in run_results(root):
+        if isinstance(m, ResultFileError):
+            problems.append((path, str(m)))
             for sibling in ("controls.json", METADATA_FILE, "drive.json"):  # listed too when damaged
                 _optional(path.with_name(sibling), problems)
             continue
