@@ -81,7 +81,8 @@ def active() -> str:
 
 class using:
     """``with using(backend):`` the simulator code called inside (scenario sampling, the expert,
-    the collision test) runs under ``backend``; ``Simulator`` enters its own in every call."""
+    the collision test, the poses) runs under ``backend``. ``Simulator.reset``, ``step`` and
+    ``expert_brake`` enter their simulator's; code called outside them runs under the default."""
 
     __slots__ = ("backend", "token")
 
