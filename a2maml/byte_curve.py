@@ -81,11 +81,19 @@ def learned_policy(method) -> S.SelectionPolicy | None:
     return next((m for m in inner.modules() if isinstance(m, S.SelectionPolicy)), None)
 
 
+def threshold_stage(method):
+    """The stage whose ``accept_threshold`` sets the model's operating point: A2MAML's learned policy
+    (its accept probability), or Where2comm's confidence map (confidence x request); None otherwise."""
+    inner = method.module if hasattr(method, "module") else method
+    return next((m for m in inner.modules() if hasattr(m, "accept_threshold") and isinstance(m, S.Stage)), None)
+
+
 @contextlib.contextmanager
 def accept_threshold(method, threshold: float):
     """Evaluate ``method`` accepting where pi_theta's accept probability exceeds ``threshold``
-    (instead of Eq. 5's argmax); restored on exit. ValueError without a learned policy."""
-    policy = learned_policy(method)
+    (instead of Eq. 5's argmax), or, for Where2comm, sending the cells whose confidence x request
+    exceeds it; restored on exit. ValueError without such a stage."""
+    policy = threshold_stage(method)
     if policy is None:
         raise ValueError(f"{type(method).__name__} has no learned selection policy to threshold")
     saved = policy.accept_threshold
@@ -127,7 +135,8 @@ def score_points(method, td: TensorDictBase, corruption: SensorCorruption | None
     inner = method.module if hasattr(method, "module") else method
     inner.eval()
     stages = list(inner.pipeline.module)
-    cut = next(i for i, st in enumerate(stages) if isinstance(st, S._SelectionBase))
+    # the first stage a setting changes: the selection (or Where2comm's cell choice); the encoders before it run once
+    cut = next(i for i, st in enumerate(stages) if isinstance(st, S._SelectionBase) or hasattr(st, "accept_threshold"))
     metrics = [EvalMetrics(inner.modalities) for _ in settings]
     for batch in iterate_batches(td, batch_size, shuffle=False):
         batch = (corruption(batch, stream=stream) if corruption is not None else batch).to(device)
@@ -154,8 +163,10 @@ def evaluate_byte_curve(method, val: TensorDictBase | None, test: TensorDictBase
     {} with ``eval.byte_curve`` off or for a model without a learned policy. The test and validation
     splits are each encoded once for all points (``score_points``)."""
     thresholds, budgets, bits = check_byte_curve(eval_cfg)
-    if learned_policy(method) is None:  # accept-all and the oracle: no policy to sweep, their messages to quantise
-        thresholds, budgets = [], []
+    if threshold_stage(method) is None:  # accept-all and the oracle: no policy to sweep, their messages to quantise
+        thresholds = []
+    if learned_policy(method) is None:  # a budget ranks by pi_theta's accept probability
+        budgets = []
     if not quantisable(method):
         bits = []
     settings = _settings(method, thresholds, budgets, bits)

@@ -61,3 +61,20 @@ def test_where2comm_needs_the_hazard_map_probe_for_its_confidence():
         build("where2comm", overrides=["method.hazard_map_weight=0"])
     with pytest.raises(ValueError, match="confidence_threshold must be in"):
         build("where2comm", overrides=["method.confidence_threshold=1.5"])
+
+
+def test_the_byte_curve_sweeps_where2comms_confidence_threshold():
+    from a2maml.byte_curve import evaluate_byte_curve
+
+    class Eval:
+        byte_curve, byte_curve_thresholds, byte_curve_budgets, byte_curve_bits = True, [0.0, 0.2, 0.999], [1], [8]
+
+    model = _model()
+    td = _batch()
+    out = evaluate_byte_curve(model, td, td, None, torch.device("cpu"), Eval)
+    sent = [out[f"curve_threshold{t:g}_bytes"] for t in (0.0, 0.2, 0.999)]
+    assert sent == sorted(sent, reverse=True) and sent[0] > sent[-1]
+    assert sent[-1] == pytest.approx(model.feature_sizes["rgb"] * 4 * 3)  # no cell: the camera vectors of 3 collaborators
+    assert not any(k.startswith("curve_budget") or k.startswith("curve_bits") for k in out)  # no policy to budget, no f and u
+    spatial = next(s for s in model.pipeline.module if type(s).__name__ == "SpatialConfidenceFusion")
+    assert spatial.accept_threshold is None  # restored

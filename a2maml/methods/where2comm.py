@@ -52,6 +52,8 @@ class SpatialConfidenceFusion(S.Stage):
             raise ValueError(f"method.confidence_threshold must be in [0, 1), got {threshold}")
         self.modalities, self.layout, self.threshold = list(modalities), dict(layout), float(threshold)
         self.__dict__["confidence"] = None  # attach_confidence
+        # evaluation only: another threshold for one point of the byte curve (a2maml/byte_curve.py)
+        self.accept_threshold: float | None = None
         width = {m: self.layout[m][0] for m in self.modalities}  # channels of a map, D of a vector
         self.query = nn.ModuleDict({m: nn.Linear(width[m], attention_dim, bias=False) for m in self.modalities})
         self.key = nn.ModuleDict({m: nn.Linear(width[m], attention_dim, bias=False) for m in self.modalities})
@@ -80,7 +82,8 @@ class SpatialConfidenceFusion(S.Stage):
         fm = f.view(b, a, c, h, w)
         with torch.no_grad():  # the selection takes no gradient (the probe learns from the hazard map loss)
             conf = torch.sigmoid(self.confidence(fm.flatten(0, 1).float())).view(b, a, h, w)
-        send = (conf * (1.0 - conf[:, :1]) > self.threshold) & source[..., None, None]
+        threshold = self.threshold if self.accept_threshold is None or self.training else self.accept_threshold
+        send = (conf * (1.0 - conf[:, :1]) > threshold) & source[..., None, None]
         send[:, 0] = source[:, 0, None, None]  # the ego holds its own map whole
         share = send.flatten(2).float().mean(-1)
         return fm.permute(0, 3, 4, 1, 2).reshape(b, h * w, a, c), send.permute(0, 2, 3, 1).reshape(b, h * w, a), share

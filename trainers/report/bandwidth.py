@@ -184,7 +184,11 @@ def _panel(ax, bw: dict, s: str, p: float, column: int, label: str) -> None:
         if quantised:
             ax.plot(*xy(quantised), marker="x", linestyle="none", color="C0", label="A2MAML, 8- and 4-bit f and u")
     for m in POINT_METHODS:
-        own = [pt for pt in bw.get((m, s, p), {}).get("points", []) if pt[0] == OWN]
+        points = bw.get((m, s, p), {}).get("points", [])
+        own = [pt for pt in points if pt[0] == OWN]
+        swept = [pt for pt in points if pt[0].startswith("threshold")]  # Where2comm's confidence threshold
+        if swept:
+            ax.plot(*xy(swept), marker=".", linestyle=":", label=f"{TITLES.get(m, m)} (threshold)")
         if own:
             ax.plot(*xy(own), marker="o", linestyle="none", label=TITLES.get(m, m))
     oracle = [pt for pt in bw.get((ORACLE, s, p), {}).get("points", []) if pt[0] == OWN]
