@@ -120,6 +120,7 @@ def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
         (d / "metrics.json").write_text(json.dumps(m))
         (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **gate}))  # evaluate added the gate later
     text = report(tmp_path, qualitative=False).read_text()
+    assert "| gate |" not in text, "the gated keys are not a held-out family of the per-family table"
     section = text.split("Behind the sensor health gate")[1].split("\n\n", 2)[1]
     row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
     assert row.startswith("| A2MAML | 0.800±0.000 / 0.780±0.000 | 0.750±0.000 / 0.740±0.000 | 0.700±0.000 / 0.720±0.000 |")

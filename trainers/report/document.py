@@ -13,7 +13,7 @@ from trainers.report.figures import noise_figure
 from trainers.report.filmstrip import sweep_filmstrips
 from trainers.report.gather import describe_job, expected_grid, gather, unfinished_jobs
 from trainers.report.robustness import robustness_sections
-from trainers.report.paper import ORACLES, SCENARIOS, SCENARIO_TITLES, TABLE1, TABLE2, TITLES
+from trainers.report.paper import BEYOND_PAPER, ORACLES, SCENARIOS, SCENARIO_TITLES, TABLE1, TABLE2, TITLES
 from trainers.report.tables import budget_table, closed_loop_table, controls_table, latex_table, method_table, \
     onset_table, pm, pose_error_table, uncertainty_table, visibility_table
 
@@ -61,7 +61,7 @@ def _header_sections(root: Path, out: Path, runs: list, agg: dict) -> list[str]:
     return lines
 
 
-SHOWN = TABLE1 + TABLE2[1:] + ORACLES  # the methods of the per-p tables beyond Tables 1 and 2
+SHOWN = TABLE1 + BEYOND_PAPER + TABLE2[1:] + ORACLES  # the methods of the per-p tables beyond Tables 1 and 2
 
 
 def _per_p_sections(agg: dict, runs: list) -> list[str]:

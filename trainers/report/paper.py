@@ -36,6 +36,8 @@ TABLE2 = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both
 
 # Diagnostics that read ground truth (a2maml.methods.ORACLE_METHODS): shown as upper bounds, never ranked
 ORACLES = ["a2maml_oracle"]
+# baselines beyond the paper's Table 1, shown in the per-p tables where a sweep has them
+BEYOND_PAPER = ["where2comm"]
 
 # the uncertainty token's separation of corrupted from clean collaborator sensors (a2maml/metrics.py)
 RHO_METRICS = ["rho_auroc_rgb", "rho_auroc_rgb_gaussian_noise", "rho_auroc_rgb_motion_blur", "rho_auroc_rgb_blackout",

@@ -80,7 +80,7 @@ def corruption_error(model: tuple | None, reference: tuple | None) -> float | No
 def _families(stats: dict, split: str) -> list[str]:
     pattern = re.compile(rf"heldout_{split}_(.+)_auroc")
     return sorted({m.group(1) for st in stats.values() for k in st if (m := pattern.fullmatch(k))
-                   and not m.group(1).startswith(("rho_", "matched", "accept"))})
+                   and not m.group(1).startswith(("rho_", "matched", "accept", "gate"))})
 
 
 def _mce(st: dict, ref: dict, families: list[str]) -> float | None:
