@@ -15,6 +15,9 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's package, not an installed one
+from a2maml.config import DIRNAME_ITEM_SEP, DIRNAME_KV_SEP  # noqa: E402
+
 # what may differ without a behaviour change: timings, the code's commit, the config's hash (a
 # renamed key changes it) and the dataset's path
 SKIP = {"commit", "wall_seconds", "train_frames_per_s", "fingerprint", "dataset"}
@@ -29,11 +32,21 @@ def undefined(x) -> bool:
 RESULT_FILES = ("metrics.json", "drive.json", "controls.json")
 
 
+def _renamed(part: str) -> str:
+    """A run directory's override part written as key=value,key=value, in today's spelling
+    (a2maml.config.DIRNAME_KV_SEP, DIRNAME_ITEM_SEP); other path parts unchanged."""
+    if "=" not in part:
+        return part
+    return DIRNAME_ITEM_SEP.join(item.replace("=", DIRNAME_KV_SEP, 1) for item in part.split(","))
+
+
 def compare(before: Path, after: Path) -> list[tuple[str, bool, str]]:
     rows = []
     for path in sorted(p for name in RESULT_FILES for p in before.rglob(name)):
         rel = path.relative_to(before)
         other = after / rel
+        if not other.is_file():  # a run directory named before overrides joined as key-value+key-value
+            other = after / Path(*(_renamed(part) for part in rel.parts))
         if not other.is_file():
             rows.append((str(rel), False, "missing after"))
             continue

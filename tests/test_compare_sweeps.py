@@ -10,8 +10,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "compare_sweeps.py"
 
 
-def _sweep(root: Path, auroc: float, collision: float, seconds: float) -> Path:
-    run = root / "a2maml" / "overtaking" / "p0.3" / "seed0" / "loop=dagger"
+def _sweep(root: Path, auroc: float, collision: float, seconds: float, overrides: str = "loop=dagger") -> Path:
+    run = root / "a2maml" / "overtaking" / "p0.3" / "seed0" / overrides
     run.mkdir(parents=True)
     (run / "metrics.json").write_text(json.dumps({"auroc": auroc, "adr": None, "seconds_fit": seconds,
                                                   "wall_seconds": seconds, "commit": str(seconds)}))
@@ -48,3 +48,10 @@ def test_a_new_metric_is_listed_and_a_vanished_one_fails(tmp_path):
     assert out.returncode == 0 and "1 new keys (new_metric" in out.stdout, out.stdout
     path.write_text(path.read_text().replace('"auroc": 0.8, ', ''))
     assert _compare(before, after).returncode == 1
+
+
+def test_a_run_directory_named_with_the_old_separators_finds_its_renamed_twin(tmp_path):
+    """Run directories once joined their overrides as key=value,key=value, now key-value+key-value."""
+    before = _sweep(tmp_path / "a", 0.8, 0.1, 1.0, "loop=dagger,trainer.epochs=3")
+    out = _compare(before, _sweep(tmp_path / "b", 0.8, 0.1, 2.0, "loop-dagger+trainer.epochs-3"))
+    assert out.returncode == 0 and "metrics.json | 2/2 values equal" in out.stdout, out.stdout
