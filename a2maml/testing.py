@@ -41,3 +41,12 @@ def random_batch(batch: int = 4, agents: int = 4, height: int = 32, width: int =
         },
         batch_size=[batch],
     )
+
+
+def nested_leaves(d: dict, prefix: tuple = ()):
+    """(key path, value) of every leaf of a nested dict (a simulator observation), depth first."""
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from nested_leaves(v, prefix + (k,))
+        else:
+            yield prefix + (k,), v

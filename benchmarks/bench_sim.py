@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 from a2maml.sim import SimConfig, make_sim  # noqa: E402
 from a2maml.sim.behaviour import BehaviourConfig, BehaviourPolicy  # noqa: E402
 from a2maml.sim.env import ENV_IDS  # noqa: E402
+from a2maml.testing import nested_leaves  # noqa: E402
 
 SCENARIOS = ("overtaking", "left_turn", "red_light")
 
@@ -110,12 +111,6 @@ def drive_trails(sim, seeds) -> tuple[int, float, float]:
     return n, time.perf_counter() - t0, t_step
 
 
-def leaves(d, prefix=()):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from leaves(v, prefix + (k,))
-        else:
-            yield prefix + (k,), v
 
 
 def same(a, b) -> bool:
@@ -136,7 +131,7 @@ def golden_compare(name: str, cfg: SimConfig, trails: int) -> tuple[int, dict]:
         state = {b: {"obs": o, "info": i} for b, (o, i) in ((b, s.reset(seed)) for b, s in sims.items())}
         while True:
             frames += 1
-            for (k, va), (_, vb) in zip(leaves(state["numpy"]), leaves(state["numba"])):
+            for (k, va), (_, vb) in zip(nested_leaves(state["numpy"]), nested_leaves(state["numba"])):
                 if not same(va, vb):
                     d = np.abs(np.asarray(va, np.float64) - np.asarray(vb, np.float64))
                     key = "/".join(k)

@@ -17,6 +17,7 @@ from a2maml.sim.behaviour import BehaviourConfig, BehaviourPolicy
 from a2maml.sim.geometry import Path, PathTable, boxes_overlap, boxes_overlap_any
 from a2maml.sim.ground import GroundMap
 from a2maml.sim.raycast import Boxes, SensorRig, _compilable
+from a2maml.testing import nested_leaves
 
 pytestmark = pytest.mark.skipif(not kernels.numba_available(), reason="numba does not import here")
 
@@ -122,12 +123,6 @@ def test_inputs_outside_the_compiled_types_take_the_numpy_reference():
 
 
 # ----------------------------------------------------------------------------------------------
-def leaves(d, prefix=()):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from leaves(v, prefix + (k,))
-        else:
-            yield prefix + (k,), v
 
 
 @pytest.mark.parametrize("name", ["overtaking", "left_turn", "red_light"])
@@ -142,7 +137,7 @@ def test_both_backends_step_byte_identical_trails(name):
         out = {b: s.reset(seed) for b, s in sims.items()}
         while True:
             (oa, ia), (ob, ib) = out["numpy"][-2:], out["numba"][-2:]
-            for (k, va), (_, vb) in zip(leaves({**oa, **ia}), leaves({**ob, **ib})):
+            for (k, va), (_, vb) in zip(nested_leaves({**oa, **ia}), nested_leaves({**ob, **ib})):
                 assert (same_bytes(va, vb) if isinstance(va, np.ndarray)
                         else va == vb or (va != va and vb != vb)), (seed, k)
             assert out["numpy"][:-2] == out["numba"][:-2]  # reward, terminated, truncated

@@ -12,17 +12,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from a2maml.sim import SCENARIOS, CameraConfig, LidarConfig, SimConfig, make_sim  # noqa: E402
 from a2maml.sim.raycast import GROUND_ID, Boxes, SensorRig  # noqa: E402
 from a2maml.sim.scenarios import check_config  # noqa: E402
+from a2maml.testing import nested_leaves  # noqa: E402
 
 NAMES = ["overtaking", "left_turn", "red_light"]
 SMALL = dict(episode_length=8, camera=CameraConfig(16, 16), lidar=LidarConfig(8, 32))
 
 
-def leaves(d, prefix=()):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from leaves(v, prefix + (k,))
-        else:
-            yield prefix + (k,), v
 
 
 def rollout(sim, seed, policy="expert"):
@@ -44,7 +39,7 @@ def test_determinism():
         fb, _ = rollout(b, 7)
         assert len(fa) == len(fb) == SMALL["episode_length"]
         for (oa, ia), (ob, ib) in zip(fa, fb):
-            for (ka, va), (kb, vb) in zip(leaves(oa), leaves(ob)):
+            for (ka, va), (kb, vb) in zip(nested_leaves(oa), nested_leaves(ob)):
                 assert ka == kb and np.array_equal(va, vb), (name, ka)
             assert ia["expert_brake"] == ib["expert_brake"]
             assert np.array_equal(ia["hazard_visible"], ib["hazard_visible"])
@@ -79,7 +74,7 @@ def test_shapes_dtypes_and_padding(name):
             assert ag["in_range"][:nv].all()
             assert np.all(ag["pose"][0] == 0)
             # padded slots are all zeros
-            for key, v in leaves(obs):
+            for key, v in nested_leaves(obs):
                 assert not np.any(v[nv:]), (key, nv)
             assert not np.any(info["hazard_visible"][nv:])
             # a missing modality is zeros
