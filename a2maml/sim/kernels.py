@@ -97,7 +97,7 @@ class using:
         _ACTIVE.reset(self.token)
 
 
-_INLINE = ("_crossed", "_nearest", "_u8", "_at")  # helpers inlined into the kernels that call them
+_INLINE = ("_crossed", "_nearest", "_hit", "_u8", "_at")  # helpers inlined into the kernels that call them
 _compiled = False
 _compile_lock = threading.Lock()
 
@@ -222,6 +222,16 @@ def _nearest(n, tin, tout, hgt, T, h0):
     return best, kb, top_b, dg
 
 
+def _hit(dbox, kb, dg, bid):
+    """(distance, hit id) of one ray: the nearest box where it comes before the ground, else the
+    ground where the ray falls, else the sky (raycast._vertical's choice)."""
+    if dbox < dg:
+        return dbox, bid[kb]
+    if np.isfinite(dg):
+        return dg, GROUND_ID
+    return dg, SKY_ID
+
+
 def _u8(v):
     """``np.clip(v, 0, 255).astype(np.uint8)`` of one float32."""
     v = v if v >= _F0 else _F0
@@ -264,14 +274,7 @@ def _cast(ax, ay, bx, by, cb, sb, dx, dy, cos_w, sin_w, own, has_rgb, has_lidar,
                 for h in range(H):
                     T = cam_tan[w, h]
                     dbox, kb, top, dg = _nearest(n, tin, tout, hgt, T, h0)
-                    box_first = dbox < dg
-                    dist = dbox if box_first else dg
-                    if box_first:
-                        hid = bid[kb]
-                    elif np.isfinite(dg):
-                        hid = GROUND_ID
-                    else:
-                        hid = SKY_ID
+                    dist, hid = _hit(dbox, kb, dg, bid)
                     if hid == SKY_ID:  # no fog on the sky (fog 0): its colour as it is
                         cam_id[a, h, w] = SKY_ID
                         for c in range(3):
@@ -312,14 +315,7 @@ def _cast(ax, ay, bx, by, cb, sb, dx, dy, cos_w, sin_w, own, has_rgb, has_lidar,
                 for c in range(C):
                     T = lidar_tan[c]
                     dbox, kb, top, dg = _nearest(n, tin, tout, hgt, T, h0)
-                    box_first = dbox < dg
-                    dist = dbox if box_first else dg
-                    if box_first:
-                        hid = bid[kb]
-                    elif np.isfinite(dg):
-                        hid = GROUND_ID
-                    else:
-                        hid = SKY_ID
+                    dist, hid = _hit(dbox, kb, dg, bid)
                     ok = np.isfinite(dist) and (dist * lidar_sec[c] <= max_range)
                     p = c * n_az + j
                     d = dist if ok else _F0
