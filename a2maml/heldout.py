@@ -162,16 +162,17 @@ def evaluate_heldout(method, val: TensorDictBase | None, test: TensorDictBase, c
 
 
 def evaluate_content_faults(method, splits: dict, corruption: SensorCorruption, device: torch.device, eval_cfg,
-                            threshold: float | None, amp: bool = False) -> dict:
-    """Each fault of ``eval.heldout_messages`` alone on top of the trained sensor corruption, per split."""
+                            threshold: float | None, amp: bool = False, gate=None) -> dict:
+    """Each fault of ``eval.heldout_messages`` alone on top of the trained sensor corruption, per split;
+    with a health ``gate``, the gate sees the faulted messages and the keys are ``..._gate_*``."""
     out = {}
     p, lag = float(setting(eval_cfg, "heldout_message_p")), int(setting(eval_cfg, "heldout_message_lag"))
     for kind in check_content_faults(setting(eval_cfg, "heldout_messages"), p, lag):
         for split, (td, stream) in splits.items():
             control = ContentFaults(td, kind, p, int(corruption.config.seed), stream, lag)
-            one = score_method(method, td, corruption, device, stream, amp=amp, control=control)
-            prefix = f"{MESSAGE_PREFIX[split]}_{kind}"
-            out.update(_prefixed(prefix, one.compute()))
+            one = score_method(method, td, corruption, device, stream, amp=amp, control=_chain(control, gate))
+            prefix = f"{MESSAGE_PREFIX[split]}_{kind}" + ("" if gate is None else f"_{HEALTH_PREFIX}")
+            out.update(_prefixed(prefix, one.compute(), None if gate is None else GATE_METRICS))
             out.update(_matched(prefix, one, threshold))
     return out
 
@@ -181,10 +182,12 @@ GATE_METRICS = ("auroc", "adr", "f1", "package_size_kib", "bytes_per_frame")
 
 
 def _chain(*controls):
-    """One control applying ``controls`` in order (a message fault, then the gate that sees its result)."""
+    """One control applying ``controls`` in order (a message fault, then the gate that sees its result);
+    None ones are skipped."""
     def apply(batch):
         for c in controls:
-            batch = c(batch)
+            if c is not None:
+                batch = c(batch)
         return batch
     return apply
 
@@ -222,11 +225,7 @@ def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | No
         if threshold is not None and "test" in scored:
             out.update(_matched(prefixes["test"], scored["test"], threshold))
     gate.records = None
-    if sets is not None and "test" in splits:
-        p, lag = float(setting(eval_cfg, "heldout_message_p")), int(setting(eval_cfg, "heldout_message_lag"))
-        td, stream = splits["test"]
-        for kind in check_content_faults(setting(eval_cfg, "heldout_messages"), p, lag):
-            content = ContentFaults(td, kind, p, int(corruption.config.seed), stream, lag)
-            one = score_method(method, td, corruption, device, stream, amp=amp, control=_chain(content, gate))
-            out.update(_prefixed(f"{MESSAGE_PREFIX['test']}_{kind}_{HEALTH_PREFIX}", one.compute(), GATE_METRICS))
+    if sets is not None and "test" in splits:  # the message faults behind the gate, test split
+        out.update(evaluate_content_faults(method, {"test": splits["test"]}, corruption, device, eval_cfg, None, amp,
+                                           gate=gate))
     return out
