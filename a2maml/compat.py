@@ -15,7 +15,7 @@ PUBLISHED_DEFAULTS = {
     "method.selection_supervision": 0.0, "method.clean_pass_norm": "own", "encoder.rgb.u_stats": False,
     "encoder.rgb.u_hidden": 0, "method.selection_supervision_balanced": False,
     "method.clean_pass_sources": "all", "method.selection_target": "corrupted",
-    "method.selection_error_threshold": 1.0,
+    "method.selection_error_threshold": 1.0, "method.train_budget": False,
     "corruption.message_p": 0.0,  # 0: no message is faulted (the message fault fields are then left out too)
     "corruption.severities": [1, 2, 3, 4, 5],  # the fault library's severities (the paper's types ignore them)
     "scenario.sim.lookout": False, "scenario.sim.lookout_always": False, "method.hazard_map_weight": 0.0,

@@ -101,3 +101,47 @@ def test_budget_ties_go_to_the_lower_slot_in_a_large_fleet():
     # 40 accepted collaborators with equal scores: the budget keeps slots 1..k, whatever the sort
     out = eq.budget_top_k(torch.ones(2, 41, 1), torch.zeros(2, 41, 1), 5)
     assert out[:, 1:, 0].nonzero()[:, 1].tolist() == [0, 1, 2, 3, 4] * 2 and out[:, 0].sum() == 2
+
+
+def test_budget_per_frame_is_the_budget_of_each_frame_alone():
+    torch.manual_seed(0)
+    select = (torch.rand(6, 5, 2) > 0.3).float()
+    score = torch.randn(6, 5, 2)
+    k = torch.tensor([0, 1, 2, 3, 4, 1])
+    out = eq.budget_top_k(select, score, k)
+    for b in range(6):
+        assert out[b:b + 1].tolist() == eq.budget_top_k(select[b:b + 1], score[b:b + 1], int(k[b])).tolist()
+
+
+def test_gumbel_top_k_keeps_at_most_k_eligible_sources_and_equals_eq4_without_a_binding_budget():
+    torch.manual_seed(1)
+    logits = torch.randn(64, 4, 2, 2)
+    eligible = torch.rand(64, 4, 2) > 0.2
+    k = torch.randint(0, 4, (64,))
+    z = eq.gumbel_top_k_select(logits, 1.0, k, eligible)
+    kept = z[:, 1:].sum(1)  # [B, M] collaborators kept per frame and modality
+    assert bool((kept <= k[:, None]).all()) and bool((z[~eligible] == 0).all())
+    # K = A-1 (every collaborator) binds nothing: Eq. 4's decision for the same noise draw
+    torch.manual_seed(2)
+    free = eq.gumbel_top_k_select(logits, 1.0, torch.full((64,), 3), eligible)
+    torch.manual_seed(2)
+    assert free.tolist() == (eq.select(logits, 1.0, training=True) * eligible).tolist()
+    # the budget keeps the largest perturbed margins: a source with a far higher accept logit
+    # than the others is the one kept under K = 1 whatever the noise
+    strong = torch.zeros(1, 4, 1, 2)
+    strong[0, 2, 0, 1] = 30.0
+    strong[0, 1:, 0, 1] += 10.0  # every collaborator is accepted
+    one = eq.gumbel_top_k_select(strong, 1.0, torch.tensor([1]), torch.ones(1, 4, 1, dtype=torch.bool))
+    assert one[0, :, 0].tolist() == [1.0, 0.0, 1.0, 0.0]
+
+
+def test_gumbel_top_k_gradient_reaches_only_the_kept_sources():
+    logits = torch.zeros(1, 4, 1, 2)
+    logits[0, 1:, 0, 1] = torch.tensor([12.0, 10.0, 11.0])  # all accepted; ranked 1, 3, 2 (noise < 2 apart rarely)
+    logits.requires_grad_(True)
+    torch.manual_seed(3)
+    z = eq.gumbel_top_k_select(logits, 1.0, torch.tensor([2]), torch.ones(1, 4, 1, dtype=torch.bool))
+    z.sum().backward()
+    kept = z[0, 1:, 0] > 0
+    grad = logits.grad[0, 1:, 0].abs().sum(-1)
+    assert int(kept.sum()) == 2 and bool((grad[~kept] == 0).all()) and bool((grad[kept] > 0).all())

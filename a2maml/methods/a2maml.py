@@ -51,6 +51,11 @@ class A2MAMLConfig(MethodConfig):
     # moved by the corruption beyond selection_error_threshold x the clean spread ("feature_error")
     selection_target: str = "corrupted"
     selection_error_threshold: float = 1.0
+    # train under sampled bandwidth budgets: each training frame keeps at most K collaborators per
+    # modality, K drawn uniformly from 0 .. A-1, by a Gumbel top-k sample of pi_theta
+    # (eq.gumbel_top_k_select), so one model serves every budget of the byte curve; without a
+    # learned policy (accept-all, the oracle, the single agent) there is nothing to budget
+    train_budget: bool = False
 
 
 class A2MAML(Method):
@@ -75,7 +80,8 @@ class A2MAML(Method):
             elif cfg.selection_oracle:
                 selector = S.OracleSelection(mods)
             elif cfg.selection:
-                selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality)
+                selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality,
+                                             train_budget=cfg.train_budget)
             else:
                 selector = S.AcceptAll(mods)
             aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion
@@ -148,5 +154,5 @@ class A2MAML(Method):
 
 
 for _name in ("a2maml", "single_agent", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both",
-              "a2maml_oracle"):
+              "a2maml_oracle", "a2maml_budget"):
     register_method(_name, A2MAMLConfig)(A2MAML)

@@ -35,20 +35,41 @@ def select(logits: torch.Tensor, tau: float, training: bool) -> torch.Tensor:
     return (logits[..., 1] > logits[..., 0]).to(logits.dtype)
 
 
-def budget_top_k(select: torch.Tensor, score: torch.Tensor, k: int) -> torch.Tensor:
-    """A bandwidth budget on a selection (evaluation only): per frame and modality, of
-    the collaborators Z accepts (agents 1.., [B, A, M]) keep the ``k`` with the highest ``score``;
-    the ego's row is its own data and is kept as it is. Per modality, so every ranking spends the
-    same bytes (a LiDAR map weighs far more than a camera vector) and scores are only compared
-    within a modality (an image's u and a point cloud's u have different scales). Ties go to the
-    lower agent slot."""
+def budget_top_k(select: torch.Tensor, score: torch.Tensor, k) -> torch.Tensor:
+    """A bandwidth budget on a selection: per frame and modality, of the collaborators Z accepts
+    (agents 1.., [B, A, M]) keep the ``k`` with the highest ``score``; the ego's row is its own data
+    and is kept as it is. ``k`` is one int for the batch (an evaluation's budget) or a tensor [B],
+    one per frame (training under sampled budgets, ``gumbel_top_k_select``). Per modality, so every
+    ranking spends the same bytes (a LiDAR map weighs far more than a camera vector) and scores
+    are only compared within a modality (an image's u and a point cloud's u have different
+    scales). Ties go to the lower agent slot. Kept entries keep their value, straight-through
+    gradient included."""
     collab, score = select[:, 1:], score[:, 1:]
-    if collab.shape[1] <= k:
+    if not torch.is_tensor(k) and collab.shape[1] <= int(k):
         return select
     ranked = torch.where(collab > 0, score.float(), torch.full_like(score.float(), -torch.inf))
     order = torch.argsort(ranked, dim=1, descending=True, stable=True)
-    keep = torch.zeros_like(ranked, dtype=torch.bool).scatter_(1, order[:, :k], True)
+    slots = torch.arange(collab.shape[1], device=order.device).view(1, -1, 1).expand_as(order)
+    position = torch.empty_like(order).scatter_(1, order, slots)  # each entry's place in its ranking
+    limit = torch.as_tensor(k, device=order.device).view(-1, 1, 1)
+    keep = position < limit
     return torch.cat([select[:, :1], collab * keep.to(collab.dtype)], dim=1)
+
+
+def gumbel_top_k_select(logits: torch.Tensor, tau: float, k: torch.Tensor, eligible: torch.Tensor) -> torch.Tensor:
+    """Eq. 4-5 under a budget, for training (``method.train_budget``; not in the paper): the accept
+    decision Z [B, A, M] of ``select`` (Gumbel-softmax straight through, the same noise draw as
+    ``F.gumbel_softmax``) on the ``eligible`` sources [B, A, M], of which at most ``k[b]``
+    collaborators per frame and modality are kept,
+    those with the largest perturbed accept margin (l_1 + g_1) - (l_0 + g_0). Ranking by the
+    perturbed logits is the Gumbel top-k trick, a sample of k sources without replacement from
+    pi_theta (Kool et al., 2019), so the model trains on the subsets an evaluation budget keeps."""
+    gumbels = -torch.empty_like(logits).exponential_().log()
+    perturbed = logits + gumbels
+    soft = (perturbed / tau).softmax(-1)[..., 1]
+    hard = (perturbed[..., 1] > perturbed[..., 0]).to(soft.dtype)
+    z = (hard - soft.detach() + soft) * eligible.to(soft.dtype)
+    return budget_top_k(z, perturbed[..., 1] - perturbed[..., 0], k)
 
 
 def inverse_variance_fusion(f: torch.Tensor, u: torch.Tensor, z: torch.Tensor, bound: float):

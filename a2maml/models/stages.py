@@ -271,8 +271,12 @@ class SelectionPolicy(_SelectionBase):
     evaluation: Z = argmax(l), no noise (deterministic).
     """
 
-    def __init__(self, modalities: Sequence[str], hidden: int = 16, tau: float = 1.0, per_modality: bool = True):
+    def __init__(self, modalities: Sequence[str], hidden: int = 16, tau: float = 1.0, per_modality: bool = True,
+                 train_budget: bool = False):
         super().__init__(modalities)
+        # training under a budget (method.train_budget): each frame draws K uniformly from 0 .. A-1
+        # (A-1: every collaborator, no budget) and keeps the K sources of a Gumbel top-k sample
+        self.train_budget = train_budget
         groups = len(self.modalities) if per_modality else 1
         self.per_modality = per_modality
         self.tau = tau
@@ -299,6 +303,10 @@ class SelectionPolicy(_SelectionBase):
             z = eligible(td, self.modalities).to(prob.dtype)
         elif self.accept_threshold is not None and not self.training:  # a point of the byte curve
             z = (prob > self.accept_threshold).to(prob.dtype) * eligible(td, self.modalities)
+        elif self.training and self.train_budget:
+            b, a = rho.shape[:2]
+            k = torch.randint(0, a, (b,), device=rho.device)
+            z = eq.gumbel_top_k_select(logits, self.tau, k, eligible(td, self.modalities))
         else:
             z = eq.select(logits, self.tau, self.training) * eligible(td, self.modalities)
         return self._write(td, _with_ego(z, td, self.modalities), prob)

@@ -24,5 +24,6 @@ clean_pass_sources: needed  # the clean pass encodes only the sources whose targ
 selection_target: corrupted  # what the supervision teaches to reject: "corrupted" (the corruption flags) or "feature_error" (the corruption moved f beyond selection_error_threshold x the clean spread; docs/method.md)
 selection_error_threshold: 1.0  # feature_error's threshold, in units of the clean features' spread
 selection_supervision_balanced: false  # the supervision's clean and corrupted sources weigh half each, whatever p (docs/method.md)
+train_budget: false        # train under budgets: each frame keeps at most K collaborators per modality, K uniform in 0 .. A-1, by a Gumbel top-k sample of pi_theta (not in the paper; method=a2maml_budget, docs/method.md)
 selection_oracle: false    # diagnostic only: select by the ground-truth corruption flags (method=a2maml_oracle)
 fusion_dim: 64             # per-modality projection before concatenation into F
