@@ -8,12 +8,16 @@ model with a learned policy pi_theta (Eq. 3) the operating points are, with no r
 * ``threshold<t>``: accept a collaborator's modality where pi_theta's accept probability exceeds t
   (Eq. 5's argmax is t = 0.5); t = 0 accepts every eligible source, t = 1 none;
 * ``budget<K>``: at most K collaborators per modality and frame, the K with the highest accept
-  probability among those Eq. 5 accepted (``eval.budgets``'s machinery, rank ``policy``).
+  probability among those Eq. 5 accepted (``eval.budgets``'s machinery, rank ``policy``);
+* ``bits<b>``: f and u sent at b bits per value at the model's own selection, and
+  ``bits<b>_threshold<t>`` at each threshold t of ``eval.byte_curve_bits_thresholds``.
 
 Each point is scored on the validation split (for the validation-matched brake rate) and on the
 test split, each under its usual corruption stream; each split is corrupted and encoded once for
 all points, so a point costs less than one evaluation pass (``score_points``). It is written as
-``curve_<kind><value>_{auroc,matched_adr,bytes,log2_bytes}``. Models without a learned policy (the
+``curve_<kind><value>_{auroc,matched_adr,bytes,log2_bytes}``, with the validation split's
+``val_auroc`` and ``val_bytes``, on which an operating point is chosen (the report's "chosen on
+validation" table; the test numbers only report it). Models without a learned policy (the
 baselines, accept-all, the oracle) are points of the figure: their own test metrics.
 """
 from __future__ import annotations
@@ -34,18 +38,26 @@ from .models import stages as S
 
 CURVE_PREFIX = "curve"
 CURVE_KINDS = ("threshold", "budget", "bits")
-CURVE_METRICS = ("auroc", f"{MATCHED_PREFIX}_adr", "bytes", "log2_bytes")
+CURVE_METRICS = ("auroc", f"{MATCHED_PREFIX}_adr", "bytes", "log2_bytes", "val_auroc", "val_bytes")
 # the defaults of eval.byte_curve_thresholds and eval.byte_curve_budgets (a2maml/config.py)
 DEFAULT_THRESHOLDS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.98, 1.0)
 DEFAULT_BUDGETS = (0, 1, 2)
 DEFAULT_BITS = (8, 4)
+# the thresholds at which quantised messages are scored too (eval.byte_curve_bits_thresholds)
+DEFAULT_BITS_THRESHOLDS = (0.0, 0.2, 0.5, 0.8, 0.9)
 
 
-def curve_prefix(kind: str, value) -> str:
-    """``curve_threshold0.5``, ``curve_budget1``: the metrics.json prefix of one point."""
+def curve_prefix(kind: str, value, threshold: float | None = None) -> str:
+    """``curve_threshold0.5``, ``curve_budget1``, ``curve_bits8``, ``curve_bits8_threshold0.2``: the
+    metrics.json prefix of one point (``threshold`` only for quantised messages)."""
     if kind not in CURVE_KINDS:
         raise ValueError(f"a curve point is one of {CURVE_KINDS}, got {kind!r}")
-    return f"{CURVE_PREFIX}_{kind}{float(value):g}" if kind == "threshold" else f"{CURVE_PREFIX}_{kind}{int(value)}"
+    if threshold is not None and kind != "bits":
+        raise ValueError("only a quantised point (kind 'bits') takes a threshold beside its value")
+    if kind == "threshold":
+        return f"{CURVE_PREFIX}_{kind}{float(value):g}"
+    at = "" if threshold is None else f"_threshold{float(threshold):g}"
+    return f"{CURVE_PREFIX}_{kind}{int(value)}{at}"
 
 
 def quantisable(method) -> bool:
@@ -56,9 +68,11 @@ def quantisable(method) -> bool:
 
 def check_byte_curve(eval_cfg) -> tuple[list[float], list[int], list[int]]:
     """``eval.byte_curve_thresholds``, ``eval.byte_curve_budgets`` and ``eval.byte_curve_bits`` checked
-    (before anything is trained); ([], [], []) with ``eval.byte_curve`` off."""
+    (before anything is trained); ([], [], []) with ``eval.byte_curve`` off. ``bits_thresholds``
+    checks ``eval.byte_curve_bits_thresholds``."""
     if not bool(getattr(eval_cfg, "byte_curve", False)):
         return [], [], []
+    bits_thresholds(eval_cfg)
     thresholds = [float(t) for t in getattr(eval_cfg, "byte_curve_thresholds", DEFAULT_THRESHOLDS)]
     budgets = [int(b) for b in getattr(eval_cfg, "byte_curve_budgets", DEFAULT_BUDGETS)]
     bits = [int(b) for b in getattr(eval_cfg, "byte_curve_bits", DEFAULT_BITS)]
@@ -73,6 +87,15 @@ def check_byte_curve(eval_cfg) -> tuple[list[float], list[int], list[int]]:
         raise ValueError("eval.byte_curve=true with no threshold, no budget and no bit width: give "
                          "byte_curve_thresholds, byte_curve_budgets or byte_curve_bits")
     return thresholds, budgets, bits
+
+
+def bits_thresholds(eval_cfg) -> list[float]:
+    """``eval.byte_curve_bits_thresholds`` checked: accept probabilities in [0, 1]."""
+    values = [float(t) for t in getattr(eval_cfg, "byte_curve_bits_thresholds", DEFAULT_BITS_THRESHOLDS)]
+    bad = [t for t in values if not 0.0 <= t <= 1.0]
+    if bad:
+        raise ValueError(f"eval.byte_curve_bits_thresholds are accept probabilities in [0, 1], got {bad}")
+    return values
 
 
 def learned_policy(method) -> S.SelectionPolicy | None:
@@ -117,12 +140,20 @@ def curve_point(method, val: TensorDictBase | None, test: TensorDictBase, corrup
             "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME]}
 
 
-def _settings(method, thresholds, budgets, bits=()) -> list[tuple[str, object]]:
-    """(prefix, context manager factory) of every point: thresholds, budgets, then bit widths."""
+@contextlib.contextmanager
+def _quantised_at(method, bits: int, threshold: float):
+    with message_precision(method, bits), accept_threshold(method, threshold):
+        yield method
+
+
+def _settings(method, thresholds, budgets, bits=(), bits_at=()) -> list[tuple[str, object]]:
+    """(prefix, context manager factory) of every point: thresholds, budgets, bit widths, then each
+    bit width at each threshold of ``bits_at``."""
     inner = method.module if hasattr(method, "module") else method
     return ([(curve_prefix("threshold", t), lambda t=t: accept_threshold(inner, t)) for t in thresholds]
             + [(curve_prefix("budget", k), lambda k=k: selection_budget(inner, k, "policy")) for k in budgets]
-            + [(curve_prefix("bits", b), lambda b=b: message_precision(inner, b)) for b in bits])
+            + [(curve_prefix("bits", b), lambda b=b: message_precision(inner, b)) for b in bits]
+            + [(curve_prefix("bits", b, t), lambda b=b, t=t: _quantised_at(inner, b, t)) for b in bits for t in bits_at])
 
 
 @torch.no_grad()
@@ -169,7 +200,9 @@ def evaluate_byte_curve(method, val: TensorDictBase | None, test: TensorDictBase
         budgets = []
     if not quantisable(method):
         bits = []
-    settings = _settings(method, thresholds, budgets, bits)
+    # quantised messages at other thresholds: for a model with a threshold to set
+    bits_at = bits_thresholds(eval_cfg) if thresholds else []
+    settings = _settings(method, thresholds, budgets, bits, bits_at)
     if not settings:
         return {}
     tests = score_points(method, test, corruption, device, settings, TEST_STREAM, amp=amp)
@@ -179,7 +212,9 @@ def evaluate_byte_curve(method, val: TensorDictBase | None, test: TensorDictBase
     for (prefix, _), scored, val_scored in zip(settings, tests, vals):
         metrics = scored.compute()
         matched = matched_metrics(val_scored, scored)
+        val_metrics = val_scored.compute() if val_scored is not None else {}
         point = {"auroc": metrics["auroc"], f"{MATCHED_PREFIX}_adr": matched.get(f"{MATCHED_PREFIX}_adr", math.nan),
-                 "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME]}
+                 "bytes": metrics[BYTES_PER_FRAME], "log2_bytes": metrics[LOG2_BYTES_PER_FRAME],
+                 "val_auroc": val_metrics.get("auroc", math.nan), "val_bytes": val_metrics.get(BYTES_PER_FRAME, math.nan)}
         out.update({f"{prefix}_{name}": v for name, v in point.items()})
     return out

@@ -17,8 +17,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from . import distributed
-from .byte_curve import DEFAULT_BITS as DEFAULT_CURVE_BITS, DEFAULT_BUDGETS as DEFAULT_CURVE_BUDGETS, \
-    DEFAULT_THRESHOLDS as DEFAULT_CURVE_THRESHOLDS
+from .byte_curve import DEFAULT_BITS as DEFAULT_CURVE_BITS, DEFAULT_BITS_THRESHOLDS as DEFAULT_CURVE_BITS_THRESHOLDS, \
+    DEFAULT_BUDGETS as DEFAULT_CURVE_BUDGETS, DEFAULT_THRESHOLDS as DEFAULT_CURVE_THRESHOLDS
 from .data.balance import BalanceConfig
 from .data.controls import CONTROLS
 from .data.corruption import CorruptionConfig
@@ -110,6 +110,8 @@ class EvalConfig:
     byte_curve_budgets: list[int] = field(default_factory=lambda: list(DEFAULT_CURVE_BUDGETS))
     # f and u quantised to each bit width (any method that sends them, learned policy or not)
     byte_curve_bits: list[int] = field(default_factory=lambda: list(DEFAULT_CURVE_BITS))
+    # ... and, for a model with a threshold to set, at each of these accept thresholds too
+    byte_curve_bits_thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_CURVE_BITS_THRESHOLDS))
     # the held-out fault protocol (a2maml/heldout.py, docs/corruption.md "Held-out faults"), opt-in:
     # the validation split under the heldout_val families, the test split under the heldout_test ones
     # (the same p, per agent and modality), each family at a severity of heldout_severities;

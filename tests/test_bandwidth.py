@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from a2maml import contract as C
-from a2maml.byte_curve import DEFAULT_THRESHOLDS, accept_threshold, check_byte_curve, curve_point, curve_prefix, \
-    evaluate_byte_curve
+from a2maml.byte_curve import CURVE_METRICS, DEFAULT_THRESHOLDS, accept_threshold, check_byte_curve, curve_point, \
+    curve_prefix, evaluate_byte_curve
 from a2maml.methods import METHODS
-from a2maml.methods.base import selection_budget
+from a2maml.methods.base import message_precision, selection_budget
 from a2maml.metrics import EvalMetrics
 from tests.test_baselines import TRAINED_AGENTS, VECTOR, batch, build, run
 
@@ -47,6 +47,7 @@ def by_hand(name: str, out) -> torch.Tensor:
     used = out.get((C.AGENTS, "link_used"), None)
     table = {
         "a2maml": link * M + sel * 2 * D,  # tokens, then f and u of each accepted modality
+        "a2maml_budget": link * M + sel * 2 * D,  # as A2MAML: the budget is a way of training
         "a2maml_wo_selection": sel * 2 * D,  # no policy, no tokens
         "a2maml_wo_bayesian": link * M + sel * D,  # concatenation: f only
         "a2maml_wo_both": sel * D,
@@ -62,7 +63,7 @@ def by_hand(name: str, out) -> torch.Tensor:
     return table[name] * BPV
 
 
-HAND_COUNTED = ("a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both", "a2maml_oracle",
+HAND_COUNTED = ("a2maml", "a2maml_budget", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both", "a2maml_oracle",
                 "single_agent", "v2vnet", "v2x_vit", "blind", "who2com", "when2com", "where2comm")
 
 
@@ -145,7 +146,7 @@ def test_the_curve_writes_one_point_per_setting():
     out = evaluate_byte_curve(model, td, td, None, torch.device("cpu"), Eval)
     assert sorted(out) == sorted(f"{curve_prefix(kind, v)}_{metric}" for kind, vs in (("threshold", [0.0, 0.5, 1.0]),
                                                                                          ("budget", [1, 0]))
-                                 for v in vs for metric in ("auroc", "matched_adr", "bytes", "log2_bytes"))
+                                 for v in vs for metric in CURVE_METRICS)
     bytes_ = [out[f"curve_threshold{t:g}_bytes"] for t in (0.0, 0.5, 1.0)]
     assert bytes_ == sorted(bytes_, reverse=True) and out["curve_budget1_bytes"] >= out["curve_budget0_bytes"]
     assert out["curve_threshold1_log2_bytes"] == pytest.approx(math.log2(out["curve_threshold1_bytes"]))
@@ -159,7 +160,33 @@ def test_the_curve_writes_one_point_per_setting():
     with selection_budget(model, 1, "policy"):
         full = curve_point(model, val, td, None, torch.device("cpu"))
     assert {k: out[f"curve_budget1_{k}"] for k in full} == pytest.approx(full, nan_ok=True)
+    # the validation numbers on which an operating point is chosen: the same pass on the validation split
+    for t in (0.0, 1.0):
+        with accept_threshold(model, t):
+            on_val = curve_point(model, None, val, None, torch.device("cpu"))
+        assert out[f"curve_threshold{t:g}_val_auroc"] == pytest.approx(on_val["auroc"], nan_ok=True)
+        assert out[f"curve_threshold{t:g}_val_bytes"] == pytest.approx(on_val["bytes"])
     assert evaluate_byte_curve(build("v2vnet", TRAINED_AGENTS, VECTOR), td, td, None, torch.device("cpu"), Eval) == {}
+
+
+def test_quantised_points_at_other_thresholds_compose_both_settings():
+    class Eval:
+        byte_curve, byte_curve_thresholds, byte_curve_budgets, byte_curve_bits = True, [0.0, 0.5], [], [8]
+        byte_curve_bits_thresholds = [0.0]
+
+    model = build("a2maml", TRAINED_AGENTS, VECTOR)
+    td = batch(16, TRAINED_AGENTS, seed=4, p_missing=0.0)
+    out = evaluate_byte_curve(model, td, td, None, torch.device("cpu"), Eval)
+    assert curve_prefix("bits", 8, 0.0) == "curve_bits8_threshold0"
+    with message_precision(model, 8), accept_threshold(model, 0.0):
+        both = curve_point(model, td, td, None, torch.device("cpu"))
+    assert {k: out[f"curve_bits8_threshold0_{k}"] for k in both} == pytest.approx(both, nan_ok=True)
+    assert out["curve_bits8_threshold0_bytes"] < out["curve_threshold0_bytes"] / 3  # a quarter, plus headers
+    with pytest.raises(ValueError, match="only a quantised point"):
+        curve_prefix("budget", 1, 0.5)
+    Eval.byte_curve_bits_thresholds = [2.0]
+    with pytest.raises(ValueError, match="eval.byte_curve_bits_thresholds"):
+        check_byte_curve(Eval)
 
 
 def test_the_curve_is_off_by_default_and_checks_its_settings():
@@ -310,3 +337,50 @@ def test_the_report_tabulates_quantised_messages_against_float32():
     assert "8-bit: AUROC change, bytes (% of float32)" in rows[0] and "4-bit" in rows[0]
     (a2,) = [r for r in rows if "| A2MAML |" in r]
     assert "| 0.697 | 3,000 | -0.0020, 750 (25 %) | -0.0100, 375 (12 %) |" in a2
+
+
+def test_the_budget_trained_policy_is_compared_with_the_usual_one_seed_by_seed():
+    from trainers.report.bandwidth import area_under_curve, budget_training_rows, budget_training_table
+
+    runs = _synthetic_runs()
+    for r in [r for r in runs if r["method"] == "a2maml"]:
+        trained = dict(r, method="a2maml_budget", curve_budget0_auroc=0.65)  # better with no collaborator
+        trained.pop("curve_threshold0.9_auroc")  # a threshold point: not on the budget curve either way
+        runs.append(trained)
+    runs.append(dict(runs[-1], seed=7))  # no usual run at seed 7: no pair
+    (row,) = budget_training_rows(runs)
+    assert [pr["seed"] for pr in row["pairs"]] == [0, 1]
+    for pr, mid in zip(row["pairs"], ((2900.0, 0.696), (3100.0, 0.698))):
+        usual = area_under_curve([("budget0", 64.0, 0.62, None), ("threshold0.5", *mid, None)], 0.60)
+        trained = area_under_curve([("budget0", 64.0, 0.65, None), ("threshold0.5", *mid, None)], 0.60)
+        assert pr["usual"] == pytest.approx(usual) and pr["trained"] == pytest.approx(trained) and trained > usual
+    text = "\n".join(budget_training_table(runs))
+    assert "| 2 of 2 |" in text and "0.620 / 0.650" in text and "no budget: usual / trained" in text
+    assert budget_training_rows([r for r in runs if r["method"] != "a2maml"]) == []
+
+
+def test_the_operating_point_is_chosen_on_validation_and_only_scored_on_test():
+    from trainers.report.bandwidth import chosen_on_validation, chosen_on_validation_table
+
+    runs = _synthetic_runs()
+    for r in runs:
+        r["val_auroc"] = {"single_agent": 0.50, "a2maml_wo_selection": 0.60}.get(r["method"], 0.55)
+        if r["method"] == "a2maml":
+            # on validation the 500 B point reaches 98 % of the gain (0.598), on test it does not (0.68 of 0.70)
+            r.update({"curve_threshold0.9_val_auroc": 0.599, "curve_threshold0.9_val_bytes": 480.0,
+                      "curve_threshold0_val_auroc": 0.60, "curve_threshold0_val_bytes": 9000.0,
+                      "curve_threshold0.5_val_auroc": 0.58, "curve_threshold0.5_val_bytes": 2800.0,
+                      "curve_budget0_val_auroc": 0.52, "curve_budget0_val_bytes": 60.0})
+    rows = chosen_on_validation(runs)
+    assert [(r["seed"], r["setting"]) for r in rows] == [(0, "threshold0.9"), (1, "threshold0.9")]
+    assert rows[0]["gain_share"] == pytest.approx(0.8) and rows[0]["bytes_share"] == pytest.approx(0.05)
+    text = "\n".join(chosen_on_validation_table(runs))
+    assert "| 0 of 2 |" in text and "threshold0.9, 80 %, 5 %" in text
+    for r in runs:  # a test score never chooses: the best test point changes nothing
+        if r["method"] == "a2maml":
+            r["curve_threshold0.5_auroc"] = 0.75
+    assert [r["setting"] for r in chosen_on_validation(runs)] == ["threshold0.9", "threshold0.9"]
+    for r in runs:
+        if r["method"] == "a2maml":
+            r["curve_threshold0.9_val_auroc"] = 0.50
+    assert [r["setting"] for r in chosen_on_validation(runs)] == ["threshold0", "threshold0"]

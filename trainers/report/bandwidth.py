@@ -20,12 +20,17 @@ from a2maml.metrics import BYTES_PER_FRAME
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
 CURVE_METHOD, ACCEPT_ALL, SINGLE, ORACLE = "a2maml", "a2maml_wo_selection", "single_agent", "a2maml_oracle"
+BUDGET_TRAINED = "a2maml_budget"  # A2MAML trained under sampled budgets (method.train_budget): a second curve
+CURVE_METHODS = (CURVE_METHOD, BUDGET_TRAINED)
 POINT_METHODS = (ACCEPT_ALL, "v2vnet", "v2x_vit", "who2com", "when2com", "where2comm")
-TABLE_METHODS = (CURVE_METHOD, *POINT_METHODS, ORACLE)
+TABLE_METHODS = (*CURVE_METHODS, *POINT_METHODS, ORACLE)
+BUDGET_SETTING = re.compile(r"budget(\d+)")
 GAIN_LEVELS = (0.95, 0.98)  # shares of accept-all's AUROC gain over the single agent
 LOG2_RANGE = (4.0, 16.0)  # the fixed byte range of the area under the curve: 16 B to 64 KiB per frame
 OWN = "own"  # a run's own operating point (its test metrics)
-CURVE_KEY = re.compile(r"curve_((?:threshold|budget|bits)[0-9.e+-]+)_(auroc|matched_adr|bytes)")
+CURVE_KEY = re.compile(r"curve_((?:threshold|budget|bits)[0-9.e+-]+(?:_threshold[0-9.e+-]+)?)_"
+                       r"(val_auroc|val_bytes|auroc|matched_adr|bytes)")
+WIDTH = re.compile(r"bits(\d+)")  # a quantised point at the model's own selection
 QUANTISED = "bits"  # the settings of quantised messages: points beside the curve, not on it
 
 
@@ -34,8 +39,9 @@ def _finite(x) -> bool:
 
 
 def run_points(run: dict) -> dict[str, dict]:
-    """One run's operating points, setting -> {"bytes", "auroc", "matched_adr"}: its own (where it
-    has bytes_per_frame) and each point of its byte curve."""
+    """One run's operating points, setting -> {"bytes", "auroc", "matched_adr"} (and a curve point's
+    "val_auroc" and "val_bytes" where it has them): its own (where it has bytes_per_frame) and each
+    point of its byte curve."""
     points: dict[str, dict] = defaultdict(dict)
     for key, value in run.items():
         match = CURVE_KEY.fullmatch(key)
@@ -143,7 +149,7 @@ def bandwidth_table(bw: dict, p: float) -> list[str]:
 def bandwidth_figure(bw: dict, path: Path) -> bool:
     """fig_bandwidth.png: per p two rows (test AUROC, matched-rate ADR) by scenario against log2 bytes
     per frame; False (no figure) where no A2MAML curve exists."""
-    panels = sorted({(s, p) for (m, s, p), st in bw.items() if m == CURVE_METHOD and len(st["points"]) > 1},
+    panels = sorted({(s, p) for (m, s, p), st in bw.items() if m in CURVE_METHODS and len(st["points"]) > 1},
                     key=lambda sp: (sp[1], SCENARIOS.index(sp[0]) if sp[0] in SCENARIOS else 99))
     if not panels:
         return False
@@ -176,13 +182,16 @@ def _panel(ax, bw: dict, s: str, p: float, column: int, label: str) -> None:
         pts = sorted((log2_bytes(pt[1]), pt[column] * scale) for pt in points if pt[column] is not None and pt[1] > 0)
         return [x for x, _ in pts], [y for _, y in pts]
 
-    curve = bw.get((CURVE_METHOD, s, p))
-    if curve:
+    for style, method in zip(("-", "-."), CURVE_METHODS):
+        curve = bw.get((method, s, p))
+        if not curve:
+            continue
         swept = [pt for pt in curve["points"] if not pt[0].startswith(QUANTISED)]
-        ax.plot(*xy(swept), marker=".", label=f"{TITLES.get(CURVE_METHOD, CURVE_METHOD)} (curve)")
+        line, = ax.plot(*xy(swept), marker=".", linestyle=style, label=f"{TITLES.get(method, method)} (curve)")
         quantised = [pt for pt in curve["points"] if pt[0].startswith(QUANTISED)]
         if quantised:
-            ax.plot(*xy(quantised), marker="x", linestyle="none", color="C0", label="A2MAML, 8- and 4-bit f and u")
+            ax.plot(*xy(quantised), marker="x", linestyle="none", color=line.get_color(),
+                    label=f"{TITLES.get(method, method)}, 8- and 4-bit f and u")
     for m in POINT_METHODS:
         points = bw.get((m, s, p), {}).get("points", [])
         own = [pt for pt in points if pt[0] == OWN]
@@ -216,15 +225,15 @@ def _single_value(single, column: int):
 def quantisation_table(bw: dict, p: float) -> list[str]:
     """Per scenario, each method with quantised points: its float32 AUROC and bytes, and each bit
     width's AUROC change and share of the float32 bytes."""
-    widths = sorted({int(pt[0][len(QUANTISED):]) for st in bw.values() for pt in st["points"]
-                     if pt[0].startswith(QUANTISED)}, reverse=True)
+    widths = sorted({int(WIDTH.fullmatch(pt[0]).group(1)) for st in bw.values() for pt in st["points"]
+                     if WIDTH.fullmatch(pt[0])}, reverse=True)
     if not widths:
         return []
     head = ["scenario", "method", "float32 AUROC", "float32 bytes/frame",
             *(f"{b}-bit: AUROC change, bytes (% of float32)" for b in widths)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in SCENARIOS:
-        for m in (CURVE_METHOD, *POINT_METHODS):
+        for m in (*CURVE_METHODS, *POINT_METHODS):
             points = {pt[0]: pt for pt in bw.get((m, s, p), {}).get("points", [])}
             own = points.get(OWN)
             if own is None or not any(f"{QUANTISED}{b}" in points for b in widths):
@@ -235,6 +244,136 @@ def quantisation_table(bw: dict, p: float) -> list[str]:
                 cells.append("–" if pt is None else f"{pt[2] - own[2]:+.4f}, {pt[1]:,.0f} ({pt[1] / own[1] * 100:.0f} %)")
             lines.append(f"| {SCENARIO_TITLES[s]} | {TITLES.get(m, m)} | {own[2]:.3f} | {own[1]:,.0f} | " + " | ".join(cells) + " |")
     return lines if len(lines) > 2 else []
+
+
+UNBUDGETED = "threshold0.5"  # Eq. 5's argmax with no budget: the budget curve's last point
+
+
+def budget_curve(run: dict) -> list[tuple]:
+    """A run's budget curve as (setting, bytes, AUROC, matched ADR) points: each ``budget<K>`` and the
+    unbudgeted argmax (``threshold0.5``)."""
+    return [(k, v["bytes"], v["auroc"], v.get("matched_adr")) for k, v in run_points(run).items()
+            if BUDGET_SETTING.fullmatch(k) or k == UNBUDGETED]
+
+
+def budget_training_rows(runs: list[dict]) -> list[dict]:
+    """Per (scenario, p) with both, A2MAML trained as usual (its budgets met first at evaluation) against
+    A2MAML trained under budgets, paired by seed: the area under each one's budget curve (K = 0, 1, ..
+    and unbudgeted) over the fixed byte range, the single agent of the same seed as the floor
+    (the seeds' mean single agent where that seed's is missing), and the AUROC at each setting."""
+    by = defaultdict(dict)
+    for r in runs:
+        by[(r["method"], r["scenario"], grouped_p(r["p"]))][r.get("seed")] = r
+    rows = []
+    for (m, s, p), trained in sorted(by.items(), key=lambda kv: (kv[0][2], str(kv[0][1]))):
+        if m != BUDGET_TRAINED or (CURVE_METHOD, s, p) not in by:
+            continue
+        usual, single = by[(CURVE_METHOD, s, p)], by.get((SINGLE, s, p), {})
+        singles = [float(r["auroc"]) for r in single.values() if _finite(r.get("auroc"))]
+        pairs = []
+        for seed in sorted(set(usual) & set(trained), key=str):
+            a, b = budget_curve(usual[seed]), budget_curve(trained[seed])
+            floor = single.get(seed, {}).get("auroc")
+            floor = float(floor) if _finite(floor) else (statistics.mean(singles) if singles else None)
+            if len(a) < 2 or len(b) < 2 or floor is None:
+                continue
+            pairs.append({"seed": seed, "usual": area_under_curve(a, floor), "trained": area_under_curve(b, floor),
+                          "auroc": {"usual": {k: au for k, _, au, _ in a}, "trained": {k: au for k, _, au, _ in b}}})
+        if pairs:
+            rows.append({"scenario": s, "p": p, "pairs": pairs})
+    return rows
+
+
+def _setting_order(setting: str) -> tuple:
+    match = BUDGET_SETTING.fullmatch(setting)
+    return (0, int(match.group(1))) if match else (1, 0)
+
+
+def budget_training_table(runs: list[dict]) -> list[str]:
+    """The markdown of ``budget_training_rows`` ([] where no sweep has both)."""
+    rows = budget_training_rows(runs)
+    if not rows:
+        return []
+    settings = sorted({k for r in rows for pr in r["pairs"] for k in pr["auroc"]["usual"]}, key=_setting_order)
+    names = [f"K = {BUDGET_SETTING.fullmatch(k).group(1)}" if BUDGET_SETTING.fullmatch(k) else "no budget"
+             for k in settings]
+    lines = ["| scenario | p | seeds | area: usual / trained under budgets (paired difference) | trained >= usual | "
+             + " | ".join(f"AUROC {n}: usual / trained" for n in names) + " |", "|" + "---|" * (5 + len(names))]
+    for r in rows:
+        pairs = r["pairs"]
+        usual, trained = (statistics.mean(pr[k] for pr in pairs) for k in ("usual", "trained"))
+        wins = sum(pr["trained"] >= pr["usual"] for pr in pairs)
+        cells = []
+        for k in settings:
+            vals = [[pr["auroc"][w].get(k) for pr in pairs if pr["auroc"][w].get(k) is not None] for w in ("usual", "trained")]
+            cells.append(" / ".join(f"{statistics.mean(v):.3f}" if v else "–" for v in vals))
+        lines.append(f"| {SCENARIO_TITLES.get(r['scenario'], r['scenario'])} | {r['p']} | {len(pairs)} | "
+                     f"{usual:.4f} / {trained:.4f} ({trained - usual:+.4f}) | {wins} of {len(pairs)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def chosen_on_validation(runs: list[dict], level: float = GAIN_LEVELS[-1]) -> list[dict]:
+    """Per curve method, scenario, p and seed: the operating point chosen on the validation split,
+    the one with the fewest validation bytes per frame whose validation AUROC reaches ``level`` of
+    accept-all's validation gain over the single agent (both of the same seed), and what it scores
+    on the test split: its share of accept-all's test gain and of accept-all's test bytes. A seed
+    where no point reaches the level on validation chooses nothing (``setting`` None)."""
+    by = defaultdict(dict)
+    for r in runs:
+        by[(r["method"], r["scenario"], grouped_p(r["p"]))][r.get("seed")] = r
+    rows = []
+    for (m, s, p), seeds in sorted(by.items(), key=lambda kv: (kv[0][2], str(kv[0][1]), kv[0][0])):
+        if m not in CURVE_METHODS:
+            continue
+        single, accept = by.get((SINGLE, s, p), {}), by.get((ACCEPT_ALL, s, p), {})
+        for seed, run in sorted(seeds.items(), key=lambda kv: str(kv[0])):
+            ref_single, ref_accept = single.get(seed, {}), accept.get(seed, {})
+            need = ("val_auroc", "auroc")
+            if not all(_finite(ref.get(k)) for ref in (ref_single, ref_accept) for k in need) \
+                    or not _finite(ref_accept.get(BYTES_PER_FRAME)):
+                continue
+            val_gain = float(ref_accept["val_auroc"]) - float(ref_single["val_auroc"])
+            test_gain = float(ref_accept["auroc"]) - float(ref_single["auroc"])
+            if val_gain <= 0 or test_gain <= 0:
+                rows.append({"method": m, "scenario": s, "p": p, "seed": seed, "setting": None, "no_gain": True})
+                continue
+            target = float(ref_single["val_auroc"]) + level * val_gain
+            candidates = [(pt["val_bytes"], k, pt) for k, pt in run_points(run).items()
+                          if k != OWN and _finite(pt.get("val_auroc")) and _finite(pt.get("val_bytes"))
+                          and pt["val_auroc"] >= target]
+            row = {"method": m, "scenario": s, "p": p, "seed": seed, "setting": None, "no_gain": False}
+            if candidates:
+                _, setting, pt = min(candidates, key=lambda c: (c[0], c[1]))
+                row.update(setting=setting, gain_share=(pt["auroc"] - float(ref_single["auroc"])) / test_gain,
+                           bytes_share=pt["bytes"] / float(ref_accept[BYTES_PER_FRAME]), auroc=pt["auroc"])
+            rows.append(row)
+    return rows
+
+
+def chosen_on_validation_table(runs: list[dict], level: float = GAIN_LEVELS[-1], max_share: float = 0.3) -> list[str]:
+    """The markdown of ``chosen_on_validation``: per method, scenario and p, the seeds whose chosen
+    point reaches ``level`` of the test gain at ``max_share`` of accept-all's bytes or less, and each
+    seed's choice."""
+    groups = defaultdict(list)
+    for r in chosen_on_validation(runs, level):
+        groups[(r["method"], r["scenario"], r["p"])].append(r)
+    if not groups:
+        return []
+    lines = [f"| method | scenario | p | seeds at >= {level * 100:.0f} % of the test gain with <= {max_share * 100:.0f} % "
+             "of accept-all's bytes | each seed: point chosen on validation, share of the test gain, share of the bytes |",
+             "|---|---|---|---|---|"]
+    for (m, s, p), rows in groups.items():
+        ok = sum(1 for r in rows if r["setting"] and r["gain_share"] >= level and r["bytes_share"] <= max_share)
+        cells = []
+        for r in rows:
+            if r["no_gain"]:
+                cells.append(f"seed {r['seed']}: accept-all gains nothing")
+            elif r["setting"] is None:
+                cells.append(f"seed {r['seed']}: none reaches it on validation")
+            else:
+                cells.append(f"seed {r['seed']}: {r['setting']}, {r['gain_share'] * 100:.0f} %, {r['bytes_share'] * 100:.0f} %")
+        lines.append(f"| {TITLES.get(m, m)} | {SCENARIO_TITLES.get(s, s)} | {p} | {ok} of {len(rows)} | " + "; ".join(cells) + " |")
+    return lines
 
 
 def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
@@ -260,4 +399,21 @@ def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
             lines += [f"### Quantised messages, p = {p}", "", "f and u of every received source quantised per map "
                       "(its float32 minimum and maximum sent beside it), at each method's own selection; means over "
                       "seeds.", "", *quantised, ""]
+    chosen = chosen_on_validation_table(runs)
+    if chosen:
+        lines += ["### The operating point chosen on validation", "",
+                  "The table above reads the cheapest point that reaches a share of the gain off the test split. "
+                  "Here each seed's point is chosen on the validation split instead (the fewest validation bytes "
+                  f"whose validation AUROC reaches {GAIN_LEVELS[-1] * 100:.0f} % of accept-all's validation gain over "
+                  "the single agent, among every threshold, budget and bit width of its curve) and only then scored "
+                  "on the test split, against accept-all's float32 test bytes.", "", *chosen, ""]
+    trained = budget_training_table(runs)
+    if trained:
+        lines += ["### A policy trained for the budget", "",
+                  "A2MAML as usually trained, whose budgets K are first met at evaluation, against A2MAML trained "
+                  "under budgets (`method=a2maml_budget`: every training frame keeps at most K collaborators per "
+                  "modality, K uniform in 0 .. A-1, by a Gumbel top-k sample of the policy), paired by seed: the "
+                  "area under each one's budget curve (K = 0, 1, .. and no budget; test AUROC over log2 bytes "
+                  f"{LOG2_RANGE[0]:g}-{LOG2_RANGE[1]:g}, the same seed's single agent as the floor) and the test "
+                  "AUROC at each budget (means over the seeds).", "", *trained, ""]
     return lines

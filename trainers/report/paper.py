@@ -36,8 +36,8 @@ TABLE2 = ["a2maml", "a2maml_wo_selection", "a2maml_wo_bayesian", "a2maml_wo_both
 
 # Diagnostics that read ground truth (a2maml.methods.ORACLE_METHODS): shown as upper bounds, never ranked
 ORACLES = ["a2maml_oracle"]
-# baselines beyond the paper's Table 1, shown in the per-p tables where a sweep has them
-BEYOND_PAPER = ["where2comm"]
+# baselines and variants beyond the paper's tables, shown in the per-p tables where a sweep has them
+BEYOND_PAPER = ["where2comm", "a2maml_budget"]
 
 # the uncertainty token's separation of corrupted from clean collaborator sensors (a2maml/metrics.py)
 RHO_METRICS = ["rho_auroc_rgb", "rho_auroc_rgb_gaussian_noise", "rho_auroc_rgb_motion_blur", "rho_auroc_rgb_blackout",
@@ -75,6 +75,7 @@ COOPERNAUT = {"Coopernaut's no-V2V": {"overtaking": (45, 36), "left_turn": (40, 
 TITLES = {"single_agent": "Single-Agent", "v2vnet": "V2VNet", "who2com": "Who2com", "when2com": "When2com",
           "v2x_vit": "V2X-ViT", "where2comm": "Where2comm", "a2maml": "A2MAML", "a2maml_wo_selection": "w/o Active selection",
           "a2maml_wo_bayesian": "w/o Bayesian fusion", "a2maml_wo_both": "w/o both", "blind": "Sensor-blind",
+          "a2maml_budget": "A2MAML, trained under budgets",
           "a2maml_oracle": "Oracle selection (diagnostic: reads the corruption flags)"}
 
 # The paper's numbers (%, mean over 4 seeds), Tables 1 and 2: (ADR, EIR) per scenario, and PS (KB).
