@@ -26,7 +26,8 @@ AGENTS = 3
 SIZES = dict(height=16, width=16, points=64)
 NOT_IN_THE_MODEL = {"name": "the registry key, not a setting"}
 SELECTION_ONLY = ("policy_hidden", "policy_per_modality", "gumbel_tau", "comm_weight", "policy_warmup_epochs",
-                  "selection_supervision", "selection_supervision_balanced", "selection_target", "selection_error_threshold", "train_budget")
+                  "selection_supervision", "selection_supervision_balanced", "selection_target", "selection_error_threshold", "train_budget",
+                  "train_budget_share")
 # (method, field) -> why the field cannot change that method's model
 NO_EFFECT_BY_DESIGN = {
     **{(m, f): "selection is off in this method" for m in ("single_agent", "a2maml_wo_selection", "a2maml_wo_both")
@@ -45,6 +46,7 @@ NO_EFFECT_BY_DESIGN = {
     ("a2maml_oracle", "selection_target"): "the oracle has no learned policy to supervise",
     ("a2maml_oracle", "selection_error_threshold"): "the oracle has no learned policy to supervise",
     ("a2maml_oracle", "train_budget"): "the oracle's choice reads the corruption flags, not the policy's logits",
+    ("a2maml_oracle", "train_budget_share"): "the oracle's choice reads the corruption flags, not the policy's logits",
 }
 # another valid value for fields whose neighbours are not valid (heads must divide the width)
 ALTERNATIVE = {"threshold": lambda v: 0.5 if v < 0.5 else 0.1, "heads": lambda v: v // 2 if v > 1 else 2, "aggregation": lambda v: "max" if v != "max" else "mean",
@@ -117,7 +119,7 @@ def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
 
 # the base model of a method, and per field what else it needs (a pose code is for vector features)
 BASE = ("method.hazard_weight=0.2",)
-FIELD_BASE = {"pose_embedding": ("encoder/lidar=pointnet",), "selection_error_threshold": ("method.selection_target=feature_error",)}
+FIELD_BASE = {"train_budget_share": ("method.train_budget=true",), "pose_embedding": ("encoder/lidar=pointnet",), "selection_error_threshold": ("method.selection_target=feature_error",)}
 
 
 def check_effect(base, changed, no_effect_reason: str | None, what: str) -> None:

@@ -145,3 +145,29 @@ def test_gumbel_top_k_gradient_reaches_only_the_kept_sources():
     kept = z[0, 1:, 0] > 0
     grad = logits.grad[0, 1:, 0].abs().sum(-1)
     assert int(kept.sum()) == 2 and bool((grad[~kept] == 0).all()) and bool((grad[kept] > 0).all())
+
+
+def test_the_policy_trains_under_budgets_on_the_share_of_frames_it_is_given():
+    from a2maml import contract as C
+    from a2maml.models import stages as S
+    from a2maml.testing import random_batch
+
+    td = random_batch(batch=400, agents=4, height=8, width=8, points=16, p_missing=0.0, seed=3)
+    mods = list(C.MODALITIES)
+    for key in (C.VALID, C.IN_RANGE, *(C.available_key(m) for m in mods)):
+        td.set(key, torch.ones_like(td.get(key)))  # every collaborator eligible in every modality
+    for m in mods:
+        td.set(C.rho_key(m), torch.zeros(400, 4))
+    budgeted = {}
+    for share in (1.0, 0.5):
+        torch.manual_seed(0)
+        policy = S.SelectionPolicy(mods, train_budget=True, train_budget_share=share).train()
+        with torch.no_grad():
+            policy.b2.copy_(torch.tensor([[0.0, 30.0]]).repeat(len(mods), 1))  # every eligible source accepted
+        out = policy(td.clone())
+        kept = S.stack_keys(out, [C.select_key(m) for m in mods])[:, 1:].sum(1)  # [B, M]
+        budgeted[share] = float((kept < 3).float().mean())  # frames whose K < 3 collaborators bound
+    # K uniform in 0..3 binds 3 frames in 4; at share 0.5 half as many (400 frames: within 0.1)
+    assert abs(budgeted[1.0] - 0.75) < 0.1 and abs(budgeted[0.5] - 0.375) < 0.1
+    with pytest.raises(ValueError, match="method.train_budget_share"):
+        S.SelectionPolicy(mods, train_budget=True, train_budget_share=0.0)

@@ -56,6 +56,8 @@ class A2MAMLConfig(MethodConfig):
     # (eq.gumbel_top_k_select), so one model serves every budget of the byte curve; without a
     # learned policy (accept-all, the oracle, the single agent) there is nothing to budget
     train_budget: bool = False
+    # the share of training frames that draw a budget (the others have none), with train_budget
+    train_budget_share: float = 1.0
 
 
 class A2MAML(Method):
@@ -81,7 +83,7 @@ class A2MAML(Method):
                 selector = S.OracleSelection(mods)
             elif cfg.selection:
                 selector = S.SelectionPolicy(mods, cfg.policy_hidden, cfg.gumbel_tau, cfg.policy_per_modality,
-                                             train_budget=cfg.train_budget)
+                                             train_budget=cfg.train_budget, train_budget_share=cfg.train_budget_share)
             else:
                 selector = S.AcceptAll(mods)
             aggregate = (S.BayesianAggregation(mods, enc.log_var_bound) if cfg.bayesian_fusion

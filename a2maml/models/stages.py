@@ -272,11 +272,16 @@ class SelectionPolicy(_SelectionBase):
     """
 
     def __init__(self, modalities: Sequence[str], hidden: int = 16, tau: float = 1.0, per_modality: bool = True,
-                 train_budget: bool = False):
+                 train_budget: bool = False, train_budget_share: float = 1.0):
         super().__init__(modalities)
-        # training under a budget (method.train_budget): each frame draws K uniformly from 0 .. A-1
-        # (A-1: every collaborator, no budget) and keeps the K sources of a Gumbel top-k sample
+        # training under a budget (method.train_budget): a share of the frames each draws K uniformly
+        # from 0 .. A-1 (A-1: every collaborator, no budget) and keeps the K sources of a Gumbel top-k
+        # sample; the other frames have no budget
         self.train_budget = train_budget
+        if not 0.0 < float(train_budget_share) <= 1.0:
+            raise ValueError(f"method.train_budget_share is the share of training frames under a budget, in (0, 1], "
+                             f"got {train_budget_share!r}")
+        self.train_budget_share = float(train_budget_share)
         groups = len(self.modalities) if per_modality else 1
         self.per_modality = per_modality
         self.tau = tau
@@ -306,6 +311,8 @@ class SelectionPolicy(_SelectionBase):
         elif self.training and self.train_budget:
             b, a = rho.shape[:2]
             k = torch.randint(0, a, (b,), device=rho.device)
+            if self.train_budget_share < 1.0:  # the other frames: K = A-1, no budget
+                k = torch.where(torch.rand(b, device=rho.device) < self.train_budget_share, k, a - 1)
             z = eq.gumbel_top_k_select(logits, self.tau, k, eligible(td, self.modalities))
         else:
             z = eq.select(logits, self.tau, self.training) * eligible(td, self.modalities)

@@ -25,5 +25,6 @@ selection_target: corrupted  # what the supervision teaches to reject: "corrupte
 selection_error_threshold: 1.0  # feature_error's threshold, in units of the clean features' spread
 selection_supervision_balanced: false  # the supervision's clean and corrupted sources weigh half each, whatever p (docs/method.md)
 train_budget: false        # train under budgets: each frame keeps at most K collaborators per modality, K uniform in 0 .. A-1, by a Gumbel top-k sample of pi_theta (not in the paper; method=a2maml_budget, docs/method.md)
+train_budget_share: 1.0    # with train_budget: the share of training frames that draw a budget (the others have none)
 selection_oracle: false    # diagnostic only: select by the ground-truth corruption flags (method=a2maml_oracle)
 fusion_dim: 64             # per-modality projection before concatenation into F
