@@ -175,3 +175,24 @@ def test_report_has_the_robustness_table_with_the_corruption_error(tmp_path):
     assert "| 30±0 / 90±0 |" in rows["A2MAML"]
     assert "| A2MAML | stale | 0.790±0.000 | 0.800±0.000 |" in section and "| 40±0 / 95±0 |" in section
     assert "jpeg" in section and "(CE 0.78)" in section
+
+
+def test_the_bracket_gives_the_share_of_the_oracles_gap_the_selection_recovers():
+    from trainers.report.robustness import bracket_rows, bracket_table
+
+    def run(method, seed, trained, held):
+        return {"method": method, "scenario": "overtaking", "p": 0.5, "seed": seed, "auroc": trained,
+                "heldout_test_auroc": held}
+
+    runs = []
+    for seed in (0, 1):
+        runs += [run("single_agent", seed, 0.70, 0.65), run("a2maml_wo_selection", seed, 0.80, 0.70),
+                 run("a2maml_oracle", seed, 0.79, 0.80), run("a2maml", seed, 0.81, 0.77 + 0.02 * seed)]
+    runs.append(run("a2maml", 2, 0.99, 0.99))  # no bracket at seed 2: left out of the means
+    rows = {r["set"]: r for r in bracket_rows(runs, "overtaking", 0.5)}
+    assert sorted(rows) == ["test-held-out", "trained"] and rows["trained"]["seeds"] == 2
+    assert rows["trained"]["share"] is None  # the oracle is below accept-all: nothing to win
+    assert rows["test-held-out"]["share"] == pytest.approx(0.8)  # (0.78 - 0.70) / (0.80 - 0.70)
+    text = "\n".join(bracket_table(runs, "overtaking", 0.5))
+    assert "| test-held-out | 2 | 0.650 | 0.700 | 0.800 | 0.780 | +0.100 | 80 % |" in text
+    assert "nothing for a selection to win" in text and bracket_table(runs, "left_turn", 0.5) == []

@@ -26,6 +26,10 @@ HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
 CONTENT_KINDS = ("stale", "replay", "latency")
+# ROBOSAC's bracket of a selection: the ego alone, every source accepted, the oracle that drops
+# exactly the faulty ones, and the method; the method's share of the oracle's gap over accept-all
+BRACKET = (("ego only", "single_agent"), ("accept-all", "a2maml_wo_selection"),
+           ("oracle", "a2maml_oracle"), ("A2MAML", "a2maml"))
 
 
 def with_heldout_keys(runs: list[dict]) -> list[dict]:
@@ -179,10 +183,53 @@ def gate_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list
     return lines
 
 
+def bracket_rows(runs: list[dict], scenario: str, p: float) -> list[dict]:
+    """Per fault set (trained, val-held-out, test-held-out), over the seeds that have every member
+    of ``BRACKET``: each member's mean AUROC, and A2MAML's share of the oracle's gap over accept-all,
+    (A2MAML - accept-all) / (oracle - accept-all), where the oracle is above accept-all (None where it
+    is not: selection then has nothing to win)."""
+    by = defaultdict(dict)
+    for r in runs:
+        key = RunKey.of(r)
+        if key.scenario == scenario and key.group[2] == p:
+            by[key.method][key.seed] = r
+    rows = []
+    for name, pre in SETS:
+        seeds = set.intersection(*(set(s for s, r in by.get(m, {}).items() if _number(r.get(f"{pre}auroc")))
+                                   for _, m in BRACKET))
+        if not seeds:
+            continue
+        means = {m: statistics.mean(float(by[m][s][f"{pre}auroc"]) for s in seeds) for _, m in BRACKET}
+        gap = means["a2maml_oracle"] - means["a2maml_wo_selection"]
+        share = (means["a2maml"] - means["a2maml_wo_selection"]) / gap if gap > 0 else None
+        rows.append({"set": name, "seeds": len(seeds), "means": means, "gap": gap, "share": share})
+    return rows
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(float(x))
+
+
+def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
+    """The markdown of ``bracket_rows`` ([] where no seed has the whole bracket)."""
+    rows = bracket_rows(runs, scenario, p)
+    if not rows:
+        return []
+    lines = ["| faults | seeds | " + " | ".join(f"AUROC {n}" for n, _ in BRACKET)
+             + " | oracle - accept-all | A2MAML's share of that gap |", "|" + "---|" * (len(BRACKET) + 4)]
+    for r in rows:
+        share = (f"{r['share'] * 100:.0f} %" if r["share"] is not None
+                 else "oracle not above accept-all: nothing for a selection to win")
+        lines.append(f"| {r['set']} | {r['seeds']} | " + " | ".join(f"{r['means'][m]:.3f}" for _, m in BRACKET)
+                     + f" | {r['gap']:+.3f} | {share} |")
+    return lines
+
+
 def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
     """The report's robustness sections: per p and scenario, the held-out table, the per-family
     table and the message rows; nothing where no run has the held-out keys."""
-    stats = _stats(with_heldout_keys(runs))
+    runs = with_heldout_keys(runs)
+    stats = _stats(runs)
     ps = sorted({p for (_, _, p), st in stats.items() if "heldout_test_auroc" in st or "gate_auroc" in st or
                  any(k.startswith("message_") for k in st)})
     lines = []
@@ -192,6 +239,7 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
             families = family_table(stats, sc, p, methods)
             messages = message_rows(stats, sc, p, methods)
             gated = gate_table(stats, sc, p, methods)
+            bracket = bracket_table(runs, sc, p)
             if not (table or families or messages or gated):
                 continue
             lines += [f"## Robustness to unseen faults, {SCENARIO_TITLES[sc]}, p = {p} (eval.heldout; docs/corruption.md)",
@@ -203,6 +251,11 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
                       "alone); mCE = the mean CE over the families scored alone. Clean = the method's p = 0 run "
                       "where there is one.", ""]
             lines += table + ([""] if table else [])
+            if bracket:
+                lines += ["The selection's bracket (ROBOSAC's): the ego alone, accept-all, the oracle that drops "
+                          "exactly the faulty sources (it reads the corruption flags) and A2MAML, on the seeds that "
+                          "have all four; A2MAML's share of the oracle's gap over accept-all is what its selection "
+                          "recovers.", "", *bracket, ""]
             if families:
                 lines += ["Test AUROC per test-held-out family, each alone (CE against the single agent):", "",
                           *families, ""]
