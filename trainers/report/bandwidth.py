@@ -246,6 +246,10 @@ def quantisation_table(bw: dict, p: float) -> list[str]:
     return lines if len(lines) > 2 else []
 
 
+def _scenario_order(scenario: str) -> tuple:
+    return (SCENARIOS.index(scenario), "") if scenario in SCENARIOS else (len(SCENARIOS), str(scenario))
+
+
 UNBUDGETED = "threshold0.5"  # Eq. 5's argmax with no budget: the budget curve's last point
 
 
@@ -265,7 +269,7 @@ def budget_training_rows(runs: list[dict]) -> list[dict]:
     for r in runs:
         by[(r["method"], r["scenario"], grouped_p(r["p"]))][r.get("seed")] = r
     rows = []
-    for (m, s, p), trained in sorted(by.items(), key=lambda kv: (kv[0][2], str(kv[0][1]))):
+    for (m, s, p), trained in sorted(by.items(), key=lambda kv: (kv[0][2], _scenario_order(kv[0][1]))):
         if m != BUDGET_TRAINED or (CURVE_METHOD, s, p) not in by:
             continue
         usual, single = by[(CURVE_METHOD, s, p)], by.get((SINGLE, s, p), {})
@@ -322,7 +326,7 @@ def chosen_on_validation(runs: list[dict], level: float = GAIN_LEVELS[-1]) -> li
     for r in runs:
         by[(r["method"], r["scenario"], grouped_p(r["p"]))][r.get("seed")] = r
     rows = []
-    for (m, s, p), seeds in sorted(by.items(), key=lambda kv: (kv[0][2], str(kv[0][1]), kv[0][0])):
+    for (m, s, p), seeds in sorted(by.items(), key=lambda kv: (kv[0][2], _scenario_order(kv[0][1]), kv[0][0])):
         if m not in CURVE_METHODS:
             continue
         single, accept = by.get((SINGLE, s, p), {}), by.get((ACCEPT_ALL, s, p), {})
