@@ -380,6 +380,13 @@ def chosen_on_validation_table(runs: list[dict], level: float = GAIN_LEVELS[-1],
     return lines
 
 
+def _subsection(heading: str, intro: str | None, table: list[str]) -> list[str]:
+    """A ``###`` subsection of the table with its introduction ([] without a table)."""
+    if not table:
+        return []
+    return [f"### {heading}", "", *([intro, ""] if intro else []), *table, ""]
+
+
 def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
     """The report's accuracy-per-byte section: the figure and, per p, the table ([] without a curve)."""
     bw = bandwidth_aggregate(runs)
@@ -395,29 +402,23 @@ def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
              "that many bytes (the single agent's below a method's cheapest point).", "",
              "![bandwidth](fig_bandwidth.png)", ""]
     for p in sorted({k[2] for k in bw}):
-        table = bandwidth_table(bw, p)
-        if table:
-            lines += [f"### Bytes to accept-all's gain, p = {p}", "", *table]
-        quantised = quantisation_table(bw, p)
-        if quantised:
-            lines += [f"### Quantised messages, p = {p}", "", "f and u of every received source quantised per map "
-                      "(its float32 minimum and maximum sent beside it), at each method's own selection; means over "
-                      "seeds.", "", *quantised, ""]
-    chosen = chosen_on_validation_table(runs)
-    if chosen:
-        lines += ["### The operating point chosen on validation", "",
-                  "The table above reads the cheapest point that reaches a share of the gain off the test split. "
-                  "Here each seed's point is chosen on the validation split instead (the fewest validation bytes "
-                  f"whose validation AUROC reaches {GAIN_LEVELS[-1] * 100:.0f} % of accept-all's validation gain over "
-                  "the single agent, among every threshold, budget and bit width of its curve) and only then scored "
-                  "on the test split, against accept-all's float32 test bytes.", "", *chosen, ""]
-    trained = budget_training_table(runs)
-    if trained:
-        lines += ["### A policy trained for the budget", "",
-                  "A2MAML as usually trained, whose budgets K are first met at evaluation, against A2MAML trained "
-                  "under budgets (`method=a2maml_budget`: every training frame keeps at most K collaborators per "
-                  "modality, K uniform in 0 .. A-1, by a Gumbel top-k sample of the policy), paired by seed: the "
-                  "area under each one's budget curve (K = 0, 1, .. and no budget; test AUROC over log2 bytes "
-                  f"{LOG2_RANGE[0]:g}-{LOG2_RANGE[1]:g}, the same seed's single agent as the floor) and the test "
-                  "AUROC at each budget (means over the seeds).", "", *trained, ""]
+        lines += _subsection(f"Bytes to accept-all's gain, p = {p}", None, bandwidth_table(bw, p))
+        lines += _subsection(f"Quantised messages, p = {p}", "f and u of every received source quantised per map "
+                             "(its float32 minimum and maximum sent beside it), at each method's own selection; "
+                             "means over seeds.", quantisation_table(bw, p))
+    lines += _subsection("The operating point chosen on validation",
+                         "The table above reads the cheapest point that reaches a share of the gain off the test "
+                         "split. Here each seed's point is chosen on the validation split instead (the fewest "
+                         f"validation bytes whose validation AUROC reaches {GAIN_LEVELS[-1] * 100:.0f} % of accept-all's "
+                         "validation gain over the single agent, among every threshold, budget and bit width of its "
+                         "curve) and only then scored on the test split, against accept-all's float32 test bytes.",
+                         chosen_on_validation_table(runs))
+    lines += _subsection("A policy trained for the budget",
+                         "A2MAML as usually trained, whose budgets K are first met at evaluation, against A2MAML "
+                         "trained under budgets (`method=a2maml_budget`: every training frame keeps at most K "
+                         "collaborators per modality, K uniform in 0 .. A-1, by a Gumbel top-k sample of the "
+                         "policy), paired by seed: the area under each one's budget curve (K = 0, 1, .. and no "
+                         f"budget; test AUROC over log2 bytes {LOG2_RANGE[0]:g}-{LOG2_RANGE[1]:g}, the same seed's "
+                         "single agent as the floor) and the test AUROC at each budget (means over the seeds).",
+                         budget_training_table(runs))
     return lines
