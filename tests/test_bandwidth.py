@@ -384,3 +384,13 @@ def test_the_operating_point_is_chosen_on_validation_and_only_scored_on_test():
         if r["method"] == "a2maml":
             r["curve_threshold0.9_val_auroc"] = 0.50
     assert [r["setting"] for r in chosen_on_validation(runs)] == ["threshold0", "threshold0"]
+
+
+def test_the_curve_is_compared_with_each_baseline_point_at_its_bytes():
+    from trainers.report.bandwidth import bandwidth_aggregate, equal_bytes_table
+
+    text = "\n".join(equal_bytes_table(bandwidth_aggregate(_synthetic_runs()), 0.3))
+    # V2VNet at 8,192 B and 0.65: the curve's best within 8,192 B is the 3,000 B point at 0.697
+    assert "| V2VNet | 8,192 | 0.650 | 0.697 (+0.047) | above |" in text
+    # accept-all at 10,000 B and 0.70: the curve's 10,000 B point is level with it
+    assert "| w/o Active selection | 10,000 | 0.700 | 0.700 (+0.000) | level (within 0.0005) |" in text

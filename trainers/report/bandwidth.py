@@ -122,6 +122,40 @@ def bandwidth_rows(bw: dict, scenario: str, p: float) -> list[dict]:
     return rows
 
 
+LEVEL = 5e-4  # AUROC differences below this are read as level (a few frames of a test split)
+
+
+def best_within(points, budget: float) -> float | None:
+    """The best AUROC among ``points`` that cost at most ``budget`` bytes per frame (None: none does)."""
+    within = [auroc for _, b, auroc, _ in points if b <= budget]
+    return max(within) if within else None
+
+
+def equal_bytes_table(bw: dict, p: float, method: str = CURVE_METHOD) -> list[str]:
+    """Per scenario and baseline point (its own operating point): the baseline's bytes and AUROC, and
+    the best AUROC ``method``'s mean curve reaches with at most as many bytes; says plainly where the
+    curve is below the point or has nothing that cheap."""
+    lines = []
+    for s in SCENARIOS:
+        curve = bw.get((method, s, p))
+        if not curve or not curve["points"]:
+            continue
+        for m in (*POINT_METHODS, ORACLE):
+            own = [pt for pt in bw.get((m, s, p), {}).get("points", []) if pt[0] == OWN]
+            if not own:
+                continue
+            _, nbytes, auroc, _ = own[0]
+            best = best_within(curve["points"], nbytes)
+            verdict = ("no point of the curve is that cheap" if best is None else
+                       "level (within 0.0005)" if abs(best - auroc) < LEVEL else "above" if best > auroc else "**below**")
+            cells = "–" if best is None else f"{best:.3f} ({best - auroc:+.3f})"
+            lines.append(f"| {SCENARIO_TITLES[s]} | {TITLES.get(m, m)} | {nbytes:,.0f} | {auroc:.3f} | {cells} | {verdict} |")
+    if not lines:
+        return []
+    return [f"| scenario | point | its bytes/frame | its AUROC | {TITLES.get(method, method)}'s best AUROC within those bytes "
+            "(difference) | A2MAML is |", "|---|---|---|---|---|---|", *lines]
+
+
 def _bytes_cell(b, share) -> str:
     if b is None:
         return "not reached"
@@ -403,6 +437,9 @@ def bandwidth_sections(runs: list[dict], out: Path) -> list[str]:
              "![bandwidth](fig_bandwidth.png)", ""]
     for p in sorted({k[2] for k in bw}):
         lines += _subsection(f"Bytes to accept-all's gain, p = {p}", None, bandwidth_table(bw, p))
+        lines += _subsection(f"At a baseline's bytes, p = {p}", "Each other method's own operating point against the "
+                             "best test AUROC of A2MAML's mean curve (every threshold, budget and bit width) with at "
+                             "most as many bytes per frame.", equal_bytes_table(bw, p))
         lines += _subsection(f"Quantised messages, p = {p}", "f and u of every received source quantised per map "
                              "(its float32 minimum and maximum sent beside it), at each method's own selection; "
                              "means over seeds.", quantisation_table(bw, p))
