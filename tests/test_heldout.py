@@ -195,4 +195,13 @@ def test_the_bracket_gives_the_share_of_the_oracles_gap_the_selection_recovers()
     assert rows["test-held-out"]["share"] == pytest.approx(0.8)  # (0.78 - 0.70) / (0.80 - 0.70)
     text = "\n".join(bracket_table(runs, "overtaking", 0.5))
     assert "| test-held-out | 2 | 0.650 | 0.700 | 0.800 | 0.780 | +0.100 | 80 % |" in text
-    assert "nothing for a selection to win" in text and bracket_table(runs, "left_turn", 0.5) == []
+    assert "nothing measurable for a selection to win" in text and bracket_table(runs, "left_turn", 0.5) == []
+
+
+def test_the_bracket_gives_no_share_of_a_gap_within_the_noise():
+    from trainers.report.robustness import MIN_GAP, bracket_rows
+
+    runs = [{"method": m, "scenario": "red_light", "p": 0.3, "seed": 0, "auroc": a} for m, a in
+            (("single_agent", 0.6), ("a2maml_wo_selection", 0.7), ("a2maml_oracle", 0.7 + MIN_GAP / 2), ("a2maml", 0.75))]
+    (row,) = bracket_rows(runs, "red_light", 0.3)
+    assert row["share"] is None and row["gap"] == pytest.approx(MIN_GAP / 2)

@@ -30,6 +30,8 @@ CONTENT_KINDS = ("stale", "replay", "latency")
 # exactly the faulty ones, and the method; the method's share of the oracle's gap over accept-all
 BRACKET = (("ego only", "single_agent"), ("accept-all", "a2maml_wo_selection"),
            ("oracle", "a2maml_oracle"), ("A2MAML", "a2maml"))
+# an oracle gap below this is within what another seed moves: a share of it would be noise
+MIN_GAP = 0.005
 
 
 def with_heldout_keys(runs: list[dict]) -> list[dict]:
@@ -186,8 +188,8 @@ def gate_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list
 def bracket_rows(runs: list[dict], scenario: str, p: float) -> list[dict]:
     """Per fault set (trained, val-held-out, test-held-out), over the seeds that have every member
     of ``BRACKET``: each member's mean AUROC, and A2MAML's share of the oracle's gap over accept-all,
-    (A2MAML - accept-all) / (oracle - accept-all), where the oracle is above accept-all (None where it
-    is not: selection then has nothing to win)."""
+    (A2MAML - accept-all) / (oracle - accept-all), where the oracle is at least ``MIN_GAP`` above
+    accept-all (None where it is not: selection then has nothing measurable to win)."""
     by = defaultdict(dict)
     for r in runs:
         key = RunKey.of(r)
@@ -201,7 +203,7 @@ def bracket_rows(runs: list[dict], scenario: str, p: float) -> list[dict]:
             continue
         means = {m: statistics.mean(float(by[m][s][f"{pre}auroc"]) for s in seeds) for _, m in BRACKET}
         gap = means["a2maml_oracle"] - means["a2maml_wo_selection"]
-        share = (means["a2maml"] - means["a2maml_wo_selection"]) / gap if gap > 0 else None
+        share = (means["a2maml"] - means["a2maml_wo_selection"]) / gap if gap >= MIN_GAP else None
         rows.append({"set": name, "seeds": len(seeds), "means": means, "gap": gap, "share": share})
     return rows
 
@@ -219,7 +221,7 @@ def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
              + " | oracle - accept-all | A2MAML's share of that gap |", "|" + "---|" * (len(BRACKET) + 4)]
     for r in rows:
         share = (f"{r['share'] * 100:.0f} %" if r["share"] is not None
-                 else "oracle not above accept-all: nothing for a selection to win")
+                 else f"oracle not {MIN_GAP} above accept-all: nothing measurable for a selection to win")
         lines.append(f"| {r['set']} | {r['seeds']} | " + " | ".join(f"{r['means'][m]:.3f}" for _, m in BRACKET)
                      + f" | {r['gap']:+.3f} | {share} |")
     return lines
