@@ -221,7 +221,7 @@ def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
              + " | oracle - accept-all | A2MAML's share of that gap |", "|" + "---|" * (len(BRACKET) + 4)]
     for r in rows:
         share = (f"{r['share'] * 100:.0f} %" if r["share"] is not None
-                 else f"oracle not {MIN_GAP} above accept-all: nothing measurable for a selection to win")
+                 else f"oracle less than {MIN_GAP} above accept-all: nothing measurable for a selection to win")
         lines.append(f"| {r['set']} | {r['seeds']} | " + " | ".join(f"{r['means'][m]:.3f}" for _, m in BRACKET)
                      + f" | {r['gap']:+.3f} | {share} |")
     return lines
