@@ -16,9 +16,10 @@ PUBLISHED_DEFAULTS = {
     "encoder.rgb.u_hidden": 0, "method.selection_supervision_balanced": False,
     "method.clean_pass_sources": "all", "method.selection_target": "corrupted",
     "method.selection_error_threshold": 1.0, "method.train_budget": False,
-    "method.train_budget_share": 1.0,
+    "method.train_budget_share": 1.0, "method.uncertainty_beta": 0.0,
     "corruption.message_p": 0.0,  # 0: no message is faulted (the message fault fields are then left out too)
     "corruption.severities": [1, 2, 3, 4, 5],  # the fault library's severities (the paper's types ignore them)
+    "corruption.train_noise_std": None, "corruption.train_blur_length": None, "corruption.train_drop_fraction": None,
     "scenario.sim.lookout": False, "scenario.sim.lookout_always": False, "method.hazard_map_weight": 0.0,
 }
 

@@ -227,8 +227,11 @@ class FeatureNLLUncertainty(_Uncertainty):
     CLEAN_PASS_SOURCES = ("all", "needed")
 
     def __init__(self, modalities: Sequence[str], weight: float, encoders: Sequence[nn.Module],
-                 clean_pass_norm: str = "own", clean_pass_sources: str = "all"):
+                 clean_pass_norm: str = "own", clean_pass_sources: str = "all", beta: float = 0.0):
         super().__init__(modalities, weight)
+        if not (isinstance(beta, (int, float)) and 0.0 <= float(beta) <= 1.0):
+            raise ValueError(f"method.uncertainty_beta={beta!r}: beta-NLL's exponent must be a number in [0, 1]")
+        self.beta = float(beta)
         if clean_pass_norm not in self.CLEAN_PASS_NORMS:
             raise ValueError(f"method.clean_pass_norm={clean_pass_norm!r}; choose from {list(self.CLEAN_PASS_NORMS)}")
         if clean_pass_sources not in self.CLEAN_PASS_SOURCES:
@@ -280,7 +283,7 @@ class FeatureNLLUncertainty(_Uncertainty):
         spreads = [clean_spread(c, h) for c, h in zip(targets if self.corrupted_only else clean, have)]
         for m, f, target, spread in zip(self.modalities, fs, targets, spreads):
             td.set(C.feature_error_key(m), ((f.detach() - target.to(f.dtype)).square() / spread).mean(-1))
-        return torch.stack([eq.feature_nll(u, f, target, spread)
+        return torch.stack([eq.feature_nll(u, f, target, spread, self.beta)
                             for f, u, target, spread in zip(fs, us, targets, spreads)], -1)
 
 

@@ -143,3 +143,49 @@ def test_unavailable_sensors_are_never_flagged():
 def test_bad_config_is_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad)) if "drop" not in next(iter(bad)) else "drop_fraction"):
         SensorCorruption(CorruptionConfig(**bad))
+
+
+def test_training_ranges_change_only_the_training_splits_strengths():
+    """corruption.train_*: the training split draws the same instances and types at its own strengths;
+    the evaluation corruption is the default's."""
+    cfg = CorruptionConfig(p=1.0, train_noise_std=[0.01, 0.02], train_drop_fraction=[0.1, 0.2])
+    evaluation, training = SensorCorruption(cfg), SensorCorruption(cfg).for_training()
+    assert training.config.noise_std == [0.01, 0.02] and evaluation.config.noise_std == [0.25, 0.6]
+    assert training.config.blur_length == evaluation.config.blur_length  # not set: the evaluation range
+    clean = _batch(200)
+    test, train = evaluation(clean.clone(), stream=1), training(clean.clone(), stream=1)
+    for m in C.MODALITIES:  # the same instances and types
+        assert torch.equal(test[C.corruption_type_key(m)], train[C.corruption_type_key(m)])
+    noisy = train[C.corruption_type_key("rgb")] == 0
+    change = lambda out: (out[C.RGB_PIXELS][noisy].float() - clean[C.RGB_PIXELS][noisy].float()).abs().mean()
+    assert change(train) < 8 < 20 < change(test)  # std 1-2 % of 255 against 25-60 %
+    dropped = train[C.corruption_type_key("lidar")] == 0
+    kept = lambda out: out[C.LIDAR_MASK][dropped].float().mean()
+    assert 0.75 < kept(train) < 0.95 and kept(test) < 0.45
+    assert SensorCorruption(CorruptionConfig()).for_training().config == CorruptionConfig()
+
+
+@pytest.mark.parametrize("bad", [dict(train_noise_std=[0.5, 0.1]), dict(train_drop_fraction=[0.1, 1.5]),
+                                 dict(train_blur_length=[3]), dict(train_noise_std=["a", 0.3])])
+def test_bad_training_ranges_are_refused_naming_the_key(bad):
+    with pytest.raises(ValueError, match=f"corruption.{next(iter(bad))}"):
+        SensorCorruption(CorruptionConfig(**bad))
+
+
+def test_the_trainer_trains_on_the_training_ranges_and_evaluates_on_the_others(tmp_path, data_cache, monkeypatch):
+    from tests.conftest import TINY, compose_config
+    from trainers.train import run
+    seen = []
+    original = SensorCorruption.forward
+
+    def record(self, td, stream=0):
+        seen.append((stream, tuple(self.config.noise_std)))
+        return original(self, td, stream)
+
+    monkeypatch.setattr(SensorCorruption, "forward", record)
+    cfg = compose_config([*TINY, "corruption=augment", "trainer.epochs=1", "eval.controls=[]",
+                          f"data.cache_dir={data_cache}", f"run_dir={tmp_path / 'run'}"])
+    run(cfg)
+    training = {r for stream, r in seen if stream == 1}  # epoch 0's stream
+    evaluation = {r for stream, r in seen if stream != 1}
+    assert training == {(0.02, 0.6)} and evaluation == {(0.25, 0.6)}

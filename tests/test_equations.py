@@ -171,3 +171,38 @@ def test_the_policy_trains_under_budgets_on_the_share_of_frames_it_is_given():
     assert abs(budgeted[1.0] - 0.75) < 0.1 and abs(budgeted[0.5] - 0.375) < 0.1
     with pytest.raises(ValueError, match="method.train_budget_share"):
         S.SelectionPolicy(mods, train_budget=True, train_budget_share=0.0)
+
+
+def test_beta_nll_weighs_each_element_by_its_detached_variance_and_keeps_the_minimiser():
+    g = torch.Generator().manual_seed(0)
+    f, f_clean = torch.randn(4, 6, generator=g), torch.randn(4, 6, generator=g)
+    u = torch.randn(4, 6, generator=g)
+    err = (f - f_clean).square() / 0.7
+    plain = eq.feature_nll(u, f, f_clean, 0.7)
+    assert torch.equal(plain, eq.feature_nll(u, f, f_clean, 0.7, beta=0.0))
+    assert torch.allclose(plain, (err * torch.exp(-u) + u).mean(-1))
+    beta = 0.5
+    u_b = u.clone().requires_grad_(True)
+    weighted = eq.feature_nll(u_b, f, f_clean, 0.7, beta=beta)
+    assert torch.allclose(weighted, (torch.exp(beta * u) * (err * torch.exp(-u) + u)).mean(-1))
+    weighted.sum().backward()
+    # the weight is detached: the gradient is the plain NLL's, scaled by exp(beta u) per element
+    u_p = u.clone().requires_grad_(True)
+    eq.feature_nll(u_p, f, f_clean, 0.7).sum().backward()
+    assert torch.allclose(u_b.grad, torch.exp(beta * u) * u_p.grad)
+    # so the minimiser is the plain NLL's, u = log(err): the gradient vanishes there for any beta
+    u_star = torch.log(err).requires_grad_(True)
+    eq.feature_nll(u_star, f, f_clean, 0.7, beta=1.0).sum().backward()
+    assert torch.allclose(u_star.grad, torch.zeros_like(u_star), atol=1e-6)
+
+
+def test_beta_nll_is_refused_outside_zero_to_one_and_without_feature_nll():
+    from tests.test_baselines import method_config
+    from a2maml.methods import build_method
+    for bad in (-0.1, 1.5):
+        cfg, enc = method_config("a2maml", f"method.uncertainty_beta={bad}")
+        with pytest.raises(ValueError, match="method.uncertainty_beta"):
+            build_method(cfg, enc, 3)
+    cfg, enc = method_config("a2maml", "method.uncertainty_beta=0.5", "method.uncertainty_objective=eq8")
+    with pytest.raises(ValueError, match="method.uncertainty_beta.*feature_nll"):
+        build_method(cfg, enc, 3)

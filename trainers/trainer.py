@@ -92,6 +92,7 @@ class Trainer:
         self.logger = logger
         self.train_td, self.test_td = train, test
         self.corruption = corruption
+        self.train_corruption = corruption.for_training()  # corruption.train_*: augmented strengths, training only
         self.device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
         self.dist = init_distributed(self.device)
         self.method = model.to(self.device)  # unwrapped: evaluation, state_dict
@@ -175,7 +176,7 @@ class Trainer:
         for batch in iterate_batches(self.train_td, self.cfg.batch_size, shuffle=True, generator=gen,
                                      shard=(self.dist.rank, self.dist.world)):
             clean = clean_sensor_copy(batch) if self.method.needs_clean_inputs else None
-            batch = self.corruption(batch, stream=1 + self.epoch)
+            batch = self.train_corruption(batch, stream=1 + self.epoch)
             if clean is not None:  # the feature_nll objective's target: the encoders on the uncorrupted input
                 batch.set(C.CLEAN, clean)
             batch = batch.to(self.device)

@@ -25,7 +25,7 @@ Ground-truth flags are written to ``("agents", m, "corrupted")`` and
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from tensordict import TensorDictBase
@@ -42,6 +42,9 @@ CORRUPTION_TYPES = {name: unit.corruption_types for name, unit in MODALITY_UNITS
 PAPER_TYPES = {name: unit.paper_types for name, unit in MODALITY_UNITS.items()}
 RGB_TYPES = PAPER_TYPES["rgb"]
 LIDAR_TYPES = PAPER_TYPES["lidar"]
+
+# the per-instance strength ranges of the paper's types: (field, lowest lo, highest hi or None)
+RANGES = (("noise_std", 0.0, None), ("blur_length", 1, None), ("drop_fraction", 0.0, 1.0))
 
 
 @dataclass
@@ -64,6 +67,12 @@ class CorruptionConfig:
     # the severities (1-5, ImageNet-C's convention) a fault library family is applied at, one drawn
     # per instance; the paper's types keep their own ranges above (docs/corruption.md)
     severities: list[int] = field(default_factory=lambda: list(SEVERITIES))
+    # training-time augmentation (not in the paper; conf/corruption/augment.yaml): the training split
+    # draws the same types at these [lo, hi] strength ranges, validation and test keep the ones above;
+    # None: training uses them too
+    train_noise_std: list[float] | None = None
+    train_blur_length: list[int] | None = None
+    train_drop_fraction: list[float] | None = None
 
     def types(self, modality_name: str) -> list[str]:
         """The corruption types drawn for a modality: ``<modality>_types``, or all of its unit's
@@ -80,16 +89,26 @@ class CorruptionConfig:
             if bad:
                 raise ValueError(f"corruption.{m}_types: unknown {bad}; choose from {list(allowed)}")
         # [lo, hi] ranges: exactly two numbers, ordered, inside what the corruption can do
-        for name, low, high in (("noise_std", 0.0, None), ("blur_length", 1, None), ("drop_fraction", 0.0, 1.0)):
+        for name, low, high in [(prefix + n, low, high) for n, low, high in RANGES for prefix in ("", "train_")]:
+            if getattr(self, name) is None and name.startswith("train_"):
+                continue  # the training split draws at the evaluation range
             rng = list(getattr(self, name))
             if len(rng) != 2:
                 raise ValueError(f"corruption.{name} must be a range [lo, hi] of two numbers, got {rng}")
             lo, hi = rng
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in rng):
+                raise ValueError(f"corruption.{name} must be a range [lo, hi] of two numbers, got {rng}")
             if not (low <= lo <= hi and (high is None or hi <= high)):
                 bound = f"{low} <= lo <= hi" + (f" <= {high}" if high is not None else "")
                 raise ValueError(f"corruption.{name} must satisfy {bound}, got {rng}")
         check_severities(self.severities)
         check_message_faults(self.message_p, list(self.message_types), self.pose_std_m, self.pose_std_deg)
+
+    def for_training(self) -> "CorruptionConfig":
+        """This config as the training split draws it: the ``train_*`` ranges where set."""
+        return replace(self, **{n: list(getattr(self, "train_" + n)) for n, _, _ in RANGES
+                                if getattr(self, "train_" + n) is not None})
+
 
 
 def blackout(agents: TensorDictBase, modality_name: str, which: torch.Tensor) -> TensorDictBase:
@@ -117,6 +136,12 @@ class SensorCorruption(torch.nn.Module):
         config.validate()
         self.config = config
         self._bank: torch.Tensor | None = None
+
+    def for_training(self) -> "SensorCorruption":
+        """The corruption of the training split: this one, or, with ``corruption.train_*`` ranges set,
+        one that draws the same types, flags and instances at those strengths (the same streams)."""
+        config = self.config.for_training()
+        return self if config == self.config else SensorCorruption(config)
 
     def noise_bank(self, shape: torch.Size, device: torch.device, size: int) -> torch.Tensor:
         """``size`` fixed Gaussian noise images of ``shape`` (the camera's noise picks and scales one)."""

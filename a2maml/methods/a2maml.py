@@ -58,6 +58,9 @@ class A2MAMLConfig(MethodConfig):
     train_budget: bool = False
     # the share of training frames that draw a budget (the others have none), with train_budget
     train_budget_share: float = 1.0
+    # beta-NLL (Seitzer et al., ICLR 2022) for feature_nll: each element's NLL weighted by its
+    # detached variance^beta (0: the plain NLL)
+    uncertainty_beta: float = 0.0
 
 
 class A2MAML(Method):
@@ -102,7 +105,11 @@ class A2MAML(Method):
         # ``uncertainty_objective`` and, with a learned policy, the bandwidth price
         weight = O.check_weight("method.uncertainty_weight", cfg.uncertainty_weight)
         extra = {"eq8": {}, "evidence": {"feature_sizes": self.feature_sizes}, "feature_nll": {"encoders": encoders, "clean_pass_norm": cfg.clean_pass_norm,
-                                                            "clean_pass_sources": cfg.clean_pass_sources}}
+                                                            "clean_pass_sources": cfg.clean_pass_sources,
+                                                            "beta": cfg.uncertainty_beta}}
+        if cfg.uncertainty_beta and cfg.uncertainty_objective != "feature_nll":
+            raise ValueError(f"method.uncertainty_beta={cfg.uncertainty_beta} weighs feature_nll's terms; it needs "
+                             f"method.uncertainty_objective=feature_nll (got {cfg.uncertainty_objective!r})")
         term = O.UNCERTAINTY_OBJECTIVES[cfg.uncertainty_objective]
         self.objective.add("uncertainty", term(mods, weight, **extra[cfg.uncertainty_objective]))
         comm_weight = O.check_weight("method.comm_weight", cfg.comm_weight)

@@ -117,10 +117,11 @@ def selection_supervision(prob: torch.Tensor, corrupted: torch.Tensor, weight: t
     return torch.stack(present).mean() if present else (bce * weight).sum()
 
 
-def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: torch.Tensor | float = 1.0) -> torch.Tensor:
+def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: torch.Tensor | float = 1.0,
+                beta: float = 0.0) -> torch.Tensor:
     """The feature_nll uncertainty objective (not in the paper), per source, mean over D:
 
-        mean_d [ stopgrad((f - f_clean)^2 / scale) * exp(-u) + u ]
+        mean_d [ stopgrad(exp(u))^beta * (stopgrad((f - f_clean)^2 / scale) * exp(-u) + u) ]
 
     the Gaussian negative log-likelihood (up to constants) of the feature the same encoder gives
     the *uncorrupted* input, under the predicted log-variance u: minimised at
@@ -129,9 +130,17 @@ def feature_nll(u: torch.Tensor, f: torch.Tensor, f_clean: torch.Tensor, scale: 
     have no fixed scale, and an absolute error of small features would put every u at its lower
     bound, clean or not. The error is detached, so only u learns from this term (f is kept
     informative by the task loss and cannot collapse onto f_clean).
+
+    ``beta`` > 0 is beta-NLL (Seitzer et al., ICLR 2022): each element's NLL weighted by its
+    detached variance to the power beta, so elements already predicted uncertain do not dominate the
+    gradient; the minimiser is the same, only how fast each element gets there changes. beta = 0 is
+    the plain NLL (the default), beta = 1 gives the mean gradient of a squared error.
     f, u, f_clean [..., D] -> [...]."""
     err = ((f - f_clean).square() / scale).detach()
-    return (err * torch.exp(-u) + u).mean(-1)
+    nll = err * torch.exp(-u) + u
+    if beta:
+        nll = torch.exp(beta * u.detach()) * nll
+    return nll.mean(-1)
 
 
 QUANT_HEADER_BYTES = 8  # the float32 minimum and maximum sent with each quantised map or vector

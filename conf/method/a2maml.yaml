@@ -26,5 +26,6 @@ selection_error_threshold: 1.0  # feature_error's threshold, in units of the cle
 selection_supervision_balanced: false  # the supervision's clean and corrupted sources weigh half each, whatever p (docs/method.md)
 train_budget: false        # train under budgets: each frame keeps at most K collaborators per modality, K uniform in 0 .. A-1, by a Gumbel top-k sample of pi_theta (not in the paper; method=a2maml_budget, docs/method.md)
 train_budget_share: 1.0    # with train_budget: the share of training frames that draw a budget (the others have none)
+uncertainty_beta: 0.0      # beta-NLL for feature_nll: each element weighted by its detached variance^beta, 0 = the plain NLL (not in the paper; docs/method.md)
 selection_oracle: false    # diagnostic only: select by the ground-truth corruption flags (method=a2maml_oracle)
 fusion_dim: 64             # per-modality projection before concatenation into F
