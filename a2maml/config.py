@@ -58,7 +58,7 @@ class TrainerConfig:
     eval_every: int = 1  # evaluate on the test split every N epochs (and always after the last)
     grad_clip: float = 0.0  # 0 = off
     device: str = "auto"  # auto | cpu | cuda | cuda:N
-    amp: bool = False  # mixed precision (bf16 autocast on GPU)
+    amp: bool = False  # mixed precision: bf16 autocast on GPU and CPU (not bit-identical; docs/benchmarks.md)
     num_threads: int = 0  # 0 = torch default
     # reuse: glibc keeps freed memory for the next step instead of faulting in fresh pages (about a
     # sixth of a quick training step on a VM; same numbers); system: glibc's defaults (a2maml/runtime.py)

@@ -28,8 +28,12 @@ VAL_STREAM = 0x7FFFFFFF  # the validation split's: no training epoch reaches it
 
 
 def autocast(device: torch.device, amp: bool):
-    """bf16 autocast on GPU when ``amp``; a no-op elsewhere."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(amp) and device.type == "cuda")
+    """bf16 autocast when ``amp``, on a GPU or the CPU (oneDNN's bf16 convolutions); a no-op on
+    other devices and without ``amp``."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(amp) and device.type in AMP_DEVICES)
+
+
+AMP_DEVICES = ("cuda", "cpu")  # where trainer.amp autocasts to bf16
 
 
 @torch.no_grad()
