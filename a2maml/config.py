@@ -123,6 +123,12 @@ class EvalConfig:
     # of clean validation sources dropped (gate_*; with heldout, heldout_<split>_gate_*, message_<kind>_gate_*)
     health_gate: bool = HELDOUT_DEFAULTS["health_gate"]
     health_gate_quantile: float = HELDOUT_DEFAULTS["health_gate_quantile"]
+    # the cross-agent consistency gate (a2maml/data/consistency.py, docs/method.md), opt-in: the model
+    # scored again with every collaborator message whose LiDAR returns nobody else sees where they
+    # overlap (a share below the consistency_gate_quantile of honest validation messages) dropped
+    # (consistency_*, and message_<kind>_consistency_* for each fault of heldout_messages)
+    consistency_gate: bool = HELDOUT_DEFAULTS["consistency_gate"]
+    consistency_gate_quantile: float = HELDOUT_DEFAULTS["consistency_gate_quantile"]
     heldout: bool = HELDOUT_DEFAULTS["heldout"]
     heldout_val: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_val"]))
     heldout_test: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_test"]))

@@ -36,6 +36,7 @@ from tensordict import TensorDictBase
 
 from .data.corruption import PAPER_TYPES, CorruptionConfig, SensorCorruption
 from .data.health import DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HealthGate
+from .data.consistency import CONSISTENCY_PREFIX, DEFAULT_QUANTILE as DEFAULT_CONSISTENCY_QUANTILE, ConsistencyGate
 from .data.messages import CONTENT_FAULT_TYPES, ContentFaults, check_content_faults
 from .evaluation import TEST_STREAM, VAL_STREAM, score_method
 from .metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics
@@ -52,7 +53,8 @@ DEFAULT_HELDOUT_TEST = ("shot_noise", "impulse_noise", "glass_blur", "zoom_blur"
                         "incomplete_echo", "sector_occlusion")
 # the eval settings of the protocol and their defaults (a2maml.config.EvalConfig's fields take them
 # from here; a stored config.yaml written before they existed reads these)
-HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE, "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
+HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE,
+                    "consistency_gate": False, "consistency_gate_quantile": DEFAULT_CONSISTENCY_QUANTILE, "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
                     "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
                     "heldout_messages": list(CONTENT_FAULT_TYPES), "heldout_message_p": 0.3, "heldout_message_lag": 2}
 
@@ -82,9 +84,10 @@ def check_heldout(eval_cfg, corruption: CorruptionConfig) -> dict[str, list[str]
     ``corruption`` (None where ``eval.heldout`` is off); a one-line ValueError naming the key for an
     unknown family, a severity outside 1-5, a set that overlaps the trained set or the other, an
     empty set, a bad message setting."""
-    quantile = setting(eval_cfg, "health_gate_quantile")
-    if not isinstance(quantile, (int, float)) or not 0.0 < float(quantile) < 1.0:
-        raise ValueError(f"eval.health_gate_quantile must be a number in (0, 1), got {quantile!r}")
+    for key in ("health_gate_quantile", "consistency_gate_quantile"):
+        quantile = setting(eval_cfg, key)
+        if not isinstance(quantile, (int, float)) or isinstance(quantile, bool) or not 0.0 < float(quantile) < 1.0:
+            raise ValueError(f"eval.{key} must be a number in (0, 1), got {quantile!r}")
     if not bool(setting(eval_cfg, "heldout")):
         return None
     sets = {"val": _families(setting(eval_cfg, "heldout_val"), "eval.heldout_val"),
@@ -162,18 +165,23 @@ def evaluate_heldout(method, val: TensorDictBase | None, test: TensorDictBase, c
 
 
 def evaluate_content_faults(method, splits: dict, corruption: SensorCorruption, device: torch.device, eval_cfg,
-                            threshold: float | None, amp: bool = False, gate=None) -> dict:
+                            threshold: float | None, amp: bool = False, gate=None, detect: bool = False) -> dict:
     """Each fault of ``eval.heldout_messages`` alone on top of the trained sensor corruption, per split;
-    with a health ``gate``, the gate sees the faulted messages and the keys are ``..._gate_*``."""
+    with a ``gate``, the gate sees the faulted messages and the keys are ``..._<gate.prefix>_*``
+    (``gate`` for the health gate), and with ``detect`` also the gate's detection metrics."""
     out = {}
     p, lag = float(setting(eval_cfg, "heldout_message_p")), int(setting(eval_cfg, "heldout_message_lag"))
     for kind in check_content_faults(setting(eval_cfg, "heldout_messages"), p, lag):
         for split, (td, stream) in splits.items():
             control = ContentFaults(td, kind, p, int(corruption.config.seed), stream, lag)
+            prefix = f"{MESSAGE_PREFIX[split]}_{kind}" + ("" if gate is None else f"_{getattr(gate, 'prefix', HEALTH_PREFIX)}")
+            if gate is not None:
+                gate.records = [] if detect else None
             one = score_method(method, td, corruption, device, stream, amp=amp, control=_chain(control, gate))
-            prefix = f"{MESSAGE_PREFIX[split]}_{kind}" + ("" if gate is None else f"_{HEALTH_PREFIX}")
             out.update(_prefixed(prefix, one.compute(), None if gate is None else GATE_METRICS))
             out.update(_matched(prefix, one, threshold))
+            if detect:
+                out.update({f"{MESSAGE_PREFIX[split]}_{kind}_{k}": v for k, v in gate.detection_metrics().items()})
     return out
 
 
@@ -228,4 +236,29 @@ def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | No
     if sets is not None and "test" in splits:  # the message faults behind the gate, test split
         out.update(evaluate_content_faults(method, {"test": splits["test"]}, corruption, device, eval_cfg, None, amp,
                                            gate=gate))
+    return out
+
+
+@torch.no_grad()
+def evaluate_consistency_gate(method, train: TensorDictBase, val: TensorDictBase | None, test: TensorDictBase,
+                              corruption: SensorCorruption, device: torch.device, eval_cfg, amp: bool = False) -> dict:
+    """``method`` behind the cross-agent consistency gate (a2maml/data/consistency.py), its threshold
+    from the honest messages of the clean validation split (the train split without one; never test):
+    ``consistency_<metric>`` under the trained corruption (test split) with the share of honest messages
+    dropped, and per message fault of ``eval.heldout_messages`` (``eval.heldout_message_p``, ``_lag``)
+    ``message_<kind>_consistency_<metric>`` and the gate's detection metrics
+    (``message_<kind>_consistency_detect_auroc``, ``_drop_rate_{faulted,honest}``).
+    {} where ``eval.consistency_gate`` is off."""
+    if not bool(setting(eval_cfg, "consistency_gate")):
+        return {}
+    fit_on = val if val is not None and val.batch_size[0] else train
+    gate = ConsistencyGate.fit(fit_on, method.modalities, float(setting(eval_cfg, "consistency_gate_quantile")))
+    gate.records = []
+    scored = score_method(method, test, corruption, device, TEST_STREAM, amp=amp, control=gate)
+    out = _prefixed(CONSISTENCY_PREFIX, scored.compute(), GATE_METRICS)
+    out.update(gate.detection_metrics())  # no message is faulted here: the honest drop rate
+    out[f"{CONSISTENCY_PREFIX}_threshold"] = gate.threshold
+    out.update(evaluate_content_faults(method, {"test": (test, TEST_STREAM)}, corruption, device, eval_cfg, None, amp,
+                                       gate=gate, detect=True))
+    gate.records = None
     return out

@@ -23,7 +23,7 @@ from a2maml.data.corruption import CorruptionConfig
 from a2maml.data.metadata_control import balance_settings, cached_metadata_control
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import VAL_STREAM, check_budgets, evaluate_matched, matched_metrics
-from a2maml.heldout import check_heldout, evaluate_health_gate
+from a2maml.heldout import check_heldout, evaluate_consistency_gate, evaluate_health_gate
 from a2maml.identity import coordinates, git_commit
 from a2maml.metrics import json_metrics
 from a2maml.runtime import configure_allocator
@@ -115,6 +115,8 @@ def score_final_model(trainer: Trainer, data, cfg: DictConfig, controls: list[st
     controlled.update(trainer.evaluate_heldout(cfg.eval, data.val))  # eval.heldout: unseen fault families
     controlled.update(evaluate_health_gate(trainer.method, data.train, data.val, trainer.test_td,  # eval.health_gate
                                            trainer.corruption, trainer.device, cfg.eval, bool(cfg.trainer.amp)))
+    controlled.update(evaluate_consistency_gate(trainer.method, data.train, data.val, trainer.test_td,  # eval.consistency_gate
+                                                trainer.corruption, trainer.device, cfg.eval, bool(cfg.trainer.amp)))
     if cfg.eval.get("metadata_control", True):  # trees on the non-sensor inputs, once per dataset (cached)
         controlled.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     # ADR and co. once more at the validation-matched brake rate, where every method brakes as often

@@ -22,7 +22,7 @@ from a2maml.identity import RunKey
 from a2maml.results import ResultFileError, read_result
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
-HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate)_.+")
+HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate|consistency)_.+")
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
 CONTENT_KINDS = ("stale", "replay", "latency")
@@ -145,7 +145,10 @@ def family_table(stats: dict, scenario: str, p: float, methods: list[str]) -> li
 def message_rows(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
     """The faults of the messages' content, each in its own row: test AUROC against the clean-message
     AUROC (the trained corruption alone), matched ADR, the faulted messages' accept rate against
-    the honest ones'."""
+    the honest ones'; where a run was scored behind the consistency gate (``eval.consistency_gate``),
+    its AUROC there and the share of faulted and honest messages the gate drops."""
+    gated = any(f"message_{kind}_consistency_auroc" in stats.get((m, scenario, p), {})
+                for m in methods for kind in CONTENT_KINDS)
     lines = []
     for m in methods:
         st = stats.get((m, scenario, p), {})
@@ -153,12 +156,19 @@ def message_rows(stats: dict, scenario: str, p: float, methods: list[str]) -> li
             if f"message_{kind}_auroc" not in st:
                 continue
             if not lines:
-                lines = ["| method | message fault | AUROC | AUROC, honest messages | matched ADR | accepted: faulted / honest |",
-                         "|---|---|---|---|---|---|"]
-            lines.append(f"| {TITLES.get(m, m)} | {kind} | {_fmt(st.get(f'message_{kind}_auroc'))} | {_fmt(st.get('auroc'))} | "
-                         f"{_fmt(st.get(f'message_{kind}_matched_adr'), 100, 1)} | "
-                         f"{_fmt(st.get(f'message_{kind}_accept_rate_message_fault'), 100, 0)} / "
-                         f"{_fmt(st.get(f'message_{kind}_accept_rate_clean'), 100, 0)} |")
+                head = ["method", "message fault", "AUROC", "AUROC, honest messages", "matched ADR",
+                        "accepted: faulted / honest"]
+                head += ["AUROC behind the consistency gate", "gate drops: faulted / honest"] if gated else []
+                lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            row = (f"| {TITLES.get(m, m)} | {kind} | {_fmt(st.get(f'message_{kind}_auroc'))} | {_fmt(st.get('auroc'))} | "
+                   f"{_fmt(st.get(f'message_{kind}_matched_adr'), 100, 1)} | "
+                   f"{_fmt(st.get(f'message_{kind}_accept_rate_message_fault'), 100, 0)} / "
+                   f"{_fmt(st.get(f'message_{kind}_accept_rate_clean'), 100, 0)} |")
+            if gated:
+                pre = f"message_{kind}_consistency"
+                row += (f" {_fmt(st.get(f'{pre}_auroc'))} | {_fmt(st.get(f'{pre}_drop_rate_faulted'), 100, 0)} / "
+                        f"{_fmt(st.get(f'{pre}_drop_rate_honest'), 100, 0)} |")
+            lines.append(row)
     return lines
 
 
