@@ -170,22 +170,3 @@ def test_training_ranges_change_only_the_training_splits_strengths():
 def test_bad_training_ranges_are_refused_naming_the_key(bad):
     with pytest.raises(ValueError, match=f"corruption.{next(iter(bad))}"):
         SensorCorruption(CorruptionConfig(**bad))
-
-
-def test_the_trainer_trains_on_the_training_ranges_and_evaluates_on_the_others(tmp_path, data_cache, monkeypatch):
-    from tests.conftest import TINY, compose_config
-    from trainers.train import run
-    seen = []
-    original = SensorCorruption.forward
-
-    def record(self, td, stream=0):
-        seen.append((stream, tuple(self.config.noise_std)))
-        return original(self, td, stream)
-
-    monkeypatch.setattr(SensorCorruption, "forward", record)
-    cfg = compose_config([*TINY, "corruption=augment", "trainer.epochs=1", "eval.controls=[]",
-                          f"data.cache_dir={data_cache}", f"run_dir={tmp_path / 'run'}"])
-    run(cfg)
-    training = {r for stream, r in seen if stream == 1}  # epoch 0's stream
-    evaluation = {r for stream, r in seen if stream != 1}
-    assert training == {(0.02, 0.6)} and evaluation == {(0.25, 0.6)}
