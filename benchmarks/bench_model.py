@@ -31,6 +31,7 @@ from trainers.trainer import clean_sensor_copy  # noqa: E402
 from a2maml import contract as C  # noqa: E402
 from a2maml.models.inference import fold_batch_norm  # noqa: E402
 from a2maml.runtime import ALLOCATORS, configure_allocator  # noqa: E402
+from a2maml.evaluation import autocast  # noqa: E402
 
 CORRUPTION_P = 0.3  # the quick preset's training corruption rate (corruption.p)
 SIZES = {"quick": dict(height=48, width=48, points=1024), "paper": dict(height=224, width=224, points=2048)}
@@ -46,7 +47,9 @@ def matmul_flops(n=1024, reps=10):
 
 
 def bench(preset, steps, method="a2maml", overrides=()):
-    model = build_model(compose([f"preset={preset}", f"method={method}", *overrides]), 4)
+    cfg = compose([f"preset={preset}", f"method={method}", *overrides])
+    model = build_model(cfg, 4)
+    amp = bool(cfg.trainer.amp)  # a variant "trainer.amp=true": the training step under bf16 autocast, as the trainer runs it
     size = SIZES[preset]
     batch = random_batch(32, 4, size["height"], size["width"], size["points"], seed=0)
     if getattr(model, "needs_clean_inputs", False):  # feature_nll: the trainer's clean copy
@@ -59,8 +62,9 @@ def bench(preset, steps, method="a2maml", overrides=()):
     opt = torch.optim.Adam(model.parameters(), 1e-3)
 
     def step():
-        out = model(batch.clone())
-        loss = sum(model.losses(out).values())
+        with autocast(torch.device("cpu"), amp):
+            out = model(batch.clone())
+            loss = sum(model.losses(out).values())
         opt.zero_grad()
         loss.backward()
         opt.step()
