@@ -273,3 +273,21 @@ def test_simulator_code_hash_reads_the_generating_modules_only(monkeypatch):
     generate.simulator_code_hash()
     assert {"simulator.py", "raycast.py", "behaviour.py", "env.py", "generate.py"} <= set(read)
     assert not {"labelstats.py", "viz.py"} & set(read)
+
+
+def test_two_dataset_directories_hold_the_same_frames_only_when_every_digest_matches(tmp_path):
+    import shutil
+
+    from a2maml.data.storage import same_frames
+    path, _ = ensure_dataset(tmp_path / "a", "overtaking", _sim(), TRAILS, seed=0, progress=False)
+    renamed = tmp_path / "renamed"
+    shutil.copytree(path, renamed)  # the same frames under another cache name
+    meta = json.loads((renamed / "meta.json").read_text())
+    (renamed / "meta.json").write_text(json.dumps({**meta, "config_hash": "f" * 12}))
+    assert same_frames(path, renamed)
+    other, _ = ensure_dataset(tmp_path / "b", "overtaking", _sim(), TRAILS, seed=1, progress=False)
+    assert not same_frames(path, other)
+    assert not same_frames(path, tmp_path / "nowhere")
+    del meta["splits"]["train"]["digests"]  # written before digests: nothing to compare, not the same
+    (renamed / "meta.json").write_text(json.dumps(meta))
+    assert not same_frames(path, renamed)

@@ -33,6 +33,7 @@ import torch
 from a2maml.byte_curve import check_byte_curve, evaluate_byte_curve
 from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.data.metadata_control import balance_settings, cached_metadata_control
+from a2maml.data.storage import same_frames
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import TEST_STREAM, check_budgets, evaluate_budgets, evaluate_controls, evaluate_matched, \
     evaluate_pose_errors
@@ -79,7 +80,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
     configure_allocator(cfg)
     data = run.data()
     stored = _stored(run_dir / "metrics.json", "the dataset check and the printed rows skip it")
-    if stored.get("dataset") and stored["dataset"] != str(data.path):
+    if stored.get("dataset") and stored["dataset"] != str(data.path) and not same_frames(stored["dataset"], data.path):
         log.warning("%s was evaluated on %s; these controls use %s (a changed simulator or data config makes a new "
                     "dataset), so they do not compare with metrics.json", run_dir, stored["dataset"], data.path)
     device = resolve_device(cfg.trainer.device)

@@ -194,6 +194,18 @@ def read_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
+def same_frames(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two dataset directories hold the same frames: every split's file digests equal (a
+    dataset regenerated under a new name, after a change of the simulator's code that moved no
+    frame). False where either is missing or damaged, or has no digests (written before them)."""
+    try:
+        splits = [read_meta(Path(p))["splits"] for p in (a, b)]
+    except DatasetError:
+        return False
+    digests = [{name: split.get("digests") for name, split in s.items()} for s in splits]
+    return all(all(d is not None for d in x.values()) for x in digests) and digests[0] == digests[1]
+
+
 def open_dataset(path: str | os.PathLike, expected_hash: str | None = None,
                  verify: str = "checksums") -> dict[str, TensorDict]:
     """Open a finished dataset directory; returns {split: memmap TensorDict [N]}.
