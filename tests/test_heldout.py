@@ -205,3 +205,28 @@ def test_the_bracket_gives_no_share_of_a_gap_within_the_noise():
             (("single_agent", 0.6), ("a2maml_wo_selection", 0.7), ("a2maml_oracle", 0.7 + MIN_GAP / 2), ("a2maml", 0.75))]
     (row,) = bracket_rows(runs, "red_light", 0.3)
     assert row["share"] is None and row["gap"] == pytest.approx(MIN_GAP / 2)
+
+
+def test_the_heldout_check_compares_drops_from_clean_and_gains_seed_by_seed():
+    from trainers.report.robustness import heldout_check, heldout_check_lines
+
+    def run(method, seed, p, auroc, heldout=None):
+        r = {"method": method, "scenario": "left_turn", "p": p, "seed": seed, "auroc": auroc}
+        return r if heldout is None else {**r, "heldout_test_auroc": heldout}
+
+    runs = []
+    for seed, (ours_heldout, ours_clean) in enumerate([(0.78, 0.85), (0.78, 0.85), (0.78, 0.85), (0.70, 0.85)]):
+        runs += [run("a2maml", seed, 0.3, 0.80, ours_heldout), run("a2maml", seed, 0.0, ours_clean),
+                 run("single_agent", seed, 0.3, 0.70, 0.66), run("single_agent", seed, 0.0, 0.72)]
+    check = heldout_check(runs, "left_turn", 0.3)
+    first, last = check["seeds"][0], check["seeds"][3]
+    # seed 0: drop 0.07 <= 0.06 + 0.02, gain 0.12 >= 0.5 x 0.10: passes; seed 3: drop 0.15 > 0.08: fails
+    assert first["drop"] == pytest.approx(0.07) and first["ref_drop"] == pytest.approx(0.06) and first["passes"]
+    assert first["gain"] == pytest.approx(0.12) and first["trained_gain"] == pytest.approx(0.10)
+    assert not last["passes"] and check["passing"] == 3 and check["holds"]
+    runs[0]["heldout_test_auroc"] = 0.70  # seed 0 now loses its gain too: 2 of 4
+    assert not heldout_check(runs, "left_turn", 0.3)["holds"]
+    assert "**does not hold**" in heldout_check_lines(runs, "left_turn", 0.3)[0]
+    without_clean = [r for r in runs if not (r["method"] == "a2maml" and r["p"] == 0.0)]
+    assert heldout_check(without_clean, "left_turn", 0.3) is None  # no p = 0 run: nothing to compare with
+    assert heldout_check_lines(without_clean, "left_turn", 0.3) == []

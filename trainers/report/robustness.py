@@ -237,6 +237,59 @@ def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
     return lines
 
 
+# the held-out check: A2MAML may lose at most this much more than the single agent from clean to the
+# test-held-out families, and must keep at least this share of its trained-family gain there
+DROP_MARGIN, GAIN_SHARE = 0.02, 0.5
+
+
+def heldout_check(runs: list[dict], scenario: str, p: float, method: str = "a2maml") -> dict | None:
+    """Seed by seed, ``method`` against the single agent on the test-held-out families: its drop from
+    clean (the seed's p = 0 run) is at most the single agent's + ``DROP_MARGIN``, and its gain over
+    the single agent keeps at least ``GAIN_SHARE`` of its gain under the trained families. The seeds
+    with every run needed, how many pass both, and whether at least three quarters (3 of 4) do;
+    None where no seed has them."""
+    by = defaultdict(dict)
+    for r in runs:
+        key = RunKey.of(r)
+        if key.scenario == scenario and key.method in (method, REFERENCE) and key.group[2] in (p, 0.0):
+            by[(key.method, key.group[2])][key.seed] = r
+    seeds = []
+    for seed in sorted(by.get((method, p), {})):
+        rs = [by.get((m, q), {}).get(seed) for m in (method, REFERENCE) for q in (p, 0.0)]
+        if all(r is not None for r in rs) and all(_number(rs[i].get(k)) for i, k in
+                                                  ((0, "heldout_test_auroc"), (0, "auroc"), (1, "auroc"),
+                                                   (2, "heldout_test_auroc"), (2, "auroc"), (3, "auroc"))):
+            (ours, ours_clean, ref, ref_clean) = rs
+            drop = float(ours_clean["auroc"]) - float(ours["heldout_test_auroc"])
+            ref_drop = float(ref_clean["auroc"]) - float(ref["heldout_test_auroc"])
+            gain = float(ours["heldout_test_auroc"]) - float(ref["heldout_test_auroc"])
+            trained_gain = float(ours["auroc"]) - float(ref["auroc"])
+            seeds.append({"seed": seed, "drop": drop, "ref_drop": ref_drop, "gain": gain, "trained_gain": trained_gain,
+                          "passes": drop <= ref_drop + DROP_MARGIN and gain >= GAIN_SHARE * trained_gain})
+    if not seeds:
+        return None
+    passing = sum(s["passes"] for s in seeds)
+    return {"seeds": seeds, "passing": passing, "holds": passing >= math.ceil(0.75 * len(seeds))}  # 3 of 4
+
+
+def heldout_check_lines(runs: list[dict], scenario: str, p: float) -> list[str]:
+    """The check of ``heldout_check`` as a sentence and a per-seed table ([] where no seed has it)."""
+    check = heldout_check(runs, scenario, p)
+    if check is None:
+        return []
+    verdict = "holds" if check["holds"] else "**does not hold**"
+    lines = [f"A2MAML against the single agent on the test-held-out families, seed by seed: its drop from clean "
+             f"(the seed's p = 0 run) at most the single agent's + {DROP_MARGIN}, and its gain over the single "
+             f"agent at least {GAIN_SHARE:.0%} of its gain under the trained families: {check['passing']} of "
+             f"{len(check['seeds'])} seeds pass both: {verdict} (three quarters asked).", "",
+             "| seed | drop from clean: A2MAML / single agent | gain over the single agent: test-held-out / trained | passes |",
+             "|---|---|---|---|"]
+    for s in check["seeds"]:
+        lines.append(f"| {s['seed']} | {s['drop']:+.3f} / {s['ref_drop']:+.3f} | {s['gain']:+.3f} / {s['trained_gain']:+.3f} | "
+                     f"{'yes' if s['passes'] else 'no'} |")
+    return lines
+
+
 def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
     """The report's robustness sections: per p and scenario, the held-out table, the per-family
     table and the message rows; nothing where no run has the held-out keys."""
@@ -263,6 +316,8 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
                       "alone); mCE = the mean CE over the families scored alone. Clean = the method's p = 0 run "
                       "where there is one.", ""]
             lines += table + ([""] if table else [])
+            checked = heldout_check_lines(runs, sc, p)
+            lines += checked + ([""] if checked else [])
             if bracket:
                 lines += ["The selection's bracket (ROBOSAC's): the ego alone, accept-all, the oracle that drops "
                           "exactly the faulty sources (it reads the corruption flags) and A2MAML, on the seeds that "
