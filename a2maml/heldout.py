@@ -29,6 +29,8 @@ families and on the test split under the test-held-out ones:
 """
 from __future__ import annotations
 
+import logging
+
 from dataclasses import replace
 
 import torch
@@ -36,12 +38,14 @@ from tensordict import TensorDictBase
 
 from .data.corruption import PAPER_TYPES, CorruptionConfig, SensorCorruption
 from .data.health import DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HealthGate
-from .data.consistency import CONSISTENCY_PREFIX, DEFAULT_QUANTILE as DEFAULT_CONSISTENCY_QUANTILE, ConsistencyGate
+from .data.consistency import (CONSISTENCY_PREFIX, DEFAULT_QUANTILE as DEFAULT_CONSISTENCY_QUANTILE, ConsistencyGate,
+                               TooFewMessages)
 from .data.messages import CONTENT_FAULT_TYPES, ContentFaults, check_content_faults
 from .evaluation import TEST_STREAM, VAL_STREAM, score_method
 from .metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics
 from .modalities.faults import FAULT_FAMILIES, check_severities
 
+log = logging.getLogger(__name__)
 HELDOUT_PREFIX = {"val": "heldout_val", "test": "heldout_test"}
 MESSAGE_PREFIX = {"val": "val_message", "test": "message"}
 # the defaults: each set mixes noise, blur, weather, digital and occlusion kinds of both modalities
@@ -243,7 +247,8 @@ def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | No
 def evaluate_consistency_gate(method, train: TensorDictBase, val: TensorDictBase | None, test: TensorDictBase,
                               corruption: SensorCorruption, device: torch.device, eval_cfg, amp: bool = False) -> dict:
     """``method`` behind the cross-agent consistency gate (a2maml/data/consistency.py), its threshold
-    from the honest messages of the clean validation split (the train split without one; never test):
+    from the honest messages of the clean validation split (the train split where validation has fewer
+    than 8 to score; never test; skipped with a warning where neither has them):
     ``consistency_<metric>`` under the trained corruption (test split) with the share of honest messages
     dropped, and per message fault of ``eval.heldout_messages`` (``eval.heldout_message_p``, ``_lag``)
     ``message_<kind>_consistency_<metric>`` and the gate's detection metrics
@@ -251,8 +256,18 @@ def evaluate_consistency_gate(method, train: TensorDictBase, val: TensorDictBase
     {} where ``eval.consistency_gate`` is off."""
     if not bool(setting(eval_cfg, "consistency_gate")):
         return {}
-    fit_on = val if val is not None and val.batch_size[0] else train
-    gate = ConsistencyGate.fit(fit_on, method.modalities, float(setting(eval_cfg, "consistency_gate_quantile")))
+    quantile = float(setting(eval_cfg, "consistency_gate_quantile"))
+    gate = None
+    for split in (val, train):  # validation's honest messages; the train split's where validation has too few
+        if split is not None and split.batch_size[0]:
+            try:
+                gate = ConsistencyGate.fit(split, method.modalities, quantile)
+                break
+            except TooFewMessages as err:
+                reason = err
+    if gate is None:
+        log.warning("eval.consistency_gate is not evaluated: %s", reason)
+        return {}
     gate.records = []
     scored = score_method(method, test, corruption, device, TEST_STREAM, amp=amp, control=gate)
     out = _prefixed(CONSISTENCY_PREFIX, scored.compute(), GATE_METRICS)

@@ -105,7 +105,7 @@ def test_the_gate_needs_lidar_and_enough_messages_to_fit():
         ConsistencyGate.fit(_scene(frames=8), ["rgb"])
     far = _scene(frames=8)
     far.get(C.POSE)[:, 1:, :2] = 500.0
-    with pytest.raises(ValueError, match="holds 0 checkable"):
+    with pytest.raises(ValueError, match="holds 0 collaborator messages"):
         ConsistencyGate.fit(far, ["rgb", "lidar"])
 
 
@@ -145,3 +145,20 @@ def test_the_report_puts_the_consistency_gate_beside_each_message_fault():
     assert lines[2].endswith("| 0.790 | 60 / 5 |"), lines[2]
     del stats[("a2maml", "left_turn", 0.3)]["message_replay_consistency_auroc"]  # not scored behind the gate
     assert "consistency" not in message_rows(stats, "left_turn", 0.3, ["a2maml"])[0]
+
+
+def test_without_enough_messages_to_compare_the_gated_evaluation_is_skipped_with_a_warning(caplog):
+    torch.manual_seed(0)
+    model = build("a2maml", 3, ["encoder.rgb.widths=[4,8,8]"])
+    far = [_scene(seed=s) for s in (0, 1, 2)]
+    for td in far:
+        td.get(C.POSE)[:, 1:, :2] = 500.0  # no collaborator within another agent's reach
+    cfg = replace(EvalConfig(), consistency_gate=True)
+    with caplog.at_level("WARNING"):
+        out = evaluate_consistency_gate(model, *far, SensorCorruption(CorruptionConfig()), torch.device("cpu"), cfg)
+    assert out == {}
+    assert "eval.consistency_gate is not evaluated" in caplog.text and "holds 0 collaborator messages" in caplog.text
+    # validation too small, the train split enough: fitted on the train split
+    train = _scene(seed=0)
+    out = evaluate_consistency_gate(model, train, far[1], far[2], SensorCorruption(CorruptionConfig()), torch.device("cpu"), cfg)
+    assert "consistency_threshold" in out

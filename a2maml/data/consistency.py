@@ -86,6 +86,10 @@ def consistency_scores(td: TensorDictBase) -> torch.Tensor:
     return torch.where(scored, score, torch.full_like(score, math.nan))
 
 
+class TooFewMessages(ValueError):
+    """The split a gate is fitted on has too few collaborator messages with a score."""
+
+
 class ConsistencyGate:
     """Called on a batch (after its sensor and message faults), drops every collaborator message whose
     consistency score is below ``threshold`` (all its modalities unavailable). While ``records`` is a
@@ -111,8 +115,8 @@ class ConsistencyGate:
         scores = torch.cat([consistency_scores(batch).flatten() for batch in iterate_batches(clean, 512, shuffle=False)])
         scores = scores[~scores.isnan()]
         if scores.numel() < 8:
-            raise ValueError(f"eval.consistency_gate: the split it is fitted on holds {scores.numel()} checkable "
-                             "collaborator messages; it needs at least 8")
+            raise TooFewMessages(f"the split it is fitted on holds {scores.numel()} collaborator messages with "
+                                 f"{MIN_CELLS} or more cells another agent could have seen; it needs at least 8")
         return cls(float(torch.quantile(scores, float(quantile))), modalities)
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
