@@ -130,6 +130,9 @@ class EvalConfig:
     consistency_gate: bool = HELDOUT_DEFAULTS["consistency_gate"]
     consistency_gate_quantile: float = HELDOUT_DEFAULTS["consistency_gate_quantile"]
     heldout: bool = HELDOUT_DEFAULTS["heldout"]
+    # the test split with no fault at all, the same model (clean_auroc, clean_adr, clean_f1): the
+    # reference a drop under faults is measured from; eval.heldout scores it too
+    clean: bool = HELDOUT_DEFAULTS["clean"]
     heldout_val: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_val"]))
     heldout_test: list[str] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_test"]))
     heldout_severities: list[int] = field(default_factory=lambda: list(HELDOUT_DEFAULTS["heldout_severities"]))

@@ -58,7 +58,8 @@ DEFAULT_HELDOUT_TEST = ("shot_noise", "impulse_noise", "glass_blur", "zoom_blur"
 # the eval settings of the protocol and their defaults (a2maml.config.EvalConfig's fields take them
 # from here; a stored config.yaml written before they existed reads these)
 HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE,
-                    "consistency_gate": False, "consistency_gate_quantile": DEFAULT_CONSISTENCY_QUANTILE, "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
+                    "consistency_gate": False, "consistency_gate_quantile": DEFAULT_CONSISTENCY_QUANTILE, "clean": False,
+                    "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
                     "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
                     "heldout_messages": list(CONTENT_FAULT_TYPES), "heldout_message_p": 0.3, "heldout_message_lag": 2}
 
@@ -137,13 +138,26 @@ def _threshold(scored: EvalMetrics) -> float | None:
         return None
 
 
+CLEAN_PREFIX = "clean"  # the test split with no fault at all: clean_<metric>
+CLEAN_METRICS = ("auroc", "adr", "f1")
+
+
+@torch.no_grad()
+def evaluate_clean(method, test: TensorDictBase, device: torch.device, amp: bool = False) -> dict:
+    """The same model on the test split without any sensor or message fault: ``clean_auroc``,
+    ``clean_adr``, ``clean_f1``, the reference a drop under faults is measured from."""
+    scored = score_method(method, test, None, device, TEST_STREAM, amp=amp)
+    return _prefixed(CLEAN_PREFIX, scored.compute(), CLEAN_METRICS)
+
+
 @torch.no_grad()
 def evaluate_heldout(method, val: TensorDictBase | None, test: TensorDictBase, corruption: SensorCorruption,
                      device: torch.device, eval_cfg, amp: bool = False) -> dict:
-    """The held-out protocol's metrics (module docstring); {} where ``eval.heldout`` is off."""
+    """The held-out protocol's metrics (module docstring) and the clean test split's
+    (``evaluate_clean``); with ``eval.clean`` alone only the clean ones; {} where both are off."""
     sets = check_heldout(eval_cfg, corruption.config)
     if sets is None:
-        return {}
+        return evaluate_clean(method, test, device, amp) if bool(setting(eval_cfg, "clean")) else {}
     severities = list(setting(eval_cfg, "heldout_severities"))
     splits = {"val": (val, VAL_STREAM), "test": (test, TEST_STREAM)}
     splits = {k: v for k, v in splits.items() if v[0] is not None and v[0].batch_size[0] > 0}
@@ -165,6 +179,7 @@ def evaluate_heldout(method, val: TensorDictBase | None, test: TensorDictBase, c
                 out.update(_prefixed(prefix, one.compute(), FAMILY_METRICS))
                 out.update(_matched(prefix, one, threshold))
     out.update(evaluate_content_faults(method, splits, corruption, device, eval_cfg, threshold, amp))
+    out.update(evaluate_clean(method, test, device, amp))
     return out
 
 

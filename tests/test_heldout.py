@@ -230,3 +230,31 @@ def test_the_heldout_check_compares_drops_from_clean_and_gains_seed_by_seed():
     without_clean = [r for r in runs if not (r["method"] == "a2maml" and r["p"] == 0.0)]
     assert heldout_check(without_clean, "left_turn", 0.3) is None  # no p = 0 run: nothing to compare with
     assert heldout_check_lines(without_clean, "left_turn", 0.3) == []
+
+
+def test_the_clean_test_split_is_scored_by_the_protocol_or_alone_and_preferred_by_the_check():
+    from a2maml.evaluation import evaluate_method
+    from a2maml.heldout import evaluate_heldout
+    from tests.conftest import build
+    from trainers.report.robustness import heldout_check
+
+    torch.manual_seed(0)
+    model = build("a2maml", 3, ["encoder.rgb.widths=[4,8,8]"])
+    test = _split(seed=2)
+    device = torch.device("cpu")
+    clean = evaluate_heldout(model, None, test, SensorCorruption(CorruptionConfig(p=0.5)), device,
+                             replace(EvalConfig(), clean=True))
+    assert {"clean_auroc", "clean_adr", "clean_f1"} <= set(clean) and all(k.startswith("clean_") for k in clean)
+    # the same as scoring the split without any corruption
+    assert clean["clean_auroc"] == pytest.approx(evaluate_method(model, test, None, device)["auroc"])
+    assert evaluate_heldout(model, None, test, SensorCorruption(CorruptionConfig(p=0.5)), device, EvalConfig()) == {}
+
+    def run(method, p, auroc, heldout=None, clean_auroc=None):
+        r = {"method": method, "scenario": "left_turn", "p": p, "seed": 0, "auroc": auroc}
+        r.update({} if heldout is None else {"heldout_test_auroc": heldout})
+        return r | ({} if clean_auroc is None else {"clean_auroc": clean_auroc})
+
+    runs = [run("a2maml", 0.3, 0.80, 0.78, clean_auroc=0.83), run("a2maml", 0.0, 0.90),
+            run("single_agent", 0.3, 0.70, 0.66, clean_auroc=0.69), run("single_agent", 0.0, 0.72)]
+    seed = heldout_check(runs, "left_turn", 0.3)["seeds"][0]
+    assert seed["drop"] == pytest.approx(0.05) and seed["ref_drop"] == pytest.approx(0.03)  # the same models', not p = 0's

@@ -22,7 +22,7 @@ from a2maml.identity import RunKey
 from a2maml.results import ResultFileError, read_result
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
-HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate|consistency)_.+")
+HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate|consistency|clean)_.+")
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
 CONTENT_KINDS = ("stale", "replay", "latency")
@@ -102,9 +102,10 @@ def robustness_table(stats: dict, scenario: str, p: float, methods: list[str]) -
     if not rows:
         return []
     ref = stats.get((REFERENCE, scenario, p), {})
-    clean = {m: stats.get((m, scenario, 0.0), {}).get("auroc") for m in rows}
+    # clean: the same model without any fault (eval.clean, scored by eval.heldout), else the method's p = 0 run
+    clean = {m: stats[(m, scenario, p)].get("clean_auroc") or stats.get((m, scenario, 0.0), {}).get("auroc") for m in rows}
     families = _families(stats, "test")
-    head = ["method", "seeds", "AUROC clean (p = 0 run)", *(f"AUROC {s}" for s, _ in SETS),
+    head = ["method", "seeds", "AUROC clean", *(f"AUROC {s}" for s, _ in SETS),
             *(f"matched ADR {s}" for s, _ in SETS), "CE test-held-out", "mCE (per family)",
             "rho AUROC RGB / LiDAR, test-held-out", "accepted: broken / clean, test-held-out"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -242,9 +243,18 @@ def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
 DROP_MARGIN, GAIN_SHARE = 0.02, 0.5
 
 
+def _clean_auroc(run: dict, clean_run: dict | None) -> float | None:
+    """The AUROC a drop is measured from: the same model without faults (``clean_auroc``), else the
+    seed's p = 0 run's."""
+    for value in (run.get("clean_auroc"), (clean_run or {}).get("auroc")):
+        if _number(value):
+            return float(value)
+    return None
+
+
 def heldout_check(runs: list[dict], scenario: str, p: float, method: str = "a2maml") -> dict | None:
     """Seed by seed, ``method`` against the single agent on the test-held-out families: its drop from
-    clean (the seed's p = 0 run) is at most the single agent's + ``DROP_MARGIN``, and its gain over
+    clean (``_clean_auroc``) is at most the single agent's + ``DROP_MARGIN``, and its gain over
     the single agent keeps at least ``GAIN_SHARE`` of its gain under the trained families. The seeds
     with every run needed, how many pass both, and whether at least three quarters (3 of 4) do;
     None where no seed has them."""
@@ -255,13 +265,14 @@ def heldout_check(runs: list[dict], scenario: str, p: float, method: str = "a2ma
             by[(key.method, key.group[2])][key.seed] = r
     seeds = []
     for seed in sorted(by.get((method, p), {})):
-        rs = [by.get((m, q), {}).get(seed) for m in (method, REFERENCE) for q in (p, 0.0)]
-        if all(r is not None for r in rs) and all(_number(rs[i].get(k)) for i, k in
-                                                  ((0, "heldout_test_auroc"), (0, "auroc"), (1, "auroc"),
-                                                   (2, "heldout_test_auroc"), (2, "auroc"), (3, "auroc"))):
-            (ours, ours_clean, ref, ref_clean) = rs
-            drop = float(ours_clean["auroc"]) - float(ours["heldout_test_auroc"])
-            ref_drop = float(ref_clean["auroc"]) - float(ref["heldout_test_auroc"])
+        ours, ref = by[(method, p)][seed], by.get((REFERENCE, p), {}).get(seed)
+        if ref is None or not all(_number(r.get(k)) for r in (ours, ref) for k in ("heldout_test_auroc", "auroc")):
+            continue
+        ours_clean = _clean_auroc(ours, by.get((method, 0.0), {}).get(seed))
+        ref_clean = _clean_auroc(ref, by.get((REFERENCE, 0.0), {}).get(seed))
+        if ours_clean is not None and ref_clean is not None:
+            drop = ours_clean - float(ours["heldout_test_auroc"])
+            ref_drop = ref_clean - float(ref["heldout_test_auroc"])
             gain = float(ours["heldout_test_auroc"]) - float(ref["heldout_test_auroc"])
             trained_gain = float(ours["auroc"]) - float(ref["auroc"])
             seeds.append({"seed": seed, "drop": drop, "ref_drop": ref_drop, "gain": gain, "trained_gain": trained_gain,
@@ -279,7 +290,7 @@ def heldout_check_lines(runs: list[dict], scenario: str, p: float) -> list[str]:
         return []
     verdict = "holds" if check["holds"] else "**does not hold**"
     lines = [f"A2MAML against the single agent on the test-held-out families, seed by seed: its drop from clean "
-             f"(the seed's p = 0 run) at most the single agent's + {DROP_MARGIN}, and its gain over the single "
+             f"(the same model without faults, else the seed's p = 0 run) at most the single agent's + {DROP_MARGIN}, and its gain over the single "
              f"agent at least {GAIN_SHARE:.0%} of its gain under the trained families: {check['passing']} of "
              f"{len(check['seeds'])} seeds pass both: {verdict} (three quarters asked).", "",
              "| seed | drop from clean: A2MAML / single agent | gain over the single agent: test-held-out / trained | passes |",
@@ -313,8 +324,8 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
                       "the test-held-out families (test split: only reported); the same instances fail in each, "
                       "only the family differs. CE = (1 - AUROC) / (1 - the single agent's AUROC) on the "
                       "test-held-out families (ImageNet-C's normalisation; below 1 = fewer errors than the ego "
-                      "alone); mCE = the mean CE over the families scored alone. Clean = the method's p = 0 run "
-                      "where there is one.", ""]
+                      "alone); mCE = the mean CE over the families scored alone. Clean = the same model on the test "
+                      "split without any fault (eval.clean), else the method's p = 0 run where there is one.", ""]
             lines += table + ([""] if table else [])
             checked = heldout_check_lines(runs, sc, p)
             lines += checked + ([""] if checked else [])
