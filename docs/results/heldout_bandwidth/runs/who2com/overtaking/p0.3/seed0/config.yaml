@@ -110,6 +110,15 @@ corruption:
   - drop
   pose_std_m: 1.0
   pose_std_deg: 1.0
+  severities:
+  - 1
+  - 2
+  - 3
+  - 4
+  - 5
+  train_noise_std: null
+  train_blur_length: null
+  train_drop_fraction: null
 trainer:
   epochs: 4
   batch_size: 32
@@ -121,7 +130,7 @@ trainer:
   amp: false
   num_threads: 1
   allocator: reuse
-  progress: false
+  progress: true
   compile: false
   compile_backend: inductor
   class_balance: true
@@ -141,7 +150,7 @@ data:
   val_trails: 64
   seed: 0
   path: null
-  progress: false
+  progress: true
   balance:
     mode: none
     speed_bin: 1.0
@@ -160,6 +169,81 @@ eval:
   - random
   - oracle
   pose_errors: []
+  byte_curve: true
+  byte_curve_thresholds:
+  - 0.0
+  - 0.02
+  - 0.05
+  - 0.1
+  - 0.2
+  - 0.35
+  - 0.5
+  - 0.65
+  - 0.8
+  - 0.9
+  - 0.95
+  - 0.98
+  - 1.0
+  byte_curve_budgets:
+  - 0
+  - 1
+  - 2
+  byte_curve_bits:
+  - 8
+  - 4
+  byte_curve_bits_thresholds:
+  - 0.0
+  - 0.2
+  - 0.5
+  - 0.8
+  - 0.9
+  health_gate: false
+  health_gate_quantile: 0.95
+  consistency_gate: false
+  consistency_gate_quantile: 0.05
+  heldout: true
+  clean: false
+  heldout_val:
+  - speckle_noise
+  - defocus_blur
+  - haze
+  - contrast
+  - pixelate
+  - occlusion
+  - fog_scatter
+  - range_noise
+  - wet_ground
+  heldout_test:
+  - shot_noise
+  - impulse_noise
+  - glass_blur
+  - zoom_blur
+  - snow
+  - frost
+  - brightness
+  - jpeg
+  - elastic
+  - lens_dirt
+  - snow_scatter
+  - beam_missing
+  - crosstalk
+  - motion_distortion
+  - incomplete_echo
+  - sector_occlusion
+  heldout_severities:
+  - 1
+  - 2
+  - 3
+  - 4
+  - 5
+  heldout_per_family: false
+  heldout_messages:
+  - stale
+  - replay
+  - latency
+  heldout_message_p: 0.3
+  heldout_message_lag: 2
+  metadata_control: true
   drive: false
   drive_trails: 48
   drive_frames: 100
