@@ -193,7 +193,7 @@ def evaluate_content_faults(method, splits: dict, corruption: SensorCorruption, 
     for kind in check_content_faults(setting(eval_cfg, "heldout_messages"), p, lag):
         for split, (td, stream) in splits.items():
             control = ContentFaults(td, kind, p, int(corruption.config.seed), stream, lag)
-            prefix = f"{MESSAGE_PREFIX[split]}_{kind}" + ("" if gate is None else f"_{getattr(gate, 'prefix', HEALTH_PREFIX)}")
+            prefix = f"{MESSAGE_PREFIX[split]}_{kind}" + ("" if gate is None else f"_{gate.prefix}")
             if gate is not None:
                 gate.records = [] if detect else None
             one = score_method(method, td, corruption, device, stream, amp=amp, control=_chain(control, gate))

@@ -137,6 +137,8 @@ class HealthGate:
     list, each call appends (score [B, A, M], corrupted flags, sources, kept) for the detection
     metrics (``detection_metrics``)."""
 
+    prefix = HEALTH_PREFIX  # of the metrics behind the gate
+
     def __init__(self, densities: dict[str, _Density]):
         self.densities = densities
         self.modalities = list(densities)
