@@ -272,7 +272,7 @@ def evaluate_consistency_gate(method, train: TensorDictBase, val: TensorDictBase
     if not bool(setting(eval_cfg, "consistency_gate")):
         return {}
     quantile = float(setting(eval_cfg, "consistency_gate_quantile"))
-    gate = None
+    gate, reason = None, "no validation or train frames to fit it on"
     for split in (val, train):  # validation's honest messages; the train split's where validation has too few
         if split is not None and split.batch_size[0]:
             try:
