@@ -123,6 +123,10 @@ class EvalConfig:
     # of clean validation sources dropped (gate_*; with heldout, heldout_<split>_gate_*, message_<kind>_gate_*)
     health_gate: bool = HELDOUT_DEFAULTS["health_gate"]
     health_gate_quantile: float = HELDOUT_DEFAULTS["health_gate_quantile"]
+    # the same check as an uncertainty (a2maml/data/health.py HealthToken), opt-in: the source is kept but
+    # its u raised to a broken source's token, so the policy and the fusion judge it (htoken_*; with
+    # heldout, heldout_<split>_htoken_*); methods with an uncertainty token only
+    health_token: bool = HELDOUT_DEFAULTS["health_token"]
     # the cross-agent consistency gate (a2maml/data/consistency.py, docs/method.md), opt-in: the model
     # scored again with every collaborator message whose LiDAR returns nobody else sees where they
     # overlap (a share below the consistency_gate_quantile of honest validation messages) dropped

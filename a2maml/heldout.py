@@ -37,10 +37,11 @@ import torch
 from tensordict import TensorDictBase
 
 from .data.corruption import PAPER_TYPES, CorruptionConfig, SensorCorruption
-from .data.health import DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HealthGate
+from .data.health import DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HEALTH_TOKEN_PREFIX, HealthGate, HealthToken
 from .data.consistency import (CONSISTENCY_PREFIX, DEFAULT_QUANTILE as DEFAULT_CONSISTENCY_QUANTILE, ConsistencyGate,
                                TooFewMessages)
 from .data.messages import CONTENT_FAULT_TYPES, ContentFaults, check_content_faults
+from .methods.base import has_token_stage, raised_uncertainty
 from .evaluation import TEST_STREAM, VAL_STREAM, score_method
 from .metrics import MATCHED_PREFIX, THRESHOLD_METRICS, EvalMetrics
 from .modalities.faults import FAULT_FAMILIES, check_severities
@@ -57,7 +58,7 @@ DEFAULT_HELDOUT_TEST = ("shot_noise", "impulse_noise", "glass_blur", "zoom_blur"
                         "incomplete_echo", "sector_occlusion")
 # the eval settings of the protocol and their defaults (a2maml.config.EvalConfig's fields take them
 # from here; a stored config.yaml written before they existed reads these)
-HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE,
+HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE, "health_token": False,
                     "consistency_gate": False, "consistency_gate_quantile": DEFAULT_CONSISTENCY_QUANTILE, "clean": False,
                     "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
                     "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
@@ -222,39 +223,102 @@ def _chain(*controls):
 @torch.no_grad()
 def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | None, test: TensorDictBase,
                          corruption: SensorCorruption, device: torch.device, eval_cfg, amp: bool = False) -> dict:
-    """``method`` behind the sensor health gate (a2maml/data/health.py), fitted on the clean train split:
-    ``gate_<metric>`` under the trained corruption (test split, and ``gate_matched_*`` at the brake rate
-    matched on the gated validation frames), the gate's own ``gate_detect_auroc_<m>`` and
-    ``gate_drop_rate_<m>_{corrupted,clean}``; with ``eval.heldout`` the same under the held-out sets
-    (``heldout_<split>_gate_*``) and each message fault (``message_<kind>_gate_*``).
-    {} where ``eval.health_gate`` is off."""
-    if not bool(setting(eval_cfg, "health_gate")):
+    """The sensor health check (a2maml/data/health.py), fitted on the clean train split, in its two uses.
+
+    ``eval.health_gate``: ``method`` behind the gate: ``gate_<metric>`` under the trained corruption
+    (test split, and ``gate_matched_*`` at the brake rate matched on the gated validation frames), the
+    gate's own ``gate_detect_auroc_<m>`` and ``gate_drop_rate_<m>_{corrupted,clean}``; with
+    ``eval.heldout`` the same under the held-out sets (``heldout_<split>_gate_*``) and each message
+    fault (``message_<kind>_gate_*``).
+
+    ``eval.health_token``: ``method`` with the u of every source the gate would drop raised to a
+    broken source's token (health.HealthToken; methods with an uncertainty token only):
+    ``htoken_<metric>`` and ``val_htoken_<metric>`` with rho's AUROC and the accept rates, and with
+    ``eval.heldout`` ``heldout_<split>_htoken_*``. {} where both are off."""
+    use_gate, use_token = bool(setting(eval_cfg, "health_gate")), bool(setting(eval_cfg, "health_token"))
+    if use_token and not has_token_stage(method):
+        log.info("eval.health_token: %s has no uncertainty token; only the gate applies to it", type(method).__name__)
+        use_token = False
+    if not (use_gate or use_token):
         return {}
     gate = HealthGate.fit(train, val, method.modalities, float(setting(eval_cfg, "health_gate_quantile")))
     splits = {"val": (val, VAL_STREAM), "test": (test, TEST_STREAM)}
     splits = {k: v for k, v in splits.items() if v[0] is not None and v[0].batch_size[0] > 0}
     sets = check_heldout(eval_cfg, corruption.config)
-    # per case, the corruption of each split and the prefix of its metrics
-    cases = [({"val": corruption, "test": corruption}, {"val": f"val_{HEALTH_PREFIX}", "test": HEALTH_PREFIX})]
+    out = {}
+    if use_gate:
+        out.update(_score_cases(method, splits, _cases(corruption, sets, splits, eval_cfg, HEALTH_PREFIX), device, amp,
+                                gate, GATE_METRICS))
+        gate.records = None
+        if sets is not None and "test" in splits:  # the message faults behind the gate, test split
+            out.update(evaluate_content_faults(method, {"test": splits["test"]}, corruption, device, eval_cfg, None,
+                                               amp, gate=gate))
+    if use_token:
+        reference = _broken_token(method, splits.get("val") or (train, VAL_STREAM), corruption, device, amp)
+        if reference is None:
+            log.warning("eval.health_token is not evaluated: the trained corruption breaks too few validation "
+                        "sources (at least %d per modality) to tell what a broken source's token is", MIN_BROKEN)
+            return out
+        token = HealthToken(gate, reference)
+        with raised_uncertainty(method, token):
+            out.update(_score_cases(method, splits, _cases(corruption, sets, splits, eval_cfg, HEALTH_TOKEN_PREFIX),
+                                    device, amp, None, TOKEN_METRICS))
+        out.update({f"{HEALTH_TOKEN_PREFIX}_reference_rho_{m}": v for m, v in reference.items()})
+    return out
+
+
+def _cases(corruption: SensorCorruption, sets, splits: dict, eval_cfg, prefix: str) -> list:
+    """Per case, the corruption of each split and the prefix of its metrics: the trained corruption
+    (``<prefix>_*`` on test, ``val_<prefix>_*``) and, with the held-out sets, theirs
+    (``heldout_<split>_<prefix>_*``)."""
+    cases = [({"val": corruption, "test": corruption}, {"val": f"val_{prefix}", "test": prefix})]
     if sets is not None:
         severities = list(setting(eval_cfg, "heldout_severities"))
         cases.append(({split: heldout_corruption(corruption.config, sets[split], severities) for split in splits},
-                      {split: f"{HELDOUT_PREFIX[split]}_{HEALTH_PREFIX}" for split in splits}))
+                      {split: f"{HELDOUT_PREFIX[split]}_{prefix}" for split in splits}))
+    return cases
+
+
+def _score_cases(method, splits: dict, cases: list, device, amp: bool, gate, keep) -> dict:
+    """``method`` scored on every split of every case (behind ``gate`` where one is given, with its
+    detection metrics), the metrics starting with ``keep`` kept, and the test split's at the brake
+    rate matched on the same case's validation frames."""
     out = {}
     for corrupt, prefixes in cases:
         scored = {}
         for split, (td, stream) in splits.items():
-            gate.records = []
+            if gate is not None:
+                gate.records = []
             scored[split] = score_method(method, td, corrupt[split], device, stream, amp=amp, control=gate)
-            out.update(_prefixed(prefixes[split], scored[split].compute(), GATE_METRICS))
-            out.update({f"{prefixes[split]}_{k[len(HEALTH_PREFIX) + 1:]}": v for k, v in gate.detection_metrics().items()})
-        threshold = _threshold(scored["val"]) if "val" in scored else None  # matched on the gated validation frames
+            out.update(_prefixed(prefixes[split], scored[split].compute(), keep))
+            if gate is not None:
+                out.update({f"{prefixes[split]}_{k[len(gate.prefix) + 1:]}": v for k, v in gate.detection_metrics().items()})
+        threshold = _threshold(scored["val"]) if "val" in scored else None
         if threshold is not None and "test" in scored:
             out.update(_matched(prefixes["test"], scored["test"], threshold))
-    gate.records = None
-    if sets is not None and "test" in splits:  # the message faults behind the gate, test split
-        out.update(evaluate_content_faults(method, {"test": splits["test"]}, corruption, device, eval_cfg, None, amp,
-                                           gate=gate))
+    return out
+
+
+MIN_BROKEN = 8  # broken validation sources per modality the health token's reference needs at least
+# the metrics kept with the health token: the gate's, and how rho and the policy see the sources
+TOKEN_METRICS = GATE_METRICS + ("rho_", "accept_rate_")
+
+
+def _broken_token(method, split: tuple, corruption: SensorCorruption, device, amp: bool) -> dict[str, float] | None:
+    """Per modality, the median token rho of the sources the trained corruption broke on ``split``
+    (the validation split; the model as it is, no health check); None where any modality has fewer
+    than ``MIN_BROKEN`` of them (no corruption, or p = 0)."""
+    td, stream = split
+    if td is None or not td.batch_size[0] or corruption.config.p <= 0:
+        return None
+    scored = score_method(method, td, corruption, device, stream, amp=amp)
+    out = {}
+    for m in method.modalities:
+        rhos, kinds = scored.rho_instances.get(m, ([], []))
+        broken = torch.cat(rhos)[torch.cat(kinds) >= 0] if rhos else torch.zeros(0)
+        if broken.numel() < MIN_BROKEN:
+            return None
+        out[m] = float(broken.median())
     return out
 
 

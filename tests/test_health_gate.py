@@ -125,3 +125,87 @@ def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
     row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
     assert row.startswith("| A2MAML | 0.800±0.000 / 0.780±0.000 | 0.750±0.000 / 0.740±0.000 | 0.700±0.000 / 0.720±0.000 |")
     assert "| 1200±0 / 900±0 | 0.99±0.00 / 0.90±0.00 | 97±0-5±0 / 80±0-4±0 |" in row
+
+
+# ------------------------------------------------------------------ the health check as an uncertainty
+def _forward(model, td):
+    model.eval()
+    with torch.no_grad():
+        return model(td.clone())
+
+
+def test_raised_uncertainty_moves_rho_by_the_shift_and_is_undone_on_exit():
+    from a2maml.methods.base import raised_uncertainty
+
+    torch.manual_seed(0)
+    model = build("a2maml", 3, ["encoder.rgb.widths=[4,8,8]"])
+    td = _smooth_split(frames=8, seed=3)
+    before = _forward(model, td)
+
+    def shift(batch, rho, modalities):
+        out = torch.zeros_like(rho)
+        out[:, 1, modalities.index("rgb")] = 2.0  # collaborator 1's camera only
+        return out
+
+    with raised_uncertainty(model, shift):
+        raised = _forward(model, td)
+    rho_before, rho_after = before.get(C.rho_key("rgb")), raised.get(C.rho_key("rgb"))
+    assert torch.allclose(rho_after[:, 1], rho_before[:, 1] + 2.0, atol=1e-5)  # rho is still the mean of u
+    assert torch.equal(rho_after[:, [0, 2]], rho_before[:, [0, 2]])
+    assert torch.equal(raised.get(C.rho_key("lidar")), before.get(C.rho_key("lidar")))
+    assert not torch.equal(raised.get(C.LOGIT), before.get(C.LOGIT))  # the policy and the fusion saw it
+    assert torch.equal(_forward(model, td).get(C.LOGIT), before.get(C.LOGIT))  # undone on exit
+    with pytest.raises(ValueError, match="no uncertainty token"):
+        with raised_uncertainty(build("v2vnet", 3, ["encoder.rgb.widths=[4,8,8]"]), shift):
+            pass
+
+
+def test_the_health_token_raises_only_flagged_sources_and_only_up_to_the_reference():
+    from a2maml.data.health import HealthToken
+
+    train, val, test = _smooth_split(seed=0), _smooth_split(seed=1), _smooth_split(seed=2)
+    gate = HealthGate.fit(train, val, ["rgb", "lidar"], quantile=0.9)
+    with pytest.raises(ValueError, match="reference rho for every modality; missing \\['lidar'\\]"):
+        HealthToken(gate, {"rgb": 1.0})
+    token = HealthToken(gate, {"rgb": 1.0, "lidar": 2.0})
+    broken = test.clone()
+    broken.get(C.RGB_PIXELS)[:, 1] = 0  # collaborator 1's camera blacked out
+    broken.get(C.LIDAR_MASK)[:, 2, ::2] = False  # collaborator 2 loses half its rays
+    rho = torch.zeros(test.batch_size[0], 3, 2)
+    rho[:4, 2, 1] = 3.0  # already above the reference: left alone
+    shift = token(broken, rho, ["rgb", "lidar"])
+    held = torch.stack([broken.get(C.available_key(m)) for m in ("rgb", "lidar")], -1).bool()  # [B, A, M]
+    assert held[:, 1, 0].sum() > 8 and held[4:, 2, 1].sum() > 8
+    # every broken source that is there is raised to its reference (rgb 1, lidar 2); one that is not, never
+    assert torch.equal(shift[:, 1, 0], held[:, 1, 0].float())
+    assert torch.equal(shift[4:, 2, 1], 2.0 * held[4:, 2, 1].float())
+    assert torch.equal(shift[:4, 2, 1], torch.zeros(4))
+    clean_share = (token(test.clone(), rho, ["rgb", "lidar"]) > 0).float().mean()
+    assert float(clean_share) <= 0.25  # about the quantile of clean sources, never the broken share
+
+
+def test_the_health_token_evaluation_writes_its_keys_and_moves_nothing_the_evaluation_uses(caplog):
+    torch.manual_seed(0)
+    model = build("a2maml", 3, ["encoder.rgb.widths=[4,8,8]"])
+    train, val, test = _smooth_split(seed=0), _smooth_split(seed=1), _smooth_split(seed=2)
+    corruption = SensorCorruption(CorruptionConfig(p=0.5))
+    device = torch.device("cpu")
+    before = evaluate_method(model, test, corruption, device)
+    cfg = replace(EvalConfig(), health_token=True, heldout=True, heldout_val=["haze", "range_noise"],
+                  heldout_test=["jpeg", "crosstalk"])
+    out = evaluate_health_gate(model, train, val, test, corruption, device, cfg)
+    assert evaluate_method(model, test, corruption, device) == pytest.approx(before, nan_ok=True)
+    for key in ("htoken_auroc", "val_htoken_auroc", "htoken_rho_auroc_lidar", "htoken_accept_rate_rgb_corrupted",
+                "heldout_val_htoken_auroc", "heldout_test_htoken_rho_auroc_rgb", "heldout_test_htoken_matched_adr",
+                "htoken_reference_rho_rgb", "htoken_reference_rho_lidar"):
+        assert key in out, key
+    assert not any(k.startswith("gate_") for k in out)  # the gate is off: only the token's keys
+    assert evaluate_health_gate(model, train, val, test, corruption, device, cfg) == pytest.approx(out, nan_ok=True)
+    # a method with no token: nothing to raise, so nothing is written (the gate would still apply to it)
+    baseline = build("v2vnet", 3, ["encoder.rgb.widths=[4,8,8]"])
+    assert evaluate_health_gate(baseline, train, val, test, corruption, device, cfg) == {}
+    # no corrupted source to tell a broken token from: skipped with a warning that says why
+    with caplog.at_level("WARNING"):
+        assert evaluate_health_gate(model, train, val, test, SensorCorruption(CorruptionConfig(p=0.0)), device,
+                                    cfg) == {}
+    assert "eval.health_token is not evaluated" in caplog.text

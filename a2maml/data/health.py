@@ -46,6 +46,7 @@ from .. import contract as C
 from .storage import iterate_batches
 
 HEALTH_PREFIX = "gate"  # metrics of a model behind the gate: gate_<metric>, heldout_<split>_gate_<metric>
+HEALTH_TOKEN_PREFIX = "htoken"  # metrics of a model whose u the health check raises: htoken_<metric>, ...
 DEFAULT_QUANTILE = 0.95
 FIT_FRAMES = 4096
 SCALE_FLOOR, COVARIANCE_FLOOR = 1e-3, 1e-3  # clean training frames the fit reads at most (the first ones, in order)
@@ -127,8 +128,8 @@ class _Density:
         return cls(as_t(mean), as_t(scale), as_t(np.linalg.inv(cov)))
 
     def score(self, x: torch.Tensor) -> torch.Tensor:
-        z = (x.float() - self.mean) / self.scale
-        return torch.einsum("...i,ij,...j->...", z, self.precision, z)
+        z = (x.float() - self.mean.to(x.device)) / self.scale.to(x.device)
+        return torch.einsum("...i,ij,...j->...", z, self.precision.to(x.device), z)
 
 
 class HealthGate:
@@ -196,6 +197,35 @@ class HealthGate:
             out[f"{HEALTH_PREFIX}_drop_rate_{m}_corrupted"] = float((~kept[bad]).mean()) if bad.any() else float("nan")
             out[f"{HEALTH_PREFIX}_drop_rate_{m}_clean"] = float((~kept[~bad]).mean()) if (~bad).any() else float("nan")
         return out
+
+
+class HealthToken:
+    """The health check as an uncertainty (``eval.health_token``): a source the gate would drop is kept,
+    but its log-variance u is raised, uniformly, until its token rho reaches ``reference[m]`` (the
+    median rho of the sources the *trained* corruption broke on the validation split: what a broken
+    source looks like to the policy). The policy then judges it as it judges a broken source it was
+    trained on, and the inverse-variance fusion weighs it down (methods.base.raised_uncertainty). A
+    source the check passes, or whose rho is already above the reference, is left as it is.
+
+    Called as ``shift(td, rho, modalities)`` -> [B, A, M] >= 0 inside the model, after the encoders."""
+
+    prefix = HEALTH_TOKEN_PREFIX
+
+    def __init__(self, gate: HealthGate, reference: dict[str, float]):
+        missing = [m for m in gate.modalities if m not in reference]
+        if missing:
+            raise ValueError(f"the health token needs a reference rho for every modality; missing {missing}")
+        self.gate, self.reference = gate, {m: float(reference[m]) for m in gate.modalities}
+
+    def flagged(self, td: TensorDictBase, modalities) -> torch.Tensor:
+        """[B, A, M] bool: sources that exist and score above their modality's threshold."""
+        score = torch.stack([self.gate.densities[m].score(descriptor(td, m)) for m in modalities], -1)
+        threshold = torch.tensor([self.gate.densities[m].threshold for m in modalities], device=score.device)
+        return (score > threshold) & torch.stack([_sources(td, m) for m in modalities], -1).to(score.device)
+
+    def __call__(self, td: TensorDictBase, rho: torch.Tensor, modalities) -> torch.Tensor:
+        reference = torch.tensor([self.reference[m] for m in modalities], device=rho.device, dtype=rho.dtype)
+        return torch.where(self.flagged(td, modalities), (reference - rho).clamp_min(0.0), torch.zeros_like(rho))
 
 
 def _clean_descriptors(td: TensorDictBase, modality: str, max_frames: int) -> np.ndarray:

@@ -262,6 +262,38 @@ def message_precision(method: nn.Module, bits: int):
             st.__dict__.pop("forward", None)
 
 
+@contextlib.contextmanager
+def raised_uncertainty(method: nn.Module, shift: Callable[[TensorDictBase, torch.Tensor, list], torch.Tensor]):
+    """Evaluate ``method`` with each source's log-variance u raised by ``shift(td, rho, modalities)``
+    (rho [B, A, M], the paper's token; the result [B, A, M] >= 0, added to every element of that
+    source's u) just before the token is taken (Sec. 3.2), so rho, the selection (Eq. 3-5) and the
+    inverse-variance weights exp(-u) (Eq. 6-7) all see the raised u; rho stays the mean of u.
+    Methods with an uncertainty token (A2MAML and its ablations) only (ValueError otherwise)."""
+    stages = [m for m in method.modules() if isinstance(m, S.UncertaintyToken)]
+    if not stages:
+        raise ValueError(f"{type(method).__name__} has no uncertainty token to raise")
+
+    def raised(stage, td: TensorDictBase) -> TensorDictBase:
+        us = [td.get(k) for k in stage.in_keys]
+        rho = torch.stack([eq.uncertainty_token(u.float()) for u in us], -1)
+        delta = shift(td, rho, stage.modalities).clamp_min(0.0)
+        for j, (key, u) in enumerate(zip(stage.in_keys, us)):
+            td.set(key, u + delta[..., j, None].to(u.dtype))
+        return td
+
+    try:
+        for st in stages:  # an instance attribute shadows the class's forward until it is deleted
+            st.forward = lambda td, st=st, forward=type(st).forward: forward(st, raised(st, td))
+        yield method
+    finally:
+        for st in stages:
+            st.__dict__.pop("forward", None)
+
+
+def has_token_stage(method: nn.Module) -> bool:
+    return any(isinstance(m, S.UncertaintyToken) for m in method.modules())
+
+
 def has_selection_stage(method: nn.Module) -> bool:
     return any(isinstance(m, S._SelectionBase) for m in method.modules())
 
