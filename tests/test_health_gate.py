@@ -209,3 +209,29 @@ def test_the_health_token_evaluation_writes_its_keys_and_moves_nothing_the_evalu
         assert evaluate_health_gate(model, train, val, test, SensorCorruption(CorruptionConfig(p=0.0)), device,
                                     cfg) == {}
     assert "eval.health_token is not evaluated" in caplog.text
+
+
+def test_the_report_puts_each_method_beside_itself_with_the_health_token(tmp_path):
+    import json
+
+    from trainers.report import report
+
+    token = {"htoken_auroc": 0.79, "heldout_val_htoken_auroc": 0.73, "heldout_test_htoken_auroc": 0.71,
+             "heldout_test_rho_auroc_rgb": 0.85, "heldout_test_rho_auroc_lidar": 0.52,
+             "heldout_test_htoken_rho_auroc_rgb": 0.98, "heldout_test_htoken_rho_auroc_lidar": 0.93,
+             "heldout_test_accept_rate_lidar_corrupted": 0.89, "heldout_test_accept_rate_lidar_clean": 0.91,
+             "heldout_test_htoken_accept_rate_lidar_corrupted": 0.39, "heldout_test_htoken_accept_rate_lidar_clean": 0.92}
+    for seed in (0, 1):
+        d = tmp_path / "a2maml" / "left_turn" / "p0.3" / f"seed{seed}"
+        d.mkdir(parents=True)
+        m = {"method": "a2maml", "scenario": "left_turn", "p": 0.3, "seed": seed, "auroc": 0.8, "adr": 0.6, "eir": 0.7,
+             "ece": 0.1, "package_size_kib": 0.5, "fingerprint": f"f{seed}", "matched_adr": 0.55,
+             "heldout_val_auroc": 0.75, "heldout_test_auroc": 0.7}
+        (d / "metrics.json").write_text(json.dumps(m))
+        (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **token}))
+    text = report(tmp_path, qualitative=False).read_text()
+    assert "| htoken |" not in text, "the token's keys are not a held-out family of the per-family table"
+    section = text.split("With the health token")[1].split("\n\n", 2)[1]
+    row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
+    assert row == ("| A2MAML | 0.800±0.000 / 0.790±0.000 | 0.750±0.000 / 0.730±0.000 | 0.700±0.000 / 0.710±0.000 | "
+                   "0.85±0.00 / 0.52±0.00 -> 0.98±0.00 / 0.93±0.00 | 89±0 / 91±0 -> 39±0 / 92±0 |")

@@ -19,10 +19,11 @@ from collections import defaultdict
 from pathlib import Path
 
 from a2maml.identity import RunKey
+from a2maml.modalities.faults import FAULT_FAMILIES
 from a2maml.results import ResultFileError, read_result
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
-HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate|consistency|clean)_.+")
+HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate|htoken|val_htoken|consistency|clean)_.+")
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
 CONTENT_KINDS = ("stale", "replay", "latency")
@@ -85,8 +86,9 @@ def corruption_error(model: tuple | None, reference: tuple | None) -> float | No
 
 def _families(stats: dict, split: str) -> list[str]:
     pattern = re.compile(rf"heldout_{split}_(.+)_auroc")
+    # a registered family's name, not the prefix of a gate, the token or a metric (rho_auroc_<m>, ...)
     return sorted({m.group(1) for st in stats.values() for k in st if (m := pattern.fullmatch(k))
-                   and not m.group(1).startswith(("rho_", "matched", "accept", "gate"))})
+                   and m.group(1) in FAULT_FAMILIES})
 
 
 def _mce(st: dict, ref: dict, families: list[str]) -> float | None:
@@ -193,6 +195,29 @@ def gate_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list
                  f"{_fmt(st.get('heldout_test_gate_detect_auroc_rgb'), 1, 2)} / "
                  f"{_fmt(st.get('heldout_test_gate_detect_auroc_lidar'), 1, 2)}", drops]
         lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def token_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
+    """Each method with its own token and with the health check raising it (``eval.health_token``,
+    health.HealthToken): AUROC per set, and on the test-held-out families how rho tells broken from
+    clean and how often the policy accepts each."""
+    rows = [m for m in methods if "htoken_auroc" in stats.get((m, scenario, p), {})]
+    if not rows:
+        return []
+    head = [*(f"AUROC {s}: token / health token" for s, _ in SETS),
+            "rho AUROC (broken vs clean), test-held-out RGB / LiDAR: token -> health token",
+            "accepted: broken / clean, test-held-out LiDAR: token -> health token"]
+    lines = ["| method | " + " | ".join(head) + " |", "|" + "---|" * (len(head) + 1)]
+    for m in rows:
+        st = stats[(m, scenario, p)]
+        sets = [f"{_fmt(st.get(f'{pre}auroc'))} / {_fmt(st.get(f'{pre}htoken_auroc'))}" for _, pre in SETS]
+        rho = " -> ".join(" / ".join(_fmt(st.get(f"heldout_test_{pre}rho_auroc_{mod}"), 1, 2) for mod in ("rgb", "lidar"))
+                          for pre in ("", "htoken_"))
+        accepted = " -> ".join(f"{_fmt(st.get(f'heldout_test_{pre}accept_rate_lidar_corrupted'), 100, 0)} / "
+                               f"{_fmt(st.get(f'heldout_test_{pre}accept_rate_lidar_clean'), 100, 0)}"
+                               for pre in ("", "htoken_"))
+        lines.append("| " + " | ".join([TITLES.get(m, m), *sets, rho, accepted]) + " |")
     return lines
 
 
@@ -307,7 +332,7 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
     runs = with_heldout_keys(runs)
     stats = _stats(runs)
     ps = sorted({p for (_, _, p), st in stats.items() if "heldout_test_auroc" in st or "gate_auroc" in st or
-                 any(k.startswith("message_") for k in st)})
+                 "htoken_auroc" in st or any(k.startswith("message_") for k in st)})
     lines = []
     for p in ps:
         for sc in SCENARIOS:
@@ -315,8 +340,9 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
             families = family_table(stats, sc, p, methods)
             messages = message_rows(stats, sc, p, methods)
             gated = gate_table(stats, sc, p, methods)
+            tokened = token_table(stats, sc, p, methods)
             bracket = bracket_table(runs, sc, p)
-            if not (table or families or messages or gated):
+            if not (table or families or messages or gated or tokened):
                 continue
             lines += [f"## Robustness to unseen faults, {SCENARIO_TITLES[sc]}, p = {p} (eval.heldout; docs/corruption.md)",
                       "", "Test AUROC and matched-rate ADR (%) under the trained families (the run's own test "
@@ -342,6 +368,12 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
                           "is dropped where its raw-sensor statistics lie beyond the 95th percentile of clean "
                           "validation sources. Dropped: the share of broken and of clean collaborator sources "
                           "the gate drops.", "", *gated, ""]
+            if tokened:
+                lines += ["With the health token (eval.health_token; docs/method.md): the same check keeps the source "
+                          "but raises its u until its rho reads as a broken source's (the median rho of the sources "
+                          "the trained corruption breaks on validation), so the policy and the inverse-variance "
+                          "fusion judge it. Accepted: the share of broken and of clean LiDAR sources the policy "
+                          "accepts.", "", *tokened, ""]
             if messages:
                 lines += [f"Faults of the messages' content (test split; each alone on top of the trained "
                           f"corruption):", "", *messages, ""]
