@@ -198,6 +198,23 @@ def test_the_bracket_gives_the_share_of_the_oracles_gap_the_selection_recovers()
     assert "nothing measurable for a selection to win" in text and bracket_table(runs, "left_turn", 0.5) == []
 
 
+def test_the_bracket_puts_the_health_token_beside_a2maml_where_every_seed_has_it():
+    from trainers.report.robustness import bracket_rows, bracket_table
+
+    runs = []
+    for seed in (0, 1):
+        runs += [{"method": m, "scenario": "left_turn", "p": 0.5, "seed": seed, "heldout_test_auroc": a, "auroc": 0.7}
+                 for m, a in (("single_agent", 0.65), ("a2maml_wo_selection", 0.70), ("a2maml_oracle", 0.80))]
+        runs.append({"method": "a2maml", "scenario": "left_turn", "p": 0.5, "seed": seed, "auroc": 0.7,
+                     "heldout_test_auroc": 0.75, "heldout_test_htoken_auroc": 0.78 + 0.02 * seed})
+    rows = {r["set"]: r for r in bracket_rows(runs, "left_turn", 0.5)}
+    assert rows["test-held-out"]["token_share"] == pytest.approx(0.9)  # (0.79 - 0.70) / (0.80 - 0.70)
+    assert "htoken_" not in rows["trained"]["means"]  # no seed has the token on the trained faults: no column
+    text = "\n".join(bracket_table([r for r in runs if "heldout_test_auroc" in r], "left_turn", 0.5))
+    assert "| test-held-out | 2 | 0.650 | 0.700 | 0.800 | 0.750 | 0.790 | +0.100 | 50 % | 90 % |" in text
+    assert "AUROC A2MAML, health token" in text
+
+
 def test_the_bracket_gives_no_share_of_a_gap_within_the_noise():
     from trainers.report.robustness import MIN_GAP, bracket_rows
 

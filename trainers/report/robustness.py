@@ -238,10 +238,18 @@ def bracket_rows(runs: list[dict], scenario: str, p: float) -> list[dict]:
         if not seeds:
             continue
         means = {m: statistics.mean(float(by[m][s][f"{pre}auroc"]) for s in seeds) for _, m in BRACKET}
+        token = [by["a2maml"][s].get(f"{pre}{TOKEN_KEY}auroc") for s in seeds]
+        if all(_number(t) for t in token):  # A2MAML with the health token, where every seed has it
+            means[TOKEN_KEY] = statistics.mean(float(t) for t in token)
         gap = means["a2maml_oracle"] - means["a2maml_wo_selection"]
-        share = (means["a2maml"] - means["a2maml_wo_selection"]) / gap if gap >= MIN_GAP else None
-        rows.append({"set": name, "seeds": len(seeds), "means": means, "gap": gap, "share": share})
+        shares = {m: (means[m] - means["a2maml_wo_selection"]) / gap if gap >= MIN_GAP else None
+                  for m in ("a2maml", TOKEN_KEY) if m in means}
+        rows.append({"set": name, "seeds": len(seeds), "means": means, "gap": gap, "share": shares["a2maml"],
+                     "token_share": shares.get(TOKEN_KEY)})
     return rows
+
+
+TOKEN_KEY = "htoken_"  # the health token's metrics: <set>htoken_auroc (health.HEALTH_TOKEN_PREFIX)
 
 
 def _number(x) -> bool:
@@ -253,13 +261,20 @@ def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
     rows = bracket_rows(runs, scenario, p)
     if not rows:
         return []
-    lines = ["| faults | seeds | " + " | ".join(f"AUROC {n}" for n, _ in BRACKET)
-             + " | oracle - accept-all | A2MAML's share of that gap |", "|" + "---|" * (len(BRACKET) + 4)]
+    token = any(TOKEN_KEY in r["means"] for r in rows)  # a column for A2MAML with the health token
+    head = [*(f"AUROC {n}" for n, _ in BRACKET), *(["AUROC A2MAML, health token"] if token else []),
+            "oracle - accept-all", "A2MAML's share of that gap", *(["with the health token"] if token else [])]
+    lines = ["| faults | seeds | " + " | ".join(head) + " |", "|" + "---|" * (len(head) + 2)]
+    nothing = f"oracle less than {MIN_GAP} above accept-all: nothing measurable for a selection to win"
     for r in rows:
-        share = (f"{r['share'] * 100:.0f} %" if r["share"] is not None
-                 else f"oracle less than {MIN_GAP} above accept-all: nothing measurable for a selection to win")
-        lines.append(f"| {r['set']} | {r['seeds']} | " + " | ".join(f"{r['means'][m]:.3f}" for _, m in BRACKET)
-                     + f" | {r['gap']:+.3f} | {share} |")
+        members = [m for _, m in BRACKET] + ([TOKEN_KEY] if token else [])
+        shares = [r["share"]] + ([r["token_share"]] if token else [])
+        cells = [f"{r['means'][m]:.3f}" if m in r["means"] else "–" for m in members] + [f"{r['gap']:+.3f}"]
+        if r["share"] is None:
+            cells += [nothing] + (["–"] if token else [])
+        else:
+            cells += ["–" if x is None else f"{x * 100:.0f} %" for x in shares]
+        lines.append(f"| {r['set']} | {r['seeds']} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -359,7 +374,8 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
                 lines += ["The selection's bracket (ROBOSAC's): the ego alone, accept-all, the oracle that drops "
                           "exactly the faulty sources (it reads the corruption flags) and A2MAML, on the seeds that "
                           "have all four; A2MAML's share of the oracle's gap over accept-all is what its selection "
-                          "recovers.", "", *bracket, ""]
+                          "recovers (and with the health token, eval.health_token, where its runs have it).", "",
+                          *bracket, ""]
             if families:
                 lines += ["Test AUROC per test-held-out family, each alone (CE against the single agent):", "",
                           *families, ""]
