@@ -102,15 +102,12 @@ def test_the_gated_evaluation_writes_its_keys_and_moves_nothing_the_evaluation_u
     assert evaluate_health_gate(model, train, val, test, corruption, device, EvalConfig()) == {}  # off by default
 
 
-def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
+def _report_of_two_seeds(tmp_path, controls: dict) -> str:
+    """The report over two seeds of one A2MAML run whose controls.json ``evaluate`` extended later."""
     import json
 
     from trainers.report import report
 
-    gate = {"gate_auroc": 0.78, "heldout_val_gate_auroc": 0.74, "heldout_test_gate_auroc": 0.72, "gate_bytes_per_frame": 900,
-            "heldout_test_gate_detect_auroc_rgb": 0.99, "heldout_test_gate_detect_auroc_lidar": 0.9,
-            "heldout_test_gate_drop_rate_rgb_corrupted": 0.97, "heldout_test_gate_drop_rate_rgb_clean": 0.05,
-            "heldout_test_gate_drop_rate_lidar_corrupted": 0.8, "heldout_test_gate_drop_rate_lidar_clean": 0.04}
     for seed in (0, 1):
         d = tmp_path / "a2maml" / "left_turn" / "p0.3" / f"seed{seed}"
         d.mkdir(parents=True)
@@ -118,8 +115,16 @@ def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
              "ece": 0.1, "package_size_kib": 0.5, "fingerprint": f"f{seed}", "matched_adr": 0.55, "bytes_per_frame": 1200,
              "heldout_val_auroc": 0.75, "heldout_test_auroc": 0.7}
         (d / "metrics.json").write_text(json.dumps(m))
-        (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **gate}))  # evaluate added the gate later
-    text = report(tmp_path, qualitative=False).read_text()
+        (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **controls}))
+    return report(tmp_path, qualitative=False).read_text()
+
+
+def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
+    gate = {"gate_auroc": 0.78, "heldout_val_gate_auroc": 0.74, "heldout_test_gate_auroc": 0.72, "gate_bytes_per_frame": 900,
+            "heldout_test_gate_detect_auroc_rgb": 0.99, "heldout_test_gate_detect_auroc_lidar": 0.9,
+            "heldout_test_gate_drop_rate_rgb_corrupted": 0.97, "heldout_test_gate_drop_rate_rgb_clean": 0.05,
+            "heldout_test_gate_drop_rate_lidar_corrupted": 0.8, "heldout_test_gate_drop_rate_lidar_clean": 0.04}
+    text = _report_of_two_seeds(tmp_path, gate)
     assert "| gate |" not in text, "the gated keys are not a held-out family of the per-family table"
     section = text.split("Behind the sensor health gate")[1].split("\n\n", 2)[1]
     row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
@@ -212,24 +217,12 @@ def test_the_health_token_evaluation_writes_its_keys_and_moves_nothing_the_evalu
 
 
 def test_the_report_puts_each_method_beside_itself_with_the_health_token(tmp_path):
-    import json
-
-    from trainers.report import report
-
     token = {"htoken_auroc": 0.79, "heldout_val_htoken_auroc": 0.73, "heldout_test_htoken_auroc": 0.71,
              "heldout_test_rho_auroc_rgb": 0.85, "heldout_test_rho_auroc_lidar": 0.52,
              "heldout_test_htoken_rho_auroc_rgb": 0.98, "heldout_test_htoken_rho_auroc_lidar": 0.93,
              "heldout_test_accept_rate_lidar_corrupted": 0.89, "heldout_test_accept_rate_lidar_clean": 0.91,
              "heldout_test_htoken_accept_rate_lidar_corrupted": 0.39, "heldout_test_htoken_accept_rate_lidar_clean": 0.92}
-    for seed in (0, 1):
-        d = tmp_path / "a2maml" / "left_turn" / "p0.3" / f"seed{seed}"
-        d.mkdir(parents=True)
-        m = {"method": "a2maml", "scenario": "left_turn", "p": 0.3, "seed": seed, "auroc": 0.8, "adr": 0.6, "eir": 0.7,
-             "ece": 0.1, "package_size_kib": 0.5, "fingerprint": f"f{seed}", "matched_adr": 0.55,
-             "heldout_val_auroc": 0.75, "heldout_test_auroc": 0.7}
-        (d / "metrics.json").write_text(json.dumps(m))
-        (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **token}))
-    text = report(tmp_path, qualitative=False).read_text()
+    text = _report_of_two_seeds(tmp_path, token)
     assert "| htoken |" not in text, "the token's keys are not a held-out family of the per-family table"
     section = text.split("With the health token")[1].split("\n\n", 2)[1]
     row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
