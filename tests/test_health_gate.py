@@ -119,6 +119,12 @@ def _report_of_two_seeds(tmp_path, controls: dict) -> str:
     return report(tmp_path, qualitative=False).read_text()
 
 
+def _a2maml_row(text: str, heading: str) -> str:
+    """A2MAML's row of the table that follows the paragraph starting with ``heading``."""
+    section = text.split(heading)[1].split("\n\n", 2)[1]
+    return next(line for line in section.splitlines() if line.startswith("| A2MAML"))
+
+
 def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
     gate = {"gate_auroc": 0.78, "heldout_val_gate_auroc": 0.74, "heldout_test_gate_auroc": 0.72, "gate_bytes_per_frame": 900,
             "heldout_test_gate_detect_auroc_rgb": 0.99, "heldout_test_gate_detect_auroc_lidar": 0.9,
@@ -126,8 +132,7 @@ def test_the_report_puts_each_method_beside_itself_behind_the_gate(tmp_path):
             "heldout_test_gate_drop_rate_lidar_corrupted": 0.8, "heldout_test_gate_drop_rate_lidar_clean": 0.04}
     text = _report_of_two_seeds(tmp_path, gate)
     assert "| gate |" not in text, "the gated keys are not a held-out family of the per-family table"
-    section = text.split("Behind the sensor health gate")[1].split("\n\n", 2)[1]
-    row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
+    row = _a2maml_row(text, "Behind the sensor health gate")
     assert row.startswith("| A2MAML | 0.800±0.000 / 0.780±0.000 | 0.750±0.000 / 0.740±0.000 | 0.700±0.000 / 0.720±0.000 |")
     assert "| 1200±0 / 900±0 | 0.99±0.00 / 0.90±0.00 | 97±0-5±0 / 80±0-4±0 |" in row
 
@@ -224,7 +229,6 @@ def test_the_report_puts_each_method_beside_itself_with_the_health_token(tmp_pat
              "heldout_test_htoken_accept_rate_lidar_corrupted": 0.39, "heldout_test_htoken_accept_rate_lidar_clean": 0.92}
     text = _report_of_two_seeds(tmp_path, token)
     assert "| htoken |" not in text, "the token's keys are not a held-out family of the per-family table"
-    section = text.split("With the health token")[1].split("\n\n", 2)[1]
-    row = next(line for line in section.splitlines() if line.startswith("| A2MAML"))
+    row = _a2maml_row(text, "With the health token")
     assert row == ("| A2MAML | 0.800±0.000 / 0.790±0.000 | 0.750±0.000 / 0.730±0.000 | 0.700±0.000 / 0.710±0.000 | "
                    "0.85±0.00 / 0.52±0.00 -> 0.98±0.00 / 0.93±0.00 | 89±0 / 91±0 -> 39±0 / 92±0 |")

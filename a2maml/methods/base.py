@@ -253,11 +253,21 @@ def message_precision(method: nn.Module, bits: int):
     saved = method.message_bits
     try:
         method.message_bits = int(bits)
-        for st in stages:  # an instance attribute shadows the class's forward until it is deleted
-            st.forward = lambda td, st=st, forward=type(st).forward: forward(st, quantised(st, td))
-        yield method
+        with _inputs_rewritten(stages, quantised):
+            yield method
     finally:
         method.message_bits = saved
+
+
+@contextlib.contextmanager
+def _inputs_rewritten(stages, rewrite: Callable[[nn.Module, TensorDictBase], TensorDictBase]):
+    """Each of ``stages`` runs on ``rewrite(stage, td)`` instead of ``td`` until the context ends: an
+    instance attribute shadows the class's forward until it is deleted."""
+    try:
+        for st in stages:
+            st.forward = lambda td, st=st, forward=type(st).forward: forward(st, rewrite(st, td))
+        yield
+    finally:
         for st in stages:
             st.__dict__.pop("forward", None)
 
@@ -281,21 +291,20 @@ def raised_uncertainty(method: nn.Module, shift: Callable[[TensorDictBase, torch
             td.set(key, u + delta[..., j, None].to(u.dtype))
         return td
 
-    try:
-        for st in stages:  # an instance attribute shadows the class's forward until it is deleted
-            st.forward = lambda td, st=st, forward=type(st).forward: forward(st, raised(st, td))
+    with _inputs_rewritten(stages, raised):
         yield method
-    finally:
-        for st in stages:
-            st.__dict__.pop("forward", None)
 
 
 def has_token_stage(method: nn.Module) -> bool:
-    return any(isinstance(m, S.UncertaintyToken) for m in method.modules())
+    return _has_stage(method, S.UncertaintyToken)
 
 
 def has_selection_stage(method: nn.Module) -> bool:
-    return any(isinstance(m, S._SelectionBase) for m in method.modules())
+    return _has_stage(method, S._SelectionBase)
+
+
+def _has_stage(method: nn.Module, kind: type) -> bool:
+    return any(isinstance(m, kind) for m in method.modules())
 
 
 class Method(nn.Module):

@@ -18,12 +18,19 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
+from a2maml.data.consistency import CONSISTENCY_PREFIX
+from a2maml.data.health import HEALTH_PREFIX, HEALTH_TOKEN_PREFIX
+from a2maml.heldout import CLEAN_PREFIX
 from a2maml.identity import RunKey
 from a2maml.modalities.faults import FAULT_FAMILIES
 from a2maml.results import ResultFileError, read_result
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
-HELDOUT_KEY = re.compile(r"(heldout_(val|test)|message|val_message|gate|val_gate|htoken|val_htoken|consistency|clean)_.+")
+# the keys controls.json adds: the held-out protocol's, the message faults', the gates', the health
+# token's and the clean split's (each prefix written once, where its metrics are made)
+HELDOUT_KEY = re.compile(rf"(heldout_(val|test)|message|val_message|{HEALTH_PREFIX}|val_{HEALTH_PREFIX}|"
+                         rf"{HEALTH_TOKEN_PREFIX}|val_{HEALTH_TOKEN_PREFIX}|{CONSISTENCY_PREFIX}|{CLEAN_PREFIX})_.+")
+TOKEN_KEY = f"{HEALTH_TOKEN_PREFIX}_"  # the health token's metrics: <set>htoken_auroc
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
 CONTENT_KINDS = ("stale", "replay", "latency")
@@ -202,7 +209,7 @@ def token_table(stats: dict, scenario: str, p: float, methods: list[str]) -> lis
     """Each method with its own token and with the health check raising it (``eval.health_token``,
     health.HealthToken): AUROC per set, and on the test-held-out families how rho tells broken from
     clean and how often the policy accepts each."""
-    rows = [m for m in methods if "htoken_auroc" in stats.get((m, scenario, p), {})]
+    rows = [m for m in methods if f"{TOKEN_KEY}auroc" in stats.get((m, scenario, p), {})]
     if not rows:
         return []
     head = [*(f"AUROC {s}: token / health token" for s, _ in SETS),
@@ -211,12 +218,12 @@ def token_table(stats: dict, scenario: str, p: float, methods: list[str]) -> lis
     lines = ["| method | " + " | ".join(head) + " |", "|" + "---|" * (len(head) + 1)]
     for m in rows:
         st = stats[(m, scenario, p)]
-        sets = [f"{_fmt(st.get(f'{pre}auroc'))} / {_fmt(st.get(f'{pre}htoken_auroc'))}" for _, pre in SETS]
+        sets = [f"{_fmt(st.get(f'{pre}auroc'))} / {_fmt(st.get(f'{pre}{TOKEN_KEY}auroc'))}" for _, pre in SETS]
         rho = " -> ".join(" / ".join(_fmt(st.get(f"heldout_test_{pre}rho_auroc_{mod}"), 1, 2) for mod in ("rgb", "lidar"))
-                          for pre in ("", "htoken_"))
+                          for pre in ("", TOKEN_KEY))
         accepted = " -> ".join(f"{_fmt(st.get(f'heldout_test_{pre}accept_rate_lidar_corrupted'), 100, 0)} / "
                                f"{_fmt(st.get(f'heldout_test_{pre}accept_rate_lidar_clean'), 100, 0)}"
-                               for pre in ("", "htoken_"))
+                               for pre in ("", TOKEN_KEY))
         lines.append("| " + " | ".join([TITLES.get(m, m), *sets, rho, accepted]) + " |")
     return lines
 
@@ -249,8 +256,6 @@ def bracket_rows(runs: list[dict], scenario: str, p: float) -> list[dict]:
     return rows
 
 
-TOKEN_KEY = "htoken_"  # the health token's metrics: <set>htoken_auroc (health.HEALTH_TOKEN_PREFIX)
-
 
 def _number(x) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(float(x))
@@ -266,8 +271,8 @@ def bracket_table(runs: list[dict], scenario: str, p: float) -> list[str]:
             "oracle - accept-all", "A2MAML's share of that gap", *(["with the health token"] if token else [])]
     lines = ["| faults | seeds | " + " | ".join(head) + " |", "|" + "---|" * (len(head) + 2)]
     nothing = f"oracle less than {MIN_GAP} above accept-all: nothing measurable for a selection to win"
+    members = [m for _, m in BRACKET] + ([TOKEN_KEY] if token else [])
     for r in rows:
-        members = [m for _, m in BRACKET] + ([TOKEN_KEY] if token else [])
         shares = [r["share"]] + ([r["token_share"]] if token else [])
         cells = [f"{r['means'][m]:.3f}" if m in r["means"] else "–" for m in members] + [f"{r['gap']:+.3f}"]
         if r["share"] is None:
@@ -347,7 +352,7 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
     runs = with_heldout_keys(runs)
     stats = _stats(runs)
     ps = sorted({p for (_, _, p), st in stats.items() if "heldout_test_auroc" in st or "gate_auroc" in st or
-                 "htoken_auroc" in st or any(k.startswith("message_") for k in st)})
+                 f"{TOKEN_KEY}auroc" in st or any(k.startswith("message_") for k in st)})
     lines = []
     for p in ps:
         for sc in SCENARIOS:
