@@ -21,6 +21,7 @@ PUBLISHED_DEFAULTS = {
     "corruption.severities": [1, 2, 3, 4, 5],  # the fault library's severities (the paper's types ignore them)
     "corruption.train_noise_std": None, "corruption.train_blur_length": None, "corruption.train_drop_fraction": None,
     "scenario.sim.lookout": False, "scenario.sim.lookout_always": False, "method.hazard_map_weight": 0.0,
+    "encoder.dropout": 0.0,
 }
 
 

@@ -131,6 +131,10 @@ class EvalConfig:
     # scored again with every collaborator message whose LiDAR returns nobody else sees where they
     # overlap (a share below the consistency_gate_quantile of honest validation messages) dropped
     # (consistency_*, and message_<kind>_consistency_* for each fault of heldout_messages)
+    # MC dropout as the reference uncertainty (a2maml/mc_dropout.py), opt-in, for a model trained with
+    # encoder.dropout > 0: T stochastic encoder passes, each source scored by its feature's variance in
+    # place of the token (mcdrop_rho_*; with heldout, heldout_<split>_mcdrop_rho_*); 0 = off
+    mc_dropout_passes: int = HELDOUT_DEFAULTS["mc_dropout_passes"]
     consistency_gate: bool = HELDOUT_DEFAULTS["consistency_gate"]
     consistency_gate_quantile: float = HELDOUT_DEFAULTS["consistency_gate_quantile"]
     heldout: bool = HELDOUT_DEFAULTS["heldout"]

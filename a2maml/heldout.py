@@ -62,7 +62,8 @@ HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_Q
                     "consistency_gate": False, "consistency_gate_quantile": DEFAULT_CONSISTENCY_QUANTILE, "clean": False,
                     "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
                     "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
-                    "heldout_messages": list(CONTENT_FAULT_TYPES), "heldout_message_p": 0.3, "heldout_message_lag": 2}
+                    "heldout_messages": list(CONTENT_FAULT_TYPES), "heldout_message_p": 0.3, "heldout_message_lag": 2,
+                    "mc_dropout_passes": 0}
 
 
 def setting(eval_cfg, name: str):
@@ -247,7 +248,7 @@ def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | No
     sets = check_heldout(eval_cfg, corruption.config)
     out = {}
     if use_gate:
-        out.update(_score_cases(method, splits, _cases(corruption, sets, splits, eval_cfg, HEALTH_PREFIX), device, amp,
+        out.update(score_cases(method, splits, fault_cases(corruption, sets, splits, eval_cfg, HEALTH_PREFIX), device, amp,
                                 gate, GATE_METRICS))
         gate.records = None
         if sets is not None and "test" in splits:  # the message faults behind the gate, test split
@@ -261,13 +262,13 @@ def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | No
             return out
         token = HealthToken(gate, reference)
         with raised_uncertainty(method, token):
-            out.update(_score_cases(method, splits, _cases(corruption, sets, splits, eval_cfg, HEALTH_TOKEN_PREFIX),
+            out.update(score_cases(method, splits, fault_cases(corruption, sets, splits, eval_cfg, HEALTH_TOKEN_PREFIX),
                                     device, amp, None, TOKEN_METRICS))
         out.update({f"{HEALTH_TOKEN_PREFIX}_reference_rho_{m}": v for m, v in reference.items()})
     return out
 
 
-def _cases(corruption: SensorCorruption, sets, splits: dict, eval_cfg, prefix: str) -> list:
+def fault_cases(corruption: SensorCorruption, sets, splits: dict, eval_cfg, prefix: str) -> list:
     """Per case, the corruption of each split and the prefix of its metrics: the trained corruption
     (``<prefix>_*`` on test, ``val_<prefix>_*``) and, with the held-out sets, theirs
     (``heldout_<split>_<prefix>_*``)."""
@@ -279,7 +280,7 @@ def _cases(corruption: SensorCorruption, sets, splits: dict, eval_cfg, prefix: s
     return cases
 
 
-def _score_cases(method, splits: dict, cases: list, device, amp: bool, gate, keep) -> dict:
+def score_cases(method, splits: dict, cases: list, device, amp: bool, gate, keep) -> dict:
     """``method`` scored on every split of every case (behind ``gate`` where one is given, with its
     detection metrics), the metrics starting with ``keep`` kept, and the test split's at the brake
     rate matched on the same case's validation frames."""

@@ -38,6 +38,7 @@ from a2maml.distributed import cpu_threads
 from a2maml.evaluation import TEST_STREAM, check_budgets, evaluate_budgets, evaluate_controls, evaluate_matched, \
     evaluate_pose_errors
 from a2maml.heldout import check_heldout, evaluate_consistency_gate, evaluate_health_gate, evaluate_heldout
+from a2maml.mc_dropout import evaluate_mc_dropout
 from a2maml.identity import coordinates, fingerprint, git_commit
 from a2maml.metrics import json_metrics
 from a2maml.results import ResultFileError, read_result, write_atomic
@@ -98,6 +99,7 @@ def evaluate_run(run_dir: Path, overrides: list[str] = ()) -> dict:
                                         bool(cfg.trainer.amp)))
     metrics.update(evaluate_consistency_gate(model, data.train, data.val, data.test, run.corruption, device, cfg.eval,
                                              bool(cfg.trainer.amp)))
+    metrics.update(evaluate_mc_dropout(model, data.val, data.test, run.corruption, device, cfg.eval, bool(cfg.trainer.amp)))
     if cfg.eval.get("metadata_control", True):  # the dataset's metadata control (a2maml/data/metadata_control.py)
         metrics.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     out_path = run_dir / "controls.json"

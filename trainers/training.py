@@ -24,6 +24,7 @@ from a2maml.data.metadata_control import balance_settings, cached_metadata_contr
 from a2maml.distributed import cpu_threads
 from a2maml.evaluation import VAL_STREAM, check_budgets, evaluate_matched, matched_metrics
 from a2maml.heldout import check_heldout, evaluate_consistency_gate, evaluate_health_gate
+from a2maml.mc_dropout import evaluate_mc_dropout
 from a2maml.identity import coordinates, git_commit
 from a2maml.metrics import json_metrics
 from a2maml.runtime import configure_allocator
@@ -117,6 +118,8 @@ def score_final_model(trainer: Trainer, data, cfg: DictConfig, controls: list[st
                                            trainer.corruption, trainer.device, cfg.eval, bool(cfg.trainer.amp)))
     controlled.update(evaluate_consistency_gate(trainer.method, data.train, data.val, trainer.test_td,  # eval.consistency_gate
                                                 trainer.corruption, trainer.device, cfg.eval, bool(cfg.trainer.amp)))
+    controlled.update(evaluate_mc_dropout(trainer.method, data.val, trainer.test_td, trainer.corruption,  # eval.mc_dropout_passes
+                                          trainer.device, cfg.eval, bool(cfg.trainer.amp)))
     if cfg.eval.get("metadata_control", True):  # trees on the non-sensor inputs, once per dataset (cached)
         controlled.update(cached_metadata_control(data, balance_settings(cfg.data), torch.get_num_threads()))
     # ADR and co. once more at the validation-matched brake rate, where every method brakes as often

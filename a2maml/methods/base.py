@@ -33,6 +33,10 @@ class EncoderBase:
     feature_dim: int  # D of a vector f and u (a map backbone sets its own C x h x w)
     log_var_bound: float  # u in [-bound, bound] (docs/method.md)
     norm: str  # the CNN encoders' normalisation: batch | group (per instance; a2maml.models.encoders.conv_norm)
+    # dropout on each backbone's output before the Gaussian head, in training; > 0 makes the model an
+    # MC-dropout model whose feature variance over stochastic passes eval.mc_dropout_passes scores
+    # (a2maml/mc_dropout.py, docs/method.md "MC dropout as the reference"); 0 = no dropout layer at all
+    dropout: float = 0.0
 
     def settings(self, modality: str):
         """``encoder.<modality>``: that modality's backbone and settings (its unit's ``config_cls``)."""
@@ -107,7 +111,8 @@ def build_encoders(enc: EncoderBase, sample: bool) -> list[S.GaussianEncoder]:
         backbone = unit.build_backbone(settings, enc.norm)
         stages.append(S.GaussianEncoder(m, backbone, enc.feature_dim, enc.log_var_bound, sample=sample,
                                         settings=settings, ego_frame=unit.ego_frame(settings),
-                                        map_channels=getattr(settings, "channels", 8)))
+                                        map_channels=getattr(settings, "channels", 8),
+                                        dropout=getattr(enc, "dropout", 0.0)))
     return stages
 
 

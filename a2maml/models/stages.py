@@ -73,11 +73,19 @@ class GaussianEncoder(Stage):
     A map backbone (``bev``) gives f and u as maps [C, h, w] on the ego-centred grid,
     stored flattened ([B, A, C*h*w], ``map_shape`` = (C, h, w)): then Eq. 6-7 fuse cell by
     cell and rho is u's global average pool, as the paper describes u ("variance map").
+
+    ``dropout`` > 0 (``encoder.dropout``): dropout on the backbone's output before the head, active
+    while training, and in evaluation only where a2maml/mc_dropout.py switches it on for its
+    stochastic passes; 0 builds no layer, so such a model's numbers are those of one without the option.
     """
 
     def __init__(self, modality: str, backbone: nn.Module, feature_dim: int, bound: float,
-                 sample: bool = False, settings=None, ego_frame: bool = False, map_channels: int = 8):
+                 sample: bool = False, settings=None, ego_frame: bool = False, map_channels: int = 8,
+                 dropout: float = 0.0):
         super().__init__()
+        if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0.0 <= dropout < 1.0:
+            raise ValueError(f"encoder.dropout must be a probability in [0, 1), got {dropout!r}")
+        self.dropout = nn.Dropout(float(dropout)) if dropout > 0 else None
         self.unit = M.modality(modality)  # the modality's raw keys and input preparation
         self.modality = modality
         # the modality's encoder settings (encoder.<modality>); tests may leave them at the defaults
@@ -132,6 +140,8 @@ class GaussianEncoder(Stage):
             log_var = x.new_full((b * a, self.feature_dim), self.bound)
         if x.shape[0]:
             h = self.backbone(x) if mask is None else self.backbone(x, mask)
+            if self.dropout is not None:
+                h = self.dropout(h)
             f, u = self._sample(*self.head(h))
             if rows is None:  # every slot holds the sensor (one ego decision, say): no scatter
                 feature, log_var = f.to(x.dtype), u.to(x.dtype)
