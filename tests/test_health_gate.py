@@ -102,8 +102,9 @@ def test_the_gated_evaluation_writes_its_keys_and_moves_nothing_the_evaluation_u
     assert evaluate_health_gate(model, train, val, test, corruption, device, EvalConfig()) == {}  # off by default
 
 
-def _report_of_two_seeds(tmp_path, controls: dict) -> str:
-    """The report over two seeds of one A2MAML run whose controls.json ``evaluate`` extended later."""
+def _report_of_two_seeds(tmp_path, controls: dict, metrics: dict | None = None) -> str:
+    """The report over two seeds of one A2MAML run (``metrics`` added to its metrics.json) whose
+    controls.json ``evaluate`` extended later."""
     import json
 
     from trainers.report import report
@@ -113,7 +114,7 @@ def _report_of_two_seeds(tmp_path, controls: dict) -> str:
         d.mkdir(parents=True)
         m = {"method": "a2maml", "scenario": "left_turn", "p": 0.3, "seed": seed, "auroc": 0.8, "adr": 0.6, "eir": 0.7,
              "ece": 0.1, "package_size_kib": 0.5, "fingerprint": f"f{seed}", "matched_adr": 0.55, "bytes_per_frame": 1200,
-             "heldout_val_auroc": 0.75, "heldout_test_auroc": 0.7}
+             "heldout_val_auroc": 0.75, "heldout_test_auroc": 0.7, **(metrics or {})}
         (d / "metrics.json").write_text(json.dumps(m))
         (d / "controls.json").write_text(json.dumps({"fingerprint": f"f{seed}", **controls}))
     return report(tmp_path, qualitative=False).read_text()

@@ -102,3 +102,19 @@ def test_the_evaluation_writes_its_keys_leaves_the_random_stream_and_skips_what_
     for bad in (1, -2, 2.5, True):
         with pytest.raises(ValueError, match="eval.mc_dropout_passes"):
             evaluate_mc_dropout(model, val, test, corruption, device, replace(cfg, mc_dropout_passes=bad))
+
+
+def test_the_report_puts_the_token_beside_mc_dropout_per_set(tmp_path):
+    from tests.test_health_gate import _a2maml_row, _report_of_two_seeds
+
+    scores = {"mcdrop_rho_auroc_rgb": 0.61, "mcdrop_rho_auroc_lidar": 0.7,
+              "heldout_val_rho_auroc_rgb": 0.9, "heldout_val_rho_auroc_lidar": 0.8,
+              "heldout_val_mcdrop_rho_auroc_rgb": 0.66, "heldout_val_mcdrop_rho_auroc_lidar": 0.77,
+              "heldout_test_rho_auroc_rgb": 0.85, "heldout_test_rho_auroc_lidar": 0.52,
+              "heldout_test_mcdrop_rho_auroc_rgb": 0.64, "heldout_test_mcdrop_rho_auroc_lidar": 0.71}
+    # the token's own scores come from the run's metrics.json, MC dropout's from a later evaluation
+    text = _report_of_two_seeds(tmp_path, scores, {"rho_auroc_rgb": 0.99, "rho_auroc_lidar": 0.95})
+    assert "| mcdrop |" not in text, "MC dropout's keys are not a held-out family of the per-family table"
+    row = _a2maml_row(text, "MC dropout as the reference uncertainty")
+    assert row == ("| A2MAML | 0.99±0.00 / 0.95±0.00 -> 0.61±0.00 / 0.70±0.00 | 0.90±0.00 / 0.80±0.00 -> 0.66±0.00 / "
+                   "0.77±0.00 | 0.85±0.00 / 0.52±0.00 -> 0.64±0.00 / 0.71±0.00 |")

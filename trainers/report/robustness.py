@@ -22,14 +22,16 @@ from a2maml.data.consistency import CONSISTENCY_PREFIX
 from a2maml.data.health import HEALTH_PREFIX, HEALTH_TOKEN_PREFIX
 from a2maml.heldout import CLEAN_PREFIX
 from a2maml.identity import RunKey
+from a2maml.mc_dropout import MC_DROPOUT_PREFIX
 from a2maml.modalities.faults import FAULT_FAMILIES
 from a2maml.results import ResultFileError, read_result
 from trainers.report.paper import SCENARIOS, SCENARIO_TITLES, TITLES
 
 # the keys controls.json adds: the held-out protocol's, the message faults', the gates', the health
-# token's and the clean split's (each prefix written once, where its metrics are made)
+# token's, MC dropout's and the clean split's (each prefix written once, where its metrics are made)
 HELDOUT_KEY = re.compile(rf"(heldout_(val|test)|message|val_message|{HEALTH_PREFIX}|val_{HEALTH_PREFIX}|"
-                         rf"{HEALTH_TOKEN_PREFIX}|val_{HEALTH_TOKEN_PREFIX}|{CONSISTENCY_PREFIX}|{CLEAN_PREFIX})_.+")
+                         rf"{HEALTH_TOKEN_PREFIX}|val_{HEALTH_TOKEN_PREFIX}|{MC_DROPOUT_PREFIX}|val_{MC_DROPOUT_PREFIX}|"
+                         rf"{CONSISTENCY_PREFIX}|{CLEAN_PREFIX})_.+")
 TOKEN_KEY = f"{HEALTH_TOKEN_PREFIX}_"  # the health token's metrics: <set>htoken_auroc
 REFERENCE = "single_agent"
 SETS = (("trained", ""), ("val-held-out", "heldout_val_"), ("test-held-out", "heldout_test_"))
@@ -66,8 +68,8 @@ def _stats(runs: list[dict]) -> dict:
         groups[RunKey.of(r).group].append(r)
     out = {}
     for key, rs in groups.items():
-        names = {k for r in rs for k in r if HELDOUT_KEY.fullmatch(k)} | {"auroc", "matched_adr", "accept_rate_clean",
-                                                                            "bytes_per_frame"}
+        names = {k for r in rs for k in r if HELDOUT_KEY.fullmatch(k) or k.startswith("rho_auroc_")} | {
+            "auroc", "matched_adr", "accept_rate_clean", "bytes_per_frame"}
         stats = {}
         for k in names:
             vals = [float(r[k]) for r in rs if isinstance(r.get(k), (int, float)) and not math.isnan(float(r[k]))]
@@ -228,6 +230,24 @@ def token_table(stats: dict, scenario: str, p: float, methods: list[str]) -> lis
     return lines
 
 
+def mc_dropout_table(stats: dict, scenario: str, p: float, methods: list[str]) -> list[str]:
+    """Each method trained with encoder.dropout, its token beside MC dropout's feature variance
+    (``eval.mc_dropout_passes``, a2maml/mc_dropout.py): rho AUROC for broken against clean sources,
+    per modality and set."""
+    mc = f"{MC_DROPOUT_PREFIX}_"
+    rows = [m for m in methods if f"heldout_test_{mc}rho_auroc_lidar" in stats.get((m, scenario, p), {})]
+    if not rows:
+        return []
+    head = [f"rho AUROC {s}, RGB / LiDAR: token -> MC dropout" for s, _ in SETS]
+    lines = ["| method | " + " | ".join(head) + " |", "|" + "---|" * (len(head) + 1)]
+    for m in rows:
+        st = stats[(m, scenario, p)]
+        cells = [" -> ".join(" / ".join(_fmt(st.get(f"{pre}{kind}rho_auroc_{mod}"), 1, 2) for mod in ("rgb", "lidar"))
+                             for kind in ("", mc)) for _, pre in SETS]
+        lines.append("| " + " | ".join([TITLES.get(m, m), *cells]) + " |")
+    return lines
+
+
 def bracket_rows(runs: list[dict], scenario: str, p: float) -> list[dict]:
     """Per fault set (trained, val-held-out, test-held-out), over the seeds that have every member
     of ``BRACKET``: each member's mean AUROC, and A2MAML's share of the oracle's gap over accept-all,
@@ -361,8 +381,9 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
             messages = message_rows(stats, sc, p, methods)
             gated = gate_table(stats, sc, p, methods)
             tokened = token_table(stats, sc, p, methods)
+            sampled = mc_dropout_table(stats, sc, p, methods)
             bracket = bracket_table(runs, sc, p)
-            if not (table or families or messages or gated or tokened):
+            if not (table or families or messages or gated or tokened or sampled):
                 continue
             lines += [f"## Robustness to unseen faults, {SCENARIO_TITLES[sc]}, p = {p} (eval.heldout; docs/corruption.md)",
                       "", "Test AUROC and matched-rate ADR (%) under the trained families (the run's own test "
@@ -395,6 +416,10 @@ def robustness_sections(runs: list[dict], methods: list[str]) -> list[str]:
                           "the trained corruption breaks on validation), so the policy and the inverse-variance "
                           "fusion judge it. Accepted: the share of broken and of clean LiDAR sources the policy "
                           "accepts.", "", *tokened, ""]
+            if sampled:
+                lines += ["MC dropout as the reference uncertainty (models trained with encoder.dropout, scored with "
+                          "eval.mc_dropout_passes; docs/method.md): how well each source's token, and the variance of "
+                          "its feature over stochastic dropout passes, tell broken from clean sources.", "", *sampled, ""]
             if messages:
                 lines += [f"Faults of the messages' content (test split; each alone on top of the trained "
                           f"corruption):", "", *messages, ""]
