@@ -127,6 +127,9 @@ class EvalConfig:
     # its u raised to a broken source's token, so the policy and the fusion judge it (htoken_*; with
     # heldout, heldout_<split>_htoken_*); methods with an uncertainty token only
     health_token: bool = HELDOUT_DEFAULTS["health_token"]
+    # > 0: a flagged source raised by the share 1 - (threshold / score)**grade of the gap, not all of it
+    # (a source just past the check moves little); 0: every flagged source raised fully
+    health_token_grade: float = HELDOUT_DEFAULTS["health_token_grade"]
     # the cross-agent consistency gate (a2maml/data/consistency.py, docs/method.md), opt-in: the model
     # scored again with every collaborator message whose LiDAR returns nobody else sees where they
     # overlap (a share below the consistency_gate_quantile of honest validation messages) dropped

@@ -37,7 +37,8 @@ import torch
 from tensordict import TensorDictBase
 
 from .data.corruption import PAPER_TYPES, CorruptionConfig, SensorCorruption
-from .data.health import DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HEALTH_TOKEN_PREFIX, HealthGate, HealthToken
+from .data.health import (DEFAULT_QUANTILE as DEFAULT_GATE_QUANTILE, HEALTH_PREFIX, HEALTH_TOKEN_PREFIX, HealthGate,
+                          HealthToken, check_grade)
 from .data.consistency import (CONSISTENCY_PREFIX, DEFAULT_QUANTILE as DEFAULT_CONSISTENCY_QUANTILE, ConsistencyGate,
                                TooFewMessages)
 from .data.messages import CONTENT_FAULT_TYPES, ContentFaults, check_content_faults
@@ -59,6 +60,7 @@ DEFAULT_HELDOUT_TEST = ("shot_noise", "impulse_noise", "glass_blur", "zoom_blur"
 # the eval settings of the protocol and their defaults (a2maml.config.EvalConfig's fields take them
 # from here; a stored config.yaml written before they existed reads these)
 HELDOUT_DEFAULTS = {"health_gate": False, "health_gate_quantile": DEFAULT_GATE_QUANTILE, "health_token": False,
+                    "health_token_grade": 0.0,
                     "consistency_gate": False, "consistency_gate_quantile": DEFAULT_CONSISTENCY_QUANTILE, "clean": False,
                     "heldout": False, "heldout_val": list(DEFAULT_HELDOUT_VAL), "heldout_test": list(DEFAULT_HELDOUT_TEST),
                     "heldout_severities": [1, 2, 3, 4, 5], "heldout_per_family": False,
@@ -95,6 +97,7 @@ def check_heldout(eval_cfg, corruption: CorruptionConfig) -> dict[str, list[str]
         quantile = setting(eval_cfg, key)
         if not isinstance(quantile, (int, float)) or isinstance(quantile, bool) or not 0.0 < float(quantile) < 1.0:
             raise ValueError(f"eval.{key} must be a number in (0, 1), got {quantile!r}")
+    check_grade(setting(eval_cfg, "health_token_grade"))
     if not bool(setting(eval_cfg, "heldout")):
         return None
     sets = {"val": _families(setting(eval_cfg, "heldout_val"), "eval.heldout_val"),
@@ -260,11 +263,12 @@ def evaluate_health_gate(method, train: TensorDictBase, val: TensorDictBase | No
             log.warning("eval.health_token is not evaluated: the trained corruption breaks too few validation "
                         "sources (at least %d per modality) to tell what a broken source's token is", MIN_BROKEN)
             return out
-        token = HealthToken(gate, reference)
+        token = HealthToken(gate, reference, float(setting(eval_cfg, "health_token_grade")))
         with raised_uncertainty(method, token):
             out.update(score_cases(method, splits, fault_cases(corruption, sets, splits, eval_cfg, HEALTH_TOKEN_PREFIX),
                                     device, amp, None, TOKEN_METRICS))
         out.update({f"{HEALTH_TOKEN_PREFIX}_reference_rho_{m}": v for m, v in reference.items()})
+        out[f"{HEALTH_TOKEN_PREFIX}_grade"] = token.grade  # which form wrote the htoken_* keys
     return out
 
 

@@ -195,6 +195,31 @@ def test_the_health_token_raises_only_flagged_sources_and_only_up_to_the_referen
     assert float(clean_share) <= 0.25  # about the quantile of clean sources, never the broken share
 
 
+def test_a_graded_health_token_raises_each_flagged_source_by_its_share_of_the_gap():
+    from a2maml.data.health import HealthToken
+
+    train, val, test = _smooth_split(seed=0), _smooth_split(seed=1), _smooth_split(seed=2)
+    gate = HealthGate.fit(train, val, ["rgb", "lidar"], quantile=0.9)
+    broken = test.clone()
+    broken.get(C.LIDAR_MASK)[:, 2, ::2] = False
+    broken.get(C.RGB_PIXELS)[:, 1] = broken.get(C.RGB_PIXELS)[:, 1] // 2  # a darker camera: some sources just past the check
+    rho = torch.zeros(test.batch_size[0], 3, 2)
+    reference = {"rgb": 1.0, "lidar": 2.0}
+    full = HealthToken(gate, reference)(broken, rho, ["rgb", "lidar"])
+    for grade in (1.0, 2.0):
+        graded = HealthToken(gate, reference, grade)(broken, rho, ["rgb", "lidar"])
+        score = gate.scores(broken)
+        threshold = torch.tensor([gate.densities[m].threshold for m in ("rgb", "lidar")])
+        expected = torch.where(full > 0, full * (1 - (threshold / score) ** grade), torch.zeros_like(full))
+        assert torch.allclose(graded, expected, atol=1e-6)
+        assert bool((graded <= full + 1e-6).all()) and bool((graded[full == 0] == 0).all())
+        assert bool((graded[full > 0] > 0).all())  # flagged: raised, by less than the whole gap
+    assert torch.equal(HealthToken(gate, reference, 0)(broken, rho, ["rgb", "lidar"]), full)
+    for bad in (-1, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="eval.health_token_grade must be a finite number >= 0"):
+            check_heldout(replace(EvalConfig(), health_token=True, health_token_grade=bad), CorruptionConfig())
+
+
 def test_the_health_token_evaluation_writes_its_keys_and_moves_nothing_the_evaluation_uses(caplog):
     torch.manual_seed(0)
     model = build("a2maml", 3, ["encoder.rgb.widths=[4,8,8]"])
@@ -208,7 +233,7 @@ def test_the_health_token_evaluation_writes_its_keys_and_moves_nothing_the_evalu
     assert evaluate_method(model, test, corruption, device) == pytest.approx(before, nan_ok=True)
     for key in ("htoken_auroc", "val_htoken_auroc", "htoken_rho_auroc_lidar", "htoken_accept_rate_rgb_corrupted",
                 "heldout_val_htoken_auroc", "heldout_test_htoken_rho_auroc_rgb", "heldout_test_htoken_matched_adr",
-                "htoken_reference_rho_rgb", "htoken_reference_rho_lidar"):
+                "htoken_reference_rho_rgb", "htoken_reference_rho_lidar", "htoken_grade"):
         assert key in out, key
     assert not any(k.startswith("gate_") for k in out)  # the gate is off: only the token's keys
     assert evaluate_health_gate(model, train, val, test, corruption, device, cfg) == pytest.approx(out, nan_ok=True)

@@ -207,25 +207,51 @@ class HealthToken:
     trained on, and the inverse-variance fusion weighs it down (methods.base.raised_uncertainty). A
     source the check passes, or whose rho is already above the reference, is left as it is.
 
+    ``grade`` > 0 (``eval.health_token_grade``) raises a flagged source by the share 1 - (t / s)**grade of
+    that gap instead of all of it (s its health score, t the threshold): a source just past the
+    threshold moves little, a gross outlier nearly the whole way; 0 (the default) raises every flagged
+    source fully.
+
     Called as ``shift(td, rho, modalities)`` -> [B, A, M] >= 0 inside the model, after the encoders."""
 
     prefix = HEALTH_TOKEN_PREFIX
 
-    def __init__(self, gate: HealthGate, reference: dict[str, float]):
+    def __init__(self, gate: HealthGate, reference: dict[str, float], grade: float = 0.0):
         missing = [m for m in gate.modalities if m not in reference]
         if missing:
             raise ValueError(f"the health token needs a reference rho for every modality; missing {missing}")
         self.gate, self.reference = gate, {m: float(reference[m]) for m in gate.modalities}
+        self.grade = check_grade(grade)
+
+    def _scores(self, td: TensorDictBase, modalities) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, A, M] health scores and [M] thresholds."""
+        score = torch.stack([self.gate.densities[m].score(descriptor(td, m)) for m in modalities], -1)
+        return score, torch.tensor([self.gate.densities[m].threshold for m in modalities], device=score.device)
 
     def flagged(self, td: TensorDictBase, modalities) -> torch.Tensor:
         """[B, A, M] bool: sources that exist and score above their modality's threshold."""
-        score = torch.stack([self.gate.densities[m].score(descriptor(td, m)) for m in modalities], -1)
-        threshold = torch.tensor([self.gate.densities[m].threshold for m in modalities], device=score.device)
+        return self._flagged(td, modalities, *self._scores(td, modalities))
+
+    @staticmethod
+    def _flagged(td: TensorDictBase, modalities, score: torch.Tensor, threshold: torch.Tensor) -> torch.Tensor:
         return (score > threshold) & torch.stack([_sources(td, m) for m in modalities], -1).to(score.device)
 
     def __call__(self, td: TensorDictBase, rho: torch.Tensor, modalities) -> torch.Tensor:
         reference = torch.tensor([self.reference[m] for m in modalities], device=rho.device, dtype=rho.dtype)
-        return torch.where(self.flagged(td, modalities), (reference - rho).clamp_min(0.0), torch.zeros_like(rho))
+        score, threshold = self._scores(td, modalities)
+        gap = (reference - rho).clamp_min(0.0)
+        if self.grade > 0:  # the share of the gap: 0 at the threshold, towards 1 far beyond it
+            share = 1.0 - (threshold.clamp_min(1e-12) / score.clamp_min(1e-12)).clamp(max=1.0) ** self.grade
+            gap = gap * share.to(gap)
+        return torch.where(self._flagged(td, modalities, score, threshold), gap, torch.zeros_like(rho))
+
+
+def check_grade(grade) -> float:
+    """``eval.health_token_grade`` as a float >= 0 (a one-line ValueError naming the key otherwise)."""
+    if isinstance(grade, bool) or not isinstance(grade, (int, float)) or not math.isfinite(grade) or grade < 0:
+        raise ValueError(f"eval.health_token_grade must be a finite number >= 0 (0: every flagged source raised "
+                         f"fully), got {grade!r}")
+    return float(grade)
 
 
 def _clean_descriptors(td: TensorDictBase, modality: str, max_frames: int) -> np.ndarray:
