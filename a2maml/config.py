@@ -68,7 +68,7 @@ class TrainerConfig:
     compile_backend: str = "inductor"  # any of torch.compiler.list_backends(); "eager" only traces (tests)
     class_balance: bool = False  # BCE weights brake frames by n_no_brake / n_brake of the train split (docs/method.md)
     # DAgger-style aggregation (a2maml/closed_loop/dagger.py, docs/closed_loop.md): in each of dagger_rounds
-    # rounds, spread evenly over training (trainers.dagger.dagger_epochs: before epochs 1, 2, 3 of 4),
+    # rounds, spread evenly over training (a2maml.closed_loop.dagger.dagger_epochs: before epochs 1, 2, 3 of 4),
     # the model being trained drives dagger_trails new simulator trails of dagger_frames steps, the
     # omniscient expert labels every frame it visits, and those frames join the training set for
     # the remaining epochs: states an open-loop model meets only when it drives (a stopped ego with
