@@ -1,8 +1,17 @@
 """Shared fixtures: Hydra-composed configs and models at test sizes."""
 from __future__ import annotations
 
+import os
 
 import pytest
+
+# Under pytest-xdist (`-n auto`, the README's test command) each worker runs one torch thread and the
+# processes a test starts inherit one OpenMP thread: N workers on N cores, not N x N threads fighting.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 from trainers.experiment import CONF_DIR  # noqa: E402,F401  (tests read the same conf/ as the apps)
 
