@@ -191,11 +191,11 @@ def test_submitit_sweep_on_a_local_slurm_with_a_failed_job(tmp_path, data_cache,
     assert "## AUROC" in text and "4 finished runs" in text
     missing = text.split("## Missing or failed runs (1)")[1]
     line = next(x for x in missing.splitlines() if x.startswith("- blind / overtaking / p=0.3 / seed=5"))
-    assert "**failed** (ValueError: trainer.lr must be > 0, got -1.0)" in line
+    assert "**failed** (SettingError: trainer.lr must be > 0, got -1.0)" in line
     train_log, out_log, err_log = map(Path, line.split("`")[1::2])
     assert train_log.name == "train.log" and out_log.name.endswith("_log.out") and err_log.name.endswith("_log.err")
     assert err_log.is_file()
-    assert all("run failed: ValueError: trainer.lr must be > 0" in p.read_text() for p in (train_log, out_log))
+    assert all("run failed: SettingError: trainer.lr must be > 0" in p.read_text() for p in (train_log, out_log))
 
 
 @pytest.mark.slow

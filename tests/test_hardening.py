@@ -99,13 +99,16 @@ def test_a_non_finite_ego_speed_is_an_input_error():
     ("data.val_trails=-1", "data.val_trails"),
     ("trainer.compile=true trainer.compile_backend=nope", "trainer.compile_backend"),
     ("data.balance.mode=bogus", "data.balance.mode"), ("data.balance.speed_bin=0", "data.balance.speed_bin"),
+    ("corruption.p=1.5", "corruption.p"), ("eval.controls=[bogus]", "eval.controls"),
+    ("eval.heldout=true eval.heldout_val=[nope]", "eval.heldout_val"), ("eval.pose_errors=[-1]", "eval.pose_errors"),
 ])
 def test_run_settings_that_cannot_train_are_refused_before_anything_runs(tmp_path, override, match):
     from tests.conftest import TINY, compose_config
+    from trainers.checks import SettingError
     from trainers.train import run
 
     cfg = compose_config([*TINY, f"data.cache_dir={tmp_path / 'cache'}", *override.split()])
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(SettingError, match=match):
         run(cfg, run_dir=tmp_path / "run")
     assert not (tmp_path / "cache").exists()  # refused before the data was generated
 

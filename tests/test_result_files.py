@@ -336,6 +336,21 @@ def test_a_bad_setting_of_evaluate_is_one_line_naming_the_key(config_only_run, o
     _one_line(_cli("trainers.evaluate", f"run={run}", override), "a2maml-evaluate:", *words)
 
 
+@pytest.mark.parametrize("override, words", [
+    ("corruption.p=1.5", ("corruption.p must be in [0, 1], got 1.5",)),  # refused as the experiment builds it
+    ("trainer.epochs=0", ("trainer.epochs must be an integer >= 1",)),
+    ("eval.controls=[bogus]", ("eval.controls", "bogus")),  # an evaluation setting, refused before training
+])
+def test_a_bad_setting_of_the_main_job_is_one_line_naming_the_key(tmp_path, override, words):
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "trainers.train", override, f"data.cache_dir={tmp_path / 'cache'}"],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    _one_line(out, "a2maml-train:", *words)
+    assert not (tmp_path / "cache").exists(), "refused before any data was generated"
+
+
 def test_bad_drive_arguments_and_checkpoints_are_one_line(config_only_run, tmp_path):
     run, cfg = config_only_run
     _one_line(_cli("trainers.drive", f"run={run}", "frames=0", "policy=expert"), "frames must be an integer >= 2")

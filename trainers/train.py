@@ -20,12 +20,14 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
 
 from a2maml.config import register_configs
 from a2maml.distributed import adopt_slurm_ddp
 from a2maml.identity import unresolved_coordinates
-from trainers.checks import check_run_config
+from trainers.checks import SettingError, check_run_config
 from trainers.cluster import failure_record, job_record
 from trainers.experiment import CONF_DIR, Experiment
 from trainers.run_dir import main_rank, run_dir_lock, write_atomic
@@ -49,8 +51,12 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
         if main_rank():
             write_atomic(run_dir / "job.json", json.dumps(record, indent=2))
         try:
-            check_run_config(cfg)
-            result = train(Experiment(cfg, run_dir), trainer_hooks)
+            try:  # what no run can use, refused before any work (the corruption settings are checked
+                check_run_config(cfg)  # as the experiment builds them)
+                experiment = Experiment(cfg, run_dir)
+            except (ValueError, OmegaConfBaseException) as err:
+                raise SettingError(str(err).strip()) from err
+            result = train(experiment, trainer_hooks)
         except Exception as err:
             log.error("run failed: %s: %s (run directory %s)", type(err).__name__, err, run_dir)
             if main_rank():
@@ -66,7 +72,12 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float:
-    return run(cfg)["adr"]
+    if HydraConfig.get().mode == RunMode.MULTIRUN:
+        return run(cfg)["adr"]  # the sweep's launcher reports a failed run; its job.json holds the reason
+    try:
+        return run(cfg)["adr"]
+    except SettingError as err:  # a bad setting: one line naming the key, not a traceback
+        raise SystemExit(f"a2maml-train: {err}") from None
 
 
 if __name__ == "__main__":

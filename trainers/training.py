@@ -16,14 +16,13 @@ from torchrl.record.loggers import get_logger
 
 from a2maml import contract as C
 from a2maml.closed_loop.dagger import DaggerAggregation, dagger_epochs
-from a2maml.byte_curve import check_byte_curve, evaluate_byte_curve
+from a2maml.byte_curve import evaluate_byte_curve
 from a2maml.config import typed
-from a2maml.data.controls import check_controls, check_pose_errors
-from a2maml.data.corruption import CorruptionConfig
+from a2maml.data.controls import check_controls
 from a2maml.data.metadata_control import balance_settings, cached_metadata_control
 from a2maml.distributed import cpu_threads
-from a2maml.evaluation import VAL_STREAM, check_budgets, evaluate_matched, matched_metrics
-from a2maml.heldout import check_heldout, evaluate_consistency_gate, evaluate_health_gate
+from a2maml.evaluation import VAL_STREAM, evaluate_matched, matched_metrics
+from a2maml.heldout import evaluate_consistency_gate, evaluate_health_gate
 from a2maml.mc_dropout import evaluate_mc_dropout
 from a2maml.identity import coordinates, git_commit
 from a2maml.metrics import json_metrics
@@ -44,13 +43,9 @@ def make_logger(cfg: DictConfig, run_dir):
 
 
 def _prepare_process(cfg: DictConfig) -> list[str]:
-    """Check the evaluation settings (a misspelt control fails now, not after training), set the
-    threads, the allocator and the seed; the controls to evaluate."""
+    """Set the threads, the allocator and the seed; the controls to evaluate (the settings were
+    checked before the run started: trainers.checks.check_run_config)."""
     controls = check_controls(cfg.eval.controls)
-    check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
-    check_byte_curve(cfg.eval)
-    check_pose_errors(cfg.eval.pose_errors)
-    check_heldout(cfg.eval, typed(cfg.corruption, CorruptionConfig))
     threads = cpu_threads(cfg.trainer.num_threads)  # 0: the CPUs SLURM gave the job, else torch's default
     if threads > 0:
         torch.set_num_threads(threads)
