@@ -8,14 +8,14 @@ from omegaconf import DictConfig, OmegaConf
 
 from a2maml.byte_curve import check_byte_curve
 from a2maml.closed_loop.dagger import check_dagger
+from a2maml.closed_loop.thresholds import DAGGER_THRESHOLD_RULES, BrakeRule, check_select_factors, \
+    check_select_objective, drive_rule
 from a2maml.config import typed
 from a2maml.data.balance import BalanceConfig
 from a2maml.data.controls import check_controls, check_pose_errors
 from a2maml.data.corruption import CorruptionConfig
 from a2maml.evaluation import check_budgets
 from a2maml.heldout import check_heldout
-from a2maml.closed_loop.thresholds import DAGGER_THRESHOLD_RULES, BrakeRule, check_select_factors, \
-    check_select_objective, drive_rule
 from a2maml.runtime import check_allocator
 
 
@@ -64,7 +64,7 @@ def check_run_config(cfg: DictConfig) -> None:
     """Refuse a config whose values no run can use, naming the key and what it must be: the ranges,
     the closed loop, the evaluation settings (a misspelt control fails now, not after training)."""
     _check_ranges(cfg)
-    BalanceConfig(**OmegaConf.to_container(cfg.data.balance, resolve=True)).validate()
+    typed(cfg.data.balance, BalanceConfig).validate()
     check_controls(cfg.eval.controls)
     check_budgets(cfg.eval.budgets, cfg.eval.budget_ranks)
     check_byte_curve(cfg.eval)

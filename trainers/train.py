@@ -72,12 +72,12 @@ def run(cfg: DictConfig, run_dir: Path | None = None, trainer_hooks: dict | None
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float:
-    if HydraConfig.get().mode == RunMode.MULTIRUN:
-        return run(cfg)["adr"]  # the sweep's launcher reports a failed run; its job.json holds the reason
     try:
         return run(cfg)["adr"]
-    except SettingError as err:  # a bad setting: one line naming the key, not a traceback
-        raise SystemExit(f"a2maml-train: {err}") from None
+    except SettingError as err:
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            raise  # the sweep's launcher reports the failed run; its job.json holds the reason
+        raise SystemExit(f"a2maml-train: {err}") from None  # one line naming the key, not a traceback
 
 
 if __name__ == "__main__":
